@@ -1,0 +1,52 @@
+"""`load_scene(uri)`: the one entry point for every scene source.
+
+URIs: `synth:SEED`, `synth:SEED?family=NAME`, a path to a `.mcap` scene log (or
+`mcap:PATH`). Real-data importers register their schemes in `SOURCES`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from urllib.parse import parse_qs
+
+from core.errors import SceneError
+from core.scene import Scene
+
+
+def _synth(rest: str, uri: str) -> Scene:
+    from core.synth import generate
+
+    seed_s, _, query = rest.partition("?")
+    try:
+        seed = int(seed_s)
+    except ValueError:
+        raise SceneError(f"{uri}: the seed must be an integer, got {seed_s!r}") from None
+    params = parse_qs(query, strict_parsing=False) if query else {}
+    unknown = set(params) - {"family"}
+    if unknown:
+        raise SceneError(f"{uri}: unknown parameter {sorted(unknown)[0]!r} (known: family)")
+    family = params.get("family", [None])[0]
+    return generate(seed, family)
+
+
+def _mcap(rest: str, uri: str) -> Scene:
+    from core.scene_log import read_scene
+
+    return read_scene(rest)
+
+
+SOURCES: dict[str, Callable[[str, str], Scene]] = {"synth": _synth, "mcap": _mcap}
+"""Scheme -> loader(rest of the URI, whole URI)."""
+
+
+def load_scene(uri: str) -> Scene:
+    """Load and validate the scene at `uri`; raises `SceneError` with a one-line message."""
+    uri = str(uri)
+    scheme, sep, rest = uri.partition(":")
+    if sep and scheme in SOURCES:
+        return SOURCES[scheme](rest, uri)
+    if sep and len(scheme) > 1 and "/" not in scheme and not Path(uri).exists():
+        known = ", ".join(f"{k}:" for k in SOURCES)
+        raise SceneError(f"{uri}: unknown scene source {scheme!r} (known: {known} or a .mcap path)")
+    return _mcap(uri, uri)

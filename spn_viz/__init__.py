@@ -1,0 +1,1 @@
+"""spn-viz: the app (CLI, rerun recordings, viser UI) over `core`."""

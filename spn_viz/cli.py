@@ -1,0 +1,116 @@
+"""The `spn-viz` command line."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from core.errors import SceneError, SpnVizError
+
+app = typer.Typer(
+    help="spn-viz: see why SafePathNet planned what it did.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+scenes_app = typer.Typer(help="Inspect, export and generate scenes.", no_args_is_help=True)
+app.add_typer(scenes_app, name="scenes")
+
+
+def parse_seeds(spec: str) -> range:
+    """`A..B` -> range(A, B) (B excluded); a single `A` -> range(A, A + 1)."""
+    a, sep, b = spec.partition("..")
+    try:
+        lo, hi = int(a), (int(b) if sep else int(a) + 1)
+    except ValueError:
+        raise SceneError(f"{spec}: seeds must read A..B (integers, B excluded) or A") from None
+    if lo < 0 or hi <= lo:
+        raise SceneError(f"{spec}: need 0 <= A < B")
+    return range(lo, hi)
+
+
+@scenes_app.command("inspect")
+def scenes_inspect(
+    uri: Annotated[str, typer.Argument(help="synth:SEED[?family=NAME] or a .mcap scene log")],
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
+) -> None:
+    """Load and validate a scene, then print a summary."""
+    from core import load_scene
+    from core.summary import summarize
+
+    info = summarize(load_scene(uri))
+    if as_json:
+        print(json.dumps(info))
+        return
+    width = max(len(k) for k in info)
+    for k, v in info.items():
+        if isinstance(v, dict):
+            v = ", ".join(f"{n}={c}" for n, c in v.items() if c)
+        print(f"{k:<{width}}  {v}")
+
+
+@scenes_app.command("export")
+def scenes_export(
+    uri: Annotated[str, typer.Argument(help="the scene to export")],
+    out: Annotated[Path, typer.Option("--out", help="FILE.mcap to write")],
+) -> None:
+    """Write a scene as an MCAP scene log."""
+    from core import load_scene
+    from core.scene_log import write_scene
+
+    path = write_scene(load_scene(uri), out)
+    print(f"wrote {path}")
+
+
+@scenes_app.command("generate")
+def scenes_generate(
+    seeds: Annotated[str, typer.Option("--seeds", help="A..B: seeds A to B-1")],
+    out: Annotated[Path, typer.Option("--out", help="directory for the .mcap files")],
+    family: Annotated[str | None, typer.Option("--family", help="one family for all seeds")] = None,
+) -> None:
+    """Generate synthetic scenes into a directory of MCAP scene logs."""
+    from tqdm import tqdm
+
+    from core.scene_log import write_scene
+    from core.synth import FAMILIES, generate
+
+    if family is not None and family not in FAMILIES:
+        raise SceneError(f"--family {family}: unknown family (known: {', '.join(FAMILIES)})")
+    for seed in tqdm(parse_seeds(seeds), desc="scenes", unit="scene"):
+        scene = generate(seed, family)
+        write_scene(scene, out / f"{scene.id}.mcap")
+    print(f"wrote {len(parse_seeds(seeds))} scenes to {out}")
+
+
+@scenes_app.command("families")
+def scenes_families() -> None:
+    """List the synthetic scene families (synth:SEED uses family SEED % 8)."""
+    from core.synth import DESCRIPTIONS
+
+    for i, (name, text) in enumerate(DESCRIPTIONS.items()):
+        print(f"{i}  {name:<25} {text}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: one-line `error: ...` on bad input (a traceback only with --debug)."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in args
+    args = [a for a in args if a != "--debug"]
+    try:
+        app(args=args, prog_name="spn-viz")  # standalone: exits with the command's code
+    except SystemExit as e:
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    except SpnVizError as e:
+        if debug:
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
