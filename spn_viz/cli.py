@@ -95,6 +95,80 @@ def scenes_families() -> None:
         print(f"{i}  {name:<25} {text}")
 
 
+def parse_synth_range(spec: str) -> tuple[int, int]:
+    """`synth:A..B` -> (A, B)."""
+    scheme, _, rest = spec.partition(":")
+    if scheme != "synth":
+        raise SceneError(f"{spec}: training scenes must read synth:A..B")
+    r = parse_seeds(rest)
+    return r.start, r.stop
+
+
+@app.command("train")
+def train_cmd(
+    out: Annotated[Path, typer.Option("--out", help="directory for checkpoints")],
+    scenes: Annotated[str, typer.Option("--scenes", help="synth:A..B training seeds")] = "synth:0..800",
+    val_scenes: Annotated[str, typer.Option("--val-scenes", help="synth:A..B validation seeds")] = "synth:100000..100040",
+    config: Annotated[str, typer.Option("--config", help="model config: small, paper, ...")] = "small",
+    epochs: Annotated[int, typer.Option("--epochs")] = 10,
+    batch_size: Annotated[int, typer.Option("--batch-size", help="per process")] = 64,
+    lr: Annotated[float, typer.Option("--lr")] = 1e-3,
+    seed: Annotated[int, typer.Option("--seed")] = 0,
+    no_perturb: Annotated[bool, typer.Option("--no-perturb", help="no SafetyNet perturbations")] = False,
+    fresh: Annotated[bool, typer.Option("--fresh", help="ignore a checkpoint in --out")] = False,
+) -> None:
+    """Train SafePathNet on synthetic scenes (resumes from --out/last.safetensors)."""
+    from core.model import get_config
+    from core.training import TrainConfig, train
+
+    try:
+        get_config(config)
+    except ValueError as e:
+        raise SpnVizError(f"--config {config}: {e}") from None
+    cfg = TrainConfig(seeds=parse_synth_range(scenes), val_seeds=parse_synth_range(val_scenes),
+                      config=config, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
+                      **({"perturb": None} if no_perturb else {}))
+    train(cfg, out, resume=not fresh)
+
+
+model_app = typer.Typer(help="Model and checkpoint information.", no_args_is_help=True)
+app.add_typer(model_app, name="model")
+
+
+@model_app.command("info")
+def model_info(
+    checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")] = None,
+    config: Annotated[str | None, typer.Option("--config", help="a config name (no checkpoint)")] = None,
+    as_json: Annotated[bool, typer.Option("--json")] = False,
+) -> None:
+    """Parameters, config and provenance of a checkpoint (default: the shipped one)."""
+    from core.checkpoint import PRETRAINED, load_model
+    from core.model import SafePathNet, get_config, num_parameters
+
+    if config is not None and checkpoint is None:
+        try:
+            cfg = get_config(config)
+        except ValueError as e:
+            raise SpnVizError(f"--config {config}: {e}") from None
+        model, meta, ck = SafePathNet(cfg), {}, None
+    else:
+        ck = PRETRAINED if checkpoint in (None, "pretrained") else Path(checkpoint)
+        model, meta = load_model(ck, get_config(config) if config else None)
+    info = {
+        "parameters": num_parameters(model),
+        "config": model.cfg.to_dict(),
+        "checkpoint": None if ck is None else str(ck),
+        "trained_on": meta.get("trained_on"),
+        "epoch": meta.get("epoch"),
+        "validation": (meta.get("history") or [{}])[-1] or None,
+    }
+    if as_json:
+        print(json.dumps(info))
+    else:
+        for k, v in info.items():
+            print(f"{k:<11} {v}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: one-line `error: ...` on bad input (a traceback only with --debug)."""
     args = list(sys.argv[1:] if argv is None else argv)

@@ -87,7 +87,7 @@ def _bump(s: np.ndarray, s_from: float, s_to: float, offset: float, ramp: float)
     up = np.clip((s - (s_from - ramp)) / ramp, 0, 1)
     down = np.clip(((s_to + ramp) - s) / ramp, 0, 1)
     w = np.minimum(up, down)
-    return offset * (3 * w**2 - 2 * w**3)
+    return offset * w**3 * (10 - 15 * w + 6 * w**2)  # smootherstep: continuous curvature
 
 
 def build_path(net: RoadNet, spec: AgentSpec) -> tuple[np.ndarray, dict[int, float]]:
@@ -127,8 +127,9 @@ def _speed_limits(path: np.ndarray, b: float) -> np.ndarray:
     """(K,) m/s: the speed at each path point from which every later curve can still be
     taken at A_LAT_MAX while braking at `b` (a backward pass)."""
     kappa = np.maximum(curvature(path), 1e-4)
-    # smooth the curvature over a car length so sampling noise does not set the limit
-    kappa = np.convolve(kappa, np.ones(5) / 5, mode="same")
+    # the highest curvature within a car length: sampling must not hide a peak
+    pad = np.pad(kappa, 2, mode="edge")
+    kappa = np.lib.stride_tricks.sliding_window_view(pad, 5).max(axis=1)
     vlim = np.sqrt(A_LAT_MAX / kappa)
     out = vlim.copy()
     for k in range(len(out) - 2, -1, -1):
@@ -246,6 +247,8 @@ def simulate(
 
     s = np.array([sp.s0 for sp in specs], float)
     v = np.array([sp.driver.v0 if sp.v_init is None else sp.v_init for sp in specs], float)
+    k0 = np.minimum(np.maximum(np.array([sp.s0 for sp in specs]), 0) / STEP, vl_n - 1).astype(int)
+    v = np.minimum(v, vl_flat[vl_off[:-1] + k0])  # no one starts too fast for the curve ahead
     acc_prev = np.zeros(n)
     start = np.array([sp.start_frame for sp in specs])
     active = start <= 0
@@ -326,6 +329,10 @@ def simulate(
         s_star = smin + np.maximum(0, v * th + v * (v - v_lead) / (2 * np.sqrt(amax * bc)))
         interact = np.where(np.isfinite(gap), (s_star / np.maximum(gap, 0.05)) ** 2, 0.0)
         acc = amax * (1 - (v / v_des) ** 4 - interact)
+        # curve speeds: never above the brake-able limit profile one step ahead
+        k1 = np.minimum((np.maximum(s, 0) + v * dt) / STEP, vl_n - 1).astype(int)
+        v_curve = vl_flat[vl_off[:-1] + k1]
+        acc = np.minimum(acc, np.maximum((v_curve - v) / dt, -B_COMFORT))
         acc = np.clip(acc, -B_MAX, amax)
         acc = np.minimum(acc, acc_prev + 5.0 * dt)  # limited jerk when speeding up
         for i, b in enumerate(brake):

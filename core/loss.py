@@ -1,0 +1,68 @@
+"""The SafePathNet training loss (Eq. 2-3 and the appendix): winner-takes-all imitation
+plus the winner's negative log-likelihood, for the SDV and, weighted by alpha, the agents."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from core.matcher import imitation_cost, match
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    lambda_sdv: float = 1.0
+    beta_sdv: float = 1.0
+    lambda_agent: float = 0.04
+    beta_agent: float = 0.0
+    alpha: float = 10.0  # weight of the agent loss
+    jerk_scale: float = 10.0  # m/s^3: L_reg = sum_t (j / jerk_scale)^2 + (k / curvature_scale)^2
+    curvature_scale: float = 0.1  # 1/m
+
+    @property
+    def mu_sdv(self) -> float:  # mu = lambda, as DETR
+        return self.lambda_sdv
+
+    @property
+    def mu_agent(self) -> float:
+        return self.lambda_agent
+
+
+def sdv_regulariser(controls: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
+    """controls (B, N, T, 2) jerk, curvature -> (B, N)."""
+    return ((controls[..., 0] / cfg.jerk_scale) ** 2 + (controls[..., 1] / cfg.curvature_scale) ** 2).sum(-1)
+
+
+def safepathnet_loss(out: dict, batch: dict, cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """Total loss and its parts. `out` from `SafePathNet.forward`, `batch` from `collate`
+    with targets. Returns {"loss", "sdv", "agent", "sdv_nll", "agent_nll"} (scalars)."""
+    # --- SDV
+    plans = out["plans"][..., :3]  # (B, N, T, 3)
+    il = imitation_cost(plans, batch["sdv_target"], batch["sdv_target_mask"])  # (B, N)
+    il = il + cfg.beta_sdv * sdv_regulariser(out["controls"], cfg)
+    logp = torch.log_softmax(out["plan_logits"], -1)  # (B, N)
+    win = match(il, logp.exp(), cfg.lambda_sdv)  # (B,)
+    il_win = il.gather(1, win[:, None])[:, 0]
+    nll = -logp.gather(1, win[:, None])[:, 0]
+    has = batch["sdv_target_mask"].any(-1).to(il.dtype)
+    n = has.sum().clamp(min=1)
+    sdv_loss = ((il_win + cfg.mu_sdv * nll) * has).sum() / n
+    # --- agents
+    pred = out["agents"]  # (B, A, M, T, 3)
+    tgt, tm = batch["agent_target"], batch["agent_target_mask"]
+    ail = imitation_cost(pred, tgt, tm)  # (B, A, M)
+    alogp = torch.log_softmax(out["agent_logits"], -1)
+    awin = match(ail, alogp.exp(), cfg.lambda_agent)  # (B, A)
+    ail_win = ail.gather(-1, awin[..., None])[..., 0]
+    anll = -alogp.gather(-1, awin[..., None])[..., 0]
+    avalid = (tm.any(-1) & batch["agent_valid"]).to(ail.dtype)
+    na = avalid.sum().clamp(min=1)
+    agent_loss = ((ail_win + cfg.mu_agent * anll) * avalid).sum() / na
+    return {
+        "loss": sdv_loss + cfg.alpha * agent_loss,
+        "sdv": sdv_loss.detach(),
+        "agent": agent_loss.detach(),
+        "sdv_nll": ((nll * has).sum() / n).detach(),
+        "agent_nll": ((anll * avalid).sum() / na).detach(),
+    }

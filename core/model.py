@@ -1,0 +1,183 @@
+"""The SafePathNet network: PointNet-like element encoders, a transformer encoder-decoder
+with DETR-like learnable queries, and FFN heads; the SDV head's jerk and curvature go
+through the unicycle kinematic decoder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from core.features import AGENT_HORIZON, F_AGENT, F_MAP, F_SDV, SDV_HORIZON
+from core.kinematics import unicycle_rollout
+
+DT = 0.1  # s between predicted steps
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of the network. `paper` is the paper's (5.7 M parameters); `small` trains on a CPU."""
+
+    name: str = "paper"
+    point_dim: int = 128  # PointNet width
+    point_layers: int = 3
+    d_model: int = 256
+    heads: int = 8
+    ffn: int = 1024
+    enc_layers: int = 3
+    dec_layers: int = 3
+    head_hidden: int = 512
+    num_plans: int = 10  # N
+    num_modes: int = 5  # M
+    sdv_horizon: int = SDV_HORIZON
+    agent_horizon: int = AGENT_HORIZON
+    prob_head: bool = True  # False: the ablation without the probability head
+    max_jerk: float = 10.0  # m/s^3, the SDV head's output bound
+    max_curvature: float = 0.25  # 1/m
+
+    def __post_init__(self):
+        if self.d_model % self.heads:
+            raise ValueError(f"ModelConfig {self.name}: d_model must be divisible by heads")
+        if min(self.num_plans, self.num_modes, self.enc_layers, self.dec_layers) < 1:
+            raise ValueError(f"ModelConfig {self.name}: sizes must be >= 1")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> ModelConfig:
+        names = {f.name for f in dataclasses.fields(ModelConfig)}
+        unknown = set(d) - names
+        if unknown:
+            raise ValueError(f"unknown model config keys: {sorted(unknown)}")
+        return ModelConfig(**d)
+
+
+CONFIGS = {
+    "paper": ModelConfig(),
+    "small": ModelConfig(name="small", point_dim=64, d_model=128, heads=4, ffn=256,
+                         enc_layers=2, dec_layers=2, head_hidden=256),
+    "paper-no-prob": ModelConfig(name="paper-no-prob", prob_head=False),
+    "paper-n1": ModelConfig(name="paper-n1", num_plans=1),
+    "paper-m1": ModelConfig(name="paper-m1", num_modes=1),
+}
+
+
+def get_config(name: str) -> ModelConfig:
+    if name not in CONFIGS:
+        raise ValueError(f"unknown model config {name!r} (known: {', '.join(CONFIGS)})")
+    return CONFIGS[name]
+
+
+class PointNet(nn.Module):
+    """Set of points -> one vector: a per-point MLP (`layers` linear layers of `dim`, ReLU),
+    then a max-pool over the set's valid points."""
+
+    def __init__(self, in_dim: int, dim: int, layers: int):
+        super().__init__()
+        mods: list[nn.Module] = []
+        for k in range(layers):
+            mods += [nn.Linear(in_dim if k == 0 else dim, dim), nn.ReLU()]
+        self.mlp = nn.Sequential(*mods[:-1])
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """x (..., P, F), mask (..., P) -> (..., dim); all-masked sets give zeros."""
+        h = self.mlp(x)
+        out = torch.where(mask[..., None], h, torch.finfo(h.dtype).min).amax(dim=-2)
+        return torch.where(mask.any(-1, keepdim=True), out, torch.zeros_like(out))
+
+
+def _ffn(d_in: int, hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, hidden), nn.ReLU(), nn.Linear(hidden, d_out))
+
+
+class SafePathNet(nn.Module):
+    """Inputs: a `core.features.collate` batch. Outputs (all SDV frame, metres, radians):
+    plans (B, N, T_s, 5) x, y, theta, v, a; controls (B, N, T_s, 2) jerk, curvature;
+    plan_logits (B, N); agents (B, A, M, T_a, 3) x, y, theta; agent_logits (B, A, M).
+    """
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        c = cfg
+        # two PointNets as the paper: one for road actors (the SDV's features in slots of
+        # their own after the agents'), one for map elements
+        self.enc_actor = PointNet(F_AGENT + F_SDV, c.point_dim, c.point_layers)
+        self.enc_map = PointNet(F_MAP, c.point_dim, c.point_layers)
+        self.proj = nn.Linear(c.point_dim, c.d_model)
+        self.type_emb = nn.Embedding(3, c.d_model)  # sdv, agent, map
+        enc = nn.TransformerEncoderLayer(c.d_model, c.heads, c.ffn, dropout=0.0, batch_first=True, norm_first=True)
+        self.encoder = nn.TransformerEncoder(enc, c.enc_layers, enable_nested_tensor=False)
+        # bias-free decoder layers (as nanoGPT's bias=False) keep the paper config at 5.7 M +- 5 %
+        dec = nn.TransformerDecoderLayer(
+            c.d_model, c.heads, c.ffn, dropout=0.0, batch_first=True, norm_first=True, bias=False
+        )
+        self.decoder = nn.TransformerDecoder(dec, c.dec_layers)
+        self.plan_queries = nn.Embedding(c.num_plans, c.d_model)
+        self.mode_queries = nn.Embedding(c.num_modes, c.d_model)
+        self.sdv_head = _ffn(c.d_model, c.head_hidden, c.sdv_horizon * 2 + 1)
+        self.agent_head = _ffn(c.d_model, c.head_hidden, c.agent_horizon * 3 + 1)
+        # start from "keep going straight at constant speed" and "stay put"
+        for head in (self.sdv_head, self.agent_head):
+            nn.init.zeros_(head[-1].weight)
+            nn.init.zeros_(head[-1].bias)
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        c = self.cfg
+        pad = torch.nn.functional.pad
+        sdv = self.enc_actor(pad(batch["sdv"], (F_AGENT, 0)), batch["sdv_mask"])  # (B, 1, P)
+        ag = self.enc_actor(pad(batch["agents"], (0, F_SDV)), batch["agents_mask"])  # (B, A, P)
+        mp = self.enc_map(batch["map"], batch["map_mask"])  # (B, E, P)
+        b, a = ag.shape[:2]
+        tokens = self.proj(torch.cat([sdv, ag, mp], 1))  # (B, 1 + A + E, D)
+        kinds = torch.cat([
+            torch.zeros(1, dtype=torch.long), torch.ones(a, dtype=torch.long),
+            torch.full((mp.shape[1],), 2, dtype=torch.long)]).to(tokens.device)
+        tokens = tokens + self.type_emb(kinds)[None]
+        valid = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=tokens.device),
+                           batch["agent_valid"], batch["map_valid"]], 1)
+        memory = self.encoder(tokens, src_key_padding_mask=~valid)
+        # DETR-like queries: the element's encoding plus a learnable embedding per expert / mode
+        q_sdv = memory[:, :1] + self.plan_queries.weight[None]  # (B, N, D)
+        q_ag = memory[:, 1 : 1 + a, None] + self.mode_queries.weight[None, None]  # (B, A, M, D)
+        queries = torch.cat([q_sdv, q_ag.reshape(b, a * c.num_modes, -1)], 1)
+        q_valid = torch.cat([torch.ones(b, c.num_plans, dtype=torch.bool, device=tokens.device),
+                             batch["agent_valid"].repeat_interleave(c.num_modes, 1)], 1)
+        out = self.decoder(queries, memory, tgt_key_padding_mask=~q_valid, memory_key_padding_mask=~valid)
+        h_sdv, h_ag = out[:, : c.num_plans], out[:, c.num_plans :].reshape(b, a, c.num_modes, -1)
+
+        s = self.sdv_head(h_sdv)  # (B, N, 2 T + 1)
+        ctrl = s[..., :-1].reshape(b, c.num_plans, c.sdv_horizon, 2)
+        jerk = c.max_jerk * torch.tanh(ctrl[..., 0] / c.max_jerk)
+        curv = c.max_curvature * torch.tanh(ctrl[..., 1] / c.max_curvature)
+        state0 = batch["sdv_state"][:, None].expand(b, c.num_plans, 5)
+        plans = unicycle_rollout(state0, jerk, curv, DT)
+        plan_logits = s[..., -1] if c.prob_head else torch.zeros_like(s[..., -1])
+        g = self.agent_head(h_ag)  # (B, A, M, 3 T + 1)
+        # agent trajectories relative to the agent's current pose (in the SDV frame)
+        cur = batch["agents"][:, :, 0]  # (B, A, F) at the current step
+        from core.features import XY_SCALE
+
+        cxy = cur[..., :2] / XY_SCALE
+        cyaw = torch.atan2(cur[..., 3], cur[..., 2])
+        local = g[..., :-1].reshape(b, a, c.num_modes, c.agent_horizon, 3)
+        cs, sn = torch.cos(cyaw)[..., None, None], torch.sin(cyaw)[..., None, None]
+        ax = cxy[..., 0, None, None] + cs * local[..., 0] - sn * local[..., 1]
+        ay = cxy[..., 1, None, None] + sn * local[..., 0] + cs * local[..., 1]
+        ath = cyaw[..., None, None] + local[..., 2]
+        agents = torch.stack([ax, ay, ath], -1)
+        return {
+            "plans": plans,
+            "controls": torch.stack([jerk, curv], -1),
+            "plan_logits": plan_logits,
+            "agents": agents,
+            "agent_logits": g[..., -1],
+        }
+
+
+def num_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,99 @@
+"""`Planner`: the narrow seam the simulator and both front ends use."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from core.checkpoint import PRETRAINED, load_model
+from core.features import FeatureConfig, collate, featurize, from_frame, map_pieces
+from core.model import SafePathNet
+from core.policy import apply_policy, parse_policy
+from core.prediction import FramePrediction
+from core.scene import Scene
+
+
+class Planner:
+    """A trained SafePathNet plus its feature config. `plan` is a pure function of its input."""
+
+    def __init__(self, model: SafePathNet, meta: dict | None = None, features: FeatureConfig | None = None,
+                 policy: str = "mincostcc"):
+        self.model = model.eval()
+        self.meta = meta or {}
+        self.features = features or FeatureConfig(**self.meta.get("features", {}))
+        parse_policy(policy)  # fail early on a bad name
+        self.policy = policy
+        self._pieces_cache: dict[int, object] = {}
+
+    @staticmethod
+    def from_checkpoint(path: str | os.PathLike, policy: str = "mincostcc") -> Planner:
+        model, meta = load_model(path)
+        return Planner(model, meta, policy=policy)
+
+    @staticmethod
+    def from_pretrained(policy: str = "mincostcc") -> Planner:
+        """The checkpoint shipped with the package (config `small`)."""
+        return Planner.from_checkpoint(PRETRAINED, policy=policy)
+
+    def _pieces(self, scene: Scene):
+        key = id(scene)
+        hit = self._pieces_cache.get(key)
+        if hit is None or hit[0] is not scene:
+            self._pieces_cache = {key: (scene, map_pieces(scene, self.features))}
+        return self._pieces_cache[key][1]
+
+    @torch.no_grad()
+    def predict(self, scene: Scene, frames: Sequence[int], sdv_states: Sequence[np.ndarray] | None = None,
+                sdv_moving: Sequence[np.ndarray] | None = None) -> list[FramePrediction]:
+        """Raw network predictions (no decision) for each frame, batched.
+
+        sdv_states: per frame (5,) world x, y, yaw, v, a replacing the log (closed loop).
+        sdv_moving: per frame (Ks,) moving flags replacing the log's.
+        """
+        pieces = self._pieces(scene)
+        feats = [
+            featurize(scene, f, self.features, pieces,
+                      None if sdv_states is None else sdv_states[k],
+                      None if sdv_moving is None else sdv_moving[k])
+            for k, f in enumerate(frames)
+        ]
+        out = self.model(collate(feats))
+        plans = out["plans"].double().numpy()  # (B, N, T, 5)
+        pp = torch.softmax(out["plan_logits"].double(), -1).numpy()
+        ag = out["agents"].double().numpy()  # (B, A, M, T, 3)
+        ap = torch.softmax(out["agent_logits"].double(), -1).numpy()
+        preds = []
+        for k, f in enumerate(feats):
+            pose = f.pose
+            a = len(f.agent_index)
+            preds.append(FramePrediction(
+                frame=int(frames[k]),
+                plans_xy=from_frame(plans[k, ..., :2], pose),
+                plans_yaw=plans[k, ..., 2] + pose[2],
+                plans_speed=plans[k, ..., 3],
+                plan_probs=pp[k],
+                agent_ids=scene.agents.ids[f.agent_index].astype(np.int64),
+                agent_xy=from_frame(ag[k, :a, ..., :2], pose),
+                agent_yaw=ag[k, :a, ..., 2] + pose[2],
+                agent_probs=ap[k, :a],
+            ))
+        return preds
+
+    def plan(self, scene: Scene, frame: int, **kw) -> FramePrediction:
+        return self.plan_frames(scene, [frame], **kw)[0]
+
+    def plan_frames(self, scene: Scene, frames: Sequence[int], batch: int = 64, **kw) -> list[FramePrediction]:
+        out: list[FramePrediction] = []
+        frames = list(frames)
+        for i in range(0, len(frames), batch):
+            sub = {k: v[i : i + batch] for k, v in kw.items() if v is not None}
+            preds = self.predict(scene, frames[i : i + batch], **sub)
+            out += [self.decide(scene, p) for p in preds]
+        return out
+
+    def decide(self, scene: Scene, pred: FramePrediction) -> FramePrediction:
+        """Apply the planner's policy (see core.policy)."""
+        return apply_policy(self.policy, scene, pred)

@@ -1,0 +1,87 @@
+"""Inference-time selection policies (Sec. 3.3): small pure functions over a FramePrediction.
+
+- MinCost:        c_i = -p_i.
+- MinCostCC(a):   c_i = -p_i - a * t_i, t_i the step of plan i's first predicted collision
+                  with any agent's most probable trajectory (SAT box check), the full horizon
+                  (45) when none.
+- FixedExpert(k): always plan k (c_i = 0 for k, 1 otherwise).
+Ties go to the lowest index (np.argmin).
+
+Agents are predicted for 30 steps and plans for 45: over plan steps 31-45 each agent's most
+probable trajectory is extended at the constant velocity of its last predicted step.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.collision import first_collision
+from core.prediction import FramePrediction
+from core.scene import Scene
+
+DEFAULT_ALPHA = 0.05  # cost per step of earlier collision
+
+
+def extend_constant_velocity(xy: np.ndarray, yaw: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(A, T, 2), (A, T) -> (A, steps, 2), (A, steps): continue each track at its last velocity."""
+    t = xy.shape[1]
+    if steps <= t:
+        return xy[:, :steps], yaw[:, :steps]
+    vel = xy[:, -1] - xy[:, -2] if t >= 2 else np.zeros_like(xy[:, -1])
+    k = np.arange(1, steps - t + 1)[None, :, None]
+    ext = xy[:, -1:] + vel[:, None] * k
+    return np.concatenate([xy, ext], 1), np.concatenate([yaw, np.repeat(yaw[:, -1:], steps - t, 1)], 1)
+
+
+def collision_steps(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np.ndarray]:
+    """(first collision step (N,), colliding agent id (N,) or -1) against most probable futures."""
+    n, t = pred.plans_xy.shape[:2]
+    size = scene.sdv.size[0]
+    plans = np.concatenate([pred.plans_xy, pred.plans_yaw[..., None],
+                            np.broadcast_to(size, (n, t, 2))], -1)
+    a = len(pred.agent_ids)
+    if a == 0:
+        return np.full(n, t, np.int64), np.full(n, -1, np.int64)
+    best = pred.agent_probs.argmax(-1)  # (A,)
+    xy = pred.agent_xy[np.arange(a), best]  # (A, 30, 2)
+    yaw = pred.agent_yaw[np.arange(a), best]
+    xy, yaw = extend_constant_velocity(xy, yaw, t)
+    order = np.argsort(scene.agents.ids)
+    sizes = scene.agents.size[order[np.searchsorted(scene.agents.ids, pred.agent_ids, sorter=order)]]
+    boxes = np.concatenate([xy, yaw[..., None], np.broadcast_to(sizes[:, None], (a, t, 2))], -1)
+    step, agent = first_collision(plans, boxes, np.ones((a, t), bool))
+    ids = np.where(agent >= 0, pred.agent_ids[np.clip(agent, 0, None)], -1)
+    return step, ids
+
+
+def parse_policy(name: str) -> tuple[str, float | int | None]:
+    """`mincost`, `mincostcc`, `mincostcc:ALPHA`, `fixed:K` -> (kind, parameter)."""
+    kind, _, arg = name.partition(":")
+    try:
+        if kind == "mincost" and not arg:
+            return "mincost", None
+        if kind == "mincostcc":
+            return "mincostcc", float(arg) if arg else DEFAULT_ALPHA
+        if kind == "fixed" and arg:
+            return "fixed", int(arg)
+    except ValueError:
+        pass
+    raise ValueError(f"unknown policy {name!r} (known: mincost, mincostcc[:ALPHA], fixed:K)")
+
+
+def apply_policy(name: str, scene: Scene, pred: FramePrediction) -> FramePrediction:
+    """The prediction with its decision: costs, selected plan, collision steps, policy name."""
+    kind, arg = parse_policy(name)
+    step, agent = collision_steps(scene, pred)
+    p = pred.plan_probs
+    if kind == "mincost":
+        costs = -p
+    elif kind == "mincostcc":
+        costs = -p - arg * step
+    else:
+        if not 0 <= arg < len(p):
+            raise ValueError(f"policy {name!r}: expert index outside 0..{len(p) - 1}")
+        costs = np.ones_like(p)
+        costs[arg] = 0.0
+    return pred.replace(costs=costs, selected=int(np.argmin(costs)), first_collision_step=step,
+                        colliding_agent=agent, policy=name)

@@ -1,0 +1,247 @@
+"""Training: samples from synthetic scenes, SafetyNet-style perturbations, Adam with a
+cosine schedule, validation minADE, safetensors checkpoints, resumable, optional DDP."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from core.checkpoint import _atomic, read_checkpoint, save_checkpoint
+from core.features import Features, FeatureConfig, Targets, collate, featurize, map_pieces, sdv_state_at, targets
+from core.geometry import wrap_angle
+from core.loss import LossConfig, safepathnet_loss
+from core.model import SafePathNet, get_config
+from core.scene import Scene
+
+
+@dataclass(frozen=True)
+class PerturbConfig:
+    """SafetyNet-style perturbation of the SDV's current state (applied to a fraction of samples)."""
+
+    probability: float = 0.5
+    lateral: float = 1.0  # m, max lateral offset
+    longitudinal: float = 1.0  # m
+    heading: float = 0.15  # rad
+    speed: float = 0.2  # fraction
+    reconnect_steps: int = 20  # the target rejoins the log over this many steps (2 s)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    seeds: tuple[int, int] = (0, 800)  # synth seeds [lo, hi)
+    val_seeds: tuple[int, int] = (100_000, 100_040)
+    config: str = "small"
+    epochs: int = 10
+    batch_size: int = 64
+    lr: float = 1e-3
+    frame_stride: int = 5
+    seed: int = 0
+    perturb: PerturbConfig | None = field(default_factory=PerturbConfig)
+    features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_agents=32, max_map=96))
+    loss: LossConfig = field(default_factory=LossConfig)
+
+
+def sample_frames(scene: Scene, stride: int, history: int = 10) -> list[int]:
+    """Frames with a full second of history and 45 steps of future, every `stride`."""
+    return list(range(history, scene.num_frames - 45, stride))
+
+
+def perturbed_sample(scene: Scene, frame: int, fcfg: FeatureConfig, pieces, pcfg: PerturbConfig,
+                     rng: np.random.Generator) -> tuple[Features, Targets]:
+    """Features with the SDV's current pose perturbed and a target rejoining the log smoothly."""
+    now = sdv_state_at(scene, frame)
+    c, s = np.cos(now[2]), np.sin(now[2])
+    dl, dlat = rng.uniform(-1, 1) * pcfg.longitudinal, rng.uniform(-1, 1) * pcfg.lateral
+    pert = now.copy()
+    pert[0] += c * dl - s * dlat
+    pert[1] += s * dl + c * dlat
+    pert[2] = wrap_angle(now[2] + rng.uniform(-1, 1) * pcfg.heading)
+    pert[3] = max(0.0, now[3] * (1 + rng.uniform(-1, 1) * pcfg.speed))
+    f = featurize(scene, frame, fcfg, pieces, sdv_now=pert)
+    t = targets(scene, frame, f)
+    # the logged current pose seen from the perturbed one: where the log "is" at step 0
+    from core.features import to_frame
+
+    log0 = np.array([*to_frame(now[:2], pert[:3]), wrap_angle(now[2] - pert[2])], np.float32)
+    k = np.arange(1, t.sdv.shape[0] + 1) / pcfg.reconnect_steps
+    w = np.clip(1 - k, 0, 1)
+    w = (w * w * (3 - 2 * w))[:, None].astype(np.float32)  # smoothstep 1 -> 0
+    sdv = t.sdv - w * log0[None]
+    return f, Targets(sdv=sdv, sdv_mask=t.sdv_mask, agents=t.agents, agents_mask=t.agents_mask)
+
+
+def build_samples(seeds: range, cfg: TrainConfig, rng: np.random.Generator | None, progress=None):
+    from core.synth import generate
+
+    out: list[tuple[Features, Targets]] = []
+    for seed in seeds:
+        scene = generate(seed)
+        pieces = map_pieces(scene, cfg.features)
+        for fr in sample_frames(scene, cfg.frame_stride):
+            if rng is not None and cfg.perturb is not None and rng.uniform() < cfg.perturb.probability:
+                out.append(perturbed_sample(scene, fr, cfg.features, pieces, cfg.perturb, rng))
+            else:
+                f = featurize(scene, fr, cfg.features, pieces)
+                out.append((f, targets(scene, fr, f)))
+        if progress is not None:
+            progress.update(1)
+    return out
+
+
+@torch.no_grad()
+def evaluate(model: SafePathNet, samples, batch_size: int = 128, horizon: int = 30) -> dict[str, float]:
+    """minADE@3s (and the most probable plan's ADE, and constant velocity's) over `samples`."""
+    model.eval()
+    sd_min, sd_top, sd_cv, ag_min, ag_cv, n_s, n_a = 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0
+    for i in range(0, len(samples), batch_size):
+        chunk = samples[i : i + batch_size]
+        batch = collate([f for f, _ in chunk], [t for _, t in chunk])
+        out = model(batch)
+        gt = batch["sdv_target"][:, :horizon, :2]
+        d = (out["plans"][:, :, :horizon, :2] - gt[:, None]).norm(dim=-1).mean(-1)  # (B, N)
+        sd_min += d.min(1).values.sum().item()
+        sd_top += d.gather(1, out["plan_logits"].argmax(1, keepdim=True)).sum().item()
+        v = batch["sdv_state"][:, 3]
+        tt = torch.arange(1, horizon + 1) * 0.1
+        cv = torch.stack([v[:, None] * tt, torch.zeros_like(v[:, None] * tt)], -1)
+        sd_cv += (cv - gt).norm(dim=-1).mean(-1).sum().item()
+        n_s += len(chunk)
+        tm = batch["agent_target_mask"][..., :horizon]
+        full = tm.all(-1) & batch["agent_valid"]  # agents observed over the whole 3 s
+        if full.any():
+            ga = batch["agent_target"][..., :horizon, :2]
+            da = (out["agents"][..., :horizon, :2] - ga[:, :, None]).norm(dim=-1).mean(-1)  # (B, A, M)
+            ag_min += da.min(-1).values[full].sum().item()
+            cur = batch["agents"][:, :, 0]
+            from core.features import XY_SCALE
+
+            p0 = cur[..., :2] / XY_SCALE
+            p1 = batch["agents"][:, :, 1, :2] / XY_SCALE
+            ok1 = batch["agents_mask"][:, :, 1]
+            vel = torch.where(ok1[..., None], (p0 - p1) / 0.1, torch.zeros_like(p0))
+            cva = p0[:, :, None] + vel[:, :, None] * tt[None, None, :, None]
+            ag_cv += (cva - ga).norm(dim=-1).mean(-1)[full].sum().item()
+            n_a += int(full.sum())
+    model.train()
+    return {
+        "sdv_min_ade_3s": sd_min / max(n_s, 1),
+        "sdv_top_ade_3s": sd_top / max(n_s, 1),
+        "sdv_cv_ade_3s": sd_cv / max(n_s, 1),
+        "agent_min_ade_3s": ag_min / max(n_a, 1),
+        "agent_cv_ade_3s": ag_cv / max(n_a, 1),
+        "samples": n_s,
+        "agents": n_a,
+    }
+
+
+def _opt_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    sd = opt.state_dict()
+    tensors = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            tensors[f"{pid}.{k}"] = torch.as_tensor(v).clone()
+    return tensors, {"param_groups": sd["param_groups"]}
+
+
+def _load_opt(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+    state: dict[int, dict] = {}
+    for key, v in tensors.items():
+        pid, k = key.split(".", 1)
+        state.setdefault(int(pid), {})[k] = v
+    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+
+
+def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log=print) -> dict:
+    """Train and write `out_dir`/last.safetensors (+ .json, optimizer state) every epoch."""
+    from safetensors.torch import save_file
+    from tqdm import tqdm
+
+    ddp = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    rank, world = 0, 1
+    if ddp:
+        import torch.distributed as dist
+
+        dist.init_process_group("gloo" if not torch.cuda.is_available() else "nccl")
+        rank, world = dist.get_rank(), dist.get_world_size()
+    device = torch.device(f"cuda:{rank % torch.cuda.device_count()}" if torch.cuda.is_available() else "cpu")
+    out = Path(out_dir)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model = SafePathNet(get_config(cfg.config)).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    start_epoch, history = 0, []
+    last = out / "last.safetensors"
+    if resume and last.exists():
+        tensors, meta = read_checkpoint(last)
+        model.load_state_dict(tensors)
+        ot, om = read_checkpoint(out / "optimizer.safetensors")
+        _load_opt(opt, ot, om)
+        start_epoch, history = meta["epoch"], meta.get("history", [])
+        rng = np.random.default_rng([cfg.seed, start_epoch])
+        log(f"resumed from {last} at epoch {start_epoch}")
+    t0 = time.time()
+    lo, hi = cfg.seeds
+    bar = tqdm(total=hi - lo, desc="scenes", disable=rank != 0)
+    samples = build_samples(range(lo, hi), cfg, np.random.default_rng(cfg.seed), progress=bar)
+    bar.close()
+    val = build_samples(range(*cfg.val_seeds), cfg, None)
+    log(f"{len(samples)} training samples, {len(val)} validation samples ({time.time() - t0:.0f} s)")
+    net = model
+    if ddp:
+        net = torch.nn.parallel.DistributedDataParallel(model)
+    steps_per_epoch = math.ceil(len(samples) / (cfg.batch_size * world))
+    total = steps_per_epoch * cfg.epochs
+    warmup = min(300, total // 10 + 1)  # linear warm-up, then cosine decay to zero
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt,
+        lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total)),
+    )
+    for _ in range(start_epoch * steps_per_epoch):
+        sched.step()
+    model.train()
+    for epoch in range(start_epoch, cfg.epochs):
+        gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
+        perm = torch.randperm(len(samples), generator=gen).tolist()
+        perm = perm[rank::world]
+        bar = tqdm(range(0, len(perm), cfg.batch_size), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=rank != 0)
+        run = 0.0
+        for k, i in enumerate(bar):
+            chunk = [samples[j] for j in perm[i : i + cfg.batch_size]]
+            batch = {key: v.to(device) for key, v in collate([f for f, _ in chunk], [t for _, t in chunk]).items()}
+            res = safepathnet_loss(net(batch), batch, cfg.loss)
+            opt.zero_grad(set_to_none=True)
+            res["loss"].backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            sched.step()
+            run = res["loss"].item() if k == 0 else 0.95 * run + 0.05 * res["loss"].item()
+            bar.set_postfix(loss=f"{run:.2f}", sdv=f"{res['sdv'].item():.1f}", agent=f"{res['agent'].item():.2f}")
+        if rank == 0:
+            metrics = evaluate(model, val)
+            history.append({"epoch": epoch + 1, "loss": run, **metrics, "time_s": time.time() - t0})
+            log(json.dumps(history[-1]))
+            info = {"epoch": epoch + 1, "history": history, "train": _cfg_json(cfg),
+                    "features": asdict(cfg.features),
+                    "trained_on": f"synth:{lo}..{hi}", "val_on": f"synth:{cfg.val_seeds[0]}..{cfg.val_seeds[1]}"}
+            ot, om = _opt_tensors(opt)
+            _atomic(out / "optimizer.safetensors",
+                    lambda p, ot=ot, om=om: save_file(ot, p, metadata={"spn_viz": json.dumps(om)}))
+            save_checkpoint(last, model.cpu(), info)
+            model.to(device)
+    if ddp:
+        import torch.distributed as dist
+
+        dist.destroy_process_group()
+    return {"history": history}
+
+
+def _cfg_json(cfg: TrainConfig) -> dict:
+    d = asdict(cfg)
+    return json.loads(json.dumps(d))
