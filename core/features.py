@@ -156,7 +156,9 @@ def to_frame(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
 def from_frame(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """Frame of pose (..., 2) -> world."""
     c, s = np.cos(pose[2]), np.sin(pose[2])
-    return np.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1) + pose[:2]
+    return (
+        np.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], -1) + pose[:2]
+    )
 
 
 def sdv_state_at(scene: Scene, frame: int) -> np.ndarray:
@@ -265,9 +267,15 @@ def featurize(
         mp[rows, :, 6 + NUM_POLY_KINDS + state] = 1.0
     map_mask = np.ones((e_n, p), bool)
     return Features(
-        sdv=sdv, sdv_mask=sdv_mask, agents=agents, agents_mask=amask, agent_index=order,
-        map=mp, map_mask=map_mask,
-        sdv_state=np.array([0.0, 0.0, 0.0, now[3], now[4]], np.float32), pose=pose,
+        sdv=sdv,
+        sdv_mask=sdv_mask,
+        agents=agents,
+        agents_mask=amask,
+        agent_index=order,
+        map=mp,
+        map_mask=map_mask,
+        sdv_state=np.array([0.0, 0.0, 0.0, now[3], now[4]], np.float32),
+        pose=pose,
     )
 
 
@@ -318,8 +326,12 @@ def collate(feats: list[Features], tgts: list[Targets] | None = None) -> dict[st
         am[i, : len(f.agents)] = f.agents_mask
         mp[i, : len(f.map)] = f.map
         mm[i, : len(f.map)] = f.map_mask
-    out.update(agents=torch.from_numpy(ag), agents_mask=torch.from_numpy(am),
-               map=torch.from_numpy(mp), map_mask=torch.from_numpy(mm))
+    out.update(
+        agents=torch.from_numpy(ag),
+        agents_mask=torch.from_numpy(am),
+        map=torch.from_numpy(mp),
+        map_mask=torch.from_numpy(mm),
+    )
     out["agent_valid"] = out["agents_mask"].any(-1)
     out["map_valid"] = out["map_mask"].any(-1)
     if tgts is not None:

@@ -44,7 +44,11 @@ def unicycle_controls(state0, states, dt: float):
     state0: (..., 5), states: (..., T, 5) -> (jerk (..., T), curvature (..., T)).
     """
     xp = _xp(states)
-    cat = (lambda a, b: torch.cat([a, b], -1)) if xp is torch else (lambda a, b: np.concatenate([a, b], -1))
+    cat = (
+        (lambda a, b: torch.cat([a, b], -1))
+        if xp is torch
+        else (lambda a, b: np.concatenate([a, b], -1))
+    )
     a = cat(state0[..., 3:4] * 0 + state0[..., 4:5], states[..., 4])
     th = cat(state0[..., 2:3], states[..., 2])
     jerk = (a[..., 1:] - a[..., :-1]) / dt

@@ -31,7 +31,9 @@ class LossConfig:
 
 def sdv_regulariser(controls: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
     """controls (B, N, T, 2) jerk, curvature -> (B, N)."""
-    return ((controls[..., 0] / cfg.jerk_scale) ** 2 + (controls[..., 1] / cfg.curvature_scale) ** 2).sum(-1)
+    return (
+        (controls[..., 0] / cfg.jerk_scale) ** 2 + (controls[..., 1] / cfg.curvature_scale) ** 2
+    ).sum(-1)
 
 
 def safepathnet_loss(out: dict, batch: dict, cfg: LossConfig) -> dict[str, torch.Tensor]:

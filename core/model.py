@@ -58,8 +58,16 @@ class ModelConfig:
 
 CONFIGS = {
     "paper": ModelConfig(),
-    "small": ModelConfig(name="small", point_dim=64, d_model=128, heads=4, ffn=256,
-                         enc_layers=2, dec_layers=2, head_hidden=256),
+    "small": ModelConfig(
+        name="small",
+        point_dim=64,
+        d_model=128,
+        heads=4,
+        ffn=256,
+        enc_layers=2,
+        dec_layers=2,
+        head_hidden=256,
+    ),
     "paper-no-prob": ModelConfig(name="paper-no-prob", prob_head=False),
     "paper-n1": ModelConfig(name="paper-n1", num_plans=1),
     "paper-m1": ModelConfig(name="paper-m1", num_modes=1),
@@ -110,7 +118,9 @@ class SafePathNet(nn.Module):
         self.enc_map = PointNet(F_MAP, c.point_dim, c.point_layers)
         self.proj = nn.Linear(c.point_dim, c.d_model)
         self.type_emb = nn.Embedding(3, c.d_model)  # sdv, agent, map
-        enc = nn.TransformerEncoderLayer(c.d_model, c.heads, c.ffn, dropout=0.0, batch_first=True, norm_first=True)
+        enc = nn.TransformerEncoderLayer(
+            c.d_model, c.heads, c.ffn, dropout=0.0, batch_first=True, norm_first=True
+        )
         self.encoder = nn.TransformerEncoder(enc, c.enc_layers, enable_nested_tensor=False)
         # bias-free decoder layers (as nanoGPT's bias=False) keep the paper config at 5.7 M +- 5 %
         dec = nn.TransformerDecoderLayer(
@@ -134,20 +144,37 @@ class SafePathNet(nn.Module):
         mp = self.enc_map(batch["map"], batch["map_mask"])  # (B, E, P)
         b, a = ag.shape[:2]
         tokens = self.proj(torch.cat([sdv, ag, mp], 1))  # (B, 1 + A + E, D)
-        kinds = torch.cat([
-            torch.zeros(1, dtype=torch.long), torch.ones(a, dtype=torch.long),
-            torch.full((mp.shape[1],), 2, dtype=torch.long)]).to(tokens.device)
+        kinds = torch.cat(
+            [
+                torch.zeros(1, dtype=torch.long),
+                torch.ones(a, dtype=torch.long),
+                torch.full((mp.shape[1],), 2, dtype=torch.long),
+            ]
+        ).to(tokens.device)
         tokens = tokens + self.type_emb(kinds)[None]
-        valid = torch.cat([torch.ones(b, 1, dtype=torch.bool, device=tokens.device),
-                           batch["agent_valid"], batch["map_valid"]], 1)
+        valid = torch.cat(
+            [
+                torch.ones(b, 1, dtype=torch.bool, device=tokens.device),
+                batch["agent_valid"],
+                batch["map_valid"],
+            ],
+            1,
+        )
         memory = self.encoder(tokens, src_key_padding_mask=~valid)
         # DETR-like queries: the element's encoding plus a learnable embedding per expert / mode
         q_sdv = memory[:, :1] + self.plan_queries.weight[None]  # (B, N, D)
         q_ag = memory[:, 1 : 1 + a, None] + self.mode_queries.weight[None, None]  # (B, A, M, D)
         queries = torch.cat([q_sdv, q_ag.reshape(b, a * c.num_modes, -1)], 1)
-        q_valid = torch.cat([torch.ones(b, c.num_plans, dtype=torch.bool, device=tokens.device),
-                             batch["agent_valid"].repeat_interleave(c.num_modes, 1)], 1)
-        out = self.decoder(queries, memory, tgt_key_padding_mask=~q_valid, memory_key_padding_mask=~valid)
+        q_valid = torch.cat(
+            [
+                torch.ones(b, c.num_plans, dtype=torch.bool, device=tokens.device),
+                batch["agent_valid"].repeat_interleave(c.num_modes, 1),
+            ],
+            1,
+        )
+        out = self.decoder(
+            queries, memory, tgt_key_padding_mask=~q_valid, memory_key_padding_mask=~valid
+        )
         h_sdv, h_ag = out[:, : c.num_plans], out[:, c.num_plans :].reshape(b, a, c.num_modes, -1)
 
         s = self.sdv_head(h_sdv)  # (B, N, 2 T + 1)

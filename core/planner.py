@@ -19,14 +19,19 @@ from core.scene import Scene
 class Planner:
     """A trained SafePathNet plus its feature config. `plan` is a pure function of its input."""
 
-    def __init__(self, model: SafePathNet, meta: dict | None = None, features: FeatureConfig | None = None,
-                 policy: str = "mincostcc"):
+    def __init__(
+        self,
+        model: SafePathNet,
+        meta: dict | None = None,
+        features: FeatureConfig | None = None,
+        policy: str = "mincostcc",
+    ):
         self.model = model.eval()
         self.meta = meta or {}
         self.features = features or FeatureConfig(**self.meta.get("features", {}))
         parse_policy(policy)  # fail early on a bad name
         self.policy = policy
-        self._pieces_cache: dict[int, object] = {}
+        self._pieces_cache: tuple = ()
 
     @staticmethod
     def from_checkpoint(path: str | os.PathLike, policy: str = "mincostcc") -> Planner:
@@ -39,15 +44,20 @@ class Planner:
         return Planner.from_checkpoint(PRETRAINED, policy=policy)
 
     def _pieces(self, scene: Scene):
-        key = id(scene)
-        hit = self._pieces_cache.get(key)
-        if hit is None or hit[0] is not scene:
-            self._pieces_cache = {key: (scene, map_pieces(scene, self.features))}
-        return self._pieces_cache[key][1]
+        """The scene's map pieces, cached while the map and route objects stay the same."""
+        hit = self._pieces_cache
+        if not hit or hit[0] is not scene.map or hit[1] is not scene.route:
+            self._pieces_cache = (scene.map, scene.route, map_pieces(scene, self.features))
+        return self._pieces_cache[2]
 
     @torch.no_grad()
-    def predict(self, scene: Scene, frames: Sequence[int], sdv_states: Sequence[np.ndarray] | None = None,
-                sdv_moving: Sequence[np.ndarray] | None = None) -> list[FramePrediction]:
+    def predict(
+        self,
+        scene: Scene,
+        frames: Sequence[int],
+        sdv_states: Sequence[np.ndarray] | None = None,
+        sdv_moving: Sequence[np.ndarray] | None = None,
+    ) -> list[FramePrediction]:
         """Raw network predictions (no decision) for each frame, batched.
 
         sdv_states: per frame (5,) world x, y, yaw, v, a replacing the log (closed loop).
@@ -55,37 +65,49 @@ class Planner:
         """
         pieces = self._pieces(scene)
         feats = [
-            featurize(scene, f, self.features, pieces,
-                      None if sdv_states is None else sdv_states[k],
-                      None if sdv_moving is None else sdv_moving[k])
+            featurize(
+                scene,
+                f,
+                self.features,
+                pieces,
+                None if sdv_states is None else sdv_states[k],
+                None if sdv_moving is None else sdv_moving[k],
+            )
             for k, f in enumerate(frames)
         ]
         out = self.model(collate(feats))
         plans = out["plans"].double().numpy()  # (B, N, T, 5)
         pp = torch.softmax(out["plan_logits"].double(), -1).numpy()
+        ctrl = out["controls"].double().numpy()  # (B, N, T, 2)
         ag = out["agents"].double().numpy()  # (B, A, M, T, 3)
         ap = torch.softmax(out["agent_logits"].double(), -1).numpy()
         preds = []
         for k, f in enumerate(feats):
             pose = f.pose
             a = len(f.agent_index)
-            preds.append(FramePrediction(
-                frame=int(frames[k]),
-                plans_xy=from_frame(plans[k, ..., :2], pose),
-                plans_yaw=plans[k, ..., 2] + pose[2],
-                plans_speed=plans[k, ..., 3],
-                plan_probs=pp[k],
-                agent_ids=scene.agents.ids[f.agent_index].astype(np.int64),
-                agent_xy=from_frame(ag[k, :a, ..., :2], pose),
-                agent_yaw=ag[k, :a, ..., 2] + pose[2],
-                agent_probs=ap[k, :a],
-            ))
+            preds.append(
+                FramePrediction(
+                    frame=int(frames[k]),
+                    plans_xy=from_frame(plans[k, ..., :2], pose),
+                    plans_yaw=plans[k, ..., 2] + pose[2],
+                    plans_speed=plans[k, ..., 3],
+                    plans_accel=plans[k, ..., 4],
+                    plans_controls=ctrl[k],
+                    plan_probs=pp[k],
+                    agent_ids=scene.agents.ids[f.agent_index].astype(np.int64),
+                    agent_xy=from_frame(ag[k, :a, ..., :2], pose),
+                    agent_yaw=ag[k, :a, ..., 2] + pose[2],
+                    agent_probs=ap[k, :a],
+                )
+            )
         return preds
 
     def plan(self, scene: Scene, frame: int, **kw) -> FramePrediction:
         return self.plan_frames(scene, [frame], **kw)[0]
 
-    def plan_frames(self, scene: Scene, frames: Sequence[int], batch: int = 64, **kw) -> list[FramePrediction]:
+    def plan_frames(
+        self, scene: Scene, frames: Sequence[int], batch: int = 64, **kw
+    ) -> list[FramePrediction]:
         out: list[FramePrediction] = []
         frames = list(frames)
         for i in range(0, len(frames), batch):

@@ -22,7 +22,9 @@ from core.scene import Scene
 DEFAULT_ALPHA = 0.05  # cost per step of earlier collision
 
 
-def extend_constant_velocity(xy: np.ndarray, yaw: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+def extend_constant_velocity(
+    xy: np.ndarray, yaw: np.ndarray, steps: int
+) -> tuple[np.ndarray, np.ndarray]:
     """(A, T, 2), (A, T) -> (A, steps, 2), (A, steps): continue each track at its last velocity."""
     t = xy.shape[1]
     if steps <= t:
@@ -30,15 +32,18 @@ def extend_constant_velocity(xy: np.ndarray, yaw: np.ndarray, steps: int) -> tup
     vel = xy[:, -1] - xy[:, -2] if t >= 2 else np.zeros_like(xy[:, -1])
     k = np.arange(1, steps - t + 1)[None, :, None]
     ext = xy[:, -1:] + vel[:, None] * k
-    return np.concatenate([xy, ext], 1), np.concatenate([yaw, np.repeat(yaw[:, -1:], steps - t, 1)], 1)
+    return np.concatenate([xy, ext], 1), np.concatenate(
+        [yaw, np.repeat(yaw[:, -1:], steps - t, 1)], 1
+    )
 
 
 def collision_steps(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np.ndarray]:
     """(first collision step (N,), colliding agent id (N,) or -1) against most probable futures."""
     n, t = pred.plans_xy.shape[:2]
     size = scene.sdv.size[0]
-    plans = np.concatenate([pred.plans_xy, pred.plans_yaw[..., None],
-                            np.broadcast_to(size, (n, t, 2))], -1)
+    plans = np.concatenate(
+        [pred.plans_xy, pred.plans_yaw[..., None], np.broadcast_to(size, (n, t, 2))], -1
+    )
     a = len(pred.agent_ids)
     if a == 0:
         return np.full(n, t, np.int64), np.full(n, -1, np.int64)
@@ -47,7 +52,9 @@ def collision_steps(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np
     yaw = pred.agent_yaw[np.arange(a), best]
     xy, yaw = extend_constant_velocity(xy, yaw, t)
     order = np.argsort(scene.agents.ids)
-    sizes = scene.agents.size[order[np.searchsorted(scene.agents.ids, pred.agent_ids, sorter=order)]]
+    sizes = scene.agents.size[
+        order[np.searchsorted(scene.agents.ids, pred.agent_ids, sorter=order)]
+    ]
     boxes = np.concatenate([xy, yaw[..., None], np.broadcast_to(sizes[:, None], (a, t, 2))], -1)
     step, agent = first_collision(plans, boxes, np.ones((a, t), bool))
     ids = np.where(agent >= 0, pred.agent_ids[np.clip(agent, 0, None)], -1)
@@ -83,5 +90,10 @@ def apply_policy(name: str, scene: Scene, pred: FramePrediction) -> FramePredict
             raise ValueError(f"policy {name!r}: expert index outside 0..{len(p) - 1}")
         costs = np.ones_like(p)
         costs[arg] = 0.0
-    return pred.replace(costs=costs, selected=int(np.argmin(costs)), first_collision_step=step,
-                        colliding_agent=agent, policy=name)
+    return pred.replace(
+        costs=costs,
+        selected=int(np.argmin(costs)),
+        first_collision_step=step,
+        colliding_agent=agent,
+        policy=name,
+    )

@@ -16,6 +16,9 @@ class FramePrediction:
     plans_xy:     (N, 45, 2) float64, metres, SDV centre along each plan (steps 1..45).
     plans_yaw:    (N, 45) float64, radians.
     plans_speed:  (N, 45) float64, m/s.
+    plans_accel:  (N, 45) float64, m/s^2.
+    plans_controls: (N, 45, 2) float64, jerk (m/s^3) and curvature (1/m) per step, the
+                  network's output that the unicycle model rolled out.
     plan_probs:   (N,) float64, softmax over the plans.
     agent_ids:    (A',) int64, ids from scene.agents.ids of the agents predicted.
     agent_xy:     (A', M, 30, 2) float64, metres.
@@ -29,6 +32,8 @@ class FramePrediction:
     plans_xy: np.ndarray
     plans_yaw: np.ndarray
     plans_speed: np.ndarray
+    plans_accel: np.ndarray
+    plans_controls: np.ndarray
     plan_probs: np.ndarray
     agent_ids: np.ndarray
     agent_xy: np.ndarray

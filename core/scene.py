@@ -275,3 +275,33 @@ class Scene:
         self.lights.validate(t)
         _check_array("route", self.route, (None, 2), "f")
         return self
+
+
+def transform_scene(scene: Scene, yaw: float, shift: np.ndarray) -> Scene:
+    """The same scene moved rigidly: rotated by `yaw` (rad) about the origin, then shifted."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, -s], [s, c]])
+    shift = np.asarray(shift, np.float64)
+
+    def pts(p):
+        return p @ rot.T + shift
+
+    def tracks(tr: Tracks) -> Tracks:
+        v = tr.valid[..., None]
+        return dataclasses.replace(
+            tr,
+            xy=np.where(v, pts(tr.xy), 0.0),
+            yaw=np.where(tr.valid, (tr.yaw + yaw + np.pi) % (2 * np.pi) - np.pi, 0.0),
+            velocity=np.where(v, tr.velocity @ rot.T, 0.0),
+        )
+
+    obs = scene.map.obstacles.copy()
+    obs[:, :2] = pts(obs[:, :2])
+    obs[:, 2] += yaw
+    return dataclasses.replace(
+        scene,
+        sdv=tracks(scene.sdv),
+        agents=tracks(scene.agents),
+        map=dataclasses.replace(scene.map, points=pts(scene.map.points), obstacles=obs),
+        route=pts(scene.route),
+    )

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from core.errors import SceneError
+from core.fileio import atomic_path
 from core.scene import MapData, Scene, Tracks, TrafficLights
 
 FORMAT = "spn-viz-scene"
@@ -90,10 +90,8 @@ def write_scene(scene: Scene, path: str | os.PathLike) -> Path:
     """Write `scene` to an MCAP file at `path` (via a temporary file renamed into place)."""
     scene.validate()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
             w = Writer(f, compression=CompressionType.ZSTD)
             w.start(profile="", library="spn-viz")
             ch = {}
@@ -135,10 +133,6 @@ def write_scene(scene: Scene, path: str | os.PathLike) -> Path:
             w.finish()
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

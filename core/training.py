@@ -14,7 +14,16 @@ import numpy as np
 import torch
 
 from core.checkpoint import _atomic, read_checkpoint, save_checkpoint
-from core.features import Features, FeatureConfig, Targets, collate, featurize, map_pieces, sdv_state_at, targets
+from core.features import (
+    FeatureConfig,
+    Features,
+    Targets,
+    collate,
+    featurize,
+    map_pieces,
+    sdv_state_at,
+    targets,
+)
 from core.geometry import wrap_angle
 from core.loss import LossConfig, safepathnet_loss
 from core.model import SafePathNet, get_config
@@ -44,7 +53,9 @@ class TrainConfig:
     frame_stride: int = 5
     seed: int = 0
     perturb: PerturbConfig | None = field(default_factory=PerturbConfig)
-    features: FeatureConfig = field(default_factory=lambda: FeatureConfig(max_agents=32, max_map=96))
+    features: FeatureConfig = field(
+        default_factory=lambda: FeatureConfig(max_agents=32, max_map=96)
+    )
     loss: LossConfig = field(default_factory=LossConfig)
 
 
@@ -53,8 +64,14 @@ def sample_frames(scene: Scene, stride: int, history: int = 10) -> list[int]:
     return list(range(history, scene.num_frames - 45, stride))
 
 
-def perturbed_sample(scene: Scene, frame: int, fcfg: FeatureConfig, pieces, pcfg: PerturbConfig,
-                     rng: np.random.Generator) -> tuple[Features, Targets]:
+def perturbed_sample(
+    scene: Scene,
+    frame: int,
+    fcfg: FeatureConfig,
+    pieces,
+    pcfg: PerturbConfig,
+    rng: np.random.Generator,
+) -> tuple[Features, Targets]:
     """Features with the SDV's current pose perturbed and a target rejoining the log smoothly."""
     now = sdv_state_at(scene, frame)
     c, s = np.cos(now[2]), np.sin(now[2])
@@ -85,7 +102,11 @@ def build_samples(seeds: range, cfg: TrainConfig, rng: np.random.Generator | Non
         scene = generate(seed)
         pieces = map_pieces(scene, cfg.features)
         for fr in sample_frames(scene, cfg.frame_stride):
-            if rng is not None and cfg.perturb is not None and rng.uniform() < cfg.perturb.probability:
+            if (
+                rng is not None
+                and cfg.perturb is not None
+                and rng.uniform() < cfg.perturb.probability
+            ):
                 out.append(perturbed_sample(scene, fr, cfg.features, pieces, cfg.perturb, rng))
             else:
                 f = featurize(scene, fr, cfg.features, pieces)
@@ -96,10 +117,13 @@ def build_samples(seeds: range, cfg: TrainConfig, rng: np.random.Generator | Non
 
 
 @torch.no_grad()
-def evaluate(model: SafePathNet, samples, batch_size: int = 128, horizon: int = 30) -> dict[str, float]:
+def evaluate(
+    model: SafePathNet, samples, batch_size: int = 128, horizon: int = 30
+) -> dict[str, float]:
     """minADE@3s (and the most probable plan's ADE, and constant velocity's) over `samples`."""
     model.eval()
     sd_min, sd_top, sd_cv, ag_min, ag_cv, n_s, n_a = 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0
+    spread, n_fast = 0.0, 0
     for i in range(0, len(samples), batch_size):
         chunk = samples[i : i + batch_size]
         batch = collate([f for f, _ in chunk], [t for _, t in chunk])
@@ -113,11 +137,20 @@ def evaluate(model: SafePathNet, samples, batch_size: int = 128, horizon: int = 
         cv = torch.stack([v[:, None] * tt, torch.zeros_like(v[:, None] * tt)], -1)
         sd_cv += (cv - gt).norm(dim=-1).mean(-1).sum().item()
         n_s += len(chunk)
+        fast = v > 5.0  # plan diversity: mean pairwise distance of the plans' end points
+        if fast.any():
+            end = out["plans"][fast][:, :, -1, :2]  # (F, N, 2)
+            pd = (end[:, :, None] - end[:, None]).norm(dim=-1)
+            n = end.shape[1]
+            spread += (pd.sum((1, 2)) / max(n * (n - 1), 1)).sum().item()
+            n_fast += int(fast.sum())
         tm = batch["agent_target_mask"][..., :horizon]
         full = tm.all(-1) & batch["agent_valid"]  # agents observed over the whole 3 s
         if full.any():
             ga = batch["agent_target"][..., :horizon, :2]
-            da = (out["agents"][..., :horizon, :2] - ga[:, :, None]).norm(dim=-1).mean(-1)  # (B, A, M)
+            da = (
+                (out["agents"][..., :horizon, :2] - ga[:, :, None]).norm(dim=-1).mean(-1)
+            )  # (B, A, M)
             ag_min += da.min(-1).values[full].sum().item()
             cur = batch["agents"][:, :, 0]
             from core.features import XY_SCALE
@@ -136,6 +169,7 @@ def evaluate(model: SafePathNet, samples, batch_size: int = 128, horizon: int = 
         "sdv_cv_ade_3s": sd_cv / max(n_s, 1),
         "agent_min_ade_3s": ag_min / max(n_a, 1),
         "agent_cv_ade_3s": ag_cv / max(n_a, 1),
+        "sdv_endpoint_spread_m": spread / max(n_fast, 1),
         "samples": n_s,
         "agents": n_a,
     }
@@ -170,10 +204,11 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
 
         dist.init_process_group("gloo" if not torch.cuda.is_available() else "nccl")
         rank, world = dist.get_rank(), dist.get_world_size()
-    device = torch.device(f"cuda:{rank % torch.cuda.device_count()}" if torch.cuda.is_available() else "cpu")
+    device = torch.device(
+        f"cuda:{rank % torch.cuda.device_count()}" if torch.cuda.is_available() else "cpu"
+    )
     out = Path(out_dir)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
     model = SafePathNet(get_config(cfg.config)).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start_epoch, history = 0, []
@@ -184,7 +219,6 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
         ot, om = read_checkpoint(out / "optimizer.safetensors")
         _load_opt(opt, ot, om)
         start_epoch, history = meta["epoch"], meta.get("history", [])
-        rng = np.random.default_rng([cfg.seed, start_epoch])
         log(f"resumed from {last} at epoch {start_epoch}")
     t0 = time.time()
     lo, hi = cfg.seeds
@@ -192,47 +226,76 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
     samples = build_samples(range(lo, hi), cfg, np.random.default_rng(cfg.seed), progress=bar)
     bar.close()
     val = build_samples(range(*cfg.val_seeds), cfg, None)
-    log(f"{len(samples)} training samples, {len(val)} validation samples ({time.time() - t0:.0f} s)")
+    log(
+        f"{len(samples)} training samples, {len(val)} validation samples ({time.time() - t0:.0f} s)"
+    )
     net = model
     if ddp:
         net = torch.nn.parallel.DistributedDataParallel(model)
     steps_per_epoch = math.ceil(len(samples) / (cfg.batch_size * world))
     total = steps_per_epoch * cfg.epochs
-    warmup = min(300, total // 10 + 1)  # linear warm-up, then cosine decay to zero
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt,
-        lambda s: min(1.0, (s + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total)),
-    )
-    for _ in range(start_epoch * steps_per_epoch):
-        sched.step()
+    warmup = min(300, total // 10 + 1)
+
+    def lr_at(step: int) -> float:  # linear warm-up, then cosine decay to zero
+        return (
+            cfg.lr
+            * min(1.0, (step + 1) / warmup)
+            * 0.5
+            * (1 + math.cos(math.pi * min(step, total) / total))
+        )
+
+    step = start_epoch * steps_per_epoch
     model.train()
     for epoch in range(start_epoch, cfg.epochs):
         gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
         perm = torch.randperm(len(samples), generator=gen).tolist()
-        perm = perm[rank::world]
-        bar = tqdm(range(0, len(perm), cfg.batch_size), desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=rank != 0)
+        perm = perm[: len(perm) - len(perm) % world][
+            rank::world
+        ]  # equal shares: DDP steps in lockstep
+        bar = tqdm(
+            range(0, len(perm), cfg.batch_size),
+            desc=f"epoch {epoch + 1}/{cfg.epochs}",
+            disable=rank != 0,
+        )
         run = 0.0
         for k, i in enumerate(bar):
             chunk = [samples[j] for j in perm[i : i + cfg.batch_size]]
-            batch = {key: v.to(device) for key, v in collate([f for f, _ in chunk], [t for _, t in chunk]).items()}
+            batch = {
+                key: v.to(device)
+                for key, v in collate([f for f, _ in chunk], [t for _, t in chunk]).items()
+            }
             res = safepathnet_loss(net(batch), batch, cfg.loss)
             opt.zero_grad(set_to_none=True)
             res["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            for group in opt.param_groups:
+                group["lr"] = lr_at(step)
             opt.step()
-            sched.step()
+            step += 1
             run = res["loss"].item() if k == 0 else 0.95 * run + 0.05 * res["loss"].item()
-            bar.set_postfix(loss=f"{run:.2f}", sdv=f"{res['sdv'].item():.1f}", agent=f"{res['agent'].item():.2f}")
+            bar.set_postfix(
+                loss=f"{run:.2f}",
+                sdv=f"{res['sdv'].item():.1f}",
+                agent=f"{res['agent'].item():.2f}",
+            )
         if rank == 0:
             metrics = evaluate(model, val)
             history.append({"epoch": epoch + 1, "loss": run, **metrics, "time_s": time.time() - t0})
             log(json.dumps(history[-1]))
-            info = {"epoch": epoch + 1, "history": history, "train": _cfg_json(cfg),
-                    "features": asdict(cfg.features),
-                    "trained_on": f"synth:{lo}..{hi}", "val_on": f"synth:{cfg.val_seeds[0]}..{cfg.val_seeds[1]}"}
+            info = {
+                "epoch": epoch + 1,
+                "history": history,
+                "train": _cfg_json(cfg),
+                "world_size": world,
+                "features": asdict(cfg.features),
+                "trained_on": f"synth:{lo}..{hi}",
+                "val_on": f"synth:{cfg.val_seeds[0]}..{cfg.val_seeds[1]}",
+            }
             ot, om = _opt_tensors(opt)
-            _atomic(out / "optimizer.safetensors",
-                    lambda p, ot=ot, om=om: save_file(ot, p, metadata={"spn_viz": json.dumps(om)}))
+            _atomic(
+                out / "optimizer.safetensors",
+                lambda p, ot=ot, om=om: save_file(ot, p, metadata={"spn_viz": json.dumps(om)}),
+            )
             save_checkpoint(last, model.cpu(), info)
             model.to(device)
     if ddp:

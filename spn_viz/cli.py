@@ -107,14 +107,22 @@ def parse_synth_range(spec: str) -> tuple[int, int]:
 @app.command("train")
 def train_cmd(
     out: Annotated[Path, typer.Option("--out", help="directory for checkpoints")],
-    scenes: Annotated[str, typer.Option("--scenes", help="synth:A..B training seeds")] = "synth:0..800",
-    val_scenes: Annotated[str, typer.Option("--val-scenes", help="synth:A..B validation seeds")] = "synth:100000..100040",
-    config: Annotated[str, typer.Option("--config", help="model config: small, paper, ...")] = "small",
+    scenes: Annotated[
+        str, typer.Option("--scenes", help="synth:A..B training seeds")
+    ] = "synth:0..800",
+    val_scenes: Annotated[
+        str, typer.Option("--val-scenes", help="synth:A..B validation seeds")
+    ] = "synth:100000..100040",
+    config: Annotated[
+        str, typer.Option("--config", help="model config: small, paper, ...")
+    ] = "small",
     epochs: Annotated[int, typer.Option("--epochs")] = 10,
     batch_size: Annotated[int, typer.Option("--batch-size", help="per process")] = 64,
     lr: Annotated[float, typer.Option("--lr")] = 1e-3,
     seed: Annotated[int, typer.Option("--seed")] = 0,
-    no_perturb: Annotated[bool, typer.Option("--no-perturb", help="no SafetyNet perturbations")] = False,
+    no_perturb: Annotated[
+        bool, typer.Option("--no-perturb", help="no SafetyNet perturbations")
+    ] = False,
     fresh: Annotated[bool, typer.Option("--fresh", help="ignore a checkpoint in --out")] = False,
 ) -> None:
     """Train SafePathNet on synthetic scenes (resumes from --out/last.safetensors)."""
@@ -125,9 +133,16 @@ def train_cmd(
         get_config(config)
     except ValueError as e:
         raise SpnVizError(f"--config {config}: {e}") from None
-    cfg = TrainConfig(seeds=parse_synth_range(scenes), val_seeds=parse_synth_range(val_scenes),
-                      config=config, epochs=epochs, batch_size=batch_size, lr=lr, seed=seed,
-                      **({"perturb": None} if no_perturb else {}))
+    cfg = TrainConfig(
+        seeds=parse_synth_range(scenes),
+        val_seeds=parse_synth_range(val_scenes),
+        config=config,
+        epochs=epochs,
+        batch_size=batch_size,
+        lr=lr,
+        seed=seed,
+        **({"perturb": None} if no_perturb else {}),
+    )
     train(cfg, out, resume=not fresh)
 
 
@@ -137,8 +152,12 @@ app.add_typer(model_app, name="model")
 
 @model_app.command("info")
 def model_info(
-    checkpoint: Annotated[str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")] = None,
-    config: Annotated[str | None, typer.Option("--config", help="a config name (no checkpoint)")] = None,
+    checkpoint: Annotated[
+        str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
+    ] = None,
+    config: Annotated[
+        str | None, typer.Option("--config", help="a config name (no checkpoint)")
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json")] = False,
 ) -> None:
     """Parameters, config and provenance of a checkpoint (default: the shipped one)."""
@@ -167,6 +186,80 @@ def model_info(
     else:
         for k, v in info.items():
             print(f"{k:<11} {v}")
+
+
+def _scene_uris(spec: str) -> list[str]:
+    """`synth:A..B` -> one URI per seed; anything else (comma separated) as given."""
+    if spec.startswith("synth:") and ".." in spec:
+        lo, hi = parse_synth_range(spec)
+        return [f"synth:{i}" for i in range(lo, hi)]
+    return [u for u in spec.split(",") if u]
+
+
+def _checkpoint_arg(checkpoint: str | None) -> str | None:
+    if checkpoint in (None, "pretrained"):
+        return None
+    from core.checkpoint import load_model
+
+    load_model(checkpoint)  # a bad checkpoint fails here, once, with its one-line error
+    return checkpoint
+
+
+@app.command("eval")
+def eval_cmd(
+    scenes: Annotated[str, typer.Option("--scenes", help="synth:A..B, or comma-separated URIs")],
+    policies: Annotated[
+        str, typer.Option("--policies", help="mincost,mincostcc[:ALPHA],fixed:K,...,log")
+    ] = "mincost,mincostcc,log",
+    mode: Annotated[
+        str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
+    ] = "closed_loop",
+    checkpoint: Annotated[
+        str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
+    ] = None,
+    jobs: Annotated[int, typer.Option("--jobs", help="parallel processes")] = 1,
+    json_out: Annotated[
+        Path | None, typer.Option("--json", help="write the report as JSON here")
+    ] = None,
+) -> None:
+    """Closed-loop evaluation: the paper's Table 1 and the Fig. 3a expert profile."""
+    from tqdm import tqdm
+
+    from core.evaluation import LOG, Job, aggregate, format_expert_profile, format_table, run_jobs
+    from core.fileio import atomic_path
+    from core.policy import parse_policy
+    from core.sim import MODES
+
+    if mode not in MODES:
+        raise SpnVizError(f"--mode {mode}: unknown mode (known: {', '.join(MODES)})")
+    names = [p.strip() for p in policies.split(",") if p.strip()]
+    for name in names:
+        if name != LOG:
+            try:
+                parse_policy(name)
+            except ValueError as e:
+                raise SpnVizError(f"--policies: {e}") from None
+    from core.sources import load_scene
+
+    uris = _scene_uris(scenes)
+    for u in uris[:1]:
+        load_scene(u)  # fail early on a bad scene
+    ck = _checkpoint_arg(checkpoint)
+    todo = [Job(u, p, mode) for p in names for u in uris]
+    with tqdm(total=len(todo), desc="runs", unit="run") as bar:
+        results = run_jobs(todo, ck, processes=jobs, progress=bar.update)
+    report = aggregate(results)
+    report["mode"] = mode
+    report["scenes"] = scenes
+    print(format_table(report))
+    prof = format_expert_profile(report)
+    if prof:
+        print()
+        print(prof)
+    if json_out is not None:
+        with atomic_path(json_out) as tmp:
+            tmp.write_text(json.dumps(report, indent=2) + "\n")
+        print(f"wrote {json_out}")
 
 
 def main(argv: list[str] | None = None) -> int:

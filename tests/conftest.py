@@ -12,7 +12,7 @@ from core.synth import generate
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def scene(seed: int, family: str | None = None):
     return generate(seed, family)
 

@@ -33,7 +33,11 @@ def test_zero_frames_is_refused():
     s = scene(1)
     sdv = s.sdv
     empty = dataclasses.replace(
-        sdv, xy=sdv.xy[:, :0], yaw=sdv.yaw[:, :0], velocity=sdv.velocity[:, :0], valid=sdv.valid[:, :0]
+        sdv,
+        xy=sdv.xy[:, :0],
+        yaw=sdv.yaw[:, :0],
+        velocity=sdv.velocity[:, :0],
+        valid=sdv.valid[:, :0],
     )
     with pytest.raises(SceneError, match="zero frames"):
         s.replace(sdv=empty).validate()

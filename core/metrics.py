@@ -1,0 +1,298 @@
+"""Closed-loop metrics (Sec. 4): one contract for all, a registry by name, rates per 1,000 miles.
+
+Every metric is `fn(run) -> MetricResult(events, value)`. An event counts once per episode
+(a run of one scene): each event metric reports at most its first occurrence, with the
+frames it spans and the agent involved, so the front ends can jump to it.
+
+Definitions (thresholds are the module constants):
+- estimated_contacts: the SDV's box within 5 cm of an agent's box (1 cm of a static
+  obstacle). Contacts from behind (the agent's centre behind the SDV's rear, as when a
+  log-replayed agent runs into a slower SDV) are not the planner's and are not counted.
+- close_calls: the agent ahead in the SDV's path (centre ahead of the SDV's front, lateral
+  overlap of the two widths) at a time-to-collision < 1.5 s or a time headway < 1 s (the
+  SDV faster than 2 m/s), without a contact.
+- discomfort_brakes: SDV deceleration beyond 4 m/s^2.
+- passiveness: slower than the log by >= 5 m/s while behind the logged position.
+- aggressiveness: faster than the log by >= 5 m/s while ahead of the logged position.
+- progress (value): distance along the logged path reached, as a fraction of the log's.
+- sdv_min_ade_3s / agent_min_ade_3s (values): min over plans (modes) of the average
+  displacement over the next 3 s against the log, averaged over frames (and agents).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.collision import boxes_overlap
+from core.scene import AgentKind
+from core.sim import Run
+
+CONTACT_AGENT_M = 0.05
+CONTACT_STATIC_M = 0.01
+TTC_S = 1.5
+HEADWAY_S = 1.0
+HEADWAY_MIN_SPEED = 2.0  # m/s
+DISCOMFORT_DECEL = 4.0  # m/s^2
+SPEED_GAP = 5.0  # m/s, passive / aggressive
+METERS_PER_MILE = 1609.344
+
+
+@dataclass(frozen=True)
+class Event:
+    """One metric event of a run: its kind, scene frames [start, end], the agent id (-1: none)."""
+
+    kind: str
+    start: int
+    end: int
+    agent: int
+    severity: str  # "error", "warning", "info"
+    value: float
+
+
+@dataclass(frozen=True)
+class MetricResult:
+    events: tuple[Event, ...] = ()
+    value: float | None = None  # a scalar for value metrics
+    valid: bool = True
+
+
+def _episode(
+    kind: str,
+    mask: np.ndarray,
+    frames: np.ndarray,
+    agent: np.ndarray,
+    value: np.ndarray,
+    severity: str,
+) -> tuple[Event, ...]:
+    """The first contiguous stretch where `mask` (F,) holds, as one event."""
+    if not mask.any():
+        return ()
+    i = int(np.argmax(mask))
+    j = i
+    while j + 1 < len(mask) and mask[j + 1]:
+        j += 1
+    return (Event(kind, int(frames[i]), int(frames[j]), int(agent[i]), severity, float(value[i])),)
+
+
+def _sdv_boxes(run: Run, margin: float = 0.0) -> np.ndarray:
+    size = run.scene.sdv.size[0] + 2 * margin
+    f = len(run.frames)
+    return np.concatenate([run.sdv[:, :3], np.broadcast_to(size, (f, 2))], -1)  # (F, 5)
+
+
+def _local(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """Agents' centres in the SDV's frame per frame: (A, F) x, y."""
+    d = run.agents_xy - run.sdv[None, :, :2]
+    c, s = np.cos(run.sdv[:, 2]), np.sin(run.sdv[:, 2])
+    return c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+
+
+def estimated_contacts(run: Run) -> MetricResult:
+    ag = run.scene.agents
+    a, f = run.agents_xy.shape[:2]
+    static = ag.kind == AgentKind.STATIC
+    margin = np.where(static, CONTACT_STATIC_M, CONTACT_AGENT_M)  # (A,)
+    boxes = np.concatenate(
+        [run.agents_xy, run.agents_yaw[..., None], np.broadcast_to(ag.size[:, None], (a, f, 2))], -1
+    )
+    sdv = _sdv_boxes(run)
+    grown = np.broadcast_to(sdv[None], (a, f, 5)).copy()
+    grown[..., 3:] += 2 * margin[:, None, None]
+    hit = boxes_overlap(grown, boxes) & run.agents_valid  # (A, F)
+    lx, _ = _local(run)
+    hit &= ~(lx < -run.scene.sdv.size[0, 0] / 2)  # struck from behind: not the planner's
+    obs = run.scene.map.obstacles
+    hit_obs = np.zeros(f, bool)
+    if len(obs):
+        g = sdv.copy()
+        g[:, 3:] += 2 * CONTACT_STATIC_M
+        hit_obs = boxes_overlap(g[:, None], obs[None]).any(1)
+    any_hit = hit.any(0) | hit_obs
+    who = np.where(hit.any(0), ag.ids[np.argmax(hit, 0)] if a else -1, -1)
+    return MetricResult(
+        _episode("estimated_contacts", any_hit, run.frames, who, any_hit.astype(float), "error")
+    )
+
+
+def _lead(run: Run):
+    """Per frame: the agent ahead in the SDV's path, its gap (m) and closing speed (m/s)."""
+    ag = run.scene.agents
+    a, f = run.agents_xy.shape[:2]
+    lx, ly = _local(run)
+    L, W = run.scene.sdv.size[0]
+    in_path = run.agents_valid & (lx > L / 2) & (np.abs(ly) < (W + ag.size[:, 1:2]) / 2 + 0.2)
+    gap = np.where(in_path, lx - L / 2 - ag.size[:, 0:1] / 2, np.inf)  # (A, F)
+    vel = (
+        np.gradient(run.agents_xy, run.scene.dt, axis=1) if f > 1 else np.zeros_like(run.agents_xy)
+    )
+    v_long = vel[..., 0] * np.cos(run.sdv[:, 2]) + vel[..., 1] * np.sin(run.sdv[:, 2])  # (A, F)
+    lead = np.argmin(gap, 0) if a else np.zeros(f, int)
+    g = gap[lead, np.arange(f)] if a else np.full(f, np.inf)
+    closing = run.sdv[:, 3] - (v_long[lead, np.arange(f)] if a else 0.0)
+    ids = np.where(np.isfinite(g), ag.ids[lead] if a else -1, -1)
+    return g, closing, ids
+
+
+def close_calls(run: Run) -> MetricResult:
+    g, closing, ids = _lead(run)
+    v = run.sdv[:, 3]
+    ttc = np.where(
+        (closing > 0) & np.isfinite(g), np.maximum(g, 0) / np.maximum(closing, 1e-6), np.inf
+    )
+    thw = np.where(
+        (v > HEADWAY_MIN_SPEED) & np.isfinite(g), np.maximum(g, 0) / np.maximum(v, 1e-6), np.inf
+    )
+    contact = np.zeros(len(g), bool)
+    for e in estimated_contacts(run).events:
+        contact[(run.frames >= e.start) & (run.frames <= e.end)] = True
+    mask = ((ttc < TTC_S) | (thw < HEADWAY_S)) & ~contact
+    return MetricResult(
+        _episode("close_calls", mask, run.frames, ids, np.minimum(ttc, thw), "warning")
+    )
+
+
+def discomfort_brakes(run: Run) -> MetricResult:
+    a = run.sdv[:, 4]
+    none = np.full(len(a), -1)
+    return MetricResult(
+        _episode("discomfort_brakes", a < -DISCOMFORT_DECEL, run.frames, none, a, "warning")
+    )
+
+
+def _progress_vs_log(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """SDV arc length along the logged path: simulated (F,) and logged (F,)."""
+    log = run.scene.sdv.xy[0]
+    seg = np.linalg.norm(np.diff(log, axis=0), axis=-1)
+    s_log_all = np.concatenate([[0.0], np.cumsum(seg)])
+    # project each simulated position onto the logged polyline (nearest segment)
+    p = run.sdv[:, :2]
+    a, b = log[:-1], log[1:]
+    ab = b - a
+    denom = np.maximum((ab**2).sum(-1), 1e-12)
+    t = np.clip(((p[:, None] - a[None]) * ab[None]).sum(-1) / denom[None], 0, 1)  # (F, S)
+    proj = a[None] + t[..., None] * ab[None]
+    d = np.linalg.norm(p[:, None] - proj, axis=-1)
+    k = d.argmin(1)
+    s_sim = s_log_all[k] + t[np.arange(len(p)), k] * seg[k]
+    return s_sim, s_log_all[run.frames]
+
+
+def _speed_vs_log(run: Run, kind: str, sign: int) -> MetricResult:
+    s_sim, s_log = _progress_vs_log(run)
+    dv = run.sdv[:, 3] - run.scene.sdv.speed[0, run.frames]
+    if sign < 0:
+        mask = (dv <= -SPEED_GAP) & (s_sim < s_log)
+    else:
+        mask = (dv >= SPEED_GAP) & (s_sim > s_log)
+    return MetricResult(_episode(kind, mask, run.frames, np.full(len(dv), -1), dv, "info"))
+
+
+def passiveness(run: Run) -> MetricResult:
+    return _speed_vs_log(run, "passiveness", -1)
+
+
+def aggressiveness(run: Run) -> MetricResult:
+    return _speed_vs_log(run, "aggressiveness", +1)
+
+
+def progress(run: Run) -> MetricResult:
+    s_sim, s_log = _progress_vs_log(run)
+    done = s_log[-1] - s_log[0]
+    return MetricResult(value=float((s_sim[-1] - s_sim[0]) / done) if done > 1.0 else 1.0)
+
+
+def _min_ade(run: Run, sdv: bool) -> MetricResult:
+    sc, h = run.scene, 30
+    vals = []
+    for p in run.predictions:
+        f = p.frame
+        if f + h >= sc.num_frames:
+            continue
+        if sdv:
+            gt = sc.sdv.xy[0, f + 1 : f + 1 + h]
+            vals.append(np.linalg.norm(p.plans_xy[:, :h] - gt, axis=-1).mean(-1).min())
+        else:
+            idx = np.searchsorted(sc.agents.ids, p.agent_ids, sorter=np.argsort(sc.agents.ids))
+            idx = np.argsort(sc.agents.ids)[idx]
+            ok = sc.agents.valid[idx, f + 1 : f + 1 + h].all(1)
+            if ok.any():
+                gt = sc.agents.xy[idx[ok], f + 1 : f + 1 + h]  # (A, h, 2)
+                d = np.linalg.norm(p.agent_xy[ok][:, :, :h] - gt[:, None], axis=-1).mean(-1).min(-1)
+                vals.extend(d.tolist())
+    return MetricResult(value=float(np.mean(vals)) if vals else None, valid=bool(vals))
+
+
+def sdv_min_ade_3s(run: Run) -> MetricResult:
+    return _min_ade(run, sdv=True)
+
+
+def agent_min_ade_3s(run: Run) -> MetricResult:
+    return _min_ade(run, sdv=False)
+
+
+EVENT_METRICS: dict[str, Callable[[Run], MetricResult]] = {
+    "estimated_contacts": estimated_contacts,
+    "close_calls": close_calls,
+    "discomfort_brakes": discomfort_brakes,
+    "passiveness": passiveness,
+    "aggressiveness": aggressiveness,
+}
+VALUE_METRICS: dict[str, Callable[[Run], MetricResult]] = {
+    "progress": progress,
+    "sdv_min_ade_3s": sdv_min_ade_3s,
+    "agent_min_ade_3s": agent_min_ade_3s,
+}
+
+
+def miles(run: Run) -> float:
+    return float(np.linalg.norm(np.diff(run.sdv[:, :2], axis=0), axis=-1).sum() / METERS_PER_MILE)
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    miles: float
+    events: tuple[Event, ...]
+    values: dict = field(default_factory=dict)
+
+
+def evaluate_run(run: Run) -> RunMetrics:
+    events = tuple(e for fn in EVENT_METRICS.values() for e in fn(run).events)
+    values = {k: fn(run).value for k, fn in VALUE_METRICS.items()}
+    return RunMetrics(miles(run), events, values)
+
+
+def _poisson_cdf(k: int, lam: float) -> float:
+    if lam <= 0:
+        return 1.0
+    terms = [math.exp(i * math.log(lam) - lam - math.lgamma(i + 1)) for i in range(k + 1)]
+    return min(1.0, sum(terms))
+
+
+def poisson_ci(k: int, conf: float = 0.95) -> tuple[float, float]:
+    """Exact (Garwood) confidence interval for a Poisson count k."""
+    alpha = 1 - conf
+
+    def solve(target, k_, upper):
+        lo, hi = 0.0, max(10.0, 10.0 * (k + 1))
+        for _ in range(200):
+            mid = (lo + hi) / 2
+            if (_poisson_cdf(k_, mid) > target) == upper:
+                lo = mid
+            else:
+                hi = mid
+        return (lo + hi) / 2
+
+    low = 0.0 if k == 0 else solve(1 - alpha / 2, k - 1, True)
+    high = solve(alpha / 2, k, True)
+    return low, high
+
+
+def rate(count: int, miles_driven: float) -> dict:
+    """{"count", "per_1k_miles", "ci95"} for `count` events over `miles_driven`."""
+    lo, hi = poisson_ci(count)
+    scale = 1000.0 / miles_driven if miles_driven > 0 else float("nan")
+    return {"count": count, "per_1k_miles": count * scale, "ci95": [lo * scale, hi * scale]}

@@ -1,0 +1,299 @@
+"""Closed-loop simulation: a pure step function and a rollout that stacks per-frame records.
+
+Modes:
+- `open_loop`: the SDV replays its log; the planner predicts at every frame (to inspect
+  the experts); agents replay their logs.
+- `closed_loop`: the SDV follows the selected plan, replanned every step (0.1 s), through
+  the unicycle model with its limits; agents replay their logs.
+- `closed_loop_reactive`: as closed_loop, and each agent keeps to its logged path but
+  slows down (longitudinal control only) when the SDV is in the way ahead of it, to avoid
+  front and side collisions; it catches up with its log when the way is clear.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from core.kinematics import unicycle_rollout
+from core.prediction import FramePrediction
+from core.scene import Scene, Tracks
+
+MODES = ("open_loop", "closed_loop", "closed_loop_reactive")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """The SDV's physical limits in simulation."""
+
+    max_accel: float = 4.0  # m/s^2
+    max_brake: float = 8.0  # m/s^2
+    max_jerk: float = 10.0  # m/s^3 (the network's bound)
+    max_curvature: float = 0.25  # 1/m
+    moving_speed: float = 0.5  # m/s, moving/stationary flag threshold
+
+
+@dataclass(frozen=True, eq=False)
+class SimState:
+    """Everything the next step needs.
+
+    frame:   the scene frame this state is at.
+    sdv:     (5,) x, y, yaw (world), v (m/s), a (m/s^2).
+    moving:  (Ks,) bool moving flags of the SDV 1..Ks steps ago, newest first.
+    agent_s: (A,) m progress along each agent's logged path (reactive mode), else empty.
+    agent_v: (A,) m/s (reactive mode), else empty.
+    """
+
+    frame: int
+    sdv: np.ndarray
+    moving: np.ndarray
+    agent_s: np.ndarray
+    agent_v: np.ndarray
+
+
+def sdv_step(sdv: np.ndarray, jerk: float, curvature: float, dt: float, lim: Limits) -> np.ndarray:
+    """One unicycle step of the SDV with clipped controls and acceleration: (5,) -> (5,)."""
+    j = float(np.clip(jerk, -lim.max_jerk, lim.max_jerk))
+    k = float(np.clip(curvature, -lim.max_curvature, lim.max_curvature))
+    # keep the acceleration in its limits: choose the jerk that lands inside them
+    a_next = np.clip(sdv[4] + j * dt, -lim.max_brake, lim.max_accel)
+    j = (a_next - sdv[4]) / dt
+    return unicycle_rollout(sdv, np.array([j]), np.array([k]), dt)[0]
+
+
+def log_progress(tracks: Tracks) -> np.ndarray:
+    """(A, T) cumulative distance travelled along the logged positions (held when invalid)."""
+    d = np.linalg.norm(np.diff(tracks.xy, axis=1), axis=-1)
+    d = np.where(tracks.valid[:, 1:] & tracks.valid[:, :-1], d, 0.0)
+    return np.concatenate([np.zeros((tracks.num_objects, 1)), np.cumsum(d, axis=1)], axis=1)
+
+
+def _pose_on_log(tracks: Tracks, prog: np.ndarray, s: np.ndarray):
+    """World xy (A, 2) and yaw (A,) at progress s (A,) along each agent's logged path."""
+    a = tracks.num_objects
+    xy, yaw = np.zeros((a, 2)), np.zeros(a)
+    for i in range(a):
+        k = int(np.clip(np.searchsorted(prog[i], s[i], side="right") - 1, 0, tracks.num_frames - 1))
+        k2 = min(k + 1, tracks.num_frames - 1)
+        span = prog[i, k2] - prog[i, k]
+        w = 0.0 if span <= 1e-9 else float(np.clip((s[i] - prog[i, k]) / span, 0, 1))
+        xy[i] = tracks.xy[i, k] * (1 - w) + tracks.xy[i, k2] * w
+        dy = np.angle(np.exp(1j * (tracks.yaw[i, k2] - tracks.yaw[i, k])))
+        yaw[i] = tracks.yaw[i, k] + w * dy
+    return xy, yaw
+
+
+def reactive_agents(
+    scene: Scene,
+    prog: np.ndarray,
+    state: SimState,
+    sdv_next: np.ndarray,
+    lookahead: int = 30,
+    brake: float = 4.0,
+    accel: float = 3.0,
+):
+    """Next (s, v) of reactive agents: follow the log unless the SDV blocks the path ahead."""
+    ag, t, dt = scene.agents, state.frame, scene.dt
+    s, v = state.agent_s, state.agent_v
+    t1 = min(t + 1, scene.num_frames - 1)
+    log_next = prog[:, t1]
+    # where each agent's logged path goes next: its positions ahead of its progress
+    idx = (prog < s[:, None]).sum(1)  # (A,)
+    ks = np.clip(idx[:, None] + np.arange(lookahead)[None], 0, scene.num_frames - 1)  # (A, L)
+    ahead_xy = np.take_along_axis(ag.xy, ks[..., None], 1)  # (A, L, 2)
+    ahead_ok = np.take_along_axis(ag.valid, ks, 1)
+    reach = (ag.size[:, 1] + scene.sdv.size[0, 1]) / 2 + 0.5
+    d = np.linalg.norm(ahead_xy - sdv_next[:2], axis=-1)  # (A, L)
+    blocked = ahead_ok & (d < reach[:, None])
+    first = np.where(blocked.any(1), blocked.argmax(1), -1)
+    gap = np.where(
+        first >= 0,
+        np.take_along_axis(prog, ks, 1)[np.arange(len(s)), np.maximum(first, 0)] - s,
+        np.inf,
+    )
+    gap = gap - (ag.size[:, 0] + scene.sdv.size[0, 0]) / 2 - 1.0
+    v_safe = np.sqrt(2 * brake * np.clip(gap, 0, None))
+    v_log = (log_next - s) / dt  # speed that catches up with the log this step
+    v_new = np.minimum(np.minimum(v_log, v_safe), v + accel * dt)
+    v_new = np.clip(v_new, np.maximum(v - 8.0 * dt, 0.0), None)
+    v_new = np.where(v_log <= 0, 0.0, v_new)
+    return s + v_new * dt, v_new
+
+
+def agents_at(
+    scene: Scene, state: SimState, prog: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Agents' xy (A, 2) and yaw (A,) at the state's frame."""
+    if state.agent_s.size == 0 or prog is None:
+        return scene.agents.xy[:, state.frame], scene.agents.yaw[:, state.frame]
+    return _pose_on_log(scene.agents, prog, state.agent_s)
+
+
+def initial_state(scene: Scene, frame: int, ks: int, mode: str, lim: Limits = Limits()) -> SimState:
+    from core.features import sdv_state_at
+
+    past = np.clip(frame - 1 - np.arange(ks), 0, None)
+    moving = scene.sdv.speed[0, past] > lim.moving_speed
+    a = scene.agents.num_objects
+    if mode == "closed_loop_reactive":
+        prog = log_progress(scene.agents)
+        s, v = prog[:, frame].copy(), scene.agents.speed[:, frame].copy()
+    else:
+        s, v = np.zeros(0), np.zeros(0)
+    del a
+    return SimState(frame, sdv_state_at(scene, frame), moving, s, v)
+
+
+def step(
+    scene: Scene,
+    state: SimState,
+    pred: FramePrediction,
+    mode: str,
+    prog: np.ndarray | None = None,
+    lim: Limits = Limits(),
+) -> SimState:
+    """The state one frame later, given the decision `pred` made at `state`."""
+    from core.features import sdv_state_at
+
+    nxt = state.frame + 1
+    if mode == "open_loop":
+        sdv = sdv_state_at(scene, nxt)
+    else:
+        j, k = pred.plans_controls[pred.selected, 0]
+        sdv = sdv_step(state.sdv, j, k, scene.dt, lim)
+    moving = np.concatenate([[state.sdv[3] > lim.moving_speed], state.moving[:-1]])
+    s, v = state.agent_s, state.agent_v
+    if mode == "closed_loop_reactive":
+        s, v = reactive_agents(scene, prog, state, sdv)
+    return SimState(nxt, sdv, moving, s, v)
+
+
+@dataclass(frozen=True, eq=False)
+class Run:
+    """A rollout: per simulated frame F, the SDV state, the agents and the decision.
+
+    scene:       the scene (its agents are the logged ones).
+    mode:        one of MODES; policy: the planner's policy name.
+    frames:      (F,) int scene frames.
+    sdv:         (F, 5) x, y, yaw, v, a (world).
+    agents_xy:   (A, F, 2) agents as simulated (= the log unless reactive).
+    agents_yaw:  (A, F); agents_valid (A, F).
+    predictions: F FramePredictions (with decisions); the last frame's is the one that
+                 would drive the next step.
+    events:      metric events, filled by `core.metrics.evaluate_run`.
+    """
+
+    scene: Scene
+    mode: str
+    policy: str
+    frames: np.ndarray
+    sdv: np.ndarray
+    agents_xy: np.ndarray
+    agents_yaw: np.ndarray
+    agents_valid: np.ndarray
+    predictions: tuple
+    events: tuple = ()
+
+    @property
+    def selected(self) -> np.ndarray:
+        """(F,) the selected expert per frame."""
+        return np.array([p.selected for p in self.predictions])
+
+    def sim_scene(self) -> Scene:
+        """The scene restricted to the run's frames, with the SDV and agents as simulated."""
+        f = self.frames
+        sdv = self.scene.sdv
+        vel = self.sdv[:, 3:4] * np.stack([np.cos(self.sdv[:, 2]), np.sin(self.sdv[:, 2])], -1)
+        ag = self.scene.agents
+        return self.scene.replace(
+            sdv=replace(
+                sdv,
+                xy=self.sdv[None, :, :2],
+                yaw=self.sdv[None, :, 2],
+                velocity=vel[None],
+                valid=np.ones((1, len(f)), bool),
+            ),
+            agents=replace(
+                ag,
+                xy=self.agents_xy,
+                yaw=self.agents_yaw,
+                velocity=ag.velocity[:, f],
+                valid=self.agents_valid,
+            ),
+            lights=replace(self.scene.lights, state=self.scene.lights.state[:, f]),
+        )
+
+
+def simulate(
+    scene: Scene,
+    planner,
+    mode: str = "closed_loop",
+    start: int | None = None,
+    end: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> Run:
+    """Roll `planner` out over frames start..end (default: from 1 s in to the last frame with
+    a full 4.5 s of log ahead is not required; the run ends at the scene's last frame)."""
+    if mode not in MODES:
+        raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
+    ks = planner.features.sdv_history
+    start = min(10, scene.num_frames - 2) if start is None else start
+    end = scene.num_frames - 1 if end is None else end
+    if not 0 <= start < end <= scene.num_frames - 1:
+        raise ValueError(f"need 0 <= start < end <= {scene.num_frames - 1}, got {start}, {end}")
+    state = initial_state(scene, start, ks, mode)
+    prog = log_progress(scene.agents) if mode == "closed_loop_reactive" else None
+    frames = np.arange(start, end + 1)
+    if mode == "open_loop":  # predictions from the log: one batch
+        preds = planner.plan_frames(scene, list(frames))
+        from core.features import sdv_state_at
+
+        sdv = np.stack([sdv_state_at(scene, f) for f in frames])
+        return Run(
+            scene,
+            mode,
+            planner.policy,
+            frames,
+            sdv,
+            scene.agents.xy[:, frames],
+            scene.agents.yaw[:, frames],
+            scene.agents.valid[:, frames],
+            tuple(preds),
+        )
+    sdv, axy, ayaw, preds = [], [], [], []
+    obs = scene
+    for f in frames:
+        xy, yaw = agents_at(scene, state, prog)
+        if prog is not None:  # the planner sees the agents as simulated so far
+            obs = _observed(obs, f, xy, yaw)
+        pred = planner.plan(obs, int(f), sdv_states=[state.sdv], sdv_moving=[state.moving])
+        sdv.append(state.sdv)
+        axy.append(xy)
+        ayaw.append(yaw)
+        preds.append(pred)
+        if progress is not None:
+            progress(1)
+        if f < end:
+            state = step(scene, state, pred, mode, prog)
+    return Run(
+        scene,
+        mode,
+        planner.policy,
+        frames,
+        np.stack(sdv),
+        np.stack(axy, 1),
+        np.stack(ayaw, 1),
+        scene.agents.valid[:, frames],
+        tuple(preds),
+    )
+
+
+def _observed(obs: Scene, frame: int, xy: np.ndarray, yaw: np.ndarray) -> Scene:
+    """`obs` with the agents' poses at `frame` replaced (history keeps earlier replacements)."""
+    ag = obs.agents
+    new_xy, new_yaw = ag.xy.copy(), ag.yaw.copy()
+    new_xy[:, frame] = np.where(ag.valid[:, frame, None], xy, 0.0)
+    new_yaw[:, frame] = np.where(ag.valid[:, frame], yaw, 0.0)
+    return obs.replace(agents=replace(ag, xy=new_xy, yaw=new_yaw))

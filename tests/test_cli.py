@@ -1,0 +1,118 @@
+"""The spn-viz command line: outputs, and one-line errors without tracebacks."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from spn_viz.cli import main
+
+INSPECT_KEYS = {
+    "id",
+    "source",
+    "num_frames",
+    "dt",
+    "duration_s",
+    "num_agents",
+    "agent_kinds",
+    "sdv_path_length_m",
+    "sdv_max_speed_mps",
+    "map_polylines",
+    "traffic_lights",
+}
+
+
+def test_inspect_json_is_one_object_with_the_keys(capsys):
+    assert main(["scenes", "inspect", "synth:0", "--json"]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1
+    info = json.loads(out[0])
+    assert INSPECT_KEYS <= set(info)
+    assert info["source"] == "synth" and info["dt"] == 0.1
+    assert info["num_agents"] == sum(info["agent_kinds"].values())
+    assert info["traffic_lights"] == 4  # seed 0: the signalised intersection
+    assert info["map_polylines"]["lane_center"] > 0
+
+
+def test_inspect_figures_match_the_scene(capsys):
+    from tests.conftest import scene
+
+    s = scene(5)
+    main(["scenes", "inspect", "synth:5", "--json"])
+    info = json.loads(capsys.readouterr().out)
+    assert info["num_frames"] == s.num_frames and info["num_agents"] == s.agents.num_objects
+    assert info["duration_s"] == pytest.approx((s.num_frames - 1) * 0.1)
+    assert info["sdv_max_speed_mps"] == pytest.approx(s.sdv.speed.max(), abs=1e-3)
+
+
+def test_export_then_inspect_the_file(tmp_path, capsys):
+    out = tmp_path / "a.mcap"
+    assert main(["scenes", "export", "synth:2", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main(["scenes", "inspect", str(out), "--json"]) == 0
+    from_file = json.loads(capsys.readouterr().out)
+    main(["scenes", "inspect", "synth:2", "--json"])
+    direct = json.loads(capsys.readouterr().out)
+    assert from_file == direct
+
+
+def test_generate_writes_one_file_per_seed(tmp_path, capsys):
+    assert (
+        main(
+            ["scenes", "generate", "--seeds", "3..6", "--family", "cut_in", "--out", str(tmp_path)]
+        )
+        == 0
+    )
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == [f"synth-{i:06d}-cut_in.mcap" for i in (3, 4, 5)]
+
+
+def test_families_lists_eight(capsys):
+    assert main(["scenes", "families"]) == 0
+    assert len(capsys.readouterr().out.strip().splitlines()) == 8
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["scenes", "inspect", "/no/such/file.mcap"], "error: /no/such/file.mcap: no such file"),
+        (["scenes", "inspect", "bogus:1"], "error: bogus:1: unknown scene source 'bogus'"),
+        (["scenes", "inspect", "synth:x"], "error: synth:x: the seed must be an integer"),
+        (
+            ["scenes", "generate", "--seeds", "5..2", "--out", "/tmp/x"],
+            "error: 5..2: need 0 <= A < B",
+        ),
+        (
+            ["scenes", "generate", "--seeds", "1..2", "--family", "nope", "--out", "/tmp/x"],
+            "error: --family nope",
+        ),
+    ],
+)
+def test_bad_input_is_one_line_on_stderr(capsys, args, message):
+    assert main(args) == 1
+    cap = capsys.readouterr()
+    lines = cap.err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(message), cap.err
+    assert "Traceback" not in cap.err
+
+
+def test_not_mcap_file_via_console_script(tmp_path):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"\x00" * 100)
+    r = subprocess.run(
+        [sys.executable, "-m", "spn_viz.cli", "scenes", "inspect", str(bad)],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 1
+    assert r.stderr.strip() == f"error: {bad}: not an MCAP file (bad magic bytes)"
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    r = subprocess.run(
+        [sys.executable, "-m", "spn_viz.cli", "--debug", "scenes", "inspect", "nope:1"],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode != 0 and "Traceback" in r.stderr

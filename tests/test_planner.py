@@ -1,0 +1,99 @@
+"""The Planner seam and the shipped checkpoint's learned behaviour on unseen seeds."""
+
+import json
+
+import numpy as np
+import pytest
+
+from core.checkpoint import PRETRAINED
+from core.planner import Planner
+from core.training import TrainConfig, build_samples, evaluate
+from spn_viz.cli import main
+from tests.conftest import scene
+
+HELD_OUT = (300_000, 300_024)  # never used in training or validation
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return Planner.from_pretrained(policy="mincost")
+
+
+def test_pretrained_loads_with_no_argument():
+    p = Planner.from_pretrained()
+    assert p.policy == "mincostcc" and p.model.cfg.name == "small"
+    assert PRETRAINED.stat().st_size <= 10 * 2**20
+
+
+def test_plan_is_in_the_world_frame(planner):
+    s = scene(2)
+    f = 60
+    pred = planner.plan(s, f)
+    n = planner.model.cfg.num_plans
+    assert pred.plans_xy.shape == (n, 45, 2) and pred.plans_yaw.shape == (n, 45)
+    assert pred.plans_speed.shape == (n, 45) and pred.plan_probs.shape == (n,)
+    assert pred.plan_probs.sum() == pytest.approx(1.0)
+    a = len(pred.agent_ids)
+    assert pred.agent_xy.shape == (a, 5, 30, 2) and pred.agent_probs.shape == (a, 5)
+    np.testing.assert_allclose(pred.agent_probs.sum(-1), 1.0)
+    assert set(pred.agent_ids) <= set(s.agents.ids.tolist())
+    # the first step of every plan is next to the SDV, one step away at its speed
+    d = np.linalg.norm(pred.plans_xy[:, 0] - s.sdv.xy[0, f], axis=-1)
+    assert (d <= s.sdv.speed[0, f] * 0.1 + 0.5).all()
+    # an agent's first predicted step is next to where it is
+    idx = [int(np.flatnonzero(s.agents.ids == i)[0]) for i in pred.agent_ids]
+    d = np.linalg.norm(pred.agent_xy[:, :, 0] - s.agents.xy[idx, f][:, None], axis=-1)
+    assert np.median(d) < 1.5
+    assert pred.selected == int(np.argmax(pred.plan_probs)) and pred.policy == "mincost"
+
+
+def test_batched_equals_one_by_one(planner):
+    s = scene(5)
+    frames = [20, 21, 90, 150]
+    batched = planner.plan_frames(s, frames)
+    for f, b in zip(frames, batched):
+        one = planner.plan(s, f)
+        np.testing.assert_allclose(b.plans_xy, one.plans_xy, atol=1e-3)
+        np.testing.assert_allclose(b.plan_probs, one.plan_probs, atol=1e-4)
+        np.testing.assert_array_equal(b.agent_ids, one.agent_ids)
+
+
+def test_permuting_scene_agents_gives_the_same_predictions_by_id(planner):
+    s = scene(6)
+    perm = np.random.default_rng(0).permutation(s.agents.num_objects)
+    p = s.replace(agents=s.agents.select(perm))
+    a, b = planner.plan(s, 80), planner.plan(p, 80)
+    np.testing.assert_allclose(a.plans_xy, b.plans_xy, atol=1e-3)
+    order_a, order_b = np.argsort(a.agent_ids), np.argsort(b.agent_ids)
+    np.testing.assert_array_equal(a.agent_ids[order_a], b.agent_ids[order_b])
+    np.testing.assert_allclose(a.agent_xy[order_a], b.agent_xy[order_b], atol=1e-3)
+
+
+def test_learned_behaviour_on_unseen_seeds(planner):
+    """The issue's bar: minADE@3s <= 0.5 x constant velocity (SDV, 10 plans), <= 0.6 x (agents,
+    5 modes), the top plan beats constant velocity, and plans spread >= 3 m when moving."""
+    cfg = TrainConfig(features=planner.features)
+    samples = build_samples(range(*HELD_OUT), cfg, None)
+    m = evaluate(planner.model, samples)
+    assert m["sdv_min_ade_3s"] <= 0.5 * m["sdv_cv_ade_3s"], m
+    assert m["agent_min_ade_3s"] <= 0.6 * m["agent_cv_ade_3s"], m
+    assert m["sdv_top_ade_3s"] < m["sdv_cv_ade_3s"], m
+    assert m["sdv_endpoint_spread_m"] >= 3.0, m
+
+
+def test_model_info_json(capsys):
+    assert main(["model", "info", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert {"parameters", "config", "checkpoint", "trained_on"} <= set(info)
+    assert info["config"]["name"] == "small" and info["trained_on"].startswith("synth:")
+    assert main(["model", "info", "--config", "paper", "--json"]) == 0
+    assert abs(json.loads(capsys.readouterr().out)["parameters"] - 5.7e6) < 0.285e6
+
+
+def test_model_info_refuses_a_pickle(tmp_path, capsys):
+    bad = tmp_path / "x.safetensors"
+    import pickle
+
+    bad.write_bytes(pickle.dumps({"a": 1}))
+    assert main(["model", "info", "--checkpoint", str(bad)]) == 1
+    assert "pickle" in capsys.readouterr().err
