@@ -34,7 +34,9 @@ def main() -> None:
     plans[..., 3:] = (4.9, 2.0)
     agents = np.zeros((a, t, 5))
     # a busy street: agents spread over the 50 m the plans cover, moving
-    agents[..., 0] = rng.uniform(-10, 50, (a, 1)) + np.linspace(0, 1, t)[None] * rng.uniform(-20, 20, (a, 1))
+    agents[..., 0] = rng.uniform(-10, 50, (a, 1)) + np.linspace(0, 1, t)[None] * rng.uniform(
+        -20, 20, (a, 1)
+    )
     agents[..., 1] = rng.uniform(-12, 12, (a, 1))
     agents[..., 2] = rng.uniform(-np.pi, np.pi, (a, 1))
     agents[..., 3:] = (4.5, 1.9)
@@ -52,11 +54,15 @@ def main() -> None:
     built = _median_ms(from_boxes, 10)
     assert (boxes_overlap(pa, pb) == shapely.intersects(polys_a, polys_b)).all()
     near = int(boxes_overlap(pa, pb).sum())
-    print(f"collision: {n * t * a} box pairs ({near} overlapping): first_collision {ours:.2f} ms "
-          f"(target <= 1.5 ms: {'PASS' if ours <= 1.5 else 'FAIL'})")
-    print(f"  shapely.intersects from the same box arrays {built:.1f} ms: {built / ours:.0f}x "
-          f"(target >= 30x: {'PASS' if built / ours >= 30 else 'FAIL'}); on prebuilt polygons alone "
-          f"{prebuilt:.2f} ms ({prebuilt / ours:.1f}x)")
+    print(
+        f"collision: {n * t * a} box pairs ({near} overlapping): first_collision {ours:.2f} ms "
+        f"(target <= 1.5 ms: {'PASS' if ours <= 1.5 else 'FAIL'})"
+    )
+    print(
+        f"  shapely.intersects from the same box arrays {built:.1f} ms: {built / ours:.0f}x "
+        f"(target >= 30x: {'PASS' if built / ours >= 30 else 'FAIL'}); on prebuilt polygons alone "
+        f"{prebuilt:.2f} ms ({prebuilt / ours:.1f}x)"
+    )
 
 
 if __name__ == "__main__":

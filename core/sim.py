@@ -3,8 +3,9 @@
 Modes:
 - `open_loop`: the SDV replays its log; the planner predicts at every frame (to inspect
   the experts); agents replay their logs.
-- `closed_loop`: the SDV follows the selected plan, replanned every step (0.1 s), through
-  the unicycle model with its limits; agents replay their logs.
+- `closed_loop`: the SDV follows the selected plan, replanned every step (0.1 s): a tracker
+  (`track_plan`) turns the plan into jerk and curvature commands that drive the same
+  unicycle model as the network's decoder, within its limits; agents replay their logs.
 - `closed_loop_reactive`: as closed_loop, and each agent keeps to its logged path but
   slows down (longitudinal control only) when the SDV is in the way ahead of it, to avoid
   front and side collisions; it catches up with its log when the way is clear.
@@ -61,6 +62,39 @@ def sdv_step(sdv: np.ndarray, jerk: float, curvature: float, dt: float, lim: Lim
     a_next = np.clip(sdv[4] + j * dt, -lim.max_brake, lim.max_accel)
     j = (a_next - sdv[4]) / dt
     return unicycle_rollout(sdv, np.array([j]), np.array([k]), dt)[0]
+
+
+def track_plan(
+    sdv: np.ndarray,
+    plan_xy: np.ndarray,
+    plan_accel: np.ndarray,
+    dt: float,
+    lim: Limits,
+    horizon_s: float = 1.0,
+) -> tuple[float, float]:
+    """Jerk and curvature that make the SDV follow a plan (world frame), as a tracker would.
+
+    Longitudinal: reach the plan's mean acceleration over the next `horizon_s`. Lateral:
+    pure pursuit towards the plan's point a lookahead distance ahead. Executing only the
+    plan's first jerk would defer every manoeuvre the plan makes later in its horizon.
+    sdv: (5,) x, y, yaw, v, a; plan_xy (T, 2); plan_accel (T,).
+    """
+    k = max(1, int(round(horizon_s / dt)))
+    a_des = float(np.mean(plan_accel[:k]))
+    jerk = (a_des - sdv[4]) / dt
+    v = max(float(sdv[3]), 0.0)
+    lookahead = max(3.0, 0.8 * v)
+    d = np.linalg.norm(plan_xy - sdv[:2], axis=-1)
+    near = int(np.argmin(d))  # look ahead along the plan from its point nearest the SDV
+    far = near + np.flatnonzero(d[near:] >= lookahead)
+    target = plan_xy[far[0]] if far.size else plan_xy[-1]
+    dx, dy = target - sdv[:2]
+    dist = float(np.hypot(dx, dy))
+    if dist < 0.5:  # standing: nothing to steer towards
+        return jerk, 0.0
+    alpha = np.arctan2(dy, dx) - sdv[2]
+    curvature = 2.0 * np.sin(alpha) / dist
+    return float(np.clip(jerk, -lim.max_jerk, lim.max_jerk)), float(curvature)
 
 
 def log_progress(tracks: Tracks) -> np.ndarray:
@@ -161,7 +195,8 @@ def step(
     if mode == "open_loop":
         sdv = sdv_state_at(scene, nxt)
     else:
-        j, k = pred.plans_controls[pred.selected, 0]
+        i = pred.selected
+        j, k = track_plan(state.sdv, pred.plans_xy[i], pred.plans_accel[i], scene.dt, lim)
         sdv = sdv_step(state.sdv, j, k, scene.dt, lim)
     moving = np.concatenate([[state.sdv[3] > lim.moving_speed], state.moving[:-1]])
     s, v = state.agent_s, state.agent_v

@@ -32,13 +32,18 @@ from core.scene import Scene
 
 @dataclass(frozen=True)
 class PerturbConfig:
-    """SafetyNet-style perturbation of the SDV's current state (applied to a fraction of samples)."""
+    """SafetyNet-style perturbation of the SDV's current state (applied to a fraction of
+    samples): pose, speed and acceleration; the target rejoins the log smoothly."""
 
-    probability: float = 0.5
+    probability: float = 0.5  # of a pose and speed perturbation
     lateral: float = 1.0  # m, max lateral offset
     longitudinal: float = 1.0  # m
     heading: float = 0.15  # rad
     speed: float = 0.2  # fraction
+    # every sample's current acceleration gets noise of this standard deviation (m/s^2):
+    # else the current acceleration alone predicts the next seconds (a copycat shortcut),
+    # and closed loop the plans keep whatever acceleration they start with
+    accel: float = 2.0
     reconnect_steps: int = 20  # the target rejoins the log over this many steps (2 s)
 
 
@@ -71,16 +76,20 @@ def perturbed_sample(
     pieces,
     pcfg: PerturbConfig,
     rng: np.random.Generator,
+    pose: bool = True,
 ) -> tuple[Features, Targets]:
-    """Features with the SDV's current pose perturbed and a target rejoining the log smoothly."""
+    """Features with the SDV's current acceleration (and, with `pose`, its pose and speed)
+    perturbed, and a target rejoining the log smoothly."""
     now = sdv_state_at(scene, frame)
-    c, s = np.cos(now[2]), np.sin(now[2])
-    dl, dlat = rng.uniform(-1, 1) * pcfg.longitudinal, rng.uniform(-1, 1) * pcfg.lateral
     pert = now.copy()
-    pert[0] += c * dl - s * dlat
-    pert[1] += s * dl + c * dlat
-    pert[2] = wrap_angle(now[2] + rng.uniform(-1, 1) * pcfg.heading)
-    pert[3] = max(0.0, now[3] * (1 + rng.uniform(-1, 1) * pcfg.speed))
+    if pose:
+        c, s = np.cos(now[2]), np.sin(now[2])
+        dl, dlat = rng.uniform(-1, 1) * pcfg.longitudinal, rng.uniform(-1, 1) * pcfg.lateral
+        pert[0] += c * dl - s * dlat
+        pert[1] += s * dl + c * dlat
+        pert[2] = wrap_angle(now[2] + rng.uniform(-1, 1) * pcfg.heading)
+        pert[3] = max(0.0, now[3] * (1 + rng.uniform(-1, 1) * pcfg.speed))
+    pert[4] = float(np.clip(now[4] + rng.normal(0.0, pcfg.accel), -6.0, 3.0))
     f = featurize(scene, frame, fcfg, pieces, sdv_now=pert)
     t = targets(scene, frame, f)
     # the logged current pose seen from the perturbed one: where the log "is" at step 0
@@ -102,12 +111,11 @@ def build_samples(seeds: range, cfg: TrainConfig, rng: np.random.Generator | Non
         scene = generate(seed)
         pieces = map_pieces(scene, cfg.features)
         for fr in sample_frames(scene, cfg.frame_stride):
-            if (
-                rng is not None
-                and cfg.perturb is not None
-                and rng.uniform() < cfg.perturb.probability
-            ):
-                out.append(perturbed_sample(scene, fr, cfg.features, pieces, cfg.perturb, rng))
+            if rng is not None and cfg.perturb is not None:
+                pose = bool(rng.uniform() < cfg.perturb.probability)
+                out.append(
+                    perturbed_sample(scene, fr, cfg.features, pieces, cfg.perturb, rng, pose)
+                )
             else:
                 f = featurize(scene, fr, cfg.features, pieces)
                 out.append((f, targets(scene, fr, f)))

@@ -262,6 +262,143 @@ def eval_cmd(
         print(f"wrote {json_out}")
 
 
+def _planner(policy: str, checkpoint: str | None):
+    from core.planner import Planner
+    from core.policy import parse_policy
+
+    try:
+        parse_policy(policy)
+    except ValueError as e:
+        raise SpnVizError(f"--policy: {e}") from None
+    ck = _checkpoint_arg(checkpoint)
+    return Planner.from_checkpoint(ck, policy) if ck else Planner.from_pretrained(policy)
+
+
+def _simulate(scene, planner, mode: str, desc: str):
+    from dataclasses import replace
+
+    from tqdm import tqdm
+
+    from core.metrics import evaluate_run
+    from core.sim import MODES, simulate
+
+    if mode not in MODES:
+        raise SpnVizError(f"--mode {mode}: unknown mode (known: {', '.join(MODES)})")
+    with tqdm(
+        total=scene.num_frames - min(10, scene.num_frames - 2), desc=desc, unit="frame"
+    ) as bar:
+        run = simulate(scene, planner, mode, progress=bar.update if mode != "open_loop" else None)
+        bar.update(bar.total - bar.n)
+    return replace(run, events=evaluate_run(run).events)
+
+
+@app.command("record")
+def record_cmd(
+    scene: Annotated[str, typer.Option("--scene", help="scene URI")],
+    policy: Annotated[
+        str, typer.Option("--policy", help="mincostcc[:ALPHA] | mincost | fixed:K")
+    ] = "mincostcc",
+    mode: Annotated[
+        str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
+    ] = "closed_loop",
+    experts: Annotated[
+        str | None, typer.Option("--experts", help="'all': also every FixedExpert(k), closed loop")
+    ] = None,
+    checkpoint: Annotated[
+        str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="the .rrd to write (default recordings/NAME.rrd)")
+    ] = None,
+    spawn: Annotated[
+        bool, typer.Option("--spawn", help="open the native viewer on the file")
+    ] = False,
+    serve: Annotated[
+        bool, typer.Option("--serve", help="serve rerun's web viewer on 127.0.0.1")
+    ] = False,
+    port: Annotated[int, typer.Option("--port", help="web viewer port with --serve")] = 9090,
+) -> None:
+    """Simulate a scene and write a rerun recording of the run."""
+    from core.sources import load_scene
+    from spn_viz.recording import entity_name, record
+
+    if experts not in (None, "all"):
+        raise SpnVizError(f"--experts {experts}: only 'all' is known")
+    sc = load_scene(scene)
+    planner = _planner(policy, checkpoint)
+    run = _simulate(sc, planner, mode, f"{policy} {mode}")
+    extra = {}
+    if experts == "all":
+        sim_mode = "closed_loop" if mode == "open_loop" else mode
+        for k in range(planner.model.cfg.num_plans):
+            expert = _planner(f"fixed:{k}", checkpoint)
+            extra[f"fixed:{k}"] = _simulate(sc, expert, sim_mode, f"fixed:{k} {sim_mode}")
+    if out is None:
+        tail = "-experts" if extra else ""
+        out = Path("recordings") / f"{sc.id}-{mode}-{entity_name(policy)}{tail}.rrd"
+    path = record(run, out, extra)
+    print(
+        f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {len(run.frames)} frames, "
+        f"{len(run.events)} events)"
+    )
+    if spawn or serve:
+        import shutil
+        import subprocess
+
+        exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+        if serve:
+            print(f"serving the web viewer at http://127.0.0.1:{port} (Ctrl-C to stop)")
+            subprocess.run(
+                [
+                    exe,
+                    "--serve-web",
+                    "--bind",
+                    "127.0.0.1",
+                    "--web-viewer-port",
+                    str(port),
+                    str(path),
+                ]
+            )
+        else:
+            subprocess.Popen([exe, str(path)])
+
+
+@app.command("serve")
+def serve_cmd(
+    scene: Annotated[
+        list[str] | None, typer.Option("--scene", help="a scene URI (repeatable)")
+    ] = None,
+    scenes_dir: Annotated[
+        Path | None, typer.Option("--scenes-dir", help="a folder of .mcap scene logs")
+    ] = None,
+    checkpoint: Annotated[
+        str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
+    ] = None,
+    host: Annotated[
+        str, typer.Option("--host", help="address to bind (default loopback only)")
+    ] = "127.0.0.1",
+    port: Annotated[int, typer.Option("--port", help="port (the next free one if taken)")] = 8080,
+) -> None:
+    """Serve the web debugger."""
+    from core.sources import load_scene
+    from spn_viz.ui import scenes_from, serve
+
+    if scenes_dir is not None and not scenes_dir.is_dir():
+        raise SpnVizError(f"--scenes-dir {scenes_dir}: not a directory")
+    scenes = scenes_from(list(scene or []), scenes_dir)
+    for uri in scenes.values():
+        load_scene(uri)  # every scene must load before we serve
+    serve(scenes, _checkpoint_arg(checkpoint), host=host, port=port)
+
+
+@app.command("demo")
+def demo_cmd() -> None:
+    """The main job: synthetic scenes of every family, the shipped checkpoint, served on 127.0.0.1."""
+    from spn_viz.ui import default_scenes, serve
+
+    serve(default_scenes(), None, host="127.0.0.1", port=8080)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: one-line `error: ...` on bad input (a traceback only with --debug)."""
     args = list(sys.argv[1:] if argv is None else argv)

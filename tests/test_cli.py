@@ -116,3 +116,44 @@ def test_debug_shows_the_traceback(tmp_path):
         text=True,
     )
     assert r.returncode != 0 and "Traceback" in r.stderr
+
+
+def test_eval_json_layout(tmp_path, capsys):
+    out = tmp_path / "eval.json"
+    args = [
+        "eval",
+        "--scenes",
+        "synth:200000..200002",
+        "--policies",
+        "mincost,fixed:3,log",
+        "--json",
+        str(out),
+    ]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "estimated contacts" in printed and "fixed:3" in printed
+    rep = json.loads(out.read_text())
+    assert rep["miles"] > 0 and set(rep["policies"]) == {"mincost", "fixed:3", "log"}
+    for entry in rep["policies"].values():
+        assert entry["miles"] > 0
+        for k in (
+            "estimated_contacts",
+            "close_calls",
+            "discomfort_brakes",
+            "passiveness",
+            "aggressiveness",
+        ):
+            r = entry[k]
+            assert (
+                set(r) == {"count", "per_1k_miles", "ci95"}
+                and r["ci95"][0] <= r["per_1k_miles"] <= r["ci95"][1]
+            )
+        assert "sdv_min_ade_3s" in entry and "agent_min_ade_3s" in entry
+    assert rep["policies"]["log"]["estimated_contacts"]["count"] == 0
+
+
+def test_eval_rejects_bad_policy_and_mode(capsys):
+    assert main(["eval", "--scenes", "synth:0..1", "--policies", "maxprob"]) == 1
+    assert "unknown policy 'maxprob'" in capsys.readouterr().err
+    assert main(["eval", "--scenes", "synth:0..1", "--mode", "fast"]) == 1
+    assert "--mode fast: unknown mode" in capsys.readouterr().err

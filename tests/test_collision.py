@@ -50,22 +50,21 @@ def nested_or_touching(draw):
         r = min(a[3], a[4]) / 4
         c, s_ = np.cos(a[2]), np.sin(a[2])
         off = np.array([c, s_]) * u * (a[3] / 2 - r) * 0.9
-        b = np.array([a[0] + off[0], a[1] + off[1], draw(angle), r, r])
+        return a, np.array([a[0] + off[0], a[1] + off[1], draw(angle), r, r]), True
     else:  # touching: same yaw, shifted by the sum of half-lengths along its axis
         lb = draw(side)
         c, s_ = np.cos(a[2]), np.sin(a[2])
         d = (a[3] + lb) / 2
         n = np.array([-s_, c]) * u * a[4]
-        b = np.array([a[0] + c * d + n[0], a[1] + s_ * d + n[1], a[2], lb, draw(side)])
-    return a, b
+        return a, np.array([a[0] + c * d + n[0], a[1] + s_ * d + n[1], a[2], lb, draw(side)]), False
 
 
 @settings(max_examples=500, deadline=None)
 @given(nested_or_touching())
 def test_nested_boxes_overlap_and_touching_boxes_agree(pair):
-    a, b = pair
+    a, b, nested = pair
     ours = bool(boxes_overlap(a, b))
-    if b[3] == b[4] and b[3] <= min(a[3], a[4]) / 4:  # nested
+    if nested:
         assert ours and _shapely(a, b)
     else:  # touching within rounding: SAT says overlap, or the gap is at rounding level
         pa, pb = shapely.polygons(box_corners(a)), shapely.polygons(box_corners(b))

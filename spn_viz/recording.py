@@ -1,0 +1,484 @@
+"""Rerun recordings of simulated runs: one `log_*` function per stream, logged column-wise.
+
+Entity layout (all positions relative to the scene origin: the SDV's first simulated
+position, so coordinates stay small):
+- /world/map/<kind>        static line strips per polyline kind; /world/map/obstacles boxes;
+  /world/map/lights        per frame, a point per controlled lane coloured by its state
+- /world/agents            agent boxes (class ids per kind, labels "id kind")
+- /world/sdv               the simulated SDV (a transform per frame, its box below it)
+- /world/sdv_log           the logged SDV as a ghost box
+- /world/plans             the N plans per frame, a colour per expert, width and alpha by
+                           probability, labels "k: p=0.31 t=17"; /world/plans/selected
+- /world/predictions       every agent's M trajectories, alpha by probability
+- /world/collisions/markers  per plan with a predicted collision, a point at its first
+                           collision step; /world/collisions/agents the colliding agent's
+                           predicted box at that step
+- /metrics/plan_prob, /metrics/plan_cost  one series per expert; /metrics/selected;
+  /metrics/sdv/{speed,accel,jerk}
+- /events                  a text-log entry per metric event
+- /runs/<name>/...         further runs (e.g. every fixed expert): SDV box and selected plan
+"""
+
+from __future__ import annotations
+
+import colorsys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from core.fileio import atomic_path
+from core.metrics import Event
+from core.scene import AgentKind, LightState, PolylineKind
+from core.sim import Run
+
+FRAME, SIM_TIME = "frame", "sim_time"
+HEIGHT = {
+    AgentKind.VEHICLE: 1.6,
+    AgentKind.PEDESTRIAN: 1.75,
+    AgentKind.CYCLIST: 1.7,
+    AgentKind.STATIC: 1.0,
+    AgentKind.UNKNOWN: 1.5,
+}
+KIND_COLOURS = {
+    AgentKind.UNKNOWN: (160, 160, 160),
+    AgentKind.VEHICLE: (66, 135, 245),
+    AgentKind.PEDESTRIAN: (245, 170, 66),
+    AgentKind.CYCLIST: (80, 200, 120),
+    AgentKind.STATIC: (120, 100, 90),
+}
+MAP_COLOURS = {
+    PolylineKind.LANE_CENTER: (90, 90, 110),
+    PolylineKind.LANE_BOUNDARY: (150, 150, 150),
+    PolylineKind.ROAD_EDGE: (220, 220, 220),
+    PolylineKind.CROSSWALK: (240, 240, 120),
+    PolylineKind.STOP_LINE: (230, 60, 60),
+    PolylineKind.INTERSECTION: (110, 80, 140),
+}
+LIGHT_COLOURS = {
+    LightState.UNKNOWN: (128, 128, 128),
+    LightState.RED: (230, 40, 40),
+    LightState.YELLOW: (240, 200, 40),
+    LightState.GREEN: (40, 200, 70),
+}
+EVENT_LEVEL = {
+    "error": rr.TextLogLevel.ERROR,
+    "warning": rr.TextLogLevel.WARN,
+    "info": rr.TextLogLevel.INFO,
+}
+
+
+def expert_colours(n: int) -> np.ndarray:
+    """(n, 3) uint8 distinct colours, one per expert."""
+    return np.array(
+        [[int(255 * c) for c in colorsys.hsv_to_rgb(i / n, 0.75, 1.0)] for i in range(n)], np.uint8
+    )
+
+
+def entity_name(policy: str) -> str:
+    return policy.replace(":", "_").replace(".", "_")
+
+
+@dataclass(frozen=True)
+class Frames:
+    """The time indexes of one run."""
+
+    frames: np.ndarray
+    dt: float
+
+    def indexes(self):
+        return [
+            rr.TimeColumn(FRAME, sequence=self.frames),
+            rr.TimeColumn(SIM_TIME, duration=self.frames * self.dt),
+        ]
+
+
+def _xyz(xy: np.ndarray, z: float, origin: np.ndarray) -> np.ndarray:
+    return np.concatenate([xy - origin, np.full((*xy.shape[:-1], 1), z)], -1)
+
+
+def _quat_z(yaw: np.ndarray) -> np.ndarray:
+    """(..., 4) xyzw quaternions of rotations by yaw about +z."""
+    h = np.asarray(yaw) / 2
+    z = np.zeros_like(h)
+    return np.stack([z, z, np.sin(h), np.cos(h)], -1)
+
+
+def log_map(rec: rr.RecordingStream, run: Run, origin: np.ndarray) -> None:
+    m = run.scene.map
+    for kind in PolylineKind:
+        idx = np.flatnonzero(m.kind == kind)
+        if idx.size == 0:
+            continue
+        strips = [_xyz(m.polyline(e), 0.0, origin) for e in idx]
+        radius = 0.15 if kind in (PolylineKind.STOP_LINE, PolylineKind.CROSSWALK) else 0.06
+        rec.log(
+            f"/world/map/{kind.name.lower()}",
+            rr.LineStrips3D(strips, colors=MAP_COLOURS[kind], radii=radius),
+            static=True,
+        )
+    if len(run.scene.route) >= 2:
+        rec.log(
+            "/world/map/route",
+            rr.LineStrips3D(
+                [_xyz(run.scene.route, 0.02, origin)], colors=(60, 160, 255, 120), radii=0.5
+            ),
+            static=True,
+        )
+    obs = m.obstacles
+    if len(obs):
+        rec.log(
+            "/world/map/obstacles",
+            rr.Boxes3D(
+                centers=_xyz(obs[:, :2], 0.5, origin),
+                half_sizes=np.c_[obs[:, 3:5] / 2, np.full(len(obs), 0.5)],
+                quaternions=_quat_z(obs[:, 2]),
+                colors=(255, 120, 0),
+            ),
+            static=True,
+        )
+
+
+def log_lights(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
+    sc = run.scene
+    if not sc.lights.lane_ids.size:
+        return
+    ends = {}
+    for e in np.flatnonzero(sc.map.kind == PolylineKind.LANE_CENTER):
+        ends[int(sc.map.lane_id[e])] = sc.map.polyline(e)[-1]
+    rows = [k for k, lane in enumerate(sc.lights.lane_ids) if int(lane) in ends]
+    if not rows:
+        return
+    pos = np.stack([ends[int(sc.lights.lane_ids[k])] for k in rows])
+    states = sc.lights.state[rows][:, run.frames].T  # (F, L)
+    f = len(run.frames)
+    colours = np.array([LIGHT_COLOURS[LightState(int(s))] for s in states.reshape(-1)], np.uint8)
+    rec.send_columns(
+        "/world/map/lights",
+        indexes=fr.indexes(),
+        columns=rr.Points3D.columns(
+            positions=np.tile(_xyz(pos, 3.0, origin), (f, 1)),
+            colors=colours,
+            radii=np.full(f * len(rows), 0.8),
+        ).partition(np.full(f, len(rows))),
+    )
+
+
+def log_agents(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
+    ag = run.scene.agents
+    valid = run.agents_valid.T  # (F, A)
+    fi, ai = np.nonzero(valid)
+    kinds = ag.kind[ai]
+    h = np.array([HEIGHT[AgentKind(int(k))] for k in kinds]) if len(kinds) else np.zeros(0)
+    centers = np.c_[run.agents_xy[ai, fi] - origin, h / 2]
+    half = np.c_[ag.size[ai] / 2, h / 2]
+    labels = [f"{int(i)} {AgentKind(int(k)).name.lower()}" for i, k in zip(ag.ids[ai], kinds)]
+    rec.send_columns(
+        "/world/agents",
+        indexes=fr.indexes(),
+        columns=rr.Boxes3D.columns(
+            centers=centers,
+            half_sizes=half,
+            quaternions=_quat_z(run.agents_yaw[ai, fi]),
+            class_ids=kinds.astype(np.uint16),
+            labels=labels,
+        ).partition(valid.sum(1)),
+    )
+
+
+def log_sdv(
+    rec, run: Run, fr: Frames, origin: np.ndarray, path: str = "/world/sdv", colour=(255, 255, 255)
+) -> None:
+    size = run.scene.sdv.size[0]
+    rec.log(
+        path,
+        rr.Boxes3D(
+            half_sizes=[[size[0] / 2, size[1] / 2, 0.8]],
+            centers=[[0, 0, 0.8]],
+            colors=[colour],
+            labels=["SDV"],
+        ),
+        static=True,
+    )
+    rec.send_columns(
+        path,
+        indexes=fr.indexes(),
+        columns=rr.Transform3D.columns(
+            translation=_xyz(run.sdv[:, :2], 0.0, origin), quaternion=_quat_z(run.sdv[:, 2])
+        ),
+    )
+
+
+def log_sdv_log(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
+    sdv = run.scene.sdv
+    f = run.frames
+    size = sdv.size[0]
+    rec.send_columns(
+        "/world/sdv_log",
+        indexes=fr.indexes(),
+        columns=rr.Boxes3D.columns(
+            centers=_xyz(sdv.xy[0, f], 0.8, origin),
+            half_sizes=np.tile([size[0] / 2, size[1] / 2, 0.8], (len(f), 1)),
+            quaternions=_quat_z(sdv.yaw[0, f]),
+            colors=np.tile([200, 200, 200, 60], (len(f), 1)).astype(np.uint8),
+        ).partition(np.ones(len(f), int)),
+    )
+
+
+def log_plans(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
+    preds = run.predictions
+    n = preds[0].num_plans
+    t = preds[0].plans_xy.shape[1]
+    cols = expert_colours(n)
+    xy = np.stack([p.plans_xy for p in preds])  # (F, N, T, 2)
+    prob = np.stack([p.plan_probs for p in preds])  # (F, N)
+    step = np.stack([p.first_collision_step for p in preds])  # (F, N)
+    rel = prob / np.maximum(prob.max(1, keepdims=True), 1e-9)
+    alpha = (60 + 195 * rel).astype(np.uint8)
+    colours = np.concatenate(
+        [np.broadcast_to(cols, (len(preds), n, 3)), alpha[..., None]], -1
+    ).reshape(-1, 4)
+    strips = list(_xyz(xy, 0.15, origin).reshape(-1, t, 3))
+    labels = [
+        f"{k}: p={p:.2f} t={s}"
+        for pr, st in zip(prob, step)
+        for k, (p, s) in enumerate(zip(pr, st))
+    ]
+    rec.send_columns(
+        "/world/plans",
+        indexes=fr.indexes(),
+        columns=rr.LineStrips3D.columns(
+            strips=strips,
+            colors=colours,
+            radii=(0.05 + 0.25 * rel).reshape(-1),
+            labels=labels,
+        ).partition(np.full(len(preds), n)),
+    )
+    sel = run.selected
+    rec.send_columns(
+        "/world/plans/selected",
+        indexes=fr.indexes(),
+        columns=rr.LineStrips3D.columns(
+            strips=list(_xyz(xy[np.arange(len(preds)), sel], 0.2, origin)),
+            colors=np.concatenate([cols[sel], np.full((len(sel), 1), 255, np.uint8)], 1),
+            radii=np.full(len(sel), 0.45),
+            labels=[f"selected {k}" for k in sel],
+        ).partition(np.ones(len(preds), int)),
+    )
+
+
+def log_predictions(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
+    preds = run.predictions
+    counts = np.array([p.agent_xy.shape[0] * p.agent_xy.shape[1] for p in preds])
+    if counts.sum() == 0:
+        return
+    xy = np.concatenate(
+        [p.agent_xy.reshape(-1, *p.agent_xy.shape[2:]) for p in preds]
+    )  # (S, 30, 2)
+    prob = np.concatenate([p.agent_probs.reshape(-1) for p in preds])
+    alpha = (30 + 225 * prob).astype(np.uint8)
+    colours = np.c_[np.tile([250, 120, 220], (len(prob), 1)), alpha].astype(np.uint8)
+    rec.send_columns(
+        "/world/predictions",
+        indexes=fr.indexes(),
+        columns=rr.LineStrips3D.columns(
+            strips=list(_xyz(xy, 0.1, origin)),
+            colors=colours,
+            radii=np.full(len(prob), 0.08),
+        ).partition(counts),
+    )
+
+
+def log_collisions(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
+    """A marker at each colliding plan's first collision step, and the agent's predicted box."""
+    sc = run.scene
+    order = np.argsort(sc.agents.ids)
+    pos, box_c, box_h, box_q, labels, counts = [], [], [], [], [], []
+    for p in run.predictions:
+        hit = np.flatnonzero(p.first_collision_step < p.plans_xy.shape[1])
+        counts.append(len(hit))
+        for k in hit:
+            s = int(p.first_collision_step[k])
+            pos.append(p.plans_xy[k, s])
+            aid = int(p.colliding_agent[k])
+            labels.append(f"plan {k}: t={s} ({s * sc.dt:.1f} s) agent {aid}")
+            j = int(np.flatnonzero(p.agent_ids == aid)[0])
+            a = int(order[np.searchsorted(sc.agents.ids, aid, sorter=order)])
+            m = int(np.argmax(p.agent_probs[j]))
+            ts = min(s, p.agent_xy.shape[2] - 1)
+            box_c.append(p.agent_xy[j, m, ts])
+            box_h.append(sc.agents.size[a] / 2)
+            box_q.append(p.agent_yaw[j, m, ts])
+    counts = np.array(counts)
+    if counts.sum() == 0:
+        # still log empty rows so every frame has its (zero) markers
+        rec.send_columns(
+            "/world/collisions/markers",
+            indexes=fr.indexes(),
+            columns=rr.Points3D.columns(positions=np.zeros((0, 3))).partition(counts),
+        )
+        return
+    rec.send_columns(
+        "/world/collisions/markers",
+        indexes=fr.indexes(),
+        columns=rr.Points3D.columns(
+            positions=_xyz(np.array(pos), 0.5, origin),
+            radii=np.full(len(pos), 0.6),
+            colors=np.tile([255, 30, 30], (len(pos), 1)).astype(np.uint8),
+            labels=labels,
+        ).partition(counts),
+    )
+    rec.send_columns(
+        "/world/collisions/agents",
+        indexes=fr.indexes(),
+        columns=rr.Boxes3D.columns(
+            centers=_xyz(np.array(box_c), 0.8, origin),
+            half_sizes=np.c_[np.array(box_h), np.full(len(box_h), 0.8)],
+            quaternions=_quat_z(np.array(box_q)),
+            colors=np.tile([255, 30, 30, 120], (len(box_c), 1)).astype(np.uint8),
+        ).partition(counts),
+    )
+
+
+def log_metrics(rec, run: Run, fr: Frames) -> None:
+    preds = run.predictions
+    n = preds[0].num_plans
+    names = [f"expert {k}" for k in range(n)]
+    cols = expert_colours(n)
+    for ent, key in (("/metrics/plan_prob", "plan_probs"), ("/metrics/plan_cost", "costs")):
+        rec.log(ent, rr.SeriesLines(names=names, colors=cols), static=True)
+        rec.send_columns(
+            ent,
+            indexes=fr.indexes(),
+            columns=rr.Scalars.columns(scalars=np.stack([getattr(p, key) for p in preds])),
+        )
+    rec.send_columns(
+        "/metrics/selected",
+        indexes=fr.indexes(),
+        columns=rr.Scalars.columns(scalars=run.selected.astype(np.float64)),
+    )
+    v, a = run.sdv[:, 3], run.sdv[:, 4]
+    jerk = np.concatenate([[0.0], np.diff(a) / run.scene.dt])
+    for name, x in (("speed", v), ("accel", a), ("jerk", jerk)):
+        rec.send_columns(
+            f"/metrics/sdv/{name}", indexes=fr.indexes(), columns=rr.Scalars.columns(scalars=x)
+        )
+
+
+def log_events(rec, events: tuple[Event, ...], dt: float) -> None:
+    for e in sorted(events, key=lambda e: e.start):
+        rec.set_time(FRAME, sequence=e.start)
+        rec.set_time(SIM_TIME, duration=e.start * dt)
+        who = f" agent {e.agent}" if e.agent >= 0 else ""
+        rec.log(
+            "/events",
+            rr.TextLog(
+                f"{e.kind}{who} frames {e.start}-{e.end} (value {e.value:.2f})",
+                level=EVENT_LEVEL.get(e.severity, rr.TextLogLevel.INFO),
+            ),
+        )
+
+
+def log_extra_run(rec, name: str, run: Run, origin: np.ndarray, colour) -> None:
+    fr = Frames(run.frames, run.scene.dt)
+    ent = f"/runs/{entity_name(name)}"
+    log_sdv(rec, run, fr, origin, path=f"{ent}/sdv", colour=colour)
+    sel = run.selected
+    xy = np.stack([p.plans_xy[s] for p, s in zip(run.predictions, sel)])
+    rec.send_columns(
+        f"{ent}/selected_plan",
+        indexes=fr.indexes(),
+        columns=rr.LineStrips3D.columns(
+            strips=list(_xyz(xy, 0.2, origin)),
+            colors=np.tile(colour, (len(sel), 1)).astype(np.uint8),
+            radii=np.full(len(sel), 0.3),
+        ).partition(np.ones(len(sel), int)),
+    )
+    rec.send_columns(
+        f"/metrics/runs/{entity_name(name)}/speed",
+        indexes=fr.indexes(),
+        columns=rr.Scalars.columns(scalars=run.sdv[:, 3]),
+    )
+
+
+def blueprint(extra: list[str]) -> rrb.Blueprint:
+    spatial = rrb.Spatial3DView(
+        name="top-down, following the SDV",
+        origin="/",
+        contents=["/world/**", "/runs/**"],
+        eye_controls=rrb.EyeControls3D(
+            position=[-25.0, 0.0, 60.0],
+            look_target=[0.0, 0.0, 0.0],
+            eye_up=[0.0, 0.0, 1.0],
+            tracking_entity="/world/sdv",
+        ),
+    )
+    side = [
+        rrb.TimeSeriesView(name="plan probability per expert", origin="/metrics/plan_prob"),
+        rrb.TimeSeriesView(name="SDV speed (m/s)", origin="/metrics/sdv/speed"),
+        rrb.TextLogView(name="events", origin="/events"),
+    ]
+    if extra:
+        side.insert(2, rrb.TimeSeriesView(name="speed per run (m/s)", origin="/metrics/runs"))
+    return rrb.Blueprint(
+        rrb.Horizontal(spatial, rrb.Vertical(*side), column_shares=[3, 2]),
+        rrb.TimePanel(timeline=FRAME),
+        collapse_panels=False,
+    )
+
+
+def record(
+    run: Run,
+    path: str | Path,
+    extra_runs: dict[str, Run] | None = None,
+    application_id: str = "spn_viz",
+) -> Path:
+    """Write `run` (and `extra_runs` under /runs/<name>) to a .rrd file at `path`, atomically."""
+    extra_runs = extra_runs or {}
+    path = Path(path)
+    origin = run.sdv[0, :2].copy()
+    fr = Frames(run.frames, run.scene.dt)
+    with atomic_path(path) as tmp:
+        rec = rr.RecordingStream(
+            application_id, recording_id=f"{run.scene.id}-{run.mode}-{run.policy}"
+        )
+        rec.save(str(tmp), default_blueprint=blueprint(list(extra_runs)))
+        rec.log(
+            "/world",
+            rr.AnnotationContext(
+                [
+                    rr.AnnotationInfo(id=int(k), label=k.name.lower(), color=KIND_COLOURS[k])
+                    for k in AgentKind
+                ]
+            ),
+            static=True,
+        )
+        rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        rec.log(
+            "/scene",
+            rr.TextDocument(
+                f"scene {run.scene.id} ({run.scene.source}), mode {run.mode}, policy {run.policy}, "
+                f"frames {int(run.frames[0])}-{int(run.frames[-1])}; positions relative to "
+                f"({origin[0]:.2f}, {origin[1]:.2f}) m"
+            ),
+            static=True,
+        )
+        log_map(rec, run, origin)
+        log_lights(rec, run, fr, origin)
+        log_agents(rec, run, fr, origin)
+        log_sdv(rec, run, fr, origin)
+        log_sdv_log(rec, run, fr, origin)
+        if run.predictions:
+            log_plans(rec, run, fr, origin)
+            log_predictions(rec, run, fr, origin)
+            log_collisions(rec, run, fr, origin)
+            log_metrics(rec, run, fr)
+        log_events(rec, run.events, run.scene.dt)
+        cols = expert_colours(max(len(extra_runs), 1))
+        for k, (name, other) in enumerate(extra_runs.items()):
+            log_extra_run(rec, name, other, origin, tuple(int(c) for c in cols[k]))
+        rec.flush()
+        rec.disconnect()
+    return path

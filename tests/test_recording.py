@@ -1,0 +1,150 @@
+"""Rerun recordings: read back with RrdReader, verified with `rerun rrd verify`.
+
+CI records a fixed set into recordings/ before the tests (see .ci/run); those are checked
+too when present. Each test also records a short run of its own.
+"""
+
+import dataclasses
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from rerun.chunk import RrdReader
+
+from core.metrics import evaluate_run
+from core.planner import Planner
+from core.sim import simulate
+from spn_viz.recording import record
+from tests.conftest import scene
+
+RECORDINGS = Path(__file__).resolve().parents[1] / "recordings"
+
+
+@pytest.fixture(scope="module")
+def short_run():
+    p = Planner.from_pretrained("mincostcc")
+    run = simulate(scene(2), p, "closed_loop", start=10, end=70)
+    return dataclasses.replace(run, events=evaluate_run(run).events)
+
+
+def _rows(path, entity, timeline="frame"):
+    return sum(
+        c.num_rows
+        for c in RrdReader(str(path)).stream()
+        if c.entity_path == entity and not c.is_static and timeline in c.timeline_names
+    )
+
+
+def _column(path, entity, component_substring):
+    """All rows of one component of an entity, as a list (one entry per row), frame-sorted."""
+    rows = []
+    for c in RrdReader(str(path)).stream():
+        if c.entity_path != entity or c.is_static or "frame" not in c.timeline_names:
+            continue
+        rb = c.to_record_batch()
+        names = rb.schema.names
+        col = next(n for n in names if component_substring in n)
+        frames = rb.column(names.index("frame")).to_pylist()
+        rows += list(zip(frames, rb.column(names.index(col)).to_pylist()))
+    return [v for _, v in sorted(rows, key=lambda r: r[0])]
+
+
+def _verify(path):
+    exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+    r = subprocess.run(
+        [exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=300
+    )
+    assert r.returncode == 0, r.stderr[-1000:]
+
+
+def check_recording(path, run=None):
+    n_frames = _rows(path, "/world/sdv")
+    if run is not None:
+        assert n_frames == len(run.frames)
+    selected = [int(v[0]) for v in _column(path, "/metrics/selected", "scalars")]
+    assert len(selected) == n_frames
+    if run is not None:
+        assert selected == run.selected.tolist()
+    markers = _column(path, "/world/collisions/markers", "positions")
+    assert len(markers) == n_frames
+    if run is not None:
+        want = [int((p.first_collision_step < 45).sum()) for p in run.predictions]
+        got = [0 if m is None else len(m) for m in markers]
+        assert got == want
+    assert _rows(path, "/world/plans") == n_frames
+    _verify(path)
+    return n_frames
+
+
+def test_recording_holds_the_run(short_run, tmp_path):
+    path = record(short_run, tmp_path / "run.rrd")
+    check_recording(path, short_run)
+    assert path.stat().st_size <= 20e6
+    ents = {c.entity_path for c in RrdReader(str(path)).stream()}
+    for e in (
+        "/world/map/lane_center",
+        "/world/agents",
+        "/world/sdv_log",
+        "/world/predictions",
+        "/metrics/plan_prob",
+        "/metrics/sdv/speed",
+    ):
+        assert e in ents, e
+    assert len(ents) < 40  # a small entity count keeps the viewer fast
+
+
+def test_events_are_logged(short_run, tmp_path):
+    path = record(short_run, tmp_path / "run.rrd")
+    texts = _column(path, "/events", "text")
+    assert len(texts) == len(short_run.events)
+
+
+def test_interrupted_recording_leaves_no_file(short_run, tmp_path, monkeypatch):
+    import spn_viz.recording as rec
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rec, "log_predictions", boom)
+    with pytest.raises(KeyboardInterrupt):
+        record(short_run, tmp_path / "half.rrd")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_experts_all_records_every_fixed_expert(tmp_path):
+    from spn_viz.cli import main
+
+    out = tmp_path / "experts.rrd"
+    assert (
+        main(
+            [
+                "record",
+                "--scene",
+                "synth:3",
+                "--policy",
+                "mincost",
+                "--experts",
+                "all",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    ents = {c.entity_path for c in RrdReader(str(out)).stream()}
+    for k in range(10):
+        assert f"/runs/fixed_{k}/sdv" in ents
+    check_recording(out)
+
+
+@pytest.mark.skipif(
+    not list(RECORDINGS.glob("*.rrd")),
+    reason="no CI recordings in recordings/ (.ci/run makes them)",
+)
+def test_ci_recordings():
+    paths = sorted(RECORDINGS.glob("*.rrd"))
+    assert len(paths) >= 9
+    for p in paths:
+        assert check_recording(p) > 100, p
