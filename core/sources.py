@@ -1,7 +1,7 @@
 """`load_scene(uri)`: the one entry point for every scene source.
 
 URIs: `synth:SEED`, `synth:SEED?family=NAME`, a path to a `.mcap` scene log (or
-`mcap:PATH`). Real-data importers register their schemes in `SOURCES`.
+`mcap:PATH`), `av2:DIR`, `l5kit:PATH.zarr[#SCENE]`, `scenarionet:FILE.pkl`.
 """
 
 from __future__ import annotations
@@ -36,7 +36,31 @@ def _mcap(rest: str, uri: str) -> Scene:
     return read_scene(rest)
 
 
-SOURCES: dict[str, Callable[[str, str], Scene]] = {"synth": _synth, "mcap": _mcap}
+def _av2(rest: str, uri: str) -> Scene:
+    from core.real.av2 import load
+
+    return load(rest, uri)
+
+
+def _l5kit(rest: str, uri: str) -> Scene:
+    from core.real.l5kit import load
+
+    return load(rest, uri)
+
+
+def _scenarionet(rest: str, uri: str) -> Scene:
+    from core.real.scenarionet import load
+
+    return load(rest, uri)
+
+
+SOURCES: dict[str, Callable[[str, str], Scene]] = {
+    "synth": _synth,
+    "mcap": _mcap,
+    "av2": _av2,
+    "l5kit": _l5kit,
+    "scenarionet": _scenarionet,
+}
 """Scheme -> loader(rest of the URI, whole URI)."""
 
 

@@ -363,6 +363,48 @@ def record_cmd(
             subprocess.Popen([exe, str(path)])
 
 
+@app.command("import")
+def import_cmd(
+    src: Annotated[
+        str, typer.Argument(help="av2:DIR, l5kit:PATH.zarr[#SCENE], scenarionet:FILE.pkl, ...")
+    ],
+    out: Annotated[Path, typer.Option("--out", help="FILE.mcap to write")],
+) -> None:
+    """Import a real scene into an MCAP scene log."""
+    from core.scene_log import write_scene
+    from core.sources import load_scene
+
+    scene = load_scene(src)
+    path = write_scene(scene, out)
+    print(f"wrote {path}: {scene.id}, {scene.num_frames} frames, {scene.agents.num_objects} agents")
+
+
+@app.command("export-run")
+def export_run_cmd(
+    scene: Annotated[str, typer.Option("--scene", help="scene URI")],
+    out: Annotated[
+        Path, typer.Option("--out", help="run.mcap to write (Foxglove SceneUpdate messages)")
+    ],
+    policy: Annotated[
+        str, typer.Option("--policy", help="mincostcc[:ALPHA] | mincost | fixed:K")
+    ] = "mincostcc",
+    mode: Annotated[
+        str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
+    ] = "closed_loop",
+    checkpoint: Annotated[
+        str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
+    ] = None,
+) -> None:
+    """Simulate a scene and write the run for Foxglove (plans, predictions, collisions)."""
+    from core.sources import load_scene
+    from spn_viz.foxglove_export import export_run
+
+    sc = load_scene(scene)
+    run = _simulate(sc, _planner(policy, checkpoint), mode, f"{policy} {mode}")
+    path = export_run(run, out)
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {len(run.frames)} frames)")
+
+
 @app.command("serve")
 def serve_cmd(
     scene: Annotated[

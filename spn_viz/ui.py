@@ -91,7 +91,7 @@ class Debugger:
 
     def _build_gui(self) -> None:
         g = self.server.gui
-        g.configure_theme(control_width="large")
+        g.configure_theme(control_width="large", dark_mode=True)
         with g.add_folder("Scene"):
             self.scene_dd = g.add_dropdown("Scene", tuple(self.scenes))
             self.scene_md = g.add_markdown("")
@@ -557,6 +557,10 @@ class Debugger:
                 idx, self._want = self._want, None
             try:
                 self.render(idx)
+                with self._wake:
+                    idle = self._want is None
+                if idle:  # the plots' "now" marker only once scrubbing pauses
+                    self._mark_plots(self.view.frame)
             except Exception as e:  # keep drawing later frames
                 self.server.add_notification("spn-viz", f"render: {e}", color="red")
 
@@ -757,9 +761,6 @@ class Debugger:
                     client.camera.up_direction = (float(np.cos(yaw)), float(np.sin(yaw)), 0.0)
                     client.camera.position = (x - 0.01 * np.cos(yaw), y - 0.01 * np.sin(yaw), 70.0)
                     client.camera.look_at = (x, y, 0.0)
-            if int(self.frame_slider.value) != d["idx"]:
-                self.frame_slider.value = d["idx"]
-        self._mark_plots(d["idx"])
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
         return self.last_update_ms
 
