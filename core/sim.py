@@ -70,7 +70,7 @@ def track_plan(
     plan_accel: np.ndarray,
     dt: float,
     lim: Limits,
-    horizon_s: float = 1.0,
+    horizon_s: float = 0.5,
 ) -> tuple[float, float]:
     """Jerk and curvature that make the SDV follow a plan (world frame), as a tracker would.
 

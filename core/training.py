@@ -57,6 +57,7 @@ class TrainConfig:
     lr: float = 1e-3
     frame_stride: int = 5
     seed: int = 0
+    init: str | None = None  # start from these weights (fine-tuning), with a fresh optimizer
     perturb: PerturbConfig | None = field(default_factory=PerturbConfig)
     features: FeatureConfig = field(
         default_factory=lambda: FeatureConfig(max_agents=32, max_map=96)
@@ -220,6 +221,12 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
     model = SafePathNet(get_config(cfg.config)).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start_epoch, history = 0, []
+    if cfg.init is not None:
+        from core.checkpoint import load_model
+
+        init_model, _ = load_model(cfg.init, model.cfg)
+        model.load_state_dict(init_model.state_dict())
+        log(f"initialised from {cfg.init}")
     last = out / "last.safetensors"
     if resume and last.exists():
         tensors, meta = read_checkpoint(last)

@@ -124,6 +124,13 @@ def train_cmd(
         bool, typer.Option("--no-perturb", help="no SafetyNet perturbations")
     ] = False,
     fresh: Annotated[bool, typer.Option("--fresh", help="ignore a checkpoint in --out")] = False,
+    init: Annotated[
+        str | None, typer.Option("--init", help="fine-tune from this checkpoint")
+    ] = None,
+    perturb_speed: Annotated[
+        float, typer.Option("--perturb-speed", help="speed perturbation (fraction)")
+    ] = 0.2,
+    perturb_longitudinal: Annotated[float, typer.Option("--perturb-longitudinal", help="m")] = 1.0,
 ) -> None:
     """Train SafePathNet on synthetic scenes (resumes from --out/last.safetensors)."""
     from core.model import get_config
@@ -133,7 +140,19 @@ def train_cmd(
         get_config(config)
     except ValueError as e:
         raise SpnVizError(f"--config {config}: {e}") from None
+    from dataclasses import replace
+
+    from core.training import PerturbConfig
+
+    if init is not None:
+        _checkpoint_arg(init)
+    perturb = (
+        None
+        if no_perturb
+        else replace(PerturbConfig(), speed=perturb_speed, longitudinal=perturb_longitudinal)
+    )
     cfg = TrainConfig(
+        init=init,
         seeds=parse_synth_range(scenes),
         val_seeds=parse_synth_range(val_scenes),
         config=config,
@@ -141,7 +160,7 @@ def train_cmd(
         batch_size=batch_size,
         lr=lr,
         seed=seed,
-        **({"perturb": None} if no_perturb else {}),
+        perturb=perturb,
     )
     train(cfg, out, resume=not fresh)
 

@@ -21,7 +21,6 @@ position, so coordinates stay small):
 
 from __future__ import annotations
 
-import colorsys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,30 +32,9 @@ from core.fileio import atomic_path
 from core.metrics import Event
 from core.scene import AgentKind, LightState, PolylineKind
 from core.sim import Run
+from spn_viz.ui_geometry import HEIGHT, KIND_RGB, MAP_RGB, expert_rgb
 
 FRAME, SIM_TIME = "frame", "sim_time"
-HEIGHT = {
-    AgentKind.VEHICLE: 1.6,
-    AgentKind.PEDESTRIAN: 1.75,
-    AgentKind.CYCLIST: 1.7,
-    AgentKind.STATIC: 1.0,
-    AgentKind.UNKNOWN: 1.5,
-}
-KIND_COLOURS = {
-    AgentKind.UNKNOWN: (160, 160, 160),
-    AgentKind.VEHICLE: (66, 135, 245),
-    AgentKind.PEDESTRIAN: (245, 170, 66),
-    AgentKind.CYCLIST: (80, 200, 120),
-    AgentKind.STATIC: (120, 100, 90),
-}
-MAP_COLOURS = {
-    PolylineKind.LANE_CENTER: (90, 90, 110),
-    PolylineKind.LANE_BOUNDARY: (150, 150, 150),
-    PolylineKind.ROAD_EDGE: (220, 220, 220),
-    PolylineKind.CROSSWALK: (240, 240, 120),
-    PolylineKind.STOP_LINE: (230, 60, 60),
-    PolylineKind.INTERSECTION: (110, 80, 140),
-}
 LIGHT_COLOURS = {
     LightState.UNKNOWN: (128, 128, 128),
     LightState.RED: (230, 40, 40),
@@ -68,13 +46,6 @@ EVENT_LEVEL = {
     "warning": rr.TextLogLevel.WARN,
     "info": rr.TextLogLevel.INFO,
 }
-
-
-def expert_colours(n: int) -> np.ndarray:
-    """(n, 3) uint8 distinct colours, one per expert."""
-    return np.array(
-        [[int(255 * c) for c in colorsys.hsv_to_rgb(i / n, 0.75, 1.0)] for i in range(n)], np.uint8
-    )
 
 
 def entity_name(policy: str) -> str:
@@ -116,7 +87,7 @@ def log_map(rec: rr.RecordingStream, run: Run, origin: np.ndarray) -> None:
         radius = 0.15 if kind in (PolylineKind.STOP_LINE, PolylineKind.CROSSWALK) else 0.06
         rec.log(
             f"/world/map/{kind.name.lower()}",
-            rr.LineStrips3D(strips, colors=MAP_COLOURS[kind], radii=radius),
+            rr.LineStrips3D(strips, colors=MAP_RGB[kind], radii=radius),
             static=True,
         )
     if len(run.scene.route) >= 2:
@@ -231,7 +202,7 @@ def log_plans(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
     preds = run.predictions
     n = preds[0].num_plans
     t = preds[0].plans_xy.shape[1]
-    cols = expert_colours(n)
+    cols = expert_rgb(n)
     xy = np.stack([p.plans_xy for p in preds])  # (F, N, T, 2)
     prob = np.stack([p.plan_probs for p in preds])  # (F, N)
     step = np.stack([p.first_collision_step for p in preds])  # (F, N)
@@ -346,7 +317,7 @@ def log_metrics(rec, run: Run, fr: Frames) -> None:
     preds = run.predictions
     n = preds[0].num_plans
     names = [f"expert {k}" for k in range(n)]
-    cols = expert_colours(n)
+    cols = expert_rgb(n)
     for ent, key in (("/metrics/plan_prob", "plan_probs"), ("/metrics/plan_cost", "costs")):
         rec.log(ent, rr.SeriesLines(names=names, colors=cols), static=True)
         rec.send_columns(
@@ -449,7 +420,7 @@ def record(
             "/world",
             rr.AnnotationContext(
                 [
-                    rr.AnnotationInfo(id=int(k), label=k.name.lower(), color=KIND_COLOURS[k])
+                    rr.AnnotationInfo(id=int(k), label=k.name.lower(), color=KIND_RGB[k])
                     for k in AgentKind
                 ]
             ),
@@ -476,7 +447,7 @@ def record(
             log_collisions(rec, run, fr, origin)
             log_metrics(rec, run, fr)
         log_events(rec, run.events, run.scene.dt)
-        cols = expert_colours(max(len(extra_runs), 1))
+        cols = expert_rgb(max(len(extra_runs), 1))
         for k, (name, other) in enumerate(extra_runs.items()):
             log_extra_run(rec, name, other, origin, tuple(int(c) for c in cols[k]))
         rec.flush()

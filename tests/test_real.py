@@ -15,10 +15,17 @@ from tests.conftest import SHARED_DATA
 pytestmark = pytest.mark.skipif(not SHARED_DATA.is_dir(), reason=f"no real data at {SHARED_DATA}")
 
 AV2_F = SHARED_DATA / "av2/forecasting/0a1e6f0a-1817-4a98-b02e-db8c9327d151"
-AV2_S = sorted(str(p) for p in (SHARED_DATA / "av2/sensor").glob("*")) if SHARED_DATA.is_dir() else []
+AV2_S = (
+    sorted(str(p) for p in (SHARED_DATA / "av2/sensor").glob("*")) if SHARED_DATA.is_dir() else []
+)
 L5 = SHARED_DATA / "l5kit/single_scene.zarr"
 SN = sorted(glob.glob(str(SHARED_DATA / "scenarionet/nuscenes/*.pkl")))
-URIS = [f"av2:{AV2_F}", *(f"av2:{p}" for p in AV2_S), f"l5kit:{L5}", *(f"scenarionet:{p}" for p in SN)]
+URIS = [
+    f"av2:{AV2_F}",
+    *(f"av2:{p}" for p in AV2_S),
+    f"l5kit:{L5}",
+    *(f"scenarionet:{p}" for p in SN),
+]
 
 
 @pytest.fixture(scope="module")
@@ -48,11 +55,15 @@ def test_av2_forecasting_figures_match_the_source():
     t = pq.read_table(next(AV2_F.glob("scenario_*.parquet"))).to_pydict()
     s = load_scene(f"av2:{AV2_F}")
     av = np.array(t["track_id"]) == "AV"
-    assert s.num_frames == int(np.array(t["timestep"])[av].max() - np.array(t["timestep"])[av].min() + 1)
+    assert s.num_frames == int(
+        np.array(t["timestep"])[av].max() - np.array(t["timestep"])[av].min() + 1
+    )
     assert s.agents.num_objects == len(set(t["track_id"])) - 1
     xy = np.stack([t["position_x"], t["position_y"]], -1)[av]
     length = np.linalg.norm(np.diff(xy, axis=0), axis=-1).sum()
-    assert np.linalg.norm(np.diff(s.sdv.xy[0], axis=0), axis=-1).sum() == pytest.approx(length, rel=1e-6)
+    assert np.linalg.norm(np.diff(s.sdv.xy[0], axis=0), axis=-1).sum() == pytest.approx(
+        length, rel=1e-6
+    )
     peds = {tid for tid, ty in zip(t["track_id"], t["object_type"]) if ty == "pedestrian"}
     assert int((s.agents.kind == 2).sum()) == len(peds)
     assert (s.map.kind == 0).sum() > 0 and (s.map.kind == 3).sum() > 0  # lanes and crosswalks
@@ -74,7 +85,8 @@ def test_l5kit_scene_figures():
     assert s.num_frames == len(frames)
     ego = frames["ego_translation"][:, :2]
     assert np.linalg.norm(np.diff(s.sdv.xy[0], axis=0), axis=-1).sum() == pytest.approx(
-        np.linalg.norm(np.diff(ego, axis=0), axis=-1).sum(), rel=1e-3)
+        np.linalg.norm(np.diff(ego, axis=0), axis=-1).sum(), rel=1e-3
+    )
     assert s.map.num_polylines == 0  # the sample ships no map
     assert s.sdv.speed.max() > 1.0  # speeds derived from positions, not the zero velocities
     with pytest.raises(SceneError, match="scene 5 outside"):
@@ -87,11 +99,16 @@ def test_scenarionet_figures_match_the_source():
     d = load_pickle(SN[0])
     s = load_scene(f"scenarionet:{SN[0]}")
     assert s.num_frames == d["length"]
-    n_valid = sum(1 for k, tr in d["tracks"].items() if k != d["metadata"]["sdc_id"] and tr["state"]["valid"].any())
+    n_valid = sum(
+        1
+        for k, tr in d["tracks"].items()
+        if k != d["metadata"]["sdc_id"] and tr["state"]["valid"].any()
+    )
     assert s.agents.num_objects == n_valid
     ego = d["tracks"][d["metadata"]["sdc_id"]]["state"]["position"][:, :2]
     assert np.linalg.norm(np.diff(s.sdv.xy[0], axis=0), axis=-1).sum() == pytest.approx(
-        np.linalg.norm(np.diff(ego, axis=0), axis=-1).sum(), rel=1e-6)
+        np.linalg.norm(np.diff(ego, axis=0), axis=-1).sum(), rel=1e-6
+    )
 
 
 class _Evil:
@@ -109,7 +126,9 @@ def test_scenarionet_refuses_a_pickle_that_runs_code(tmp_path):
         os.remove(marker)
     p = tmp_path / "evil.pkl"
     p.write_bytes(pickle.dumps({"metadata": _Evil()}))
-    with pytest.raises(SceneError, match=r"evil\.pkl: unsafe or corrupt pickle \(refusing to load posix\.system\)"):
+    with pytest.raises(
+        SceneError, match=r"evil\.pkl: unsafe or corrupt pickle \(refusing to load posix\.system\)"
+    ):
         load_scene(f"scenarionet:{p}")
     assert not os.path.exists(marker)
 
@@ -136,15 +155,37 @@ def test_export_run_for_foxglove(tmp_path):
     from spn_viz.cli import main
 
     out = tmp_path / "run.mcap"
-    assert main(["export-run", "--scene", f"scenarionet:{SN[1]}", "--policy", "mincostcc", "--out", str(out)]) == 0
+    assert (
+        main(
+            [
+                "export-run",
+                "--scene",
+                f"scenarionet:{SN[1]}",
+                "--policy",
+                "mincostcc",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
     n, frames = 0, 0
     with open(out, "rb") as f:
-        for schema, channel, message, decoded in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+        for schema, channel, _message, decoded in make_reader(
+            f, decoder_factories=[DecoderFactory()]
+        ).iter_decoded_messages():
             assert schema.name == "foxglove.SceneUpdate" and schema.encoding == "protobuf"
             ids = {e.id for e in decoded.entities}
             if channel.topic == "/scene":
                 frames += 1
-                assert {"agents", "sdv", "plans", "selected_plan", "predictions", "collisions"} <= ids
+                assert {
+                    "agents",
+                    "sdv",
+                    "plans",
+                    "selected_plan",
+                    "predictions",
+                    "collisions",
+                } <= ids
                 plans = next(e for e in decoded.entities if e.id == "plans")
                 assert len(plans.lines) == 10 and all(len(ln.points) == 45 for ln in plans.lines)
             n += 1
