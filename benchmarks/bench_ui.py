@@ -52,23 +52,28 @@ def browser_scrub(app) -> None:
         time.sleep(2.0)
         slider = page.get_by_role("slider").first
         slider.focus()
-        lat = []
+        raf = "() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))"
+        lat, srv, idle = [], [], []
         for _ in range(30):
             want = app.view.frame + 1
             t0 = time.perf_counter()
             page.keyboard.press("ArrowRight")
             while app.view.frame != want and time.perf_counter() - t0 < 2:
                 time.sleep(0.001)
-            # two animation frames: the client has applied the update and painted
-            page.evaluate(
-                "() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))"
-            )
+            t1 = time.perf_counter()
+            page.evaluate(raf)  # two animation frames: the client applied the update and painted
             lat.append((time.perf_counter() - t0) * 1e3)
+            srv.append((t1 - t0) * 1e3)
+            time.sleep(0.3)
+            t2 = time.perf_counter()
+            page.evaluate(raf)  # the same with nothing new: the page's own paint time
+            idle.append((time.perf_counter() - t2) * 1e3)
         b.close()
     ms = statistics.median(lat)
     print(
-        f"ui: scrub latency in headless Chromium (key press to redrawn scene): {ms:.0f} ms median; "
-        f"target <= 100 ms: {'PASS' if ms <= 100 else 'FAIL'}"
+        f"ui: scrub latency in headless Chromium (key press to redrawn scene): {ms:.0f} ms median "
+        f"(key press to server redraw {statistics.median(srv):.0f} ms; two idle animation frames "
+        f"alone {statistics.median(idle):.0f} ms); target <= 100 ms: {'PASS' if ms <= 100 else 'FAIL'}"
     )
 
 
@@ -101,4 +106,5 @@ def demo_start() -> None:
 
 if __name__ == "__main__":
     frame_update()
-    demo_start()
+    if "--no-demo" not in sys.argv:
+        demo_start()

@@ -550,17 +550,25 @@ class Debugger:
             self._wake.notify()
 
     def _render_loop(self) -> None:
+        marked = True
         while True:
             with self._wake:
+                if self._want is None and not marked:
+                    # the plots' "now" marker resends the plots' data: only once scrubbing rests
+                    self._wake.wait(timeout=0.4)
+                    if self._want is None:
+                        marked = True
+                        try:
+                            self._mark_plots(self.view.frame)
+                        except Exception as e:
+                            self.server.add_notification("spn-viz", f"plots: {e}", color="red")
+                        continue
                 while self._want is None:
                     self._wake.wait()
                 idx, self._want = self._want, None
             try:
                 self.render(idx)
-                with self._wake:
-                    idle = self._want is None
-                if idle:  # the plots' "now" marker only once scrubbing pauses
-                    self._mark_plots(self.view.frame)
+                marked = False
             except Exception as e:  # keep drawing later frames
                 self.server.add_notification("spn-viz", f"render: {e}", color="red")
 
