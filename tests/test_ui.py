@@ -23,7 +23,7 @@ def wait_for(cond, timeout=20.0):
 
 @pytest.fixture(scope="module")
 def app():
-    a = serve({"crosswalk": "synth:5", "stop": "synth:1"}, None, port=8801, block=False)
+    a = serve({"curved": "synth:7", "stop": "synth:1"}, None, port=8801, block=False)
     yield a
     a.server.stop()
 
@@ -31,7 +31,7 @@ def app():
 def test_binds_loopback_and_loads_the_first_scene(app):
     assert isinstance(app, Debugger)
     assert app.server.get_host() == "127.0.0.1"
-    assert app.scene.id == "synth-000005-crosswalk" and app.run is not None
+    assert app.scene.id == "synth-000007-curved_road" and app.run is not None
     assert app.frame_slider.max == len(app.run.frames) - 1
     assert app.map_node.points.shape[0] > 100
 
