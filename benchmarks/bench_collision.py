@@ -6,23 +6,11 @@ against shapely.intersects over vectorised polygon arrays of the same pairs, in 
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import numpy as np
 import shapely
+from timing import median_ms
 
 from core.collision import box_corners, boxes_overlap, first_collision
-
-
-def _median_ms(fn, reps: int) -> float:
-    fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e3
 
 
 def main() -> None:
@@ -41,17 +29,17 @@ def main() -> None:
     agents[..., 2] = rng.uniform(-np.pi, np.pi, (a, 1))
     agents[..., 3:] = (4.5, 1.9)
     valid = np.ones((a, t), bool)
-    ours = _median_ms(lambda: first_collision(plans, agents, valid), 200)
+    ours = median_ms(lambda: first_collision(plans, agents, valid), 200)
     pa = np.broadcast_to(plans[:, None], (n, a, t, 5)).reshape(-1, 5)
     pb = np.broadcast_to(agents[None], (n, a, t, 5)).reshape(-1, 5)
     polys_a = shapely.polygons(box_corners(pa))
     polys_b = shapely.polygons(box_corners(pb))
-    prebuilt = _median_ms(lambda: shapely.intersects(polys_a, polys_b), 20)
+    prebuilt = median_ms(lambda: shapely.intersects(polys_a, polys_b), 20)
 
     def from_boxes():  # like for like: both start from (x, y, yaw, length, width) arrays
         shapely.intersects(shapely.polygons(box_corners(pa)), shapely.polygons(box_corners(pb)))
 
-    built = _median_ms(from_boxes, 10)
+    built = median_ms(from_boxes, 10)
     assert (boxes_overlap(pa, pb) == shapely.intersects(polys_a, polys_b)).all()
     near = int(boxes_overlap(pa, pb).sum())
     print(

@@ -7,26 +7,13 @@ planner (<= 10 ms), and batched open-loop prediction of every frame of a 20 s sc
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import torch
+from timing import median_ms
 
 from core.features import FeatureConfig
 from core.model import SafePathNet, get_config
 from core.planner import Planner
 from core.synth import generate
-
-
-def _median_ms(fn, reps: int = 30) -> float:
-    for _ in range(3):
-        fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts) * 1e3
 
 
 def main() -> None:
@@ -40,20 +27,20 @@ def main() -> None:
     from core.features import featurize
 
     n_map = featurize(scene, frame, wide, paper._pieces(scene)).map.shape[0]
-    t_paper = _median_ms(lambda: paper.predict(scene, [frame]))
+    t_paper = median_ms(lambda: paper.predict(scene, [frame]), 30, warmup=3)
     print(
         f"paper config ({n_agents} agents, {n_map} map elements), one frame: {t_paper:.1f} ms median; "
         f"target <= 35 ms: {'PASS' if t_paper <= 35 else 'FAIL'}"
     )
     small = Planner.from_pretrained(policy="mincost")
-    t_small = _median_ms(lambda: small.predict(scene, [frame]))
+    t_small = median_ms(lambda: small.predict(scene, [frame]), 30, warmup=3)
     print(
         f"shipped small planner, one frame: {t_small:.1f} ms median; "
         f"target <= 10 ms: {'PASS' if t_small <= 10 else 'FAIL'}"
     )
     s20 = generate(6)  # a stop-and-go scene
     frames = list(range(s20.num_frames))
-    t_all = _median_ms(lambda: small.plan_frames(s20, frames), reps=3) / 1e3
+    t_all = median_ms(lambda: small.plan_frames(s20, frames), 3) / 1e3
     print(
         f"shipped planner, every frame of a {s20.duration_s:.1f} s scene ({len(frames)} frames, "
         f"batched, with MinCost): {t_all:.2f} s; target <= 2 s: {'PASS' if t_all <= 2 else 'FAIL'}"

@@ -170,6 +170,25 @@ class MapData:
             obstacles=np.zeros((0, 5)),
         )
 
+    @staticmethod
+    def from_polylines(
+        polys: list[tuple[int, int, np.ndarray]],
+        successors: list[tuple[int, int]],
+        obstacles: list | np.ndarray | None = None,
+    ) -> MapData:
+        """MapData from (PolylineKind, lane id or -1, (K, 2+) points) triples; polylines of
+        fewer than 2 points are dropped, lane ids kept for lane centrelines only."""
+        polys = [(k, i, np.asarray(p, np.float64)[:, :2]) for k, i, p in polys if len(p) >= 2]
+        polys = [(k, i if k == PolylineKind.LANE_CENTER else -1, p) for k, i, p in polys]
+        return MapData(
+            points=np.concatenate([p for _, _, p in polys]) if polys else np.zeros((0, 2)),
+            starts=np.cumsum([0] + [len(p) for _, _, p in polys]).astype(np.int64),
+            kind=np.array([k for k, _, _ in polys], np.int8),
+            lane_id=np.array([i for _, i, _ in polys], np.int64),
+            successors=np.array(successors, np.int64).reshape(-1, 2),
+            obstacles=np.array([] if obstacles is None else obstacles, np.float64).reshape(-1, 5),
+        )
+
     @property
     def num_polylines(self) -> int:
         return int(self.kind.shape[0])

@@ -170,13 +170,11 @@ def initial_state(scene: Scene, frame: int, ks: int, mode: str, lim: Limits = Li
 
     past = np.clip(frame - 1 - np.arange(ks), 0, None)
     moving = scene.sdv.speed[0, past] > lim.moving_speed
-    a = scene.agents.num_objects
     if mode == "closed_loop_reactive":
         prog = log_progress(scene.agents)
         s, v = prog[:, frame].copy(), scene.agents.speed[:, frame].copy()
     else:
         s, v = np.zeros(0), np.zeros(0)
-    del a
     return SimState(frame, sdv_state_at(scene, frame), moving, s, v)
 
 
@@ -269,8 +267,8 @@ def simulate(
     end: int | None = None,
     progress: Callable[[int], None] | None = None,
 ) -> Run:
-    """Roll `planner` out over frames start..end (default: from 1 s in to the last frame with
-    a full 4.5 s of log ahead is not required; the run ends at the scene's last frame)."""
+    """Roll `planner` out over frames start..end (default: from 1 s in, so there is a
+    second of history, to the scene's last frame)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
     ks = planner.features.sdv_history

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.geometry import arc_length, resample, wrap_angle
-from core.scene import MapData, PolylineKind, Scene, Tracks, TrafficLights
+from core.scene import MapData, Scene, Tracks, TrafficLights
 
 DT = 0.1
 MAX_GAP_S = 0.35  # a track is not interpolated across a longer gap
@@ -98,23 +98,7 @@ def centreline(left: np.ndarray, right: np.ndarray, num: int | None = None) -> n
     return (resample(left, num=num) + resample(right, num=num)) / 2
 
 
-def build_map(
-    polys: list[tuple[int, int, np.ndarray]],
-    successors: list[tuple[int, int]],
-    obstacles: list[tuple[float, float, float, float, float]] | None = None,
-) -> MapData:
-    """MapData from (PolylineKind, lane id or -1, (K, 2) points) triples."""
-    polys = [(k, i, np.asarray(p, np.float64)[:, :2]) for k, i, p in polys if len(p) >= 2]
-    polys = [(k, i if k == PolylineKind.LANE_CENTER else -1, p) for k, i, p in polys]
-    starts = np.cumsum([0] + [len(p) for _, _, p in polys]).astype(np.int64)
-    return MapData(
-        points=np.concatenate([p for _, _, p in polys]) if polys else np.zeros((0, 2)),
-        starts=starts,
-        kind=np.array([k for k, _, _ in polys], np.int8),
-        lane_id=np.array([i for _, i, _ in polys], np.int64),
-        successors=np.array(successors, np.int64).reshape(-1, 2),
-        obstacles=np.array(obstacles or [], np.float64).reshape(-1, 5),
-    )
+build_map = MapData.from_polylines
 
 
 def assemble(

@@ -165,16 +165,8 @@ class RoadNet:
                 polys.append((kind, -1, pts))
             else:
                 polys.append((kind, -1, resample(pts, step=export_step)))
-        starts = np.cumsum([0] + [len(p) for _, _, p in polys]).astype(np.int64)
         succ = [(la.id, s) for la in self.lanes if not la.hidden for s in la.successors]
-        return MapData(
-            points=np.concatenate([p for _, _, p in polys]) if polys else np.zeros((0, 2)),
-            starts=starts,
-            kind=np.array([k for k, _, _ in polys], np.int8),
-            lane_id=np.array([i for _, i, _ in polys], np.int64),
-            successors=np.array(succ, np.int64).reshape(-1, 2),
-            obstacles=np.array(self.obstacles, float).reshape(-1, 5),
-        )
+        return MapData.from_polylines(polys, succ, self.obstacles)
 
 
 def _heading_at(pts: np.ndarray, s: float) -> float:
