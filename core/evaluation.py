@@ -47,15 +47,15 @@ def _init(checkpoint: str | None) -> None:
 
 
 def _planner(policy: str):
+    """This process's planner for `policy`: the checkpoint is loaded once, shared by all."""
     from core.planner import Planner
 
-    key = ("planner", policy)
-    if key not in _PLANNER:
+    if "base" not in _PLANNER:
         ck = _PLANNER.get("checkpoint")
-        _PLANNER[key] = (
-            Planner.from_checkpoint(ck, policy) if ck else Planner.from_pretrained(policy)
+        _PLANNER["base"] = (
+            Planner.from_checkpoint(ck, "mincost") if ck else Planner.from_pretrained("mincost")
         )
-    return _PLANNER[key]
+    return _PLANNER["base"].with_policy(policy)
 
 
 def run_job(job: Job) -> tuple[Job, RunMetrics]:

@@ -38,6 +38,10 @@ class Planner:
         model, meta = load_model(path)
         return Planner(model, meta, policy=policy)
 
+    def with_policy(self, policy: str) -> Planner:
+        """The same network and features under another policy (no reload)."""
+        return Planner(self.model, self.meta, self.features, policy=policy)
+
     @staticmethod
     def from_pretrained(policy: str = "mincostcc") -> Planner:
         """The checkpoint shipped with the package (config `small`)."""

@@ -17,6 +17,14 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     add_completion=False,
 )
+CheckpointOpt = Annotated[
+    str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
+]
+ModeOpt = Annotated[
+    str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
+]
+PolicyOpt = Annotated[str, typer.Option("--policy", help="mincostcc[:ALPHA] | mincost | fixed:K")]
+
 scenes_app = typer.Typer(help="Inspect, export and generate scenes.", no_args_is_help=True)
 app.add_typer(scenes_app, name="scenes")
 
@@ -171,9 +179,7 @@ app.add_typer(model_app, name="model")
 
 @model_app.command("info")
 def model_info(
-    checkpoint: Annotated[
-        str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
-    ] = None,
+    checkpoint: CheckpointOpt = None,
     config: Annotated[
         str | None, typer.Option("--config", help="a config name (no checkpoint)")
     ] = None,
@@ -230,12 +236,8 @@ def eval_cmd(
     policies: Annotated[
         str, typer.Option("--policies", help="mincost,mincostcc[:ALPHA],fixed:K,...,log")
     ] = "mincost,mincostcc,log",
-    mode: Annotated[
-        str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
-    ] = "closed_loop",
-    checkpoint: Annotated[
-        str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
-    ] = None,
+    mode: ModeOpt = "closed_loop",
+    checkpoint: CheckpointOpt = None,
     jobs: Annotated[int, typer.Option("--jobs", help="parallel processes")] = 1,
     json_out: Annotated[
         Path | None, typer.Option("--json", help="write the report as JSON here")
@@ -281,7 +283,8 @@ def eval_cmd(
         print(f"wrote {json_out}")
 
 
-def _planner(policy: str, checkpoint: str | None):
+def _planner(policy: str, checkpoint: str | None, base=None):
+    """A planner for `policy`; `base` (a Planner) shares its already loaded network."""
     from core.planner import Planner
     from core.policy import parse_policy
 
@@ -289,8 +292,11 @@ def _planner(policy: str, checkpoint: str | None):
         parse_policy(policy)
     except ValueError as e:
         raise SpnVizError(f"--policy: {e}") from None
-    ck = _checkpoint_arg(checkpoint)
-    return Planner.from_checkpoint(ck, policy) if ck else Planner.from_pretrained(policy)
+    if base is not None:
+        return base.with_policy(policy)
+    if checkpoint in (None, "pretrained"):
+        return Planner.from_pretrained(policy)
+    return Planner.from_checkpoint(checkpoint, policy)  # a bad file: its one-line error
 
 
 def _simulate(scene, planner, mode: str, desc: str):
@@ -314,18 +320,12 @@ def _simulate(scene, planner, mode: str, desc: str):
 @app.command("record")
 def record_cmd(
     scene: Annotated[str, typer.Option("--scene", help="scene URI")],
-    policy: Annotated[
-        str, typer.Option("--policy", help="mincostcc[:ALPHA] | mincost | fixed:K")
-    ] = "mincostcc",
-    mode: Annotated[
-        str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
-    ] = "closed_loop",
+    policy: PolicyOpt = "mincostcc",
+    mode: ModeOpt = "closed_loop",
     experts: Annotated[
         str | None, typer.Option("--experts", help="'all': also every FixedExpert(k), closed loop")
     ] = None,
-    checkpoint: Annotated[
-        str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
-    ] = None,
+    checkpoint: CheckpointOpt = None,
     out: Annotated[
         Path | None, typer.Option("--out", help="the .rrd to write (default recordings/NAME.rrd)")
     ] = None,
@@ -350,7 +350,7 @@ def record_cmd(
     if experts == "all":
         sim_mode = "closed_loop" if mode == "open_loop" else mode
         for k in range(planner.model.cfg.num_plans):
-            expert = _planner(f"fixed:{k}", checkpoint)
+            expert = _planner(f"fixed:{k}", checkpoint, base=planner)
             extra[f"fixed:{k}"] = _simulate(sc, expert, sim_mode, f"fixed:{k} {sim_mode}")
     if out is None:
         tail = "-experts" if extra else ""
@@ -404,15 +404,9 @@ def export_run_cmd(
     out: Annotated[
         Path, typer.Option("--out", help="run.mcap to write (Foxglove SceneUpdate messages)")
     ],
-    policy: Annotated[
-        str, typer.Option("--policy", help="mincostcc[:ALPHA] | mincost | fixed:K")
-    ] = "mincostcc",
-    mode: Annotated[
-        str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
-    ] = "closed_loop",
-    checkpoint: Annotated[
-        str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
-    ] = None,
+    policy: PolicyOpt = "mincostcc",
+    mode: ModeOpt = "closed_loop",
+    checkpoint: CheckpointOpt = None,
 ) -> None:
     """Simulate a scene and write the run for Foxglove (plans, predictions, collisions)."""
     from core.sources import load_scene
@@ -432,9 +426,7 @@ def serve_cmd(
     scenes_dir: Annotated[
         Path | None, typer.Option("--scenes-dir", help="a folder of .mcap scene logs")
     ] = None,
-    checkpoint: Annotated[
-        str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
-    ] = None,
+    checkpoint: CheckpointOpt = None,
     host: Annotated[
         str, typer.Option("--host", help="address to bind (default loopback only)")
     ] = "127.0.0.1",

@@ -38,6 +38,7 @@ from spn_viz.ui_geometry import (
     wxyz_from_yaw,
 )
 
+NOW_SERIES = {"label": "now", "stroke": "white", "width": 0, "points": {"show": True, "size": 8}}
 SPEEDS = {"0.25x": 0.25, "0.5x": 0.5, "1x": 1.0, "2x": 2.0, "4x": 4.0}
 MODE_LABELS = {
     "closed loop": "closed_loop",
@@ -394,12 +395,7 @@ class Debugger:
                 data=(x, marker, *probs),
                 series=(
                     {"label": "frame"},
-                    {
-                        "label": "now",
-                        "stroke": "white",
-                        "width": 0,
-                        "points": {"show": True, "size": 8},
-                    },
+                    NOW_SERIES,
                     *(
                         {"label": f"{k}", "stroke": f"rgb({c[0]},{c[1]},{c[2]})", "width": 1.5}
                         for k, c in enumerate(cols)
@@ -412,12 +408,7 @@ class Debugger:
                 data=(x, marker.copy(), run.sdv[:, 3], run.scene.sdv.speed[0, run.frames]),
                 series=(
                     {"label": "frame"},
-                    {
-                        "label": "now",
-                        "stroke": "white",
-                        "width": 0,
-                        "points": {"show": True, "size": 8},
-                    },
+                    NOW_SERIES,
                     {"label": "SDV speed (m/s)", "stroke": "rgb(255,255,255)", "width": 2},
                     {"label": "logged", "stroke": "rgb(150,150,150)", "width": 1},
                 ),
@@ -800,16 +791,16 @@ def serve(
     from core.planner import Planner
 
     server = viser.ViserServer(host=host, port=port, label="spn-viz")
-    cache: dict[str, Planner] = {}
     base = (
         Planner.from_checkpoint(checkpoint, "mincost")
         if checkpoint
         else Planner.from_pretrained("mincost")
     )
+    cache: dict[str, Planner] = {}
 
     def planner_for(policy: str) -> Planner:
         if policy not in cache:
-            cache[policy] = Planner(base.model, base.meta, base.features, policy=policy)
+            cache[policy] = base.with_policy(policy)
         return cache[policy]
 
     app = Debugger(server, scenes, planner_for, checkpoint or "pretrained")
