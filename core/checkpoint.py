@@ -12,12 +12,16 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from core import limits
 from core.errors import CheckpointError
 from core.fileio import atomic_path
-from core.model import ModelConfig, SafePathNet
+from core.model import ModelConfig, SafePathNet, num_parameters
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 PRETRAINED = WEIGHTS_DIR / "spn_small.safetensors"
+OPTIMIZER_PREFIX = "optimizer/"
+"""Training checkpoints keep the optimizer's state in the same file under this prefix, so
+weights and optimizer are one atomic unit; models ignore these tensors."""
 
 
 def _atomic(path: Path, write) -> None:
@@ -25,20 +29,68 @@ def _atomic(path: Path, write) -> None:
         write(str(tmp))
 
 
-def save_checkpoint(path: str | os.PathLike, model: SafePathNet, info: dict | None = None) -> Path:
-    """Write `model` to `path` (.safetensors) and `path` with .json: config plus `info`."""
+def save_checkpoint(
+    path: str | os.PathLike,
+    model: SafePathNet,
+    info: dict | None = None,
+    optimizer: torch.optim.Optimizer | None = None,
+) -> Path:
+    """Write `model` to `path` (.safetensors), with the optimizer's state in the same file
+    when given (one rename: weights and optimizer can never disagree), then `path` with
+    .json, a copy of the metadata for people (`write_side_json`)."""
     path = Path(path)
     meta = {"config": model.cfg.to_dict(), **(info or {})}
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    if optimizer is not None:
+        ot, meta["optimizer"] = optimizer_state(optimizer)
+        tensors.update({OPTIMIZER_PREFIX + k: v.cpu().contiguous() for k, v in ot.items()})
     _atomic(path, lambda p: save_file(tensors, p, metadata={"spn_viz": json.dumps(meta)}))
-    _atomic(
-        path.with_suffix(".json"), lambda p: Path(p).write_text(json.dumps(meta, indent=2) + "\n")
-    )
+    write_side_json(path, meta)
     return path
+
+
+def write_side_json(path: Path, meta: dict) -> Path:
+    """`path` with .json: the checkpoint's metadata (its optimizer part left out)."""
+    side = {k: v for k, v in meta.items() if k != "optimizer"}
+    out = Path(path).with_suffix(".json")
+    _atomic(out, lambda p: Path(p).write_text(json.dumps(side, indent=2) + "\n"))
+    return out
+
+
+def optimizer_state(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
+    """An optimizer's state as flat tensors `PARAM.KEY` and its param groups."""
+    sd = opt.state_dict()
+    tensors = {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            tensors[f"{pid}.{k}"] = torch.as_tensor(v).clone()
+    return tensors, {"param_groups": sd["param_groups"]}
+
+
+def load_optimizer_state(
+    path: Path, opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict
+) -> None:
+    """Restore `opt` from a checkpoint written with `save_checkpoint(..., optimizer=)`."""
+    if "optimizer" not in meta:
+        raise CheckpointError(
+            f"{path}: holds no optimizer state, so training cannot resume from it "
+            "(pass --fresh to start over, or --init to fine-tune from it)"
+        )
+    state: dict[int, dict] = {}
+    try:
+        for key, v in tensors.items():
+            if key.startswith(OPTIMIZER_PREFIX):
+                pid, k = key[len(OPTIMIZER_PREFIX) :].split(".", 1)
+                state.setdefault(int(pid), {})[k] = v
+        opt.load_state_dict({"state": state, "param_groups": meta["optimizer"]["param_groups"]})
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise CheckpointError(f"{path}: optimizer state does not fit this model ({e})") from None
 
 
 def _sniff(path: Path) -> None:
     """Refuse anything that is not a safetensors file, naming pickles for what they are."""
+    if path.is_dir():
+        raise CheckpointError(f"{path}: is a directory, not a .safetensors checkpoint")
     size = path.stat().st_size
     with open(path, "rb") as f:
         head = f.read(9)
@@ -78,6 +130,22 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], d
     return tensors, meta
 
 
+def read_config(path: str | os.PathLike) -> ModelConfig:
+    """The model config stored in a checkpoint's metadata (no weights are loaded)."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such checkpoint")
+    _sniff(path)
+    try:
+        with safe_open(str(path), "pt") as f:
+            meta = json.loads((f.metadata() or {}).get("spn_viz", "{}"))
+        return ModelConfig.from_dict(meta["config"])
+    except (SafetensorError, OSError, KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: no readable model config ({e})") from None
+
+
 def load_model(
     path: str | os.PathLike, config: ModelConfig | None = None
 ) -> tuple[SafePathNet, dict]:
@@ -86,16 +154,27 @@ def load_model(
     config: if given, the checkpoint's config must equal it.
     """
     tensors, meta = read_checkpoint(path)
+    tensors = {k: v for k, v in tensors.items() if not k.startswith(OPTIMIZER_PREFIX)}
     try:
+        if not isinstance(meta.get("config"), dict):
+            raise ValueError("no config object")
         cfg = ModelConfig.from_dict(meta["config"])
     except (KeyError, TypeError, ValueError) as e:
-        raise CheckpointError(f"{path}: bad config in metadata ({e})") from e
+        raise CheckpointError(f"{path}: bad config in metadata ({e})") from None
     if config is not None and config != cfg:
         raise CheckpointError(
             f"{path}: config {cfg.name!r} does not match the requested {config.name!r}"
         )
-    model = SafePathNet(cfg)
-    want = model.state_dict()
+    # the config is bounded; check it against the tensors on the meta device (no memory)
+    # before anything is allocated for real
+    with torch.device("meta"):
+        skeleton = SafePathNet(cfg)
+    if num_parameters(skeleton) > limits.MAX_PARAMETERS:
+        raise CheckpointError(
+            f"{path}: config {cfg.name!r} has {num_parameters(skeleton)} parameters, "
+            f"more than the limit {limits.MAX_PARAMETERS}"
+        )
+    want = skeleton.state_dict()
     missing = sorted(set(want) - set(tensors))
     extra = sorted(set(tensors) - set(want))
     if missing or extra:
@@ -107,8 +186,12 @@ def load_model(
             raise CheckpointError(
                 f"{path}: {k} has shape {tuple(tensors[k].shape)}, config {cfg.name!r} needs {tuple(v.shape)}"
             )
+        if tensors[k].dtype != v.dtype:
+            raise CheckpointError(f"{path}: {k} is {tensors[k].dtype}, the model needs {v.dtype}")
         if not torch.isfinite(tensors[k]).all():
             raise CheckpointError(f"{path}: {k} holds NaN or inf")
+    del skeleton
+    model = SafePathNet(cfg)
     model.load_state_dict(tensors)
     model.eval()
     return model, meta

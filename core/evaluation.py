@@ -18,7 +18,9 @@ LOG = "log"
 def log_run(scene, start: int | None = None, end: int | None = None) -> Run:
     """Log replay as a Run (the floor of every metric): the SDV and agents as logged."""
     from core.features import sdv_state_at
+    from core.sim import check_runnable
 
+    check_runnable(scene)
     start = min(10, scene.num_frames - 2) if start is None else start
     end = scene.num_frames - 1 if end is None else end
     frames = np.arange(start, end + 1)

@@ -39,10 +39,44 @@ class ModelConfig:
     max_curvature: float = 0.25  # 1/m
 
     def __post_init__(self):
+        """Every field typed and bounded (`core.limits`), so a config read from a file cannot
+        build an absurd network."""
+        from core import limits
+
+        bounds = {
+            "point_dim": limits.MAX_MODEL_WIDTH,
+            "d_model": limits.MAX_MODEL_WIDTH,
+            "ffn": limits.MAX_MODEL_WIDTH,
+            "head_hidden": limits.MAX_MODEL_WIDTH,
+            "point_layers": limits.MAX_MODEL_LAYERS,
+            "enc_layers": limits.MAX_MODEL_LAYERS,
+            "dec_layers": limits.MAX_MODEL_LAYERS,
+            "heads": limits.MAX_MODEL_HEADS,
+            "num_plans": limits.MAX_MODEL_OUTPUTS,
+            "num_modes": limits.MAX_MODEL_OUTPUTS,
+        }
+        if not isinstance(self.name, str):
+            raise ValueError(f"ModelConfig name must be a string, got {self.name!r}")
+        for key, hi in bounds.items():
+            v = getattr(self, key)
+            if type(v) is not int or not 1 <= v <= hi:
+                raise ValueError(
+                    f"ModelConfig {self.name}: {key} must be an integer in 1..{hi}, got {v!r}"
+                )
+        for key, want in (("sdv_horizon", SDV_HORIZON), ("agent_horizon", AGENT_HORIZON)):
+            if getattr(self, key) != want:
+                raise ValueError(
+                    f"ModelConfig {self.name}: {key} must be {want} (the features'), "
+                    f"got {getattr(self, key)!r}"
+                )
+        if type(self.prob_head) is not bool:
+            raise ValueError(f"ModelConfig {self.name}: prob_head must be true or false")
+        for key in ("max_jerk", "max_curvature"):
+            v = getattr(self, key)
+            if type(v) not in (int, float) or not 0 < v < 1e3:
+                raise ValueError(f"ModelConfig {self.name}: {key} must be a number in (0, 1000)")
         if self.d_model % self.heads:
             raise ValueError(f"ModelConfig {self.name}: d_model must be divisible by heads")
-        if min(self.num_plans, self.num_modes, self.enc_layers, self.dec_layers) < 1:
-            raise ValueError(f"ModelConfig {self.name}: sizes must be >= 1")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -29,7 +29,7 @@ class Planner:
         self.model = model.eval()
         self.meta = meta or {}
         self.features = features or FeatureConfig(**self.meta.get("features", {}))
-        parse_policy(policy)  # fail early on a bad name
+        parse_policy(policy, model.cfg.num_plans)  # fail early on a bad name or expert
         self.policy = policy
         self._pieces_cache: tuple = ()
 

@@ -13,9 +13,12 @@ probable trajectory is extended at the constant velocity of its last predicted s
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from core.collision import first_collision
+from core.errors import SpnVizError
 from core.prediction import FramePrediction
 from core.scene import Scene
 
@@ -61,19 +64,35 @@ def collision_steps(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np
     return step, ids
 
 
-def parse_policy(name: str) -> tuple[str, float | int | None]:
-    """`mincost`, `mincostcc`, `mincostcc:ALPHA`, `fixed:K` -> (kind, parameter)."""
+class PolicyError(SpnVizError):
+    """A policy name that does not parse, or names an expert the model lacks."""
+
+
+_ALPHA = re.compile(r"[0-9]+(\.[0-9]*)?([eE][-+]?[0-9]+)?|\.[0-9]+([eE][-+]?[0-9]+)?")
+_INDEX = re.compile(r"[0-9]{1,6}")
+
+
+def parse_policy(name: str, num_plans: int | None = None) -> tuple[str, float | int | None]:
+    """`mincost`, `mincostcc`, `mincostcc:ALPHA` (a finite ALPHA >= 0), `fixed:K` -> (kind,
+    parameter); with `num_plans`, K must also name one of the model's experts."""
     kind, _, arg = name.partition(":")
-    try:
-        if kind == "mincost" and not arg:
-            return "mincost", None
-        if kind == "mincostcc":
-            return "mincostcc", float(arg) if arg else DEFAULT_ALPHA
-        if kind == "fixed" and arg:
-            return "fixed", int(arg)
-    except ValueError:
-        pass
-    raise ValueError(f"unknown policy {name!r} (known: mincost, mincostcc[:ALPHA], fixed:K)")
+    if kind == "mincost" and not arg:
+        return "mincost", None
+    if kind == "mincostcc" and not arg:
+        return "mincostcc", DEFAULT_ALPHA
+    if kind == "mincostcc":
+        alpha = float(arg) if _ALPHA.fullmatch(arg) else float("nan")
+        if not (np.isfinite(alpha) and alpha >= 0):
+            raise PolicyError(f"policy {name!r}: ALPHA must be a finite number >= 0, got {arg!r}")
+        return "mincostcc", alpha
+    if kind == "fixed" and _INDEX.fullmatch(arg):
+        k = int(arg)
+        if num_plans is not None and k >= num_plans:
+            raise PolicyError(
+                f"policy {name!r}: the model has experts 0..{num_plans - 1}, there is no {k}"
+            )
+        return "fixed", k
+    raise PolicyError(f"unknown policy {name!r} (known: mincost, mincostcc[:ALPHA], fixed:K)")
 
 
 def apply_policy(name: str, scene: Scene, pred: FramePrediction) -> FramePrediction:

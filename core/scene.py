@@ -8,12 +8,16 @@ scene with `dataclasses.replace`.
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass
 from enum import IntEnum
 
 import numpy as np
 
+from core import limits
 from core.errors import SceneError
+
+_ID = re.compile(limits.ID_PATTERN)
 
 
 class AgentKind(IntEnum):
@@ -50,8 +54,11 @@ def _fail(field: str, problem: str) -> None:
     raise SceneError(f"{field}: {problem}")
 
 
-def _check_array(field: str, arr: object, shape: tuple, dtype_kind: str) -> np.ndarray:
-    """Check `arr` is an ndarray of `shape` (None = any) and dtype kind (`f`, `i`, `b`, `U`)."""
+def _check_array(
+    field: str, arr: object, shape: tuple, dtype_kind: str, bound: float | None = None
+) -> np.ndarray:
+    """Check `arr` is an ndarray of `shape` (None = any) and dtype kind (`f`, `i`, `b`, `U`),
+    with finite values and, given `bound`, |values| <= bound."""
     if not isinstance(arr, np.ndarray):
         _fail(field, f"expected a numpy array, got {type(arr).__name__}")
     if arr.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, arr.shape)):
@@ -62,6 +69,9 @@ def _check_array(field: str, arr: object, shape: tuple, dtype_kind: str) -> np.n
     if arr.dtype.kind == "f" and not np.isfinite(arr).all():
         bad = np.argwhere(~np.isfinite(arr))[0].tolist()
         _fail(field, f"non-finite value (NaN or inf) at index {bad}")
+    if bound is not None and arr.size and np.abs(arr).max() > bound:
+        bad = np.argwhere(np.abs(arr) > bound)[0].tolist()
+        _fail(field, f"value {arr[tuple(bad)]:.6g} at index {bad} is beyond the limit {bound:g}")
     return arr
 
 
@@ -121,14 +131,26 @@ class Tracks:
     def validate(self, name: str = "tracks", num_frames: int | None = None) -> None:
         ids = _check_array(f"{name}.ids", self.ids, (None,), "i")
         a = ids.shape[0]
+        if a > limits.MAX_AGENTS:
+            _fail(f"{name}.ids", f"{a} objects, more than the limit {limits.MAX_AGENTS}")
         t = num_frames
-        xy = _check_array(f"{name}.xy", self.xy, (a, t, 2), "f")
+        xy = _check_array(f"{name}.xy", self.xy, (a, t, 2), "f", limits.MAX_COORD_M)
         t = xy.shape[1]
+        if a * t > limits.MAX_AGENT_FRAMES:
+            _fail(f"{name}.xy", f"{a} objects x {t} frames, more than {limits.MAX_AGENT_FRAMES}")
         _check_array(f"{name}.kind", self.kind, (a,), "i")
-        _check_array(f"{name}.yaw", self.yaw, (a, t), "f")
-        _check_array(f"{name}.velocity", self.velocity, (a, t, 2), "f")
-        size = _check_array(f"{name}.size", self.size, (a, 2), "f")
+        _check_array(f"{name}.yaw", self.yaw, (a, t), "f", limits.MAX_YAW_RAD)
+        vel = _check_array(f"{name}.velocity", self.velocity, (a, t, 2), "f")
+        size = _check_array(f"{name}.size", self.size, (a, 2), "f", limits.MAX_SIZE_M)
         _check_array(f"{name}.valid", self.valid, (a, t), "b")
+        speed = np.linalg.norm(vel, axis=-1)
+        if speed.size and speed.max() > limits.MAX_SPEED_MS:
+            i, k = np.argwhere(speed > limits.MAX_SPEED_MS)[0].tolist()
+            _fail(
+                f"{name}.velocity",
+                f"{speed[i, k]:.6g} m/s (object {int(ids[i])}, frame {k}) is beyond the "
+                f"limit {limits.MAX_SPEED_MS:g} m/s",
+            )
         if len(np.unique(ids)) != a:
             _fail(f"{name}.ids", "ids are not unique")
         if a and (self.kind.min() < 0 or self.kind.max() > max(AgentKind)):
@@ -198,9 +220,14 @@ class MapData:
         return self.points[self.starts[e] : self.starts[e + 1]]
 
     def validate(self) -> None:
-        pts = _check_array("map.points", self.points, (None, 2), "f")
+        pts = _check_array("map.points", self.points, (None, 2), "f", limits.MAX_COORD_M)
+        if pts.shape[0] > limits.MAX_MAP_POINTS:
+            _fail("map.points", f"{pts.shape[0]} points, more than {limits.MAX_MAP_POINTS}")
         starts = _check_array("map.starts", self.starts, (None,), "i")
         e = starts.shape[0] - 1
+        for f in ("starts", "successors", "obstacles"):
+            if getattr(self, f).shape[0] > limits.MAX_MAP_POLYLINES + 1:
+                _fail(f"map.{f}", f"more than {limits.MAX_MAP_POLYLINES} entries")
         if e < 0 or starts[0] != 0 or starts[-1] != pts.shape[0]:
             _fail("map.starts", f"must run from 0 to the number of points ({pts.shape[0]})")
         if (np.diff(starts) < 2).any():
@@ -208,13 +235,13 @@ class MapData:
         _check_array("map.kind", self.kind, (e,), "i")
         _check_array("map.lane_id", self.lane_id, (e,), "i")
         _check_array("map.successors", self.successors, (None, 2), "i")
-        obs = _check_array("map.obstacles", self.obstacles, (None, 5), "f")
+        obs = _check_array("map.obstacles", self.obstacles, (None, 5), "f", limits.MAX_COORD_M)
         if e and (self.kind.min() < 0 or self.kind.max() > max(PolylineKind)):
             _fail("map.kind", f"values must be PolylineKind 0..{int(max(PolylineKind))}")
         if ((self.kind == PolylineKind.LANE_CENTER) != (self.lane_id >= 0)).any():
             _fail("map.lane_id", "lane centrelines need an id >= 0 and other polylines -1")
-        if (obs[:, 3:] <= 0).any():
-            _fail("map.obstacles", "length and width must be > 0")
+        if (obs[:, 3:] <= 0).any() or (obs[:, 3:] > limits.MAX_SIZE_M).any():
+            _fail("map.obstacles", f"length and width must be in (0, {limits.MAX_SIZE_M:g}] m")
 
 
 @dataclass(frozen=True, eq=False)
@@ -275,16 +302,23 @@ class Scene:
 
     def validate(self) -> Scene:
         """Raise `SceneError` naming the first bad field; return self when valid."""
-        if not isinstance(self.id, str) or not self.id:
-            _fail("id", "must be a non-empty string")
-        if not (isinstance(self.dt, float) and np.isfinite(self.dt) and self.dt > 0):
-            _fail("dt", f"must be a positive float, got {self.dt!r}")
+        if not isinstance(self.id, str) or not _ID.fullmatch(self.id):
+            _fail(
+                "id",
+                f"{self.id!r} is not a scene id: 1-128 characters of A-Z a-z 0-9 . _ -, "
+                "not starting with . _ or -",
+            )
+        lo, hi = limits.DT_RANGE_S
+        if not (isinstance(self.dt, float) and np.isfinite(self.dt) and lo <= self.dt <= hi):
+            _fail("dt", f"must be a float in [{lo:g}, {hi:g}] s, got {self.dt!r}")
         self.sdv.validate("sdv")
         if self.sdv.num_objects != 1:
             _fail("sdv", f"must hold exactly one track, got {self.sdv.num_objects}")
         t = self.num_frames
         if t < 1:
             _fail("sdv.xy", "scene has zero frames")
+        if t > limits.MAX_FRAMES:
+            _fail("sdv.xy", f"{t} frames, more than the limit {limits.MAX_FRAMES}")
         if not self.sdv.valid.all():
             _fail("sdv.valid", "the SDV must be valid at every frame")
         self.agents.validate("agents", num_frames=t)
@@ -292,8 +326,17 @@ class Scene:
             _fail("agents.ids", "an agent shares the SDV's id")
         self.map.validate()
         self.lights.validate(t)
-        _check_array("route", self.route, (None, 2), "f")
+        route = _check_array("route", self.route, (None, 2), "f", limits.MAX_COORD_M)
+        if route.shape[0] > limits.MAX_MAP_POINTS:
+            _fail("route", f"{route.shape[0]} points, more than {limits.MAX_MAP_POINTS}")
         return self
+
+
+def safe_name(text: str) -> str:
+    """`text` as a file-name stem that `limits.ID_PATTERN` accepts: other characters become
+    `_`, a leading `.`, `_` or `-` is dropped, at most 128 characters."""
+    out = re.sub(r"[^A-Za-z0-9._-]", "_", str(text)).lstrip("._-")[:128]
+    return out or "scene"
 
 
 def transform_scene(scene: Scene, yaw: float, shift: np.ndarray) -> Scene:

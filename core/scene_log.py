@@ -7,20 +7,29 @@ Layout: JSON messages with embedded JSON Schemas, zstd chunks.
 - `/frame` (schema `spn_viz.Frame`), per frame, log time = frame * dt: the SDV's and the
   agents' poses, velocities and validity, and the light states.
 Floats are written with Python's shortest round-trip repr, so reading back gives every
-array bit for bit, in its original dtype.
+array bit for bit, in its original dtype. Chunk and data-section CRCs are written and, on
+reading, checked; a file that fails them is refused, not loaded.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
+import zstandard
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, DataEnd, Message, Schema
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from core import limits
 from core.errors import SceneError
 from core.fileio import atomic_path
 from core.scene import MapData, Scene, Tracks, TrafficLights
@@ -92,7 +101,7 @@ def write_scene(scene: Scene, path: str | os.PathLike) -> Path:
     path = Path(path)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
-            w = Writer(f, compression=CompressionType.ZSTD)
+            w = Writer(f, compression=CompressionType.ZSTD, enable_data_crcs=True)
             w.start(profile="", library="spn-viz")
             ch = {}
             for topic, schema in TOPICS.items():
@@ -136,106 +145,234 @@ def write_scene(scene: Scene, path: str | os.PathLike) -> Path:
     return path
 
 
+class _Corrupt(Exception):
+    """A structural problem found while reading; becomes a SceneError naming the file."""
+
+
+def _decompress(chunk: Chunk, budget: int) -> bytes:
+    """The chunk's records as bytes: at most `budget` of them, never more than its header
+    says, and matching its CRC."""
+    want = chunk.uncompressed_size
+    if want > budget:
+        raise _Corrupt(
+            f"decompresses to more than the limit of {limits.MAX_SCENE_LOG_DECOMPRESSED} bytes"
+        )
+    if chunk.compression == "":
+        data = chunk.data
+    elif chunk.compression == "zstd":
+        out = bytearray()
+        reader = zstandard.ZstdDecompressor().stream_reader(io.BytesIO(chunk.data))
+        while len(out) <= want:
+            piece = reader.read(min(1 << 20, want + 1 - len(out)))
+            if not piece:
+                break
+            out += piece
+        data = bytes(out)
+    else:
+        raise _Corrupt(f"chunk compression {chunk.compression!r} (this reader: zstd or none)")
+    if len(data) != want:
+        raise _Corrupt(f"a chunk holds {len(data)} bytes, its header says {want}")
+    if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise _Corrupt("a chunk fails its CRC check (the file is corrupt)")
+    return data
+
+
+def _chunk_records(data: bytes):
+    stream = ReadDataStream(io.BytesIO(data))
+    while stream.count < len(data):
+        opcode, length = stream.read1(), stream.read8()
+        if opcode == Opcode.CHANNEL:
+            yield Channel.read(stream)
+        elif opcode == Opcode.MESSAGE:
+            yield Message.read(stream, length)
+        elif opcode == Opcode.SCHEMA:
+            yield Schema.read(stream)
+        else:
+            stream.read(length)
+
+
+def _messages(f, size: int):
+    """(topic, schema name, message bytes) of the data section, every CRC checked."""
+    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, int]] = {}
+    budget = limits.MAX_SCENE_LOG_DECOMPRESSED
+    reader = StreamReader(f, emit_chunks=True, validate_crcs=True, record_size_limit=size)
+
+    def records():
+        nonlocal budget
+        for rec in reader.records:
+            if isinstance(rec, DataEnd):
+                return  # the summary after it repeats what the data section said
+            if isinstance(rec, Chunk):
+                data = _decompress(rec, budget)
+                budget -= len(data)
+                yield from _chunk_records(data)
+            else:
+                yield rec
+        raise _Corrupt("no data-end record (truncated?)")
+
+    for rec in records():
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec.name
+        elif isinstance(rec, Channel):
+            channels[rec.id] = (rec.topic, rec.schema_id)
+        elif isinstance(rec, Message):
+            if rec.channel_id not in channels:
+                raise _Corrupt(f"a message on unknown channel {rec.channel_id}")
+            topic, sid = channels[rec.channel_id]
+            yield topic, schemas.get(sid), rec.data
+
+
+def _expect(cond: bool, what: str) -> None:
+    if not cond:
+        raise _Corrupt(what)
+
+
 def read_scene(path: str | os.PathLike) -> Scene:
-    """Read a scene written by `write_scene`; raises `SceneError` naming the file."""
+    """Read a scene written by `write_scene`; raises `SceneError` naming the file.
+
+    Every chunk and the data section are CRC-checked, decompression is bounded by
+    `limits.MAX_SCENE_LOG_DECOMPRESSED`, and the messages must describe each frame once."""
     path = Path(path)
     name = str(path)
     if not path.exists():
         raise SceneError(f"{name}: no such file")
     if path.is_dir():
         raise SceneError(f"{name}: is a directory, not an MCAP scene log")
-    with open(path, "rb") as f:
+    try:
+        f = open(path, "rb")
+    except OSError as e:
+        raise SceneError(f"{name}: cannot read ({e.strerror})") from None
+    with f:
         if f.read(8) != b"\x89MCAP0\r\n":
             raise SceneError(f"{name}: not an MCAP file (bad magic bytes)")
         f.seek(0)
+        size = os.fstat(f.fileno()).st_size
         info = map_msg = None
         frames: list[dict] = []
         try:
-            reader = make_reader(f)
-            for schema, channel, message in reader.iter_messages():
-                if (
-                    channel.topic not in TOPICS
-                    or schema is None
-                    or schema.name != TOPICS[channel.topic]
-                ):
+            for topic, schema, data in _messages(f, size):
+                if topic not in TOPICS or schema != TOPICS[topic]:
                     raise SceneError(
-                        f"{name}: topic {channel.topic!r} with schema "
-                        f"{getattr(schema, 'name', None)!r} is not an spn-viz scene log"
+                        f"{name}: topic {topic!r} with schema {schema!r} is not an spn-viz "
+                        "scene log"
                     )
-                data = json.loads(message.data)
-                if channel.topic == "/scene":
-                    info = data
-                elif channel.topic == "/map":
-                    map_msg = data
+                msg = json.loads(data)
+                _expect(isinstance(msg, dict), f"a {topic} message is not a JSON object")
+                if topic == "/scene":
+                    _expect(info is None, "two /scene messages")
+                    info = msg
+                elif topic == "/map":
+                    _expect(map_msg is None, "two /map messages")
+                    map_msg = msg
                 else:
-                    frames.append(data)
+                    frames.append(msg)
         except SceneError:
             raise
-        except (McapError, EOFError, ValueError, KeyError, OSError) as e:
-            raise SceneError(f"{name}: truncated or corrupt MCAP ({type(e).__name__}: {e})") from e
+        except _Corrupt as e:
+            raise SceneError(f"{name}: corrupt MCAP scene log: {e}") from None
+        except (
+            McapError,
+            zstandard.ZstdError,
+            struct.error,
+            EOFError,
+            ValueError,
+            OSError,
+            RecursionError,
+            MemoryError,
+        ) as e:
+            raise SceneError(
+                f"{name}: truncated or corrupt MCAP ({type(e).__name__}: {e})"
+            ) from None
     if info is None or info.get("format") != FORMAT:
         raise SceneError(
             f"{name}: no /scene message of format {FORMAT!r}; not an spn-viz scene log"
         )
     if info.get("version") != VERSION:
         raise SceneError(
-            f"{name}: scene log version {info.get('version')} (this reader: {VERSION})"
+            f"{name}: scene log version {info.get('version')!r} (this reader: {VERSION})"
         )
     if map_msg is None:
         raise SceneError(f"{name}: the /map message is missing")
-    if len(frames) != info["num_frames"]:
-        raise SceneError(
-            f"{name}: {len(frames)} frames, the header says {info['num_frames']} (truncated?)"
-        )
-    frames.sort(key=lambda m: m["frame"])
-    dt = info["dtypes"]
     try:
-
-        def arr(key, value, shape=None):
-            a = np.array(value, dtype=np.dtype(dt[key]))
-            return a.reshape(shape) if shape is not None else a
-
-        def tracks(name_):
-            st = info[name_]
-            n = len(st["ids"])
-            t = len(frames)
-            dyn = {k: [fr[name_][k] for fr in frames] for k in _DYNAMIC}
-            return Tracks(
-                ids=arr(f"{name_}.ids", st["ids"], (n,)),
-                kind=arr(f"{name_}.kind", st["kind"], (n,)),
-                size=arr(f"{name_}.size", st["size"], (n, 2)),
-                xy=arr(f"{name_}.xy", dyn["xy"], (t, n, 2)).swapaxes(0, 1).copy(),
-                yaw=arr(f"{name_}.yaw", dyn["yaw"], (t, n)).T.copy(),
-                velocity=arr(f"{name_}.velocity", dyn["velocity"], (t, n, 2)).swapaxes(0, 1).copy(),
-                valid=arr(f"{name_}.valid", dyn["valid"], (t, n)).T.copy(),
-            )
-
-        ll = info["light_lane_ids"]
-        scene = Scene(
-            id=info["id"],
-            dt=float(info["dt"]),
-            sdv=tracks("sdv"),
-            agents=tracks("agents"),
-            map=MapData(
-                points=arr("map.points", map_msg["points"], (-1, 2)),
-                starts=arr("map.starts", map_msg["starts"]),
-                kind=arr("map.kind", map_msg["kind"]),
-                lane_id=arr("map.lane_id", map_msg["lane_id"]),
-                successors=arr("map.successors", map_msg["successors"], (-1, 2)),
-                obstacles=arr("map.obstacles", map_msg["obstacles"], (-1, 5)),
-            ),
-            lights=TrafficLights(
-                lane_ids=arr("lights.lane_ids", ll, (len(ll),)),
-                state=arr(
-                    "lights.state", [fr["lights"] for fr in frames], (len(frames), len(ll))
-                ).T.copy(),
-            ),
-            route=arr("route", info["route"], (-1, 2)),
-            source=info.get("source", "mcap"),
-        )
-    except (KeyError, TypeError, ValueError) as e:
-        raise SceneError(f"{name}: malformed scene log ({type(e).__name__}: {e})") from e
-    try:
-        return scene.validate()
+        return _assemble(info, map_msg, frames).validate()
+    except _Corrupt as e:
+        raise SceneError(f"{name}: malformed scene log: {e}") from None
     except SceneError as e:
-        raise SceneError(f"{name}: {e}") from e
+        raise SceneError(f"{name}: {e}") from None
+    except (KeyError, TypeError, ValueError, IndexError, OverflowError, MemoryError) as e:
+        raise SceneError(f"{name}: malformed scene log ({type(e).__name__}: {e})") from None
+
+
+def _assemble(info: dict, map_msg: dict, frames: list[dict]) -> Scene:
+    n_frames = info["num_frames"]
+    _expect(
+        isinstance(n_frames, int) and 0 < n_frames <= limits.MAX_FRAMES,
+        f"num_frames {n_frames!r} is not in 1..{limits.MAX_FRAMES}",
+    )
+    _expect(
+        len(frames) == n_frames, f"{len(frames)} frames, the header says {n_frames} (truncated?)"
+    )
+    index = [fr.get("frame") for fr in frames]
+    _expect(all(type(k) is int for k in index), "a /frame message without an integer frame")
+    order = sorted(range(len(frames)), key=index.__getitem__)
+    got = [index[k] for k in order]
+    if got != list(range(n_frames)):
+        dup = sorted({k for k in got if got.count(k) > 1})[:3]
+        raise _Corrupt(
+            f"frames must be 0..{n_frames - 1} once each"
+            + (f" (frame {dup} repeated)" if dup else "")
+        )
+    frames = [frames[k] for k in order]
+    dt = info["dtypes"]
+    _expect(isinstance(dt, dict), "dtypes is not an object")
+
+    def arr(key, value, shape=None):
+        dtype = np.dtype(dt[key])
+        _expect(dtype.kind in "fiub" and dtype.itemsize <= 8, f"{key}: dtype {dtype} not allowed")
+        a = np.array(value, dtype=dtype)
+        return a.reshape(shape) if shape is not None else a
+
+    def tracks(name_):
+        st = info[name_]
+        n = len(st["ids"])
+        _expect(n <= limits.MAX_AGENTS + 1, f"{name_}: {n} tracks, more than {limits.MAX_AGENTS}")
+        t = len(frames)
+        dyn = {k: [fr[name_][k] for fr in frames] for k in _DYNAMIC}
+        return Tracks(
+            ids=arr(f"{name_}.ids", st["ids"], (n,)),
+            kind=arr(f"{name_}.kind", st["kind"], (n,)),
+            size=arr(f"{name_}.size", st["size"], (n, 2)),
+            xy=arr(f"{name_}.xy", dyn["xy"], (t, n, 2)).swapaxes(0, 1).copy(),
+            yaw=arr(f"{name_}.yaw", dyn["yaw"], (t, n)).T.copy(),
+            velocity=arr(f"{name_}.velocity", dyn["velocity"], (t, n, 2)).swapaxes(0, 1).copy(),
+            valid=arr(f"{name_}.valid", dyn["valid"], (t, n)).T.copy(),
+        )
+
+    ll = info["light_lane_ids"]
+    dt_s = info["dt"]
+    _expect(type(dt_s) in (int, float), f"dt {dt_s!r} is not a number")
+    source = info.get("source", "mcap")
+    _expect(isinstance(source, str), "source is not a string")
+    return Scene(
+        id=info["id"],
+        dt=float(dt_s),
+        sdv=tracks("sdv"),
+        agents=tracks("agents"),
+        map=MapData(
+            points=arr("map.points", map_msg["points"], (-1, 2)),
+            starts=arr("map.starts", map_msg["starts"]),
+            kind=arr("map.kind", map_msg["kind"]),
+            lane_id=arr("map.lane_id", map_msg["lane_id"]),
+            successors=arr("map.successors", map_msg["successors"], (-1, 2)),
+            obstacles=arr("map.obstacles", map_msg["obstacles"], (-1, 5)),
+        ),
+        lights=TrafficLights(
+            lane_ids=arr("lights.lane_ids", ll, (len(ll),)),
+            state=arr(
+                "lights.state", [fr["lights"] for fr in frames], (len(frames), len(ll))
+            ).T.copy(),
+        ),
+        route=arr("route", info["route"], (-1, 2)),
+        source=source,
+    )

@@ -18,6 +18,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from core.errors import SceneError
 from core.kinematics import unicycle_rollout
 from core.prediction import FramePrediction
 from core.scene import Scene, Tracks
@@ -259,6 +260,18 @@ class Run:
         )
 
 
+MIN_RUN_FRAMES = 2
+
+
+def check_runnable(scene: Scene) -> Scene:
+    """`scene` if a run can be made of it (at least two frames), else `SceneError`."""
+    if scene.num_frames < MIN_RUN_FRAMES:
+        raise SceneError(
+            f"{scene.id}: {scene.num_frames} frame; a run needs at least {MIN_RUN_FRAMES}"
+        )
+    return scene
+
+
 def simulate(
     scene: Scene,
     planner,
@@ -271,6 +284,7 @@ def simulate(
     second of history, to the scene's last frame)."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
+    check_runnable(scene)
     ks = planner.features.sdv_history
     start = min(10, scene.num_frames - 2) if start is None else start
     end = scene.num_frames - 1 if end is None else end

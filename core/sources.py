@@ -6,6 +6,7 @@ URIs: `synth:SEED`, `synth:SEED?family=NAME`, a path to a `.mcap` scene log (or
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable
 from pathlib import Path
 from urllib.parse import parse_qs
@@ -18,16 +19,28 @@ def _synth(rest: str, uri: str) -> Scene:
     from core.synth import generate
 
     seed_s, _, query = rest.partition("?")
+    seed = parse_seed(seed_s, uri)
     try:
-        seed = int(seed_s)
+        params = parse_qs(query, strict_parsing=True, max_num_fields=4) if query else {}
     except ValueError:
-        raise SceneError(f"{uri}: the seed must be an integer, got {seed_s!r}") from None
-    params = parse_qs(query, strict_parsing=False) if query else {}
+        raise SceneError(f"{uri}: malformed parameters {query!r} (expected family=NAME)") from None
     unknown = set(params) - {"family"}
     if unknown:
         raise SceneError(f"{uri}: unknown parameter {sorted(unknown)[0]!r} (known: family)")
-    family = params.get("family", [None])[0]
-    return generate(seed, family)
+    families = params.get("family", [None])
+    if len(families) > 1:
+        raise SceneError(f"{uri}: family is given {len(families)} times")
+    return generate(seed, families[0])
+
+
+_SEED = re.compile(r"[0-9]{1,12}")
+
+
+def parse_seed(text: str, where: str) -> int:
+    """A seed written as plain ASCII digits (no sign, spaces or `_`), below 10**12."""
+    if not _SEED.fullmatch(text):
+        raise SceneError(f"{where}: the seed must be ASCII digits 0-9 (at most 12), got {text!r}")
+    return int(text)
 
 
 def _mcap(rest: str, uri: str) -> Scene:

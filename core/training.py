@@ -13,7 +13,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from core.checkpoint import _atomic, read_checkpoint, save_checkpoint
+from core.checkpoint import (
+    load_optimizer_state,
+    read_checkpoint,
+    save_checkpoint,
+    write_side_json,
+)
 from core.features import (
     FeatureConfig,
     Features,
@@ -184,26 +189,10 @@ def evaluate(
     }
 
 
-def _opt_tensors(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
-    sd = opt.state_dict()
-    tensors = {}
-    for pid, st in sd["state"].items():
-        for k, v in st.items():
-            tensors[f"{pid}.{k}"] = torch.as_tensor(v).clone()
-    return tensors, {"param_groups": sd["param_groups"]}
-
-
-def _load_opt(opt: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict) -> None:
-    state: dict[int, dict] = {}
-    for key, v in tensors.items():
-        pid, k = key.split(".", 1)
-        state.setdefault(int(pid), {})[k] = v
-    opt.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
-
-
 def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log=print) -> dict:
-    """Train and write `out_dir`/last.safetensors (+ .json, optimizer state) every epoch."""
-    from safetensors.torch import save_file
+    """Train and write `out_dir`/last.safetensors every epoch: weights, metadata and the
+    optimizer's state in one file renamed into place (so a kill never leaves them out of
+    step), plus a .json copy of the metadata."""
     from tqdm import tqdm
 
     ddp = int(os.environ.get("WORLD_SIZE", "1")) > 1
@@ -229,11 +218,20 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
         log(f"initialised from {cfg.init}")
     last = out / "last.safetensors"
     if resume and last.exists():
-        tensors, meta = read_checkpoint(last)
-        model.load_state_dict(tensors)
-        ot, om = read_checkpoint(out / "optimizer.safetensors")
-        _load_opt(opt, ot, om)
+        from core.checkpoint import load_model
+
+        resumed, meta = load_model(last, model.cfg)  # checked against the config
+        model.load_state_dict(resumed.state_dict())
+        load_optimizer_state(last, opt, read_checkpoint(last)[0], meta)
         start_epoch, history = meta["epoch"], meta.get("history", [])
+        side = last.with_suffix(".json")
+        try:
+            lagging = json.loads(side.read_text()).get("epoch") != start_epoch
+        except (OSError, ValueError, AttributeError):
+            lagging = True
+        if lagging:  # a kill between the two renames: the weights' metadata is the truth
+            write_side_json(last, meta)
+            log(f"{side}: rewritten from {last} (it lagged behind the weights)")
         log(f"resumed from {last} at epoch {start_epoch}")
     t0 = time.time()
     lo, hi = cfg.seeds
@@ -306,12 +304,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
                 "trained_on": f"synth:{lo}..{hi}",
                 "val_on": f"synth:{cfg.val_seeds[0]}..{cfg.val_seeds[1]}",
             }
-            ot, om = _opt_tensors(opt)
-            _atomic(
-                out / "optimizer.safetensors",
-                lambda p, ot=ot, om=om: save_file(ot, p, metadata={"spn_viz": json.dumps(om)}),
-            )
-            save_checkpoint(last, model.cpu(), info)
+            save_checkpoint(last, model.cpu(), info, optimizer=opt)
             model.to(device)
     if ddp:
         import torch.distributed as dist

@@ -26,17 +26,78 @@ ModeOpt = Annotated[
 PolicyOpt = Annotated[str, typer.Option("--policy", help="mincostcc[:ALPHA] | mincost | fixed:K")]
 
 scenes_app = typer.Typer(help="Inspect, export and generate scenes.", no_args_is_help=True)
+
+try:  # typer >= 0.22 carries its own click
+    from typer._click.exceptions import ClickException, NoArgsIsHelpError
+except ImportError:  # pragma: no cover - older typer on click
+    from click.exceptions import ClickException, NoArgsIsHelpError
+
+
+def check_runnable(scene):
+    from core.sim import check_runnable as check
+
+    return check(scene)
+
+
+def check_port(port: int, option: str) -> int:
+    """A TCP port a server can bind: 1..65535."""
+    if not 1 <= port <= 65535:
+        raise SpnVizError(f"{option} {port}: a port must be in 1..65535")
+    return port
+
+
+def check_host(host: str) -> str:
+    """An address to bind: an IP literal, or a name that resolves within a few seconds."""
+    import ipaddress
+    import re
+    import socket
+    import threading
+
+    from core.limits import HOST_RESOLVE_TIMEOUT_S
+
+    try:
+        ipaddress.ip_address(host)
+        return host
+    except ValueError:
+        pass
+    if re.fullmatch(r"[0-9.]+", host):
+        raise SpnVizError(f"--host {host}: not a valid IPv4 address")
+    if not re.fullmatch(r"[A-Za-z0-9]([A-Za-z0-9.-]{0,252})", host):
+        raise SpnVizError(f"--host {host!r}: not an IP address or a host name")
+    found: list = []
+
+    def resolve():
+        try:
+            found.append(socket.getaddrinfo(host, None, type=socket.SOCK_STREAM))
+        except OSError as e:
+            found.append(e)
+
+    t = threading.Thread(target=resolve, daemon=True)
+    t.start()
+    t.join(HOST_RESOLVE_TIMEOUT_S)
+    if not found:
+        raise SpnVizError(
+            f"--host {host}: did not resolve within {HOST_RESOLVE_TIMEOUT_S:g} s; give an IP address"
+        )
+    if isinstance(found[0], OSError):
+        raise SpnVizError(f"--host {host}: does not resolve ({found[0]})")
+    return host
+
+
 app.add_typer(scenes_app, name="scenes")
 
 
 def parse_seeds(spec: str) -> range:
     """`A..B` -> range(A, B) (B excluded); a single `A` -> range(A, A + 1)."""
+    from core.sources import parse_seed
+
     a, sep, b = spec.partition("..")
     try:
-        lo, hi = int(a), (int(b) if sep else int(a) + 1)
-    except ValueError:
-        raise SceneError(f"{spec}: seeds must read A..B (integers, B excluded) or A") from None
-    if lo < 0 or hi <= lo:
+        lo = parse_seed(a, spec)
+        hi = parse_seed(b, spec) if sep else lo + 1
+    except SceneError:
+        raise SceneError(f"{spec}: seeds must read A..B (ASCII digits, B excluded) or A") from None
+    if hi <= lo:
         raise SceneError(f"{spec}: need 0 <= A < B")
     return range(lo, hi)
 
@@ -68,8 +129,10 @@ def scenes_export(
 ) -> None:
     """Write a scene as an MCAP scene log."""
     from core import load_scene
+    from core.fileio import check_writable
     from core.scene_log import write_scene
 
+    check_writable(out)
     path = write_scene(load_scene(uri), out)
     print(f"wrote {path}")
 
@@ -83,14 +146,17 @@ def scenes_generate(
     """Generate synthetic scenes into a directory of MCAP scene logs."""
     from tqdm import tqdm
 
+    from core.fileio import output_dir, output_file
     from core.scene_log import write_scene
     from core.synth import FAMILIES, generate
 
     if family is not None and family not in FAMILIES:
         raise SceneError(f"--family {family}: unknown family (known: {', '.join(FAMILIES)})")
-    for seed in tqdm(parse_seeds(seeds), desc="scenes", unit="scene"):
+    todo = parse_seeds(seeds)
+    output_dir(out)
+    for seed in tqdm(todo, desc="scenes", unit="scene"):
         scene = generate(seed, family)
-        write_scene(scene, out / f"{scene.id}.mcap")
+        write_scene(scene, output_file(out, scene.id, ".mcap"))
     print(f"wrote {len(parse_seeds(seeds))} scenes to {out}")
 
 
@@ -141,9 +207,25 @@ def train_cmd(
     perturb_longitudinal: Annotated[float, typer.Option("--perturb-longitudinal", help="m")] = 1.0,
 ) -> None:
     """Train SafePathNet on synthetic scenes (resumes from --out/last.safetensors)."""
+    import math
+
+    from core.fileio import output_dir
     from core.model import get_config
     from core.training import TrainConfig, train
 
+    if epochs < 1:
+        raise SpnVizError(f"--epochs {epochs}: must be at least 1")
+    if batch_size < 1:
+        raise SpnVizError(f"--batch-size {batch_size}: must be at least 1")
+    if not (math.isfinite(lr) and 0 < lr <= 1):
+        raise SpnVizError(f"--lr {lr}: must be a finite number in (0, 1]")
+    for name, v in (
+        ("--perturb-speed", perturb_speed),
+        ("--perturb-longitudinal", perturb_longitudinal),
+    ):
+        if not (math.isfinite(v) and 0 <= v <= 10):
+            raise SpnVizError(f"{name} {v}: must be a finite number in [0, 10]")
+    output_dir(out)
     try:
         get_config(config)
     except ValueError as e:
@@ -218,7 +300,10 @@ def _scene_uris(spec: str) -> list[str]:
     if spec.startswith("synth:") and ".." in spec:
         lo, hi = parse_synth_range(spec)
         return [f"synth:{i}" for i in range(lo, hi)]
-    return [u for u in spec.split(",") if u]
+    uris = [u.strip() for u in spec.split(",") if u.strip()]
+    if not uris:
+        raise SpnVizError(f"--scenes {spec!r}: names no scene")
+    return uris
 
 
 def _checkpoint_arg(checkpoint: str | None) -> str | None:
@@ -228,6 +313,13 @@ def _checkpoint_arg(checkpoint: str | None) -> str | None:
 
     load_model(checkpoint)  # a bad checkpoint fails here, once, with its one-line error
     return checkpoint
+
+
+def _num_plans(checkpoint: str | None) -> int:
+    """The number of experts of `checkpoint` (None: the shipped one), read from its config."""
+    from core.checkpoint import PRETRAINED, read_config
+
+    return read_config(PRETRAINED if checkpoint is None else checkpoint).num_plans
 
 
 @app.command("eval")
@@ -254,18 +346,24 @@ def eval_cmd(
     if mode not in MODES:
         raise SpnVizError(f"--mode {mode}: unknown mode (known: {', '.join(MODES)})")
     names = [p.strip() for p in policies.split(",") if p.strip()]
+    if not names:
+        raise SpnVizError(f"--policies {policies!r}: names no policy")
+    ck = _checkpoint_arg(checkpoint)
+    n_plans = _num_plans(ck)
     for name in names:
         if name != LOG:
             try:
-                parse_policy(name)
+                parse_policy(name, n_plans)
             except ValueError as e:
                 raise SpnVizError(f"--policies: {e}") from None
+    from core.fileio import check_writable
     from core.sources import load_scene
 
+    if json_out is not None:
+        check_writable(json_out)
     uris = _scene_uris(scenes)
     for u in uris[:1]:
-        load_scene(u)  # fail early on a bad scene
-    ck = _checkpoint_arg(checkpoint)
+        check_runnable(load_scene(u))  # fail early on a bad scene
     todo = [Job(u, p, mode) for p in names for u in uris]
     with tqdm(total=len(todo), desc="runs", unit="run") as bar:
         results = run_jobs(todo, ck, processes=jobs, progress=bar.update)
@@ -286,17 +384,17 @@ def eval_cmd(
 def _planner(policy: str, checkpoint: str | None, base=None):
     """A planner for `policy`; `base` (a Planner) shares its already loaded network."""
     from core.planner import Planner
-    from core.policy import parse_policy
+    from core.policy import PolicyError, parse_policy
 
     try:
         parse_policy(policy)
-    except ValueError as e:
+        if base is not None:
+            return base.with_policy(policy)
+        if checkpoint in (None, "pretrained"):
+            return Planner.from_pretrained(policy)
+        return Planner.from_checkpoint(checkpoint, policy)  # a bad file: its one-line error
+    except PolicyError as e:
         raise SpnVizError(f"--policy: {e}") from None
-    if base is not None:
-        return base.with_policy(policy)
-    if checkpoint in (None, "pretrained"):
-        return Planner.from_pretrained(policy)
-    return Planner.from_checkpoint(checkpoint, policy)  # a bad file: its one-line error
 
 
 def _simulate(scene, planner, mode: str, desc: str):
@@ -338,12 +436,17 @@ def record_cmd(
     port: Annotated[int, typer.Option("--port", help="web viewer port with --serve")] = 9090,
 ) -> None:
     """Simulate a scene and write a rerun recording of the run."""
+    from core.fileio import check_writable, output_file
     from core.sources import load_scene
     from spn_viz.recording import entity_name, record
 
     if experts not in (None, "all"):
         raise SpnVizError(f"--experts {experts}: only 'all' is known")
-    sc = load_scene(scene)
+    if serve:
+        check_port(port, "--port")
+    if out is not None:
+        check_writable(out)
+    sc = check_runnable(load_scene(scene))
     planner = _planner(policy, checkpoint)
     run = _simulate(sc, planner, mode, f"{policy} {mode}")
     extra = {}
@@ -354,7 +457,7 @@ def record_cmd(
             extra[f"fixed:{k}"] = _simulate(sc, expert, sim_mode, f"fixed:{k} {sim_mode}")
     if out is None:
         tail = "-experts" if extra else ""
-        out = Path("recordings") / f"{sc.id}-{mode}-{entity_name(policy)}{tail}.rrd"
+        out = output_file("recordings", f"{sc.id}-{mode}-{entity_name(policy)}{tail}", ".rrd")
     path = record(run, out, extra)
     print(
         f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {len(run.frames)} frames, "
@@ -367,7 +470,7 @@ def record_cmd(
         exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
         if serve:
             print(f"serving the web viewer at http://127.0.0.1:{port} (Ctrl-C to stop)")
-            subprocess.run(
+            done = subprocess.run(
                 [
                     exe,
                     "--serve-web",
@@ -378,6 +481,8 @@ def record_cmd(
                     str(path),
                 ]
             )
+            if done.returncode not in (0, -2, 130):  # Ctrl-C is how a user stops it
+                raise SpnVizError(f"rerun --serve-web exited with code {done.returncode}")
         else:
             subprocess.Popen([exe, str(path)])
 
@@ -390,9 +495,11 @@ def import_cmd(
     out: Annotated[Path, typer.Option("--out", help="FILE.mcap to write")],
 ) -> None:
     """Import a real scene into an MCAP scene log."""
+    from core.fileio import check_writable
     from core.scene_log import write_scene
     from core.sources import load_scene
 
+    check_writable(out)
     scene = load_scene(src)
     path = write_scene(scene, out)
     print(f"wrote {path}: {scene.id}, {scene.num_frames} frames, {scene.agents.num_objects} agents")
@@ -409,10 +516,12 @@ def export_run_cmd(
     checkpoint: CheckpointOpt = None,
 ) -> None:
     """Simulate a scene and write the run for Foxglove (plans, predictions, collisions)."""
+    from core.fileio import check_writable
     from core.sources import load_scene
     from spn_viz.foxglove_export import export_run
 
-    sc = load_scene(scene)
+    check_writable(out)
+    sc = check_runnable(load_scene(scene))
     run = _simulate(sc, _planner(policy, checkpoint), mode, f"{policy} {mode}")
     path = export_run(run, out)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {len(run.frames)} frames)")
@@ -436,6 +545,8 @@ def serve_cmd(
     from core.sources import load_scene
     from spn_viz.ui import scenes_from, serve
 
+    check_port(port, "--port")
+    check_host(host)
     if scenes_dir is not None and not scenes_dir.is_dir():
         raise SpnVizError(f"--scenes-dir {scenes_dir}: not a directory")
     scenes = scenes_from(list(scene or []), scenes_dir)
@@ -458,15 +569,37 @@ def main(argv: list[str] | None = None) -> int:
     debug = "--debug" in args
     args = [a for a in args if a != "--debug"]
     try:
-        app(args=args, prog_name="spn-viz")  # standalone: exits with the command's code
+        code = app(args=args, prog_name="spn-viz", standalone_mode=False)
     except SystemExit as e:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    except NoArgsIsHelpError as e:
+        print(e.format_message())  # a bare group: its help
+        return 0
+    except ClickException as e:  # usage errors: one line, like every other error
+        ctx = getattr(e, "ctx", None)
+        where = f"{ctx.command_path}: " if ctx is not None else ""
+        msg = " ".join(e.format_message().split())
+        print(f"error: {where}{msg} (see --help)", file=sys.stderr)
+        return 1
     except SpnVizError as e:
         if debug:
             raise
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {' '.join(str(e).split())}", file=sys.stderr)
         return 1
-    return 0
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # a bug of ours: still one line, the traceback behind --debug
+        if debug:
+            raise
+        first = " ".join(str(e).split())[:300]
+        print(
+            f"error: unexpected {type(e).__name__}: {first} (run again with --debug for the "
+            "traceback, and please report it)",
+            file=sys.stderr,
+        )
+        return 1
+    return code if isinstance(code, int) else 0
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
+from core.fileio import output_file
 from core.metrics import evaluate_run
 from core.policy import apply_policy
 from core.prediction import FramePrediction
@@ -38,6 +39,7 @@ from spn_viz.ui_geometry import (
     wxyz_from_yaw,
 )
 
+OUTPUT_DIR = Path("recordings")  # exports land here, under names made safe from the scene id
 NOW_SERIES = {"label": "now", "stroke": "white", "width": 0, "points": {"show": True, "size": 8}}
 SPEEDS = {"0.25x": 0.25, "0.5x": 0.5, "1x": 1.0, "2x": 2.0, "4x": 4.0}
 MODE_LABELS = {
@@ -519,16 +521,15 @@ class Debugger:
         from spn_viz.recording import entity_name, record
 
         run = self.run
-        path = record(
-            run, Path("recordings") / f"{run.scene.id}-{run.mode}-{entity_name(run.policy)}.rrd"
-        )
+        name = f"{run.scene.id}-{run.mode}-{entity_name(run.policy)}"
+        path = record(run, output_file(OUTPUT_DIR, name, ".rrd"))
         self.export_md.content = f"wrote `{path}`"
         return path
 
     def export_scene(self) -> Path:
         from core.scene_log import write_scene
 
-        path = write_scene(self.scene, Path("recordings") / f"{self.scene.id}.mcap")
+        path = write_scene(self.scene, output_file(OUTPUT_DIR, self.scene.id, ".mcap"))
         self.export_md.content = f"wrote `{path}`"
         return path
 

@@ -78,7 +78,7 @@ def test_families_lists_eight(capsys):
     [
         (["scenes", "inspect", "/no/such/file.mcap"], "error: /no/such/file.mcap: no such file"),
         (["scenes", "inspect", "bogus:1"], "error: bogus:1: unknown scene source 'bogus'"),
-        (["scenes", "inspect", "synth:x"], "error: synth:x: the seed must be an integer"),
+        (["scenes", "inspect", "synth:x"], "error: synth:x: the seed must be ASCII digits"),
         (
             ["scenes", "generate", "--seeds", "5..2", "--out", "/tmp/x"],
             "error: 5..2: need 0 <= A < B",

@@ -140,14 +140,14 @@ def test_zero_frames_in_file(tmp_path):
         return None if topic == "/frame" else d
 
     p = _rewrite(tmp_path, scene(6), edit)
-    with pytest.raises(SceneError, match=r"edited\.mcap: .*zero frames"):
+    with pytest.raises(SceneError, match=r"edited\.mcap: .*num_frames 0 is not in 1\.\."):
         load_scene(str(p))
 
 
 def test_unknown_scheme_and_bad_synth_uris():
     with pytest.raises(SceneError, match=r"^waymo:abc: unknown scene source 'waymo'"):
         load_scene("waymo:abc")
-    with pytest.raises(SceneError, match="seed must be an integer"):
+    with pytest.raises(SceneError, match="seed must be ASCII digits"):
         load_scene("synth:abc")
     with pytest.raises(SceneError, match="unknown family"):
         load_scene("synth:1?family=highway")

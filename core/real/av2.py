@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
+from core import limits
 from core.errors import SceneError
 from core.geometry import wrap_angle
-from core.real.common import RawTrack, assemble, build_map, centreline, grid_over
+from core.real.common import RawTrack, assemble, build_map, centreline, grid_over, reading
 from core.scene import AgentKind, PolylineKind, Scene
 
 FORECASTING_KINDS = {
@@ -76,16 +77,39 @@ SENSOR_KINDS = {
 
 
 def _pts(seq) -> np.ndarray:
-    return np.array([[p["x"], p["y"]] for p in seq], np.float64).reshape(-1, 2)
+    pts = np.array([[p["x"], p["y"]] for p in seq], np.float64).reshape(-1, 2)
+    if not np.isfinite(pts).all() or np.abs(pts).max(initial=0.0) > limits.MAX_COORD_M:
+        raise SceneError(f"a map point is non-finite or beyond {limits.MAX_COORD_M:g} m")
+    return pts
 
 
 def read_map(path: Path):
     """MapData from a log_map_archive JSON: lane centrelines (from the boundaries), their
     boundaries, crosswalks (from edge1 / edge2) and drivable-area rings as road edges."""
+    _bounded(path)
     try:
         m = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as e:
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
         raise SceneError(f"{path}: unreadable map JSON ({e})") from None
+    with reading(path, "Argoverse 2 map"):
+        return _map(m, path)
+
+
+def _bounded(path: Path) -> None:
+    try:
+        size = path.stat().st_size
+    except OSError as e:
+        raise SceneError(f"{path}: cannot read ({e.strerror})") from None
+    if size > limits.MAX_REAL_FILE_BYTES:
+        raise SceneError(f"{path}: {size} bytes, more than the limit {limits.MAX_REAL_FILE_BYTES}")
+
+
+def _map(m, path: Path):
+    if not isinstance(m, dict):
+        raise SceneError(f"{path}: the map is a JSON {type(m).__name__}, not an object")
+    for key in ("lane_segments", "pedestrian_crossings", "drivable_areas"):
+        if not isinstance(m.get(key, {}), dict):
+            raise SceneError(f"{path}: {key} is not a JSON object")
     polys, succ = [], []
     for lane in m.get("lane_segments", {}).values():
         lid = int(lane["id"])
@@ -112,10 +136,17 @@ def load_forecasting(d: Path) -> Scene:
     maps = sorted(d.glob("log_map_archive_*.json"))
     if not files:
         raise SceneError(f"{d}: no scenario_*.parquet (not an Argoverse 2 scenario directory)")
+    _bounded(files[0])
     try:
         t = pq.read_table(files[0]).to_pydict()
     except Exception as e:  # pyarrow raises many types for a bad file
         raise SceneError(f"{files[0]}: unreadable parquet ({e})") from None
+    with reading(files[0], "Argoverse 2 scenario"):
+        return _forecasting(t, files[0], maps)
+
+
+def _forecasting(t: dict, file: Path, maps: list[Path]) -> Scene:
+    d = file.parent
     need = {
         "track_id",
         "object_type",
@@ -127,7 +158,7 @@ def load_forecasting(d: Path) -> Scene:
         "velocity_y",
     }
     if not need <= set(t):
-        raise SceneError(f"{files[0]}: missing columns {sorted(need - set(t))}")
+        raise SceneError(f"{file}: missing columns {sorted(need - set(t))}")
     track = np.array(t["track_id"])
     step = np.array(t["timestep"], np.int64)
     xy = np.stack([t["position_x"], t["position_y"]], -1).astype(np.float64)
@@ -151,7 +182,7 @@ def load_forecasting(d: Path) -> Scene:
         else:
             raws.append(r)
     if sdv is None:
-        raise SceneError(f"{files[0]}: no track 'AV'")
+        raise SceneError(f"{file}: no track 'AV'")
     grid = grid_over(sdv.t.min(), sdv.t.max())
     map_data = read_map(maps[0]) if maps else build_map([], [])
     return assemble(f"av2-{d.name}", "av2", sdv, raws, map_data, grid)
@@ -164,11 +195,38 @@ def _quat_yaw(qw, qx, qy, qz) -> np.ndarray:
 def load_sensor(d: Path) -> Scene:
     import pyarrow.feather as pf
 
+    for name in ("annotations.feather", "city_SE3_egovehicle.feather"):
+        _bounded(d / name)
     try:
         ann = pf.read_table(d / "annotations.feather").to_pydict()
         pose = pf.read_table(d / "city_SE3_egovehicle.feather").to_pydict()
     except Exception as e:
         raise SceneError(f"{d}: unreadable feather files ({e})") from None
+    need_ann = {
+        "timestamp_ns",
+        "track_uuid",
+        "category",
+        "length_m",
+        "width_m",
+        "tx_m",
+        "ty_m",
+        "qw",
+        "qx",
+        "qy",
+        "qz",
+    }
+    need_pose = {"timestamp_ns", "tx_m", "ty_m", "qw", "qx", "qy", "qz"}
+    for name, table, need in (
+        ("annotations.feather", ann, need_ann),
+        ("city_SE3_egovehicle.feather", pose, need_pose),
+    ):
+        if not need <= set(table):
+            raise SceneError(f"{d / name}: missing columns {sorted(need - set(table))}")
+    with reading(d, "Argoverse 2 sensor log"):
+        return _sensor(ann, pose, d)
+
+
+def _sensor(ann: dict, pose: dict, d: Path) -> Scene:
     ts_pose = np.array(pose["timestamp_ns"], np.int64)
     index = {int(t): i for i, t in enumerate(ts_pose)}
     ts = np.array(ann["timestamp_ns"], np.int64)

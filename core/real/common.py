@@ -3,12 +3,15 @@ lane centrelines from boundaries, and the Scene assembly."""
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import numpy as np
 
+from core import limits
+from core.errors import SceneError
 from core.geometry import arc_length, resample, wrap_angle
-from core.scene import MapData, Scene, Tracks, TrafficLights
+from core.scene import MapData, Scene, Tracks, TrafficLights, safe_name
 
 DT = 0.1
 MAX_GAP_S = 0.35  # a track is not interpolated across a longer gap
@@ -24,6 +27,56 @@ class RawTrack:
     yaw: np.ndarray  # (K,)
     size: tuple[float, float]
     velocity: np.ndarray | None = None  # (K, 2)
+
+
+MIN_SIZE_M = 0.1
+"""Real detectors report 0 for an extent they did not measure: such sizes are raised to
+this; a negative or non-finite size is refused."""
+
+
+@contextlib.contextmanager
+def reading(path, what: str):
+    """Errors while reading `path` become one `SceneError` that names it: a malformed file
+    (a missing key, a wrong type, a bad shape) says so instead of raising a traceback."""
+    try:
+        yield
+    except SceneError as e:
+        if str(e).startswith(str(path)):
+            raise
+        raise SceneError(f"{path}: {e}") from None
+    except (
+        KeyError,
+        TypeError,
+        ValueError,
+        IndexError,
+        AttributeError,
+        OverflowError,
+        RecursionError,
+        MemoryError,
+        ZeroDivisionError,
+    ) as e:
+        raise SceneError(f"{path}: not a valid {what} ({type(e).__name__}: {e})") from None
+
+
+def check_raw(tr: RawTrack, name: str) -> None:
+    """Refuse a raw track with non-finite or absurd values, naming it."""
+    for field, arr in (("times", tr.t), ("positions", tr.xy), ("headings", tr.yaw)):
+        a = np.asarray(arr, np.float64)
+        if not np.isfinite(a).all():
+            raise SceneError(f"{name}: non-finite {field} (NaN or inf)")
+    if np.abs(tr.xy).max(initial=0.0) > limits.MAX_COORD_M:
+        raise SceneError(f"{name}: a position beyond {limits.MAX_COORD_M:g} m")
+    if len(tr.t) != len(tr.xy) or len(tr.t) != len(tr.yaw):
+        raise SceneError(
+            f"{name}: {len(tr.t)} times, {len(tr.xy)} positions, {len(tr.yaw)} headings"
+        )
+    size = np.asarray(tr.size, np.float64)
+    if size.shape != (2,) or not np.isfinite(size).all() or (size < 0).any():
+        raise SceneError(f"{name}: size {tuple(size.tolist())} must be two finite numbers >= 0")
+    if (size > limits.MAX_SIZE_M).any():
+        raise SceneError(f"{name}: size {tuple(size.tolist())} beyond {limits.MAX_SIZE_M:g} m")
+    if tr.velocity is not None and not np.isfinite(np.asarray(tr.velocity, np.float64)).all():
+        raise SceneError(f"{name}: non-finite velocities (NaN or inf)")
 
 
 def fix_yaw(yaw: np.ndarray) -> np.ndarray:
@@ -71,6 +124,11 @@ def to_grid(
 
 def tracks_on_grid(raw: list[RawTrack], grid: np.ndarray, ids: np.ndarray) -> Tracks:
     a, t = len(raw), len(grid)
+    if a > limits.MAX_AGENTS or a * t > limits.MAX_AGENT_FRAMES:
+        raise SceneError(
+            f"{a} tracks x {t} frames is beyond the limits ({limits.MAX_AGENTS} tracks, "
+            f"{limits.MAX_AGENT_FRAMES} track-frames)"
+        )
     xy, yaw, vel, valid = (
         np.zeros((a, t, 2)),
         np.zeros((a, t)),
@@ -86,7 +144,7 @@ def tracks_on_grid(raw: list[RawTrack], grid: np.ndarray, ids: np.ndarray) -> Tr
         xy=xy,
         yaw=yaw,
         velocity=vel,
-        size=np.maximum(size, 0.1),
+        size=np.maximum(size, MIN_SIZE_M),
         valid=valid,
     )
 
@@ -94,7 +152,8 @@ def tracks_on_grid(raw: list[RawTrack], grid: np.ndarray, ids: np.ndarray) -> Tr
 def centreline(left: np.ndarray, right: np.ndarray, num: int | None = None) -> np.ndarray:
     """The centre of a lane from its boundaries, both resampled by arc length."""
     if num is None:
-        num = max(2, int(np.ceil(max(arc_length(left)[-1], arc_length(right)[-1]) / 1.0)) + 1)
+        length = max(arc_length(left)[-1], arc_length(right)[-1])
+        num = max(2, min(limits.MAX_LANE_POINTS, int(np.ceil(length / 1.0)) + 1))
     return (resample(left, num=num) + resample(right, num=num)) / 2
 
 
@@ -112,6 +171,9 @@ def assemble(
     route: np.ndarray | None = None,
 ) -> Scene:
     """The Scene on `grid`; the SDV must be observed over the whole grid."""
+    check_raw(sdv, "the SDV's track")
+    for i, r in enumerate(agents):
+        check_raw(r, f"track {i}")
     sdv_tracks = tracks_on_grid([sdv], grid, np.array([0]))
     ag = tracks_on_grid(agents, grid, np.arange(1, len(agents) + 1))
     keep = ag.valid.any(1)
@@ -119,7 +181,7 @@ def assemble(
     if route is None:
         route = resample(sdv_tracks.xy[0], step=2.0) if len(grid) > 1 else sdv_tracks.xy[0]
     return Scene(
-        id=scene_id,
+        id=safe_name(scene_id),
         dt=DT,
         sdv=sdv_tracks,
         agents=ag,
@@ -132,5 +194,11 @@ def assemble(
 
 def grid_over(t0: float, t1: float) -> np.ndarray:
     """10 Hz times from t0 covering t1 (to within a quarter step)."""
+    if not (np.isfinite(t0) and np.isfinite(t1) and t1 >= t0):
+        raise SceneError(f"the SDV's times run from {t0} to {t1} s")
+    if (t1 - t0) / DT >= limits.MAX_FRAMES:
+        raise SceneError(
+            f"{t1 - t0:.6g} s of log is more than {limits.MAX_FRAMES} frames at {1 / DT:g} Hz"
+        )
     n = int(np.floor((t1 - t0) / DT + 0.25)) + 1
     return t0 + np.arange(n) * DT

@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from core import limits
 from core.errors import SceneError
-from core.real.common import RawTrack, assemble, build_map, grid_over
+from core.real.common import RawTrack, assemble, build_map, grid_over, reading
 from core.scene import AgentKind, Scene
 
 LABEL_KIND = {3: AgentKind.VEHICLE, 12: AgentKind.CYCLIST, 14: AgentKind.PEDESTRIAN}
@@ -28,32 +29,87 @@ def _dtype(spec) -> np.dtype:
     return np.dtype([(f[0], f[1], tuple(f[2])) if len(f) > 2 else (f[0], f[1]) for f in spec])
 
 
+MAX_CHUNK_BYTES = limits.MAX_REAL_FILE_BYTES // 4
+
+
 def read_array(path: Path) -> np.ndarray:
-    """A whole zarr v2 array (structured dtypes included) from its chunk files."""
+    """A whole zarr v2 array (structured dtypes included) from its chunk files.
+
+    Only blosc (or no) compression; every chunk must decode to exactly its header's size
+    (zarr stores the last chunk padded to full size), so a header that claims more rows
+    than the chunks hold is refused, not read short."""
     import numcodecs
 
     try:
         meta = json.loads((path / ".zarray").read_text())
+        if meta.get("zarr_format") != 2:
+            raise SceneError(f"{path}: expected a zarr v2 array")
+        shape, chunks = meta["shape"], meta["chunks"]
+        dtype = _dtype(meta["dtype"])
     except (OSError, json.JSONDecodeError) as e:
         raise SceneError(f"{path}: not a zarr v2 array ({e})") from None
-    if meta.get("zarr_format") != 2 or len(meta["shape"]) != 1:
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
+        raise SceneError(f"{path}/.zarray: malformed ({type(e).__name__}: {e})") from None
+    if not (
+        isinstance(shape, list) and isinstance(chunks, list) and len(shape) == len(chunks) == 1
+    ):
         raise SceneError(f"{path}: expected a 1-D zarr v2 array")
-    dtype = _dtype(meta["dtype"])
-    n, chunk = meta["shape"][0], meta["chunks"][0]
-    codec = numcodecs.get_codec(meta["compressor"]) if meta.get("compressor") else None
+    n, chunk = shape[0], chunks[0]
+    if type(n) is not int or type(chunk) is not int or n < 0 or chunk < 1:
+        raise SceneError(
+            f"{path}/.zarray: shape {shape} and chunks {chunks} must be counts >= 0 / >= 1"
+        )
+    if dtype.itemsize == 0 or n * dtype.itemsize > limits.MAX_REAL_FILE_BYTES:
+        raise SceneError(f"{path}: {n} rows of {dtype.itemsize} bytes, beyond the limit")
+    if chunk * dtype.itemsize > MAX_CHUNK_BYTES:
+        raise SceneError(f"{path}: chunks of {chunk} rows are beyond the limit")
+    comp = meta.get("compressor")
+    if comp is not None and not (isinstance(comp, dict) and comp.get("id") == "blosc"):
+        raise SceneError(f"{path}: compressor {comp!r} (this reader: blosc or none)")
+    try:
+        codec = numcodecs.get_codec(comp) if comp else None
+    except (ValueError, TypeError, KeyError) as e:
+        raise SceneError(f"{path}: bad compressor {comp!r} ({e})") from None
+    if meta.get("filters"):
+        raise SceneError(f"{path}: filters {meta['filters']!r} are not supported")
+    want = chunk * dtype.itemsize
     parts = []
     for k in range(-(-n // chunk)):
         f = path / str(k)
-        if not f.exists():
-            raise SceneError(f"{f}: missing chunk")
-        raw = f.read_bytes()
+        if not f.is_file():
+            raise SceneError(f"{f}: missing chunk" + (" (a directory)" if f.is_dir() else ""))
         try:
-            buf = codec.decode(raw) if codec else raw
-        except Exception as e:
-            raise SceneError(f"{f}: corrupt chunk ({e})") from None
-        arr = np.frombuffer(buf, dtype=dtype)
-        parts.append(arr[: min(chunk, n - k * chunk)])
+            raw = f.read_bytes()
+        except OSError as e:
+            raise SceneError(f"{f}: cannot read ({e.strerror})") from None
+        if codec is not None:
+            if len(raw) < 16 or int.from_bytes(raw[4:8], "little") != want:
+                raise SceneError(f"{f}: corrupt chunk (its header does not say {want} bytes)")
+            try:
+                buf = codec.decode(raw)
+            except Exception as e:  # numcodecs raises RuntimeError, ValueError, ...
+                raise SceneError(f"{f}: corrupt chunk ({e})") from None
+        else:
+            buf = raw
+        if len(buf) != want:
+            raise SceneError(f"{f}: holds {len(buf)} bytes, a chunk of {chunk} rows is {want}")
+        parts.append(np.frombuffer(buf, dtype=dtype)[: min(chunk, n - k * chunk)])
     return np.concatenate(parts) if parts else np.zeros(0, dtype)
+
+
+FIELDS = {
+    "scenes": ("frame_index_interval",),
+    "frames": ("timestamp", "agent_index_interval", "ego_translation", "ego_rotation"),
+    "agents": ("centroid", "extent", "yaw", "track_id", "label_probabilities"),
+}
+
+
+def _table(root: Path, name: str) -> np.ndarray:
+    arr = read_array(root / name)
+    missing = [f for f in FIELDS[name] if f not in (arr.dtype.names or ())]
+    if missing:
+        raise SceneError(f"{root / name}: missing fields {missing}")
+    return arr
 
 
 def load(rest: str, uri: str) -> Scene:
@@ -61,17 +117,26 @@ def load(rest: str, uri: str) -> Scene:
     root = Path(path_s)
     if not root.is_dir():
         raise SceneError(f"{uri}: no such zarr directory")
-    scenes = read_array(root / "scenes")
-    try:
-        si = int(scene_s) if scene_s else 0
-    except ValueError:
-        raise SceneError(f"{uri}: the scene index must be an integer") from None
+    with reading(root, "L5Kit zarr"):
+        return _load(root, scene_s, uri)
+
+
+def _load(root: Path, scene_s: str, uri: str) -> Scene:
+    scenes = _table(root, "scenes")
+    if scene_s and not (scene_s.isascii() and scene_s.isdigit()):
+        raise SceneError(f"{uri}: the scene index must be ASCII digits, got {scene_s!r}")
+    si = int(scene_s) if scene_s else 0
     if not 0 <= si < len(scenes):
         raise SceneError(f"{uri}: scene {si} outside 0..{len(scenes) - 1}")
-    frames = read_array(root / "frames")
-    agents = read_array(root / "agents")
-    f0, f1 = scenes["frame_index_interval"][si]
+    frames = _table(root, "frames")
+    agents = _table(root, "agents")
+    f0, f1 = (int(v) for v in scenes["frame_index_interval"][si])
+    if not 0 <= f0 < f1 <= len(frames):
+        raise SceneError(f"{uri}: scene {si} frames {f0}..{f1} outside the {len(frames)} frames")
     fr = frames[f0:f1]
+    ai = fr["agent_index_interval"]
+    if (ai < 0).any() or (ai > len(agents)).any() or (ai[:, 0] > ai[:, 1]).any():
+        raise SceneError(f"{uri}: agent index intervals outside the {len(agents)} agents")
     t = (fr["timestamp"] - fr["timestamp"][0]) / 1e9
     rot = fr["ego_rotation"]
     sdv = RawTrack(

@@ -9,8 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+from core import limits
 from core.errors import SceneError
-from core.real.common import RawTrack, assemble, build_map, grid_over
+from core.real.common import RawTrack, assemble, build_map, grid_over, reading
 from core.real.safe_pickle import load_pickle
 from core.scene import AgentKind, LightState, PolylineKind, Scene, TrafficLights
 
@@ -60,21 +61,46 @@ def load(rest: str, uri: str) -> Scene:
     if not path.exists():
         raise SceneError(f"{uri}: no such file")
     d = load_pickle(path)
-    try:
+    with reading(path, "ScenarioNet scenario"):
         return _scene(d, path)
-    except (KeyError, TypeError, ValueError, IndexError) as e:
-        raise SceneError(f"{path}: not a ScenarioNet scenario ({type(e).__name__}: {e})") from None
+
+
+def _dict(d: dict, key: str, path: Path, required: bool = True) -> dict:
+    v = d.get(key) if required is False else d[key]
+    if v is None and not required:
+        return {}
+    if not isinstance(v, dict):
+        raise SceneError(f"{path}: {key} is a {type(v).__name__}, not a dict")
+    for k, item in v.items():
+        if not isinstance(item, dict):
+            raise SceneError(f"{path}: {key}[{k!r}] is a {type(item).__name__}, not a dict")
+    return v
 
 
 def _scene(d: dict, path: Path) -> Scene:
+    if not isinstance(d, dict):
+        raise SceneError(f"{path}: the pickle holds a {type(d).__name__}, not a scenario dict")
     meta = d["metadata"]
+    if not isinstance(meta, dict):
+        raise SceneError(f"{path}: metadata is a {type(meta).__name__}, not a dict")
     sdc = meta["sdc_id"]
     n = int(d["length"])
-    rate = float(meta.get("sample_rate", 0.1) or 0.1)
+    if not 1 <= n <= limits.MAX_FRAMES:
+        raise SceneError(f"{path}: length {n} is not in 1..{limits.MAX_FRAMES}")
+    rate = meta.get("sample_rate", 0.1)
+    rate = 0.1 if rate is None else float(rate)
+    lo, hi = limits.DT_RANGE_S
+    if not (np.isfinite(rate) and lo <= rate <= hi):
+        raise SceneError(f"{path}: sample_rate {rate!r} s is not in [{lo:g}, {hi:g}]")
+    tracks = _dict(d, "tracks", path)
+    if len(tracks) > limits.MAX_AGENTS + 1:
+        raise SceneError(f"{path}: {len(tracks)} tracks, more than {limits.MAX_AGENTS}")
     t = np.arange(n) * rate
     raws, sdv = [], None
-    for tid, tr in d["tracks"].items():
+    for tid, tr in tracks.items():
         st = tr["state"]
+        if not isinstance(st, dict):
+            raise SceneError(f"{path}: tracks[{tid!r}].state is not a dict")
         valid = _arr(st["valid"]).reshape(-1) > 0.5
         if not valid.any():
             continue
@@ -97,7 +123,7 @@ def _scene(d: dict, path: Path) -> Scene:
     if sdv is None:
         raise SceneError(f"{path}: the sdc_id {sdc!r} has no track")
     polys, lane_ids, succ, obstacles = [], {}, [], []
-    for fid, feat in d.get("map_features", {}).items():
+    for fid, feat in _dict(d, "map_features", path, required=False).items():
         kind = _kind_of_feature(str(feat.get("type", "")))
         if kind is None:
             continue
@@ -123,7 +149,7 @@ def _scene(d: dict, path: Path) -> Scene:
     grid = grid_over(float(sdv.t.min()), float(sdv.t.max()))
     # traffic lights: a state per lane and frame, resampled by nearest frame
     rows, states = [], []
-    for light in d.get("dynamic_map_states", {}).values():
+    for light in _dict(d, "dynamic_map_states", path, required=False).values():
         lane = str(light.get("lane", ""))
         obj = light.get("state", {}).get("object_state", [])
         if lane not in lane_ids or not len(obj):
@@ -135,7 +161,7 @@ def _scene(d: dict, path: Path) -> Scene:
         np.array(rows, np.int64), np.array(states, np.int8).reshape(len(rows), len(grid))
     )
     return assemble(
-        f"scenarionet-{d.get('id', path.stem)}",
+        f"scenarionet-{d.get('id', path.stem)}",  # made a safe id by assemble
         "scenarionet",
         sdv,
         raws,
