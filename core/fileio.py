@@ -54,18 +54,33 @@ def sweep_stale(folder: Path, older_than_s: float = STALE_TMP_S) -> list[Path]:
     return gone
 
 
+def _probe(folder: Path, path: Path) -> None:
+    """Create and remove a temporary file in `folder`: the only sure test of writability
+    (permissions, read-only mounts, pseudo file systems), leaving nothing behind."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".spn-viz-probe.", suffix=".tmp", dir=folder)
+    except OSError as e:
+        raise OutputError(f"{path}: cannot write in {folder} ({_why(e)})") from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def _existing_ancestor(path: Path) -> Path:
+    for parent in path.parents:
+        if parent.exists() or parent.is_symlink():
+            if not parent.is_dir():
+                raise OutputError(f"{path}: {parent} is a file, not a folder")
+            return parent
+    return Path(".")
+
+
 def check_writable(path: str | os.PathLike) -> Path:
-    """Raise `OutputError` (one line) if `path` cannot be written as a file; return it."""
+    """Raise `OutputError` (one line) if `path` cannot be written as a file; return it.
+    Nothing is left behind (folders are made only when the file is written)."""
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{path}: is a directory; give a file name")
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise OutputError(f"{path}: {parent} is a file, not a folder")
-            if not os.access(parent, os.W_OK | os.X_OK):
-                raise OutputError(f"{path}: cannot write in {parent} (permission denied)")
-            break
+    _probe(_existing_ancestor(path), path)
     if path.exists() and not os.access(path, os.W_OK):
         raise OutputError(f"{path}: cannot overwrite (permission denied)")
     return path
@@ -103,6 +118,8 @@ def output_dir(folder: str | os.PathLike) -> Path:
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise OutputError(f"{folder}: is a file, not a folder")
+    if not folder.exists():
+        _probe(_existing_ancestor(folder), folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as e:

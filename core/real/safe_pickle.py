@@ -1,7 +1,8 @@
 """A restricted unpickler: builtin containers and numpy arrays only, never arbitrary code.
 
 Allowed globals are the ones a ScenarioNet scenario needs and that cannot run code: numpy's
-array and scalar reconstructors (the array's size checked before it is allocated), dtypes,
+array and scalar reconstructors of every pickle protocol (an array's size checked before it
+is allocated), dtypes,
 `collections.OrderedDict` and `defaultdict` (Waymo conversions hold them; their factory can
 only be one of the allowed container types), builtin containers, and `_codecs.encode` for
 latin-1 only (protocol-2 numpy pickles store their bytes that way). Everything else is
@@ -12,6 +13,7 @@ reader walks it; the file's size is bounded too (`core.limits`).
 
 from __future__ import annotations
 
+import _compat_pickle
 import codecs
 import collections
 import io
@@ -41,6 +43,19 @@ def _reconstruct(subtype, shape, dtype):
     return _multiarray._reconstruct(subtype, dims, dtype)
 
 
+def _frombuffer(buf, dtype, shape, order="C"):
+    """numpy's protocol-5 array reconstructor: the array must fit its buffer exactly."""
+    dtype = np.dtype(dtype)
+    dims = tuple(shape)
+    if not isinstance(buf, (bytes, bytearray, memoryview, pickle.PickleBuffer)):
+        raise pickle.UnpicklingError(f"an array buffer of type {type(buf).__name__}")
+    if not all(isinstance(d, int) and d >= 0 for d in dims) or order not in ("C", "F"):
+        raise pickle.UnpicklingError(f"bad array shape {shape!r} or order {order!r}")
+    if int(np.prod(dims, dtype=object)) * dtype.itemsize != memoryview(buf).nbytes:
+        raise pickle.UnpicklingError("an array's shape does not match its buffer")
+    return np.frombuffer(buf, dtype).reshape(dims, order=order)
+
+
 def _latin1(obj, encoding="utf-8", errors="strict"):
     """`_codecs.encode` as protocol-2 numpy pickles use it: str -> latin-1 bytes, nothing else."""
     if not isinstance(obj, str) or codecs.lookup(encoding).name != "iso8859-1":
@@ -62,6 +77,8 @@ _ALLOWED = {
     ("numpy._core.multiarray", "_reconstruct"): _reconstruct,
     ("numpy.core.multiarray", "scalar"): _multiarray.scalar,
     ("numpy._core.multiarray", "scalar"): _multiarray.scalar,
+    ("numpy.core.numeric", "_frombuffer"): _frombuffer,
+    ("numpy._core.numeric", "_frombuffer"): _frombuffer,
     ("numpy", "ndarray"): np.ndarray,
     ("numpy", "dtype"): np.dtype,
     ("builtins", "set"): set,
@@ -81,32 +98,63 @@ _ALLOWED = {
 
 class RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str):
+        # protocol < 3 writes Python 2 names: map them as pickle's own find_class does
+        if (module, name) in _compat_pickle.NAME_MAPPING:
+            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+        module = _compat_pickle.IMPORT_MAPPING.get(module, module)
         if (module, name) in _ALLOWED:
             return _ALLOWED[(module, name)]
         raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
 
 
+_CONTAINERS = (dict, list, tuple, set, frozenset, np.ndarray)
+
+
+def _children(x: object) -> list:
+    """The containers among x's items (scalars are counted as items of x)."""
+    if isinstance(x, np.ndarray):
+        items = x.ravel().tolist() if x.dtype.kind == "O" else []
+    elif isinstance(x, dict):
+        items = x.values()
+    elif isinstance(x, (list, tuple, set, frozenset)):
+        items = x
+    else:
+        return []
+    return [c for c in items if isinstance(c, _CONTAINERS)]
+
+
+def _own(x: object) -> int:
+    if isinstance(x, np.ndarray):
+        return x.size
+    if isinstance(x, (dict, list, tuple, set, frozenset)):
+        return len(x)
+    return 1
+
+
 def count_elements(obj: object, limit: int) -> int:
-    """Elements reachable from `obj` (container items and array elements, a shared object
-    counted each time it is reached), stopping as soon as the count passes `limit`."""
-    count, stack = 0, [obj]
+    """Elements reachable from `obj`: container items and array elements, a shared object
+    counted each time it is reached (so shared lists count as the tree they expand to).
+    Each distinct object is visited once; the count saturates at `limit + 1`, which is also
+    the answer for a reference cycle."""
+    memo: dict[int, int] = {}
+    busy: set[int] = set()
+    stack: list[tuple[object, bool]] = [(obj, False)]
     while stack:
-        x = stack.pop()
-        if isinstance(x, np.ndarray):
-            count += x.size
-            if x.dtype.kind == "O":
-                stack.extend(x.ravel().tolist())
-        elif isinstance(x, dict):
-            count += len(x)
-            stack.extend(x.values())
-        elif isinstance(x, (list, tuple, set, frozenset)):
-            count += len(x)
-            stack.extend(x)
-        else:
-            count += 1
-        if count > limit:
-            return count
-    return count
+        x, done = stack.pop()
+        i = id(x)
+        if done:
+            total = _own(x) + sum(memo[id(c)] for c in _children(x))
+            memo[i] = min(total, limit + 1)
+            busy.discard(i)
+            continue
+        if i in memo:
+            continue
+        if i in busy:
+            return limit + 1  # a cycle: it expands without end
+        busy.add(i)
+        stack.append((x, True))
+        stack.extend((c, False) for c in _children(x) if id(c) not in memo)
+    return memo[id(obj)]
 
 
 def load_pickle(path) -> object:
