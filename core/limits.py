@@ -57,6 +57,12 @@ MAX_MODEL_OUTPUTS = 64
 MAX_PARAMETERS = 200_000_000
 """Parameters of a model (the paper's is 5.7 M)."""
 
+# --- commands -------------------------------------------------------------------------------
+MAX_EVAL_SCENES = 1_000_000
+"""Scenes in one `spn-viz eval`."""
+MAX_JOBS = 64
+"""Worker processes of one `spn-viz eval --jobs`."""
+
 # --- serving --------------------------------------------------------------------------------
 HOST_RESOLVE_TIMEOUT_S = 3.0
 """How long `--host NAME` may take to resolve before it is refused."""

@@ -297,8 +297,12 @@ def model_info(
 
 def _scene_uris(spec: str) -> list[str]:
     """`synth:A..B` -> one URI per seed; anything else (comma separated) as given."""
+    from core.limits import MAX_EVAL_SCENES
+
     if spec.startswith("synth:") and ".." in spec:
         lo, hi = parse_synth_range(spec)
+        if hi - lo > MAX_EVAL_SCENES:
+            raise SpnVizError(f"--scenes {spec}: {hi - lo} scenes, more than {MAX_EVAL_SCENES}")
         return [f"synth:{i}" for i in range(lo, hi)]
     uris = [u.strip() for u in spec.split(",") if u.strip()]
     if not uris:
@@ -345,6 +349,10 @@ def eval_cmd(
 
     if mode not in MODES:
         raise SpnVizError(f"--mode {mode}: unknown mode (known: {', '.join(MODES)})")
+    from core.limits import MAX_JOBS
+
+    if not 1 <= jobs <= MAX_JOBS:
+        raise SpnVizError(f"--jobs {jobs}: must be in 1..{MAX_JOBS}")
     names = [p.strip() for p in policies.split(",") if p.strip()]
     if not names:
         raise SpnVizError(f"--policies {policies!r}: names no policy")

@@ -49,11 +49,13 @@ def small_scene(frames: int = 30, agents: int = 5) -> Scene:
     return s.replace(sdv=cut(s.sdv), agents=cut(s.agents, keep), lights=lights)
 
 
-def rewrite(src: Path, dst: Path, edit, compression=CompressionType.ZSTD) -> Path:
+def rewrite(
+    src: Path, dst: Path, edit, compression=CompressionType.ZSTD, chunk_size: int = 2**20
+) -> Path:
     """Copy an MCAP scene log with `edit(topic, dict)` applied to each message (None drops
     it; a list of dicts writes several)."""
     with open(src, "rb") as f, open(dst, "wb") as g:
-        w = Writer(g, compression=compression, enable_data_crcs=True)
+        w = Writer(g, compression=compression, enable_data_crcs=True, chunk_size=chunk_size)
         w.start()
         chans = {}
         for schema, channel, msg in make_reader(f).iter_messages():

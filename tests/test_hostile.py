@@ -545,6 +545,18 @@ CASES.update(
         "serve --port 70000": (lambda t: ["serve", "--port", "70000"], "1..65535"),
         "serve --port -5": (lambda t: ["serve", "--port", "-5"], "1..65535"),
         "serve --host 999.1.1.1": (lambda t: ["serve", "--host", "999.1.1.1"], "not a valid IPv4"),
+        "serve --host a name that does not resolve": (
+            lambda t: ["serve", "--host", "no-such-host.invalid"],
+            "resolve",
+        ),
+        "eval --jobs 100000": (
+            lambda t: ["eval", "--scenes", "synth:1", "--jobs", "100000"],
+            "--jobs 100000: must be in 1..64",
+        ),
+        "eval a trillion scenes": (
+            lambda t: ["eval", "--scenes", "synth:0..100000000000"],
+            "more than 1000000",
+        ),
         "record --serve --port 99999": (
             lambda t: ["record", "--scene", "synth:1", "--serve", "--port", "99999"],
             "1..65535",
