@@ -40,16 +40,22 @@ def extend_constant_velocity(
     )
 
 
-def collision_steps(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np.ndarray]:
-    """(first collision step (N,), colliding agent id (N,) or -1) against most probable futures."""
+def plan_boxes(scene: Scene, pred: FramePrediction) -> np.ndarray:
+    """(N, T, 5) the SDV's box along each plan (x, y, yaw, length, width)."""
     n, t = pred.plans_xy.shape[:2]
     size = scene.sdv.size[0]
-    plans = np.concatenate(
+    return np.concatenate(
         [pred.plans_xy, pred.plans_yaw[..., None], np.broadcast_to(size, (n, t, 2))], -1
     )
+
+
+def checked_agent_boxes(scene: Scene, pred: FramePrediction) -> np.ndarray:
+    """(A', T, 5) each predicted agent's box along its most probable trajectory, extended at
+    constant velocity to the plans' horizon T: exactly the boxes the collision check uses."""
+    t = pred.plans_xy.shape[1]
     a = len(pred.agent_ids)
     if a == 0:
-        return np.full(n, t, np.int64), np.full(n, -1, np.int64)
+        return np.zeros((0, t, 5))
     best = pred.agent_probs.argmax(-1)  # (A,)
     xy = pred.agent_xy[np.arange(a), best]  # (A, 30, 2)
     yaw = pred.agent_yaw[np.arange(a), best]
@@ -58,8 +64,16 @@ def collision_steps(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np
     sizes = scene.agents.size[
         order[np.searchsorted(scene.agents.ids, pred.agent_ids, sorter=order)]
     ]
-    boxes = np.concatenate([xy, yaw[..., None], np.broadcast_to(sizes[:, None], (a, t, 2))], -1)
-    step, agent = first_collision(plans, boxes, np.ones((a, t), bool))
+    return np.concatenate([xy, yaw[..., None], np.broadcast_to(sizes[:, None], (a, t, 2))], -1)
+
+
+def collision_steps(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np.ndarray]:
+    """(first collision step (N,), colliding agent id (N,) or -1) against most probable futures."""
+    n, t = pred.plans_xy.shape[:2]
+    if len(pred.agent_ids) == 0:
+        return np.full(n, t, np.int64), np.full(n, -1, np.int64)
+    boxes = checked_agent_boxes(scene, pred)
+    step, agent = first_collision(plan_boxes(scene, pred), boxes, np.ones(boxes.shape[:2], bool))
     ids = np.where(agent >= 0, pred.agent_ids[np.clip(agent, 0, None)], -1)
     return step, ids
 

@@ -442,6 +442,9 @@ def record_cmd(
         bool, typer.Option("--serve", help="serve rerun's web viewer on 127.0.0.1")
     ] = False,
     port: Annotated[int, typer.Option("--port", help="web viewer port with --serve")] = 9090,
+    grpc_port: Annotated[
+        int, typer.Option("--grpc-port", help="rerun's gRPC data port with --serve")
+    ] = 9876,
 ) -> None:
     """Simulate a scene and write a rerun recording of the run."""
     from core.fileio import check_writable, output_file
@@ -452,6 +455,9 @@ def record_cmd(
         raise SpnVizError(f"--experts {experts}: only 'all' is known")
     if serve:
         check_port(port, "--port")
+        check_port(grpc_port, "--grpc-port")
+        if port == grpc_port:
+            raise SpnVizError(f"--port and --grpc-port are both {port}: give two ports")
     if out is not None:
         check_writable(out)
     sc = check_runnable(load_scene(scene))
@@ -472,27 +478,9 @@ def record_cmd(
         f"{len(run.events)} events)"
     )
     if spawn or serve:
-        import shutil
-        import subprocess
+        from spn_viz.recording import open_viewer
 
-        exe = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
-        if serve:
-            print(f"serving the web viewer at http://127.0.0.1:{port} (Ctrl-C to stop)")
-            done = subprocess.run(
-                [
-                    exe,
-                    "--serve-web",
-                    "--bind",
-                    "127.0.0.1",
-                    "--web-viewer-port",
-                    str(port),
-                    str(path),
-                ]
-            )
-            if done.returncode not in (0, -2, 130):  # Ctrl-C is how a user stops it
-                raise SpnVizError(f"rerun --serve-web exited with code {done.returncode}")
-        else:
-            subprocess.Popen([exe, str(path)])
+        open_viewer(path, serve=serve, port=port, grpc_port=grpc_port)
 
 
 @app.command("import")

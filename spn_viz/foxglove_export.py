@@ -24,7 +24,8 @@ from mcap_protobuf.writer import Writer
 from core.fileio import atomic_path
 from core.scene import AgentKind, PolylineKind
 from core.sim import Run
-from spn_viz.ui_geometry import HEIGHT, KIND_RGB, MAP_RGB, expert_rgb
+from spn_viz import look
+from spn_viz.look import HEIGHT, KIND_RGB, MAP_RGB, ROLE_RGB
 
 FRAME_ID = "world"
 
@@ -34,9 +35,10 @@ def _color(rgb, a: float = 1.0) -> Color:
 
 
 def _pose(x: float, y: float, z: float, yaw: float) -> Pose:
+    qx, qy, qz, qw = (float(v) for v in look.quat_xyzw(yaw))
     return Pose(
         position=Vector3(x=float(x), y=float(y), z=float(z)),
-        orientation=Quaternion(x=0.0, y=0.0, z=float(np.sin(yaw / 2)), w=float(np.cos(yaw / 2))),
+        orientation=Quaternion(x=qx, y=qy, z=qz, w=qw),
     )
 
 
@@ -99,26 +101,24 @@ def frame_update(run: Run, i: int, ns: int) -> SceneUpdate:
             ],
         ),
     ]
-    cols = expert_rgb(p.num_plans)
-    rel = p.plan_probs / max(p.plan_probs.max(), 1e-9)
-    hit = p.first_collision_step < p.plans_xy.shape[1]
+    pl = look.plans_look(sc, p, sdv[:2])
     ents.append(
         SceneEntity(
             timestamp=st,
             frame_id=FRAME_ID,
             id="plans",
             lines=[
-                _line(p.plans_xy[k], cols[k], 0.3 + 0.7 * rel[k], 0.1 + 0.3 * rel[k], 0.15)
+                _line(pl.xy[k], pl.rgb[k], float(pl.alpha[k]), 0.1 + 0.3 * float(pl.alpha[k]), 0.15)
                 for k in range(p.num_plans)
             ],
             texts=[
                 TextPrimitive(
-                    pose=_pose(*p.plans_xy[k, -1], 0.5, 0.0),
+                    pose=_pose(*pl.xy[k, -1], 0.5, 0.0),
                     billboard=True,
                     font_size=12.0,
                     scale_invariant=True,
-                    color=_color(cols[k]),
-                    text=f"{k}: p={p.plan_probs[k]:.2f} t={int(p.first_collision_step[k])}",
+                    color=_color(pl.rgb[k]),
+                    text=pl.labels[k],
                 )
                 for k in range(p.num_plans)
             ],
@@ -129,31 +129,30 @@ def frame_update(run: Run, i: int, ns: int) -> SceneUpdate:
             timestamp=st,
             frame_id=FRAME_ID,
             id="selected_plan",
-            lines=[_line(p.plans_xy[p.selected], (255, 255, 255), 1.0, 0.5, 0.2)],
+            lines=[_line(pl.xy[pl.selected], ROLE_RGB["selected_plan"], 1.0, 0.5, 0.2)],
         )
     )
-    lines = []
-    for j in range(len(p.agent_ids)):
-        for m in range(p.agent_xy.shape[1]):
-            lines.append(
-                _line(
-                    p.agent_xy[j, m],
-                    (250, 120, 220),
-                    0.15 + 0.85 * float(p.agent_probs[j, m]),
-                    0.08,
-                    0.1,
-                )
-            )
+    pr = look.predictions_look(p)
+    lines = [
+        _line(pr.xy[i], ROLE_RGB["prediction"], float(pr.alpha[i]), 0.08, 0.1)
+        for i in range(len(pr.prob))
+    ]
     ents.append(SceneEntity(timestamp=st, frame_id=FRAME_ID, id="predictions", lines=lines))
-    spheres, texts = [], []
-    for k in np.flatnonzero(hit):
-        s = int(p.first_collision_step[k])
-        x, y = p.plans_xy[k, s]
+    spheres, texts, boxes = [], [], []
+    for c in pl.collisions:  # the boxes the collision check used
+        x, y = c.sdv_box[:2]
         spheres.append(
             SpherePrimitive(
                 pose=_pose(x, y, 0.5, 0.0),
                 size=Vector3(x=1.2, y=1.2, z=1.2),
-                color=_color((255, 30, 30), 0.9),
+                color=_color(ROLE_RGB["collision"], 0.9),
+            )
+        )
+        boxes.append(
+            CubePrimitive(
+                pose=_pose(c.agent_box[0], c.agent_box[1], 0.8, c.agent_box[2]),
+                size=Vector3(x=float(c.agent_box[3]), y=float(c.agent_box[4]), z=1.6),
+                color=_color(ROLE_RGB["collision"], 0.35),
             )
         )
         texts.append(
@@ -162,12 +161,19 @@ def frame_update(run: Run, i: int, ns: int) -> SceneUpdate:
                 billboard=True,
                 font_size=12.0,
                 scale_invariant=True,
-                color=_color((255, 60, 60)),
-                text=f"plan {k} t={s} agent {int(p.colliding_agent[k])}",
+                color=_color(ROLE_RGB["collision"]),
+                text=f"plan {c.plan} t̄={c.step + 1} agent {c.agent_id}",
             )
         )
     ents.append(
-        SceneEntity(timestamp=st, frame_id=FRAME_ID, id="collisions", spheres=spheres, texts=texts)
+        SceneEntity(
+            timestamp=st,
+            frame_id=FRAME_ID,
+            id="collisions",
+            spheres=spheres,
+            texts=texts,
+            cubes=boxes,
+        )
     )
     return SceneUpdate(entities=ents)
 

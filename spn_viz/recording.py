@@ -32,15 +32,11 @@ from core.fileio import atomic_path
 from core.metrics import Event
 from core.scene import AgentKind, LightState, PolylineKind
 from core.sim import Run
-from spn_viz.ui_geometry import HEIGHT, KIND_RGB, MAP_RGB, expert_rgb
+from spn_viz import look
+from spn_viz.look import HEIGHT, KIND_RGB, LIGHT_RGB, MAP_RGB, ROLE_RGB, expert_rgb
 
 FRAME, SIM_TIME = "frame", "sim_time"
-LIGHT_COLOURS = {
-    LightState.UNKNOWN: (128, 128, 128),
-    LightState.RED: (230, 40, 40),
-    LightState.YELLOW: (240, 200, 40),
-    LightState.GREEN: (40, 200, 70),
-}
+LIGHT_COLOURS = LIGHT_RGB
 EVENT_LEVEL = {
     "error": rr.TextLogLevel.ERROR,
     "warning": rr.TextLogLevel.WARN,
@@ -70,11 +66,7 @@ def _xyz(xy: np.ndarray, z: float, origin: np.ndarray) -> np.ndarray:
     return np.concatenate([xy - origin, np.full((*xy.shape[:-1], 1), z)], -1)
 
 
-def _quat_z(yaw: np.ndarray) -> np.ndarray:
-    """(..., 4) xyzw quaternions of rotations by yaw about +z."""
-    h = np.asarray(yaw) / 2
-    z = np.zeros_like(h)
-    return np.stack([z, z, np.sin(h), np.cos(h)], -1)
+_quat_z = look.quat_xyzw
 
 
 def log_map(rec: rr.RecordingStream, run: Run, origin: np.ndarray) -> None:
@@ -160,7 +152,13 @@ def log_agents(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
 
 
 def log_sdv(
-    rec, run: Run, fr: Frames, origin: np.ndarray, path: str = "/world/sdv", colour=(255, 255, 255)
+    rec,
+    run: Run,
+    fr: Frames,
+    origin: np.ndarray,
+    path: str = "/world/sdv",
+    colour=ROLE_RGB["sdv"],
+    label: str = "SDV",
 ) -> None:
     size = run.scene.sdv.size[0]
     rec.log(
@@ -169,7 +167,7 @@ def log_sdv(
             half_sizes=[[size[0] / 2, size[1] / 2, 0.8]],
             centers=[[0, 0, 0.8]],
             colors=[colour],
-            labels=["SDV"],
+            labels=[label],
         ),
         static=True,
     )
@@ -206,15 +204,17 @@ def log_plans(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
     xy = np.stack([p.plans_xy for p in preds])  # (F, N, T, 2)
     prob = np.stack([p.plan_probs for p in preds])  # (F, N)
     step = np.stack([p.first_collision_step for p in preds])  # (F, N)
-    rel = prob / np.maximum(prob.max(1, keepdims=True), 1e-9)
-    alpha = (60 + 195 * rel).astype(np.uint8)
+    rel = np.stack([look.plan_alpha(pr) for pr in prob])  # (F, N) in [0.35, 1]
+    alpha = (255 * rel).astype(np.uint8)
     colours = np.concatenate(
         [np.broadcast_to(cols, (len(preds), n, 3)), alpha[..., None]], -1
     ).reshape(-1, 4)
     strips = list(_xyz(xy, 0.15, origin).reshape(-1, t, 3))
+    sel_now = run.selected
+    # one label per frame (on the selected plan), so labels never pile up
     labels = [
-        f"{k}: p={p:.2f} t={s}"
-        for pr, st in zip(prob, step)
+        (f"{k}: p={p:.2f} t̄={s + 1 if s < t else '—'}" if k == sel_now[i] else "")
+        for i, (pr, st) in enumerate(zip(prob, step))
         for k, (p, s) in enumerate(zip(pr, st))
     ]
     rec.send_columns(
@@ -223,7 +223,7 @@ def log_plans(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
         columns=rr.LineStrips3D.columns(
             strips=strips,
             colors=colours,
-            radii=(0.05 + 0.25 * rel).reshape(-1),
+            radii=(0.05 + 0.2 * rel).reshape(-1),
             labels=labels,
         ).partition(np.full(len(preds), n)),
     )
@@ -233,9 +233,8 @@ def log_plans(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
         indexes=fr.indexes(),
         columns=rr.LineStrips3D.columns(
             strips=list(_xyz(xy[np.arange(len(preds)), sel], 0.2, origin)),
-            colors=np.concatenate([cols[sel], np.full((len(sel), 1), 255, np.uint8)], 1),
+            colors=np.tile([*ROLE_RGB["selected_plan"], 200], (len(sel), 1)).astype(np.uint8),
             radii=np.full(len(sel), 0.45),
-            labels=[f"selected {k}" for k in sel],
         ).partition(np.ones(len(preds), int)),
     )
 
@@ -249,8 +248,8 @@ def log_predictions(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
         [p.agent_xy.reshape(-1, *p.agent_xy.shape[2:]) for p in preds]
     )  # (S, 30, 2)
     prob = np.concatenate([p.agent_probs.reshape(-1) for p in preds])
-    alpha = (30 + 225 * prob).astype(np.uint8)
-    colours = np.c_[np.tile([250, 120, 220], (len(prob), 1)), alpha].astype(np.uint8)
+    alpha = (255 * (0.2 + 0.8 * prob)).astype(np.uint8)
+    colours = np.c_[np.tile(ROLE_RGB["prediction"], (len(prob), 1)), alpha].astype(np.uint8)
     rec.send_columns(
         "/world/predictions",
         indexes=fr.indexes(),
@@ -265,23 +264,18 @@ def log_predictions(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
 def log_collisions(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
     """A marker at each colliding plan's first collision step, and the agent's predicted box."""
     sc = run.scene
-    order = np.argsort(sc.agents.ids)
     pos, box_c, box_h, box_q, labels, counts = [], [], [], [], [], []
     for p in run.predictions:
-        hit = np.flatnonzero(p.first_collision_step < p.plans_xy.shape[1])
-        counts.append(len(hit))
-        for k in hit:
-            s = int(p.first_collision_step[k])
-            pos.append(p.plans_xy[k, s])
-            aid = int(p.colliding_agent[k])
-            labels.append(f"plan {k}: t={s} ({s * sc.dt:.1f} s) agent {aid}")
-            j = int(np.flatnonzero(p.agent_ids == aid)[0])
-            a = int(order[np.searchsorted(sc.agents.ids, aid, sorter=order)])
-            m = int(np.argmax(p.agent_probs[j]))
-            ts = min(s, p.agent_xy.shape[2] - 1)
-            box_c.append(p.agent_xy[j, m, ts])
-            box_h.append(sc.agents.size[a] / 2)
-            box_q.append(p.agent_yaw[j, m, ts])
+        hits = look.collisions(sc, p)  # exactly the boxes the check used
+        counts.append(len(hits))
+        for c in hits:
+            pos.append(c.sdv_box[:2])
+            labels.append(
+                f"plan {c.plan}: t̄={c.step + 1} ({(c.step + 1) * sc.dt:.1f} s) agent {c.agent_id}"
+            )
+            box_c.append(c.agent_box[:2])
+            box_h.append(c.agent_box[3:5] / 2)
+            box_q.append(c.agent_box[2])
     counts = np.array(counts)
     if counts.sum() == 0:
         # still log empty rows so every frame has its (zero) markers
@@ -297,7 +291,7 @@ def log_collisions(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
         columns=rr.Points3D.columns(
             positions=_xyz(np.array(pos), 0.5, origin),
             radii=np.full(len(pos), 0.6),
-            colors=np.tile([255, 30, 30], (len(pos), 1)).astype(np.uint8),
+            colors=np.tile(ROLE_RGB["collision"], (len(pos), 1)).astype(np.uint8),
             labels=labels,
         ).partition(counts),
     )
@@ -308,7 +302,7 @@ def log_collisions(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
             centers=_xyz(np.array(box_c), 0.8, origin),
             half_sizes=np.c_[np.array(box_h), np.full(len(box_h), 0.8)],
             quaternions=_quat_z(np.array(box_q)),
-            colors=np.tile([255, 30, 30, 120], (len(box_c), 1)).astype(np.uint8),
+            colors=np.tile([*ROLE_RGB["collision"], 120], (len(box_c), 1)).astype(np.uint8),
         ).partition(counts),
     )
 
@@ -319,12 +313,16 @@ def log_metrics(rec, run: Run, fr: Frames) -> None:
     names = [f"expert {k}" for k in range(n)]
     cols = expert_rgb(n)
     for ent, key in (("/metrics/plan_prob", "plan_probs"), ("/metrics/plan_cost", "costs")):
-        rec.log(ent, rr.SeriesLines(names=names, colors=cols), static=True)
-        rec.send_columns(
-            ent,
-            indexes=fr.indexes(),
-            columns=rr.Scalars.columns(scalars=np.stack([getattr(p, key) for p in preds])),
-        )
+        values = np.stack([getattr(p, key) for p in preds])  # (F, N)
+        for k in range(n):  # an entity per expert: the legend lists each by name and colour
+            rec.log(
+                f"{ent}/expert_{k}", rr.SeriesLines(names=names[k], colors=cols[k]), static=True
+            )
+            rec.send_columns(
+                f"{ent}/expert_{k}",
+                indexes=fr.indexes(),
+                columns=rr.Scalars.columns(scalars=values[:, k]),
+            )
     rec.send_columns(
         "/metrics/selected",
         indexes=fr.indexes(),
@@ -355,7 +353,7 @@ def log_events(rec, events: tuple[Event, ...], dt: float) -> None:
 def log_extra_run(rec, name: str, run: Run, origin: np.ndarray, colour) -> None:
     fr = Frames(run.frames, run.scene.dt)
     ent = f"/runs/{entity_name(name)}"
-    log_sdv(rec, run, fr, origin, path=f"{ent}/sdv", colour=colour)
+    log_sdv(rec, run, fr, origin, path=f"{ent}/sdv", colour=colour, label=name)
     sel = run.selected
     xy = np.stack([p.plans_xy[s] for p, s in zip(run.predictions, sel)])
     rec.send_columns(
@@ -379,10 +377,10 @@ def blueprint(extra: list[str]) -> rrb.Blueprint:
         name="top-down, following the SDV",
         origin="/",
         contents=["/world/**", "/runs/**"],
-        eye_controls=rrb.EyeControls3D(
-            position=[-25.0, 0.0, 60.0],
+        eye_controls=rrb.EyeControls3D(  # straight down from 90 m, map north up
+            position=[0.0, 0.0, 90.0],
             look_target=[0.0, 0.0, 0.0],
-            eye_up=[0.0, 0.0, 1.0],
+            eye_up=[0.0, 1.0, 0.0],
             tracking_entity="/world/sdv",
         ),
     )
@@ -395,7 +393,7 @@ def blueprint(extra: list[str]) -> rrb.Blueprint:
         side.insert(2, rrb.TimeSeriesView(name="speed per run (m/s)", origin="/metrics/runs"))
     return rrb.Blueprint(
         rrb.Horizontal(spatial, rrb.Vertical(*side), column_shares=[3, 2]),
-        rrb.TimePanel(timeline=FRAME),
+        rrb.TimePanel(timeline=FRAME, play_state="paused", loop_mode="off"),
         collapse_panels=False,
     )
 
@@ -453,3 +451,58 @@ def record(
         rec.flush()
         rec.disconnect()
     return path
+
+
+def viewer_url(port: int, grpc_port: int) -> str:
+    """The web viewer's address that opens the served recording (not the welcome page)."""
+    from urllib.parse import quote
+
+    return f"http://127.0.0.1:{port}/?url={quote(f'rerun+http://127.0.0.1:{grpc_port}/proxy', safe='')}"
+
+
+def viewer_env() -> dict[str, str]:
+    """The environment for a rerun viewer process with analytics off: its own config folder
+    in which `rerun analytics disable` has been run, so it makes no outbound connection and
+    the user's own rerun config is left alone."""
+    import os
+    import subprocess
+    import tempfile
+
+    env = dict(os.environ, XDG_CONFIG_HOME=tempfile.mkdtemp(prefix="spn-viz-rerun-"))
+    subprocess.run([rerun_exe(), "analytics", "disable"], env=env, capture_output=True, check=False)
+    return env
+
+
+def rerun_exe() -> str:
+    import shutil
+    import sys
+
+    return shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+
+
+def open_viewer(path: Path, serve: bool, port: int = 9090, grpc_port: int = 9876) -> None:
+    """Open `path` in the native viewer, or serve the web viewer on 127.0.0.1 (blocking until
+    Ctrl-C) and print the URL that opens the recording."""
+    import subprocess
+
+    from core.errors import SpnVizError
+
+    env = viewer_env()
+    if not serve:
+        subprocess.Popen([rerun_exe(), str(path)], env=env)
+        return
+    cmd = [
+        rerun_exe(),
+        "--serve-web",
+        "--bind",
+        "127.0.0.1",
+        "--web-viewer-port",
+        str(port),
+        "--port",
+        str(grpc_port),
+        str(path),
+    ]
+    print(f"open {viewer_url(port, grpc_port)} (Ctrl-C to stop)", flush=True)
+    done = subprocess.run(cmd, env=env)
+    if done.returncode not in (0, -2, 130):  # Ctrl-C is how a user stops it
+        raise SpnVizError(f"rerun --serve-web exited with code {done.returncode}")

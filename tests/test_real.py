@@ -187,6 +187,7 @@ def test_export_run_for_foxglove(tmp_path):
                     "collisions",
                 } <= ids
                 plans = next(e for e in decoded.entities if e.id == "plans")
-                assert len(plans.lines) == 10 and all(len(ln.points) == 45 for ln in plans.lines)
+                # each plan from the SDV's position, then its 45 steps
+                assert len(plans.lines) == 10 and all(len(ln.points) == 46 for ln in plans.lines)
             n += 1
     assert frames > 100 and n == frames + 1

@@ -5,6 +5,7 @@ too when present. Each test also records a short run of its own.
 """
 
 import dataclasses
+import json
 import shutil
 import subprocess
 import sys
@@ -88,11 +89,45 @@ def test_recording_holds_the_run(short_run, tmp_path):
         "/world/agents",
         "/world/sdv_log",
         "/world/predictions",
-        "/metrics/plan_prob",
+        *(f"/metrics/plan_prob/expert_{k}" for k in range(10)),  # one legend entry each
         "/metrics/sdv/speed",
     ):
         assert e in ents, e
-    assert len(ents) < 40  # a small entity count keeps the viewer fast
+    assert len(ents) < 60  # a small entity count keeps the viewer fast
+
+
+def test_collision_markers_are_the_boxes_the_check_used(short_run, tmp_path):
+    from core.collision import boxes_overlap
+    from spn_viz import look
+
+    path = record(short_run, tmp_path / "run.rrd")
+    markers = _column(path, "/world/collisions/markers", "positions")
+    for p, m in zip(short_run.predictions, markers):
+        hits = look.collisions(short_run.scene, p)
+        assert (0 if m is None else len(m)) == len(hits)
+        for c in hits:  # the pair really overlaps, and the step is the plan's first
+            assert boxes_overlap(c.sdv_box, c.agent_box)
+            assert c.step == p.first_collision_step[c.plan]
+
+
+def test_serve_prints_a_url_that_opens_the_recording():
+    from spn_viz.recording import viewer_url
+
+    url = viewer_url(9090, 9877)
+    assert url == "http://127.0.0.1:9090/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A9877%2Fproxy"
+
+
+def test_viewer_runs_with_analytics_off():
+    import subprocess
+
+    from spn_viz.recording import rerun_exe, viewer_env
+
+    env = viewer_env()
+    out = subprocess.run(
+        [rerun_exe(), "analytics", "details"], env=env, capture_output=True, text=True
+    )
+    cfg = Path(env["XDG_CONFIG_HOME"]) / "rerun" / "analytics.json"
+    assert json.loads(cfg.read_text())["analytics_enabled"] is False, out.stdout
 
 
 def test_events_are_logged(short_run, tmp_path):

@@ -1,0 +1,365 @@
+"""How a run looks: one description shared by every front end (viser, rerun, Foxglove).
+
+Pure numpy, no front-end imports. Each emitter only translates these drawables into its
+own primitives, so a plan's colour, its opacity by probability, the collision marker and
+the boxes the collision check used are decided once, here.
+
+Conventions: positions are world metres (emitters subtract their own origin), yaw in
+radians, colours uint8 RGB, alpha in [0, 1].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.policy import checked_agent_boxes, plan_boxes
+from core.prediction import FramePrediction
+from core.scene import AgentKind, LightState, PolylineKind, Scene
+
+# --- palette ---------------------------------------------------------------------------------
+
+EXPERT_RGB = np.array(
+    [  # Tableau 10: ten hues a person can tell apart, none of them red (red means collision)
+        (31, 119, 180),
+        (255, 127, 14),
+        (44, 160, 44),
+        (148, 103, 189),
+        (140, 86, 75),
+        (227, 119, 194),
+        (188, 189, 34),
+        (23, 190, 207),
+        (255, 187, 120),
+        (174, 199, 232),
+    ],
+    np.uint8,
+)
+KIND_RGB = {
+    AgentKind.UNKNOWN: (150, 150, 150),
+    AgentKind.VEHICLE: (70, 110, 170),
+    AgentKind.PEDESTRIAN: (230, 160, 60),
+    AgentKind.CYCLIST: (90, 180, 120),
+    AgentKind.STATIC: (120, 100, 90),
+}
+MAP_RGB = {
+    PolylineKind.LANE_CENTER: (60, 60, 78),
+    PolylineKind.LANE_BOUNDARY: (125, 125, 125),
+    PolylineKind.ROAD_EDGE: (205, 205, 205),
+    PolylineKind.CROSSWALK: (225, 225, 120),
+    PolylineKind.STOP_LINE: (200, 200, 200),
+    PolylineKind.INTERSECTION: (100, 80, 130),
+}
+LIGHT_RGB = {
+    LightState.UNKNOWN: (110, 110, 110),
+    LightState.RED: (235, 45, 45),
+    LightState.YELLOW: (245, 200, 40),
+    LightState.GREEN: (40, 210, 90),
+}
+ROLE_RGB = {
+    "sdv": (255, 255, 255),
+    "selected_plan": (255, 255, 255),
+    "log_ghost": (160, 160, 160),
+    "compare_ghost": (255, 0, 255),
+    "prediction": (150, 120, 255),
+    "collision": (255, 30, 30),
+    "inspect_sdv": (0, 255, 255),
+    "inspect_agent": (255, 30, 30),
+    "selected_agent": (255, 230, 0),
+}
+LEGEND = {
+    "selected plan": "white underlay, thickest",
+    "plan k": "its expert's colour, opacity by probability",
+    "first collision": "red ring on the plan, red box (the agent as checked)",
+    "agent predictions": "violet, opacity by probability",
+    "logged SDV": "grey, translucent",
+    "compare ghost": "magenta, translucent",
+    "inspector": "cyan SDV box and red agent box at the chosen plan step",
+    "selected agent": "yellow",
+}
+HEIGHT = {
+    AgentKind.VEHICLE: 1.6,
+    AgentKind.PEDESTRIAN: 1.75,
+    AgentKind.CYCLIST: 1.7,
+    AgentKind.STATIC: 1.0,
+    AgentKind.UNKNOWN: 1.5,
+}
+DOT_EVERY_S = 1.0
+
+
+def hex_rgb(rgb) -> str:
+    r, g, b = (int(c) for c in rgb)
+    return f"#{r:02x}{g:02x}{b:02x}"
+
+
+def expert_rgb(n: int) -> np.ndarray:
+    """(n, 3) uint8: expert k's colour everywhere (scene, its row, plots, legend)."""
+    if n <= len(EXPERT_RGB):
+        return EXPERT_RGB[:n].copy()
+    import colorsys
+
+    return np.array(
+        [[int(255 * c) for c in colorsys.hsv_to_rgb(i / n, 0.7, 0.95)] for i in range(n)], np.uint8
+    )
+
+
+def plan_alpha(probs: np.ndarray) -> np.ndarray:
+    """(N,) opacity of each plan: 0.35 for a plan with no weight, 1 for the most probable."""
+    p = np.asarray(probs, np.float64)
+    return 0.35 + 0.65 * p / max(float(p.max(initial=0.0)), 1e-9)
+
+
+def quat_wxyz(yaw) -> np.ndarray:
+    """(..., 4) float32 unit quaternions w, x, y, z of rotations by `yaw` about +z."""
+    h = np.asarray(yaw, np.float64) / 2
+    z = np.zeros_like(h)
+    return np.stack([np.cos(h), z, z, np.sin(h)], -1).astype(np.float32)
+
+
+def quat_xyzw(yaw) -> np.ndarray:
+    """The same rotations as x, y, z, w (rerun's order)."""
+    return quat_wxyz(yaw)[..., [1, 2, 3, 0]]
+
+
+def box_corners(boxes: np.ndarray) -> np.ndarray:
+    """(..., 5) boxes (x, y, yaw, length, width) -> (..., 4, 2) corners, counter-clockwise."""
+    b = np.asarray(boxes, np.float64)
+    c, s = np.cos(b[..., 2]), np.sin(b[..., 2])
+    hl, hw = b[..., 3] / 2, b[..., 4] / 2
+    local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]], np.float64)
+    dx = local[:, 0] * hl[..., None]
+    dy = local[:, 1] * hw[..., None]
+    x = b[..., 0, None] + c[..., None] * dx - s[..., None] * dy
+    y = b[..., 1, None] + s[..., None] * dx + c[..., None] * dy
+    return np.stack([x, y], -1)
+
+
+def heading_cue(boxes: np.ndarray) -> np.ndarray:
+    """(K, 5) boxes -> (K, 3, 2) a chevron on each box's front half: which way it faces."""
+    b = np.asarray(boxes, np.float64).reshape(-1, 5)
+    c, s = np.cos(b[:, 2]), np.sin(b[:, 2])
+    hl, hw = b[:, 3] / 2, b[:, 4] / 2
+    local = np.stack(
+        [
+            np.stack([0.1 * hl, 0.7 * hw], -1),
+            np.stack([0.9 * hl, 0 * hw], -1),
+            np.stack([0.1 * hl, -0.7 * hw], -1),
+        ],
+        1,
+    )  # (K, 3, 2)
+    x = b[:, 0, None] + c[:, None] * local[..., 0] - s[:, None] * local[..., 1]
+    y = b[:, 1, None] + s[:, None] * local[..., 0] + c[:, None] * local[..., 1]
+    return np.stack([x, y], -1)
+
+
+# --- plans and their collisions -------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Collision:
+    """Plan `plan`'s first predicted collision: the step index into its 45 steps, the agent,
+    and the two boxes (x, y, yaw, length, width) that the check found overlapping."""
+
+    plan: int
+    step: int
+    agent_id: int
+    sdv_box: np.ndarray
+    agent_box: np.ndarray
+
+
+def collisions(scene: Scene, pred: FramePrediction) -> tuple[Collision, ...]:
+    """One `Collision` per plan that has one, with exactly the boxes the policy checked
+    (agents past their 30 predicted steps extended at constant velocity)."""
+    steps, agents = pred.first_collision_step, pred.colliding_agent
+    if steps is None or agents is None:
+        return ()
+    t = pred.plans_xy.shape[1]
+    hit = np.flatnonzero((steps < t) & (agents >= 0))
+    if not hit.size:
+        return ()
+    sdv = plan_boxes(scene, pred)
+    ag = checked_agent_boxes(scene, pred)
+    out = []
+    for k in hit:
+        s = int(steps[k])
+        j = int(np.flatnonzero(pred.agent_ids == agents[k])[0])
+        out.append(Collision(int(k), s, int(agents[k]), sdv[k, s].copy(), ag[j, s].copy()))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class PlansLook:
+    """The N plans of one frame as drawn.
+
+    xy:       (N, T + 1, 2) each plan from the SDV's current position.
+    rgb:      (N, 3) expert colours; alpha (N,) by probability.
+    selected: the chosen plan's index (-1: none).
+    dots:     (N, D, 2) a dot every `DOT_EVERY_S` along each plan (speed shows as spacing).
+    labels:   (N,) `k: p=0.31 t̄=17` (t̄ the first collision step, 1-based; — when none).
+    collisions: the plans' first collisions, see `Collision`.
+    """
+
+    xy: np.ndarray
+    rgb: np.ndarray
+    alpha: np.ndarray
+    selected: int
+    dots: np.ndarray
+    labels: tuple[str, ...]
+    collisions: tuple[Collision, ...]
+
+
+def plans_look(scene: Scene, pred: FramePrediction, start_xy: np.ndarray) -> PlansLook:
+    n, t = pred.plans_xy.shape[:2]
+    start = np.broadcast_to(np.asarray(start_xy, np.float64)[:2], (n, 1, 2))
+    xy = np.concatenate([start, pred.plans_xy], 1)
+    every = max(1, int(round(DOT_EVERY_S / scene.dt)))
+    dots = pred.plans_xy[:, every - 1 :: every]
+    steps = pred.first_collision_step
+    labels = tuple(
+        f"{k}: p={pred.plan_probs[k]:.2f} t̄="
+        + (str(int(steps[k]) + 1) if steps is not None and steps[k] < t else "—")
+        for k in range(n)
+    )
+    return PlansLook(
+        xy=xy,
+        rgb=expert_rgb(n),
+        alpha=plan_alpha(pred.plan_probs),
+        selected=int(pred.selected),
+        dots=dots,
+        labels=labels,
+        collisions=collisions(scene, pred),
+    )
+
+
+@dataclass(frozen=True)
+class PredictionsLook:
+    """Agent predictions that pass the filter: xy (K, T, 2), prob (K,), agent_id (K,),
+    mode (K,); alpha (K,) by probability."""
+
+    xy: np.ndarray
+    prob: np.ndarray
+    agent_id: np.ndarray
+    mode: np.ndarray
+    alpha: np.ndarray
+
+
+def predictions_look(
+    pred: FramePrediction, which: str = "all", floor: float = 0.0
+) -> PredictionsLook:
+    """`which`: "all" modes or the "most probable" per agent; modes below `floor` dropped."""
+    probs = pred.agent_probs
+    if probs.size == 0:
+        z = np.zeros(0)
+        return PredictionsLook(np.zeros((0, 0, 2)), z, z.astype(np.int64), z.astype(np.int64), z)
+    keep = probs >= floor
+    if which == "most probable":
+        keep &= probs == probs.max(1, keepdims=True)
+    ai, mi = np.nonzero(keep)
+    prob = probs[ai, mi]
+    return PredictionsLook(
+        xy=pred.agent_xy[ai, mi],
+        prob=prob,
+        agent_id=pred.agent_ids[ai],
+        mode=mi,
+        alpha=0.2 + 0.8 * prob,
+    )
+
+
+# --- scene pieces -----------------------------------------------------------------------------
+
+
+def light_bars(scene: Scene, frame: int, width: float = 3.2) -> tuple[np.ndarray, np.ndarray]:
+    """(L, 2, 2) a bar across the end of each light-controlled lane, and (L, 3) its colour
+    for the light's state at `frame`."""
+    m, lights = scene.map, scene.lights
+    bars, cols = [], []
+    for row, lane in enumerate(lights.lane_ids):
+        e = np.flatnonzero((m.lane_id == lane) & (m.kind == PolylineKind.LANE_CENTER))
+        if not e.size:
+            continue
+        pts = m.polyline(int(e[0]))
+        end, prev = pts[-1], pts[-2]
+        d = (end - prev) / max(np.linalg.norm(end - prev), 1e-9)
+        n = np.array([-d[1], d[0]]) * width / 2
+        bars.append([end - n, end + n])
+        state = LightState(int(lights.state[row, min(frame, lights.state.shape[1] - 1)]))
+        cols.append(LIGHT_RGB[state])
+    if not bars:
+        return np.zeros((0, 2, 2)), np.zeros((0, 3), np.uint8)
+    return np.array(bars), np.array(cols, np.uint8)
+
+
+def map_polylines(scene: Scene) -> tuple[list[np.ndarray], np.ndarray]:
+    """The map's polylines and (E, 3) their colours by kind."""
+    m = scene.map
+    lines = [m.polyline(e) for e in range(m.num_polylines)]
+    cols = np.array([MAP_RGB[PolylineKind(int(k))] for k in m.kind], np.uint8).reshape(-1, 3)
+    return lines, cols
+
+
+# --- why this plan ------------------------------------------------------------------------------
+
+
+def cost_split(pred: FramePrediction, alpha: float) -> np.ndarray:
+    """(N, 2) the two terms of MinCostCC's cost per plan: −p_i and −α·t̄_i (t̄ in steps,
+    the full horizon when there is no collision)."""
+    t = pred.first_collision_step if pred.first_collision_step is not None else np.zeros(0)
+    return np.stack([-pred.plan_probs, -alpha * t.astype(np.float64)], -1)
+
+
+def alpha_window(pred: FramePrediction, alpha: float) -> tuple[float, float, int, int]:
+    """Over which α MinCostCC keeps today's choice: (lo, hi, plan chosen just below lo, plan
+    chosen just above hi); lo = 0 / hi = inf (and -1) where nothing changes."""
+    p = pred.plan_probs
+    t = pred.first_collision_step.astype(np.float64)
+
+    def choice(a: float) -> int:
+        return int(np.argmin(-p - a * t))
+
+    now = choice(alpha)
+    cross = []
+    for j in range(len(p)):
+        if j != now and t[j] != t[now]:
+            a = (p[j] - p[now]) / (t[now] - t[j])
+            if a >= 0:
+                cross.append(a)
+    lo = max([a for a in cross if a < alpha], default=0.0)
+    hi = min([a for a in cross if a > alpha], default=float("inf"))
+    below = choice(max(lo - 1e-9, 0.0)) if lo > 0 else -1
+    above = choice(hi + 1e-9) if np.isfinite(hi) else -1
+    return lo, hi, below, above
+
+
+def st_curves(pred: FramePrediction, start_xy: np.ndarray, dt: float) -> dict[str, np.ndarray]:
+    """Apollo's ST graph of one frame: each plan's distance travelled (m) against time (s),
+    and the predicted agents that cross the selected plan's path (their most probable
+    trajectory within 2 m of it): for each, the along-path distance at each time it is on
+    the path (NaN when it is not)."""
+    n, t = pred.plans_xy.shape[:2]
+    start = np.broadcast_to(np.asarray(start_xy, np.float64)[:2], (n, 1, 2))
+    xy = np.concatenate([start, pred.plans_xy], 1)
+    s = np.concatenate(
+        [np.zeros((n, 1)), np.cumsum(np.linalg.norm(np.diff(xy, axis=1), axis=-1), 1)], 1
+    )
+    time = np.arange(t + 1) * dt
+    out = {"t": time, "s": s, "agents": np.zeros((0, t + 1)), "agent_ids": np.zeros(0, np.int64)}
+    sel = int(pred.selected) if pred.selected >= 0 else int(np.argmax(pred.plan_probs))
+    path, ps = xy[sel], s[sel]
+    if len(pred.agent_ids) == 0 or ps[-1] < 1.0:
+        return out
+    best = pred.agent_probs.argmax(-1)
+    rows, ids = [], []
+    for a in range(len(pred.agent_ids)):
+        traj = pred.agent_xy[a, best[a]]  # (30, 2)
+        d = np.linalg.norm(traj[:, None] - path[None], axis=-1)  # (30, T + 1)
+        near = d.min(1) < 2.0
+        if not near.any():
+            continue
+        row = np.full(t + 1, np.nan)
+        k = np.arange(1, len(traj) + 1)
+        row[k[near]] = ps[d.argmin(1)[near]]
+        rows.append(row)
+        ids.append(int(pred.agent_ids[a]))
+    if rows:
+        out["agents"], out["agent_ids"] = np.array(rows), np.array(ids, np.int64)
+    return out
