@@ -1,8 +1,11 @@
-"""The web debugger: server-side frame update (target <= 2 ms with 60 agents, 10 plans and
-every prediction), scrub latency in headless Chromium from a slider key press to the redrawn
-scene (<= 100 ms), and `spn-viz demo` from start to a served page (<= 10 s).
+"""The web debugger: server-side frame update (target <= 2 ms with ~70 agents, 10 plans and
+every prediction); scrub latency in headless Chromium, from a key press on the frame slider
+to the redrawn scene, against the floor measured in the same run on the same page (a slider
+whose callback moves one trivial node): target <= 1.3x the floor, and the server's part
+(key press to the scene redrawn on the server) <= 20 ms; `spn-viz demo` from start to a
+served page (<= 10 s).
 
-    python benchmarks/bench_ui.py      (needs Debian's chromium for the browser figure)
+    python benchmarks/bench_ui.py      (needs Debian's chromium for the browser figures)
 """
 
 from __future__ import annotations
@@ -14,66 +17,119 @@ import sys
 import time
 import urllib.request
 
+import numpy as np
 
-def frame_update() -> None:
+CHROMIUM = "/usr/bin/chromium"
+RAF = "() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))"
+
+
+def main() -> None:
+    from playwright.sync_api import sync_playwright
+
     from spn_viz.ui import serve
 
     app = serve({"busy": "synth:33?family=curved_road"}, None, port=8870, block=False)
-    app.pred_floor.value = 0.0  # every mode of every predicted agent
-    time.sleep(0.3)
-    idx = range(20, 220)
-    boxes = [int(app.run.agents_valid[:, i].sum()) for i in idx]
-    preds = [app.run.predictions[i].agent_xy.shape[0] * 5 for i in idx]
-    ts = [app.render(i) for i in idx]
-    ms = statistics.median(ts)
-    print(
-        f"ui: server-side frame update, {statistics.median(boxes):.0f} agent boxes, 10 plans, "
-        f"{statistics.median(preds):.0f} predicted trajectories: {ms:.2f} ms median; target <= 2 ms: "
-        f"{'PASS' if ms <= 2 else 'FAIL'}"
-    )
-    browser_scrub(app)
+    if not os.path.exists(CHROMIUM):
+        print("ui: skipped (no /usr/bin/chromium; a session needs a browser tab)")
+        return
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(
+            executable_path=CHROMIUM, args=["--no-sandbox", "--use-gl=swiftshader"]
+        )
+        page = b.new_page(viewport={"width": 1600, "height": 1000})
+        page.goto(f"http://127.0.0.1:{app.server.get_port()}")
+        (s,) = app.wait_for_sessions(1)
+        while s.state.run is None or s.last_update_ms == 0:
+            time.sleep(0.1)
+        page.wait_for_selector("text=Frame", timeout=30000)
+        time.sleep(2.0)
+        frame_update(s, page)
+        s.agents.floor.value = 0.05
+        scrub(s, page)
+        b.close()
     app.server.stop()
 
 
-def browser_scrub(app) -> None:
-    chromium = "/usr/bin/chromium"
-    if not os.path.exists(chromium):
-        print("ui: scrub latency: skipped (no /usr/bin/chromium)")
-        return
-    from playwright.sync_api import sync_playwright
+def frame_update(s, page) -> None:
+    """The server's time to update a frame, with the page frozen (Chrome DevTools Protocol)
+    so that the browser's software rendering does not share the 2 cores meanwhile."""
+    s.agents.floor.value = 0.0  # every mode of every predicted agent
+    time.sleep(0.5)
+    cdp = page.context.new_cdp_session(page)
+    cdp.send("Page.setWebLifecycleState", {"state": "frozen"})
+    time.sleep(0.3)
+    run = s.state.run
+    frames = [int(f) for f in run.frames[10:210]]
+    boxes = [int(run.agents_valid[:, s.state.index()].sum())]
+    ts = []
+    for f in frames:
+        ts.append(s.render(f))
+        boxes.append(int(run.agents_valid[:, int(f - run.frames[0])].sum()))
+    cdp.send("Page.setWebLifecycleState", {"state": "active"})
+    settle(page)  # the page works through the updates it missed while frozen
+    ms = statistics.median(ts)
+    preds = statistics.median(p.agent_probs.size for p in run.predictions)
+    print(
+        f"ui: server-side frame update, {statistics.median(boxes):.0f} agent boxes, 10 plans, "
+        f"{preds:.0f} predicted trajectories: {ms:.2f} ms median; target <= 2 ms: "
+        f"{'PASS' if ms <= 2 else 'FAIL'}"
+    )
 
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(
-            executable_path=chromium, args=["--no-sandbox", "--use-gl=swiftshader"]
-        )
-        page = b.new_page(viewport={"width": 1400, "height": 900})
-        page.goto(f"http://127.0.0.1:{app.server.get_port()}")
-        page.wait_for_selector("text=Frame", timeout=30000)
-        time.sleep(2.0)
-        slider = page.get_by_role("slider").first
+
+def settle(page, timeout_s: float = 60.0) -> None:
+    """Wait until the page paints two frames quickly three times running."""
+    t0, quick = time.perf_counter(), 0
+    while quick < 3 and time.perf_counter() - t0 < timeout_s:
+        t = time.perf_counter()
+        page.evaluate(RAF)
+        quick = quick + 1 if time.perf_counter() - t < 0.1 else 0
+        time.sleep(0.1)
+
+
+def scrub(s, page) -> None:
+    # the floor: a slider on the same page whose callback moves one trivial node
+    node = s.client.scene.add_point_cloud(
+        "/bench_floor", np.zeros((1, 3), np.float32), np.zeros((1, 3), np.uint8), point_size=0.1
+    )
+    done = {"v": -1, "ms": 0.0}
+    floor = s.client.gui.add_slider("bench floor", min=0, max=1000, step=1, initial_value=0)
+
+    def moved(_):
+        t = time.perf_counter()
+        node.points = np.array([[float(floor.value) * 1e-3, 0.0, 0.0]], np.float32)
+        done["ms"] = (time.perf_counter() - t) * 1e3
+        done["v"] = int(floor.value)
+
+    floor.on_update(moved)
+    settle(page)
+    sliders = page.get_by_role("slider")
+    frame_slider, floor_slider = sliders.first, sliders.last
+
+    def measure(slider, want_fn, done_fn, n=30):
         slider.focus()
-        raf = "() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)))"
-        lat, srv, idle = [], [], []
-        for _ in range(30):
-            want = app.view.frame + 1
+        lat, srv = [], []
+        for _ in range(n):
+            want = want_fn()
             t0 = time.perf_counter()
             page.keyboard.press("ArrowRight")
-            while app.view.frame != want and time.perf_counter() - t0 < 2:
-                time.sleep(0.001)
+            while not done_fn(want) and time.perf_counter() - t0 < 3:
+                time.sleep(0.0005)
             t1 = time.perf_counter()
-            page.evaluate(raf)  # two animation frames: the client applied the update and painted
+            page.evaluate(RAF)  # two animation frames: the update applied and painted
             lat.append((time.perf_counter() - t0) * 1e3)
             srv.append((t1 - t0) * 1e3)
-            time.sleep(0.3)
-            t2 = time.perf_counter()
-            page.evaluate(raf)  # the same with nothing new: the page's own paint time
-            idle.append((time.perf_counter() - t2) * 1e3)
-        b.close()
-    ms = statistics.median(lat)
+            time.sleep(0.25)
+        return statistics.median(lat), statistics.median(srv)
+
+    s.top.follow_cb.value = True
+    lat, srv = measure(frame_slider, lambda: s.state.frame + 1, lambda w: s.rendered[0] == w)
+    flat, fsrv = measure(floor_slider, lambda: done["v"] + 1, lambda w: done["v"] == w)
+    ratio = lat / flat
     print(
-        f"ui: scrub latency in headless Chromium (key press to redrawn scene): {ms:.0f} ms median "
-        f"(key press to server redraw {statistics.median(srv):.0f} ms; two idle animation frames "
-        f"alone {statistics.median(idle):.0f} ms); target <= 100 ms: {'PASS' if ms <= 100 else 'FAIL'}"
+        f"ui: scrub latency in headless Chromium, key press to redrawn scene: {lat:.0f} ms median "
+        f"(server part {srv:.1f} ms); floor on the same page (one trivial node): {flat:.0f} ms "
+        f"(server part {fsrv:.1f} ms); ratio {ratio:.2f}; targets <= 1.3x the floor and server "
+        f"part <= 20 ms: {'PASS' if ratio <= 1.3 and srv <= 20 else 'FAIL'}"
     )
 
 
@@ -105,6 +161,6 @@ def demo_start() -> None:
 
 
 if __name__ == "__main__":
-    frame_update()
+    main()
     if "--no-demo" not in sys.argv:
         demo_start()

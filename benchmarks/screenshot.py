@@ -1,4 +1,6 @@
-"""Take the README's screenshot of the debugger (docs/demo.png) in headless Chromium.
+"""Take the README's screenshots of the debugger in headless Chromium (software WebGL):
+docs/demo.png (the default view), docs/ui-inspector.png (a plan's first collision in the
+collision inspector, with the ST graph) and docs/ui-why.png (why this plan: the cost split).
 
 python benchmarks/screenshot.py
 """
@@ -8,30 +10,68 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
+
 from spn_viz.ui import default_scenes, serve
+
+DOCS = Path(__file__).resolve().parents[1] / "docs"
+
+
+def settle(page, s, seconds: float = 2.5) -> None:
+    s.redraw()
+    time.sleep(seconds)
 
 
 def main() -> None:
     from playwright.sync_api import sync_playwright
 
     app = serve(default_scenes(), None, port=8890, block=False)
-    app.frame_slider.value = 60
-    time.sleep(0.5)
-    out = Path(__file__).resolve().parents[1] / "docs" / "demo.png"
     with sync_playwright() as pw:
         b = pw.chromium.launch(
             executable_path="/usr/bin/chromium", args=["--no-sandbox", "--use-gl=swiftshader"]
         )
-        page = b.new_page(viewport={"width": 1500, "height": 950})
+        page = b.new_page(viewport={"width": 1600, "height": 1000})
         page.goto(f"http://127.0.0.1:{app.server.get_port()}")
-        page.wait_for_selector("text=Frame", timeout=30000)
-        time.sleep(3.0)
-        app.request_frame(60)
-        time.sleep(2.0)
-        page.screenshot(path=str(out))
+        (s,) = app.wait_for_sessions(1)
+        while s.state.run is None or s.last_update_ms == 0:
+            time.sleep(0.1)
+        # the curved road with parked cars: plans that collide
+        page.get_by_role("combobox", name="Scene").click()
+        page.get_by_role("option", name="synth:7 (curved_road)", exact=True).click()
+        while s.state.run is None or not s.state.run.scene.id.endswith("curved_road"):
+            time.sleep(0.1)
+        run = s.state.run
+        i = next(
+            (k for k, p in enumerate(run.predictions) if (p.first_collision_step < 45).sum() >= 3),
+            12,
+        )
+        s.set_frame(int(run.frames[i]))
+        page.mouse.click(700, 500)
+        settle(page, s, 4.0)
+        page.screenshot(path=str(DOCS / "demo.png"))
+        pred = run.predictions[i]
+        hit = np.flatnonzero(pred.first_collision_step < 45)
+        k = int(pred.selected) if pred.selected in hit else int(hit[0])
+        page.get_by_role("tab", name="Inspect").click()
+        page.get_by_role("combobox", name="Plan").click()
+        page.get_by_role("option", name=str(k), exact=True).click()
+        page.get_by_role("button", name="Frame the collision").click()
+        settle(page, s, 4.0)
+        page.mouse.move(1400, 800)
+        page.mouse.wheel(0, 500)  # down to the ST graph
+        time.sleep(1.5)
+        page.screenshot(path=str(DOCS / "ui-inspector.png"))
+        page.mouse.wheel(0, -2000)
+        page.get_by_role("tab", name="Plans").click()
+        s.top.follow_cb.value = True
+        settle(page, s, 4.0)
+        page.mouse.move(1400, 800)
+        page.mouse.wheel(0, 900)  # the panel's cost split, below the experts' table
+        time.sleep(1.5)
+        page.screenshot(path=str(DOCS / "ui-why.png"))
         b.close()
     app.server.stop()
-    print(f"wrote {out}")
+    print(f"wrote {DOCS / 'demo.png'}, {DOCS / 'ui-inspector.png'}, {DOCS / 'ui-why.png'}")
 
 
 if __name__ == "__main__":

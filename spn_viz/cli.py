@@ -536,6 +536,9 @@ def serve_cmd(
         str, typer.Option("--host", help="address to bind (default loopback only)")
     ] = "127.0.0.1",
     port: Annotated[int, typer.Option("--port", help="port (the next free one if taken)")] = 8080,
+    out_dir: Annotated[
+        Path, typer.Option("--out-dir", help="where the Export tab writes on the server")
+    ] = Path("recordings"),
 ) -> None:
     """Serve the web debugger."""
     from core.sources import load_scene
@@ -548,7 +551,10 @@ def serve_cmd(
     scenes = scenes_from(list(scene or []), scenes_dir)
     for uri in scenes.values():
         load_scene(uri)  # every scene must load before we serve
-    serve(scenes, _checkpoint_arg(checkpoint), host=host, port=port)
+    from core.fileio import output_dir
+
+    output_dir(out_dir)
+    serve(scenes, _checkpoint_arg(checkpoint), host=host, port=port, out_dir=out_dir)
 
 
 @app.command("demo")

@@ -268,11 +268,11 @@ def predictions_look(
 # --- scene pieces -----------------------------------------------------------------------------
 
 
-def light_bars(scene: Scene, frame: int, width: float = 3.2) -> tuple[np.ndarray, np.ndarray]:
-    """(L, 2, 2) a bar across the end of each light-controlled lane, and (L, 3) its colour
-    for the light's state at `frame`."""
+def light_geometry(scene: Scene, width: float = 3.2) -> tuple[np.ndarray, np.ndarray]:
+    """(L, 2, 2) a bar across the end of each light-controlled lane that is in the map, and
+    (L,) its row in `scene.lights`."""
     m, lights = scene.map, scene.lights
-    bars, cols = [], []
+    bars, rows = [], []
     for row, lane in enumerate(lights.lane_ids):
         e = np.flatnonzero((m.lane_id == lane) & (m.kind == PolylineKind.LANE_CENTER))
         if not e.size:
@@ -282,11 +282,26 @@ def light_bars(scene: Scene, frame: int, width: float = 3.2) -> tuple[np.ndarray
         d = (end - prev) / max(np.linalg.norm(end - prev), 1e-9)
         n = np.array([-d[1], d[0]]) * width / 2
         bars.append([end - n, end + n])
-        state = LightState(int(lights.state[row, min(frame, lights.state.shape[1] - 1)]))
-        cols.append(LIGHT_RGB[state])
-    if not bars:
-        return np.zeros((0, 2, 2)), np.zeros((0, 3), np.uint8)
-    return np.array(bars), np.array(cols, np.uint8)
+        rows.append(row)
+    return np.array(bars).reshape(-1, 2, 2), np.array(rows, np.int64)
+
+
+_LIGHT_TABLE = np.array([LIGHT_RGB[s] for s in sorted(LightState)], np.uint8)
+
+
+def light_colours(scene: Scene, rows: np.ndarray, frame: int) -> np.ndarray:
+    """(L, 3) the colour of each bar's light at `frame`."""
+    st = scene.lights.state
+    if not len(rows):
+        return np.zeros((0, 3), np.uint8)
+    return _LIGHT_TABLE[st[rows, min(frame, st.shape[1] - 1)]]
+
+
+def light_bars(scene: Scene, frame: int, width: float = 3.2) -> tuple[np.ndarray, np.ndarray]:
+    """(L, 2, 2) a bar across the end of each light-controlled lane, and (L, 3) its colour
+    for the light's state at `frame`."""
+    bars, rows = light_geometry(scene, width)
+    return bars, light_colours(scene, rows, frame)
 
 
 def map_polylines(scene: Scene) -> tuple[list[np.ndarray], np.ndarray]:

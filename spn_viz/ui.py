@@ -1,10 +1,16 @@
-"""The viser web debugger: scrub scenes, toggle experts, switch policies, inspect collision
-steps, compare policies, and drag agents to ask "what if".
+"""The viser web debugger: why SafePathNet chose its plan, frame by frame.
 
-Everything per frame comes precomputed from a `Run`, so scrubbing runs no model; only the
-what-if gizmo re-predicts (one frame). Scene nodes are batched: one line-segment node per
-stream and one batched mesh for every box, updated through handle properties inside
-`server.atomic()`. Slider updates are coalesced to the latest value by a render thread.
+Every browser tab is a `Session` with its own state (scene, run, frame, camera, toggles),
+its own GUI and its own scene nodes; tabs share only the `Shared` cache of scenes, planners
+and runs (a run is computed once, however many tabs ask for it). A session is made of
+panels (`TopPanel`: scene, run, playback; `PlansPanel`, `InspectPanel`, `AgentsPanel`,
+`EventsPanel`, `PlotsPanel`, `ExportPanel` in tabs) that share the session's state and its
+redraw callback, and a `Renderer` that turns `spn_viz.look`'s drawables into batched viser
+nodes. One numbering everywhere: the scene's frame.
+
+Scrubbing runs no model (everything per frame comes precomputed from a `Run`); the what-if
+gizmo re-predicts one frame. Slider moves are coalesced to the latest by a render thread;
+plots, which resend their data, are refreshed only when scrubbing rests.
 """
 
 from __future__ import annotations
@@ -21,202 +27,459 @@ import viser
 
 from core.fileio import output_file
 from core.metrics import evaluate_run
-from core.policy import apply_policy
+from core.policy import apply_policy, checked_agent_boxes, parse_policy, plan_boxes
 from core.prediction import FramePrediction
-from core.scene import AgentKind, PolylineKind, Scene
+from core.scene import AgentKind, Scene
 from core.sim import Run, simulate
 from core.sources import load_scene
 from core.summary import summarize
-from spn_viz.ui_geometry import (
-    HEIGHT,
-    KIND_RGB,
-    MAP_RGB,
-    expert_rgb,
-    polyline_segments,
-    shade,
-    trajectories_segments,
-    unit_box,
-    wxyz_from_yaw,
-)
+from spn_viz import look
 
-OUTPUT_DIR = Path("recordings")  # exports land here, under names made safe from the scene id
-NOW_SERIES = {"label": "now", "stroke": "white", "width": 0, "points": {"show": True, "size": 8}}
 SPEEDS = {"0.25x": 0.25, "0.5x": 0.5, "1x": 1.0, "2x": 2.0, "4x": 4.0}
 MODE_LABELS = {
     "closed loop": "closed_loop",
     "open loop": "open_loop",
     "reactive": "closed_loop_reactive",
 }
+BACKGROUND = np.array([25, 25, 25], np.float64)
+KIND_TABLE = np.array([look.KIND_RGB[k] for k in sorted(AgentKind)], np.uint8)
+HEIGHT_TABLE = np.array([look.HEIGHT[k] for k in sorted(AgentKind)], np.float64)
+PLAY_BUTTONS = ("start", "-1", "play/pause", "+1", "end")
+REST_S = 0.4  # plots refresh once scrubbing rests this long
+PLOTLY_CONFIG = {"displayModeBar": False}
+MAX_LABELS = 12
+KEYS_JS = """<img src="data:," style="display:none" onerror="
+if (!window.__spnKeys) { window.__spnKeys = true;
+  const click = (t) => { const b = [...document.querySelectorAll('button')]
+      .find(b => b.textContent.trim() === t); if (b) b.click(); };
+  document.addEventListener('keydown', (e) => {
+    const el = document.activeElement;
+    if (el && (el.tagName === 'INPUT' || el.tagName === 'TEXTAREA' || el.isContentEditable
+        || el.getAttribute('role') === 'slider')) return;
+    const map = {' ': 'play/pause', 'ArrowLeft': '-1', 'ArrowRight': '+1', 'Home': 'start',
+                 'End': 'end'};
+    if (map[e.key]) { e.preventDefault(); click(map[e.key]); }
+  });
+}">"""
 
 
-@dataclass
-class View:
-    """What the user asked to see (GUI state that is not a handle value)."""
-
-    frame: int = 0
-    selected_agent: int = -1  # agent id highlighted (from an event or the what-if picker)
-    whatif: FramePrediction | None = None  # re-predicted current frame, while dragging
-    whatif_scene: Scene | None = None
-    whatif_sdv: np.ndarray | None = None
+def _blend(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Opacity on a line node without per-segment alpha: blend towards the background."""
+    a = np.asarray(alpha, np.float64)[..., None]
+    return (BACKGROUND + (rgb.astype(np.float64) - BACKGROUND) * a).astype(np.uint8)
 
 
-class Debugger:
-    """One viser server's app state and GUI. Thread-safe: callbacks take `self.lock`."""
+def _segments(lines: np.ndarray, z: float) -> np.ndarray:
+    """(K, P, 2) polylines -> (K * (P - 1), 2, 3) segments at height z."""
+    lines = np.asarray(lines, np.float64)
+    if lines.ndim != 3 or lines.shape[0] == 0 or lines.shape[1] < 2:
+        return np.zeros((0, 2, 3), np.float32)
+    seg = np.stack([lines[:, :-1], lines[:, 1:]], 2).reshape(-1, 2, 2)
+    return np.concatenate([seg, np.full((len(seg), 2, 1), z)], -1).astype(np.float32)
+
+
+def _polyline_segments(lines: list[np.ndarray], z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ragged polylines -> (S, 2, 3) segments and (S,) the polyline index of each."""
+    segs, owner = [], []
+    for i, p in enumerate(lines):
+        if len(p) >= 2:
+            segs.append(np.stack([p[:-1], p[1:]], 1))
+            owner.append(np.full(len(p) - 1, i))
+    if not segs:
+        return np.zeros((0, 2, 3), np.float32), np.zeros(0, np.int64)
+    s = np.concatenate(segs)
+    return (
+        np.concatenate([s, np.full((*s.shape[:2], 1), z)], -1).astype(np.float32),
+        np.concatenate(owner),
+    )
+
+
+def _outline(boxes: np.ndarray, z: float) -> np.ndarray:
+    """(K, 5) boxes -> (4 K, 2, 3) their outlines as segments."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 5)
+    if not len(boxes):
+        return np.zeros((0, 2, 3), np.float32)
+    c = look.box_corners(boxes)  # (K, 4, 2)
+    closed = np.concatenate([c, c[:, :1]], 1)
+    return _segments(closed, z)
+
+
+def _circle(xy: np.ndarray, r: float, z: float, n: int = 16) -> np.ndarray:
+    a = np.linspace(0, 2 * np.pi, n + 1)
+    ring = np.asarray(xy, np.float64)[:, None] + r * np.stack([np.cos(a), np.sin(a)], -1)[None]
+    return _segments(ring, z)
+
+
+def unit_box() -> tuple[np.ndarray, np.ndarray]:
+    """(8, 3) vertices and (12, 3) faces of a unit cube centred at the origin."""
+    v = np.array(
+        [[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)], np.float32
+    )
+    f = np.array(
+        [[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+         [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]],
+        np.uint32,
+    )  # fmt: skip
+    return v, f
+
+
+# --- what every tab shares --------------------------------------------------------------------
+
+
+class Shared:
+    """The scene list, one planner per policy, and the cache of scenes and runs. A run is
+    computed once per (scene URI, checkpoint, mode, policy); a tab asking for a run another
+    tab is computing waits for it."""
 
     def __init__(
         self,
-        server: viser.ViserServer,
         scenes: dict[str, str],
         planner_for: Callable[[str], object],
         checkpoint_name: str = "pretrained",
+        out_dir: Path = Path("recordings"),
     ):
-        self.server = server
         self.scenes = scenes
         self.planner_for = planner_for
         self.checkpoint_name = checkpoint_name
+        self.out_dir = Path(out_dir)
+        base = planner_for("mincost")
+        self.num_plans = int(base.model.cfg.num_plans)  # the model's, never a literal
+        self.horizon = int(base.model.cfg.sdv_horizon)
+        self._lock = threading.Lock()
+        self._scenes: dict[str, Scene] = {}
+        self._runs: dict[tuple, Run] = {}
+        self._busy: dict[tuple, threading.Event] = {}
+
+    def scene(self, uri: str) -> Scene:
+        with self._lock:
+            hit = self._scenes.get(uri)
+        if hit is None:
+            hit = load_scene(uri)
+            with self._lock:
+                self._scenes[uri] = hit
+        return hit
+
+    def cached_run(self, uri: str, mode: str, policy: str) -> Run | None:
+        with self._lock:
+            return self._runs.get((uri, self.checkpoint_name, mode, policy))
+
+    def run(self, uri: str, mode: str, policy: str, progress=None) -> Run:
+        key = (uri, self.checkpoint_name, mode, policy)
+        while True:
+            with self._lock:
+                if key in self._runs:
+                    return self._runs[key]
+                wait = self._busy.get(key)
+                if wait is None:
+                    self._busy[key] = threading.Event()
+                    break
+            wait.wait()
+        try:
+            scene = self.scene(uri)
+            run = simulate(scene, self.planner_for(policy), mode, progress=progress)
+            run = dataclasses.replace(run, events=evaluate_run(run).events)
+            with self._lock:
+                self._runs[key] = run
+            return run
+        finally:
+            with self._lock:
+                self._busy.pop(key).set()
+
+
+@dataclass
+class State:
+    """One tab's view: what it shows and where it is. `frame` is a scene frame."""
+
+    label: str | None = None
+    uri: str | None = None
+    scene: Scene | None = None
+    run: Run | None = None
+    compare: Run | None = None
+    frame: int = 0
+    selected_agent: int = -1
+    whatif: FramePrediction | None = None
+    whatif_scene: Scene | None = None
+    whatif_sdv: np.ndarray | None = None
+    generation: int = 0  # bumped by every scene / run request; stale results are dropped
+
+    def index(self) -> int:
+        """The run index of `frame`."""
+        f0 = int(self.run.frames[0])
+        return int(np.clip(self.frame - f0, 0, len(self.run.frames) - 1))
+
+    def prediction(self) -> FramePrediction | None:
+        if self.run is None:
+            return None
+        if self.whatif is not None:
+            return self.whatif
+        return self.run.predictions[self.index()]
+
+
+# --- one tab ------------------------------------------------------------------------------------
+
+
+class Session:
+    """One browser tab: its state, its panels, its renderer, its render and play threads."""
+
+    def __init__(self, client: viser.ClientHandle, shared: Shared):
+        self.client, self.shared = client, shared
+        self.state = State()
         self.lock = threading.RLock()
-        self.runs: dict[tuple, Run] = {}
-        self.scene: Scene | None = None
-        self.run: Run | None = None
-        self.compare: Run | None = None
-        self.view = View()
+        self.last_update_ms = 0.0
+        self.rendered: tuple[int, float] = (-1, 0.0)  # (frame, when) of the last render
+        self.slid_at = 0.0  # when the frame slider's last change reached the server
+        self.render_started = 0.0
+        self.alive = True
         self._want: int | None = None
         self._wake = threading.Condition()
-        self._playing = False
-        self.last_update_ms = 0.0
-        self._box_v, self._box_f = unit_box()
-        self._build_gui()
-        self._build_scene_nodes()
+        self.playing = False
+        gui = client.gui
+        gui.configure_theme(control_width="large", dark_mode=True)
+        gui.add_html(KEYS_JS)
+        self.top = TopPanel(self)
+        tabs = gui.add_tab_group()
+        built = {}
+        for name, cls in (
+            ("Plans", PlansPanel),
+            ("Inspect", InspectPanel),
+            ("Agents", AgentsPanel),
+            ("Events", EventsPanel),
+            ("Plots", PlotsPanel),
+            ("Export", ExportPanel),
+        ):
+            tab = tabs.add_tab(name)
+            with tab:
+                built[name] = cls(self, tab)
+        self.plans, self.inspect, self.agents = built["Plans"], built["Inspect"], built["Agents"]
+        self.events, self.plots, self.export = built["Events"], built["Plots"], built["Export"]
+        self.panels = [self.top, self.plans, self.inspect, self.agents, self.events, self.plots]
+        self.renderer = Renderer(self)
         threading.Thread(target=self._render_loop, daemon=True).start()
         threading.Thread(target=self._play_loop, daemon=True).start()
 
-    # --- GUI ------------------------------------------------------------------------
+    # -- threads and errors --
 
-    def _build_gui(self) -> None:
-        g = self.server.gui
-        g.configure_theme(control_width="large", dark_mode=True)
-        with g.add_folder("Scene"):
-            self.scene_dd = g.add_dropdown("Scene", tuple(self.scenes))
+    def spawn(self, fn, *args) -> None:
+        def run():
+            try:
+                fn(*args)
+            except Exception as e:  # shown to the user, never a dead thread in silence
+                self.notify(f"{type(e).__name__}: {e}")
+
+        threading.Thread(target=run, daemon=True).start()
+
+    def notify(self, text: str) -> None:
+        try:
+            self.client.add_notification("spn-viz", text, color="red", auto_close_seconds=8.0)
+        except Exception:  # the tab is gone
+            pass
+
+    def close(self) -> None:
+        self.alive = False
+        self.playing = False
+        with self._wake:
+            self._wake.notify()
+
+    # -- loading and running --
+
+    def load_scene(self, label: str) -> None:
+        """Show the scene `label` and its run for the current mode and policy."""
+        with self.lock:
+            self.state.generation += 1
+            gen = self.state.generation
+            self.state = State(label=label, uri=self.shared.scenes[label], generation=gen)
+        self.top.loading(label)
+        scene = self.shared.scene(self.shared.scenes[label])
+        with self.lock:
+            if gen != self.state.generation:
+                return  # another scene was picked meanwhile
+            self.state.scene = scene
+        self.renderer.draw_map(scene)
+        self.top.scene_loaded(scene)
+        self.run_selected(gen)
+
+    def run_selected(self, gen: int | None = None) -> None:
+        with self.lock:
+            if gen is None:
+                self.state.generation += 1
+                gen = self.state.generation
+            uri, scene = self.state.uri, self.state.scene
+        if scene is None:
+            return
+        mode, policy = self.top.mode(), self.top.policy()
+        t0 = time.perf_counter()
+        self.top.computing(mode, policy)
+        run = self.shared.run(uri, mode, policy, progress=self.top.progress_tick(scene, gen))
+        with self.lock:
+            if gen != self.state.generation or self.state.uri != uri:
+                return  # the user asked for something else meanwhile: drop this result
+            first = self.state.run is None
+            self.state.run = run
+            self.state.whatif = self.state.whatif_scene = self.state.whatif_sdv = None
+            lo, hi = int(run.frames[0]), int(run.frames[-1])
+            self.state.frame = lo if first else int(np.clip(self.state.frame, lo, hi))
+            self.state.compare = None
+        for p in self.panels:
+            p.on_run(run, time.perf_counter() - t0)
+        self.agents.update_compare()
+        self.redraw()
+        self.spawn(self.renderer.prepare, run, gen)
+
+    # -- frames --
+
+    def set_frame(self, frame: int) -> None:
+        """Go to scene frame `frame` (clamped to the run) and redraw."""
+        run = self.state.run
+        if run is None:
+            return
+        frame = int(np.clip(frame, run.frames[0], run.frames[-1]))
+        self.top.frame_slider.value = frame  # fires the slider's callback, which redraws
+
+    def redraw(self, frame: int | None = None) -> None:
+        with self._wake:
+            self._want = self.state.frame if frame is None else frame
+            self._wake.notify()
+
+    def _render_loop(self) -> None:
+        rested = True
+        while self.alive:
+            with self._wake:
+                if self._want is None and not rested:
+                    self._wake.wait(timeout=REST_S)
+                    if self._want is None:
+                        rested = True
+                        self._safely(self._at_rest)
+                        continue
+                while self._want is None and self.alive:
+                    self._wake.wait()
+                want, self._want = self._want, None
+            if want is None:
+                continue
+            self._safely(self.render, want)
+            rested = False
+
+    def _safely(self, fn, *args) -> None:
+        try:
+            fn(*args)
+        except Exception as e:  # keep drawing later frames
+            self.notify(f"{fn.__name__}: {type(e).__name__}: {e}")
+
+    def _at_rest(self) -> None:
+        with self.lock:
+            st = self.state
+            if st.run is None:
+                return
+            pred = st.prediction()
+        self.plots.on_rest(st)
+        self.plans.on_rest(st, pred)
+        self.inspect.on_rest(st, pred)
+
+    def render(self, frame: int) -> float:
+        """Draw scene frame `frame`; returns the server-side time taken (ms)."""
+        t0 = self.render_started = time.perf_counter()
+        with self.lock:
+            st = self.state
+            if st.run is None or not self.alive:
+                return 0.0
+            st.frame = int(np.clip(frame, st.run.frames[0], st.run.frames[-1]))
+            pred = st.prediction()
+        self.renderer.render(st, pred)
+        self.plans.on_frame(st, pred)
+        self.inspect.on_frame(st, pred)
+        self.last_update_ms = (time.perf_counter() - t0) * 1e3
+        self.rendered = (st.frame, time.perf_counter())
+        return self.last_update_ms
+
+    def _play_loop(self) -> None:
+        while self.alive:
+            time.sleep(0.1 / SPEEDS.get(self.top.speed_dd.value, 1.0))
+            run = self.state.run
+            if self.playing and run is not None:
+                if self.state.frame >= int(run.frames[-1]):
+                    self.playing = False
+                else:
+                    self.set_frame(self.state.frame + 1)
+
+
+# --- panels -----------------------------------------------------------------------------------
+
+
+class Panel:
+    """A group of controls of one session; `container` is where it adds elements later
+    (its tab), as GUI calls from other threads have no container of their own."""
+
+    def __init__(self, session: Session, container=None):
+        self.s = session
+        self.gui = session.client.gui
+        self.container = container
+
+    def on_run(self, run: Run, seconds: float) -> None:
+        pass
+
+
+class TopPanel(Panel):
+    """Always visible: the scene, the run (mode, policy), and playback."""
+
+    def __init__(self, session: Session):
+        super().__init__(session)
+        g = self.gui
+        labels = tuple(session.shared.scenes)
+        with g.add_folder("Scene and run"):
+            self.scene_dd = g.add_dropdown("Scene", labels)
             self.scene_md = g.add_markdown("")
-        with g.add_folder("Run"):
             self.mode_dd = g.add_dropdown("Mode", tuple(MODE_LABELS), initial_value="closed loop")
             self.policy_dd = g.add_dropdown(
                 "Policy", ("MinCostCC", "MinCost", "fixed expert"), initial_value="MinCostCC"
             )
-            self.alpha_num = g.add_number("MinCostCC alpha", 0.05, min=0.0, max=10.0, step=0.01)
-            self.expert_num = g.add_number("Fixed expert k", 0, min=0, max=9, step=1)
+            self.alpha_num = g.add_number("MinCostCC α", 0.05, min=0.0, max=10.0, step=0.01)
+            self.expert_num = g.add_number(
+                "Expert k", 0, min=0, max=session.shared.num_plans - 1, step=1, visible=False
+            )
             self.run_btn = g.add_button("Run", icon=viser.Icon.PLAYER_PLAY)
             self.progress = g.add_progress_bar(0.0, visible=False)
             self.run_md = g.add_markdown("")
-        with g.add_folder("Playback"):
-            self.frame_slider = g.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
-            self.play_btns = g.add_button_group(
-                "Play", ("play", "pause", "-1", "+1", "start", "end")
-            )
+        self.playback = g.add_folder("Playback")
+        self.frame_slider = self._slider(0, 1, 0, None)
+        with self.playback:
+            self.play_btns = g.add_button_group("Play", PLAY_BUTTONS)
             self.speed_dd = g.add_dropdown("Speed", tuple(SPEEDS), initial_value="1x")
-            self.follow_cb = g.add_checkbox("Camera follows the SDV", True)
-        with g.add_folder("Experts"):
-            self.expert_btns = g.add_button_group("Show", ("all", "none", "top 3"))
-            self.expert_cb, self.expert_md = [], []
-            for k in range(10):
-                self.expert_cb.append(g.add_checkbox(f"expert {k}", True))
-                self.expert_md.append(g.add_markdown(""))
-        with g.add_folder("Collision inspector"):
-            self.insp_plan = g.add_dropdown(
-                "Plan", tuple(str(k) for k in range(10)), initial_value="0"
-            )
-            self.insp_step = g.add_slider("Plan step", min=0, max=44, step=1, initial_value=0)
-            self.insp_md = g.add_markdown("")
-        with g.add_folder("Agent predictions"):
-            self.pred_cb = g.add_checkbox("Show predictions", True)
-            self.pred_dd = g.add_dropdown("Modes", ("most probable", "all"), initial_value="all")
-            self.pred_floor = g.add_slider(
-                "Probability floor", min=0.0, max=1.0, step=0.05, initial_value=0.05
-            )
-        with g.add_folder("Events"):
-            self.events_md = g.add_markdown("")
-            self.event_btns: list = []
-            self.events_folder = g.add_folder("Jump to", expand_by_default=True)
-        with g.add_folder("Compare"):
-            self.compare_dd = g.add_dropdown(
-                "Ghost policy", ("none", "MinCost", "MinCostCC"), initial_value="none"
-            )
-            self.compare_md = g.add_markdown("")
-        with g.add_folder("What-if"):
-            self.whatif_dd = g.add_dropdown("Drag", ("off", "SDV"), initial_value="off")
-            self.whatif_reset = g.add_button("Reset", icon=viser.Icon.REFRESH)
-            self.whatif_md = g.add_markdown("")
-        with g.add_folder("Plots"):
-            self.prob_plot = None
-            self.speed_plot = None
-            self._plots_folder = g.add_folder("Over the run", expand_by_default=True)
-        with g.add_folder("Export"):
-            self.export_rrd = g.add_button("Run as rerun recording")
-            self.export_mcap = g.add_button("Scene as MCAP")
-            self.export_md = g.add_markdown("")
-
-        self.scene_dd.on_update(lambda _: self._spawn(self.load_selected_scene))
-        self.run_btn.on_click(lambda _: self._spawn(self.run_selected))
-        self.frame_slider.on_update(lambda _: self.request_frame(int(self.frame_slider.value)))
+            self.follow_cb = g.add_checkbox("Follow the SDV", True)
+            self.fit_btn = g.add_button("Frame the collision", icon=viser.Icon.FOCUS_2)
+            self.keys_md = g.add_markdown("keys: space play/pause, ←/→ step, Home/End")
+        s = session
+        self.scene_dd.on_update(lambda _: s.spawn(s.load_scene, self.scene_dd.value))
+        self.run_btn.on_click(lambda _: s.spawn(s.run_selected))
+        self.policy_dd.on_update(lambda _: self._policy_fields())
         self.play_btns.on_click(lambda e: self._playback(e.target.value))
-        self.expert_btns.on_click(lambda e: self._experts_preset(e.target.value))
-        for cb in self.expert_cb:
-            cb.on_update(lambda _: self.request_frame(self.view.frame))
-        for h in (self.insp_plan, self.insp_step, self.pred_cb, self.pred_dd, self.pred_floor):
-            h.on_update(lambda _: self.request_frame(self.view.frame))
-        self.insp_plan.on_update(lambda _: self._inspect_default_step())
-        self.compare_dd.on_update(lambda _: self._spawn(self.update_compare))
-        self.whatif_dd.on_update(lambda _: self._whatif_target())
-        self.whatif_reset.on_click(lambda _: self.reset_whatif())
-        self.export_rrd.on_click(lambda _: self._spawn(self.export_recording))
-        self.export_mcap.on_click(lambda _: self._spawn(self.export_scene))
+        self.fit_btn.on_click(lambda _: s.renderer.frame_collision())
+        self.follow_cb.on_update(lambda _: s.redraw())
 
-    def _build_scene_nodes(self) -> None:
-        s = self.server.scene
-        s.set_up_direction("+z")
-        empty = np.zeros((0, 2, 3), np.float32)
-        self.map_node = s.add_line_segments(
-            "/map", empty, (0, 0, 0), thickness=1.5, thickness_units="screen"
-        )
-        self.plans_node = s.add_line_segments(
-            "/plans", empty, (0, 0, 0), thickness=3.0, thickness_units="screen"
-        )
-        self.selected_node = s.add_line_segments(
-            "/plans_selected", empty, (255, 255, 255), thickness=7.0, thickness_units="screen"
-        )
-        self.pred_node = s.add_line_segments(
-            "/predictions", empty, (0, 0, 0), thickness=1.5, thickness_units="screen"
-        )
-        self.boxes = s.add_batched_meshes_simple(
-            "/boxes",
-            self._box_v,
-            self._box_f,
-            batched_wxyzs=np.zeros((0, 4), np.float32),
-            batched_positions=np.zeros((0, 3), np.float32),
-            batched_scales=np.zeros((0, 3), np.float32),
-            batched_colors=np.zeros((0, 3), np.uint8),
-            batched_opacities=np.zeros(0, np.float32),
-            lod="off",
-            cast_shadow=False,
-            receive_shadow=False,
-        )
-        self.gizmo = None
+    def _slider(self, lo: int, hi: int, value: int, marks):
+        """The frame slider (scene frames), with the run's events as marks on the timeline."""
+        old = getattr(self, "frame_slider", None)
+        order = old.order if old is not None else None
+        if old is not None:
+            old.remove()
+        with self.playback:
+            h = self.gui.add_slider(
+                "Frame", min=lo, max=hi, step=1, initial_value=value, marks=marks, order=order
+            )
+        h.on_update(lambda _: self._slid())
+        return h
 
-    # --- loading and running --------------------------------------------------------------
+    def _policy_fields(self) -> None:
+        self.alpha_num.visible = self.policy_dd.value == "MinCostCC"
+        self.expert_num.visible = self.policy_dd.value == "fixed expert"
 
-    def _spawn(self, fn) -> None:
-        threading.Thread(target=self._guard(fn), daemon=True).start()
+    def _slid(self) -> None:
+        self.s.slid_at = time.perf_counter()
+        self.s.state.frame = int(self.frame_slider.value)
+        self.s.redraw(int(self.frame_slider.value))
 
-    def _guard(self, fn):
-        def run():
-            try:
-                fn()
-            except Exception as e:  # shown to the user, never a dead thread in silence
-                self.server.add_notification("spn-viz", f"{type(e).__name__}: {e}", color="red")
+    def mode(self) -> str:
+        return MODE_LABELS[self.mode_dd.value]
 
-        return run
-
-    def policy_name(self) -> str:
+    def policy(self) -> str:
         p = self.policy_dd.value
         if p == "MinCost":
             return "mincost"
@@ -224,257 +487,336 @@ class Debugger:
             return f"fixed:{int(self.expert_num.value)}"
         return f"mincostcc:{float(self.alpha_num.value):g}"
 
-    def load_selected_scene(self) -> None:
-        uri = self.scenes[self.scene_dd.value]
-        scene = load_scene(uri)
-        with self.lock:
-            self.scene = scene
-            self.run = None
-            self.compare = None
-            self.view = View()
-            self._draw_map()
-            info = summarize(scene)
-            kinds = ", ".join(f"{k} {v}" for k, v in info["agent_kinds"].items() if v)
-            empty_map = " **(this scene has no map)**" if scene.map.num_polylines == 0 else ""
-            self.scene_md.content = (
-                f"`{scene.id}` ({scene.source}): {info['duration_s']:.1f} s, "
-                f"{info['num_agents']} agents ({kinds}){empty_map}"
-            )
-        self.run_selected()
+    def loading(self, label: str) -> None:
+        self.scene_md.content = f"loading **{label}** …"
+        self.run_md.content = ""
+        self.s.playing = False
 
-    def get_run(self, scene: Scene, uri: str, mode: str, policy: str) -> Run:
-        """A cached run per (scene, checkpoint, mode, policy)."""
-        key = (uri, self.checkpoint_name, mode, policy)
-        hit = self.runs.get(key)
-        if hit is not None:
-            return hit
-        planner = self.planner_for(policy)
-        total = scene.num_frames
-        self.progress.visible = True
-        self.progress.value = 0.0
-        done = [0]
+    def scene_loaded(self, scene: Scene) -> None:
+        info = summarize(scene)
+        kinds = ", ".join(f"{k} {v}" for k, v in info["agent_kinds"].items() if v)
+        empty = " **(no map in this scene)**" if scene.map.num_polylines == 0 else ""
+        self.scene_md.content = (
+            f"`{scene.id}` ({scene.source}): {info['duration_s']:.1f} s, "
+            f"{info['num_agents']} agents ({kinds}){empty}"
+        )
+
+    def computing(self, mode: str, policy: str) -> None:
+        self.run_md.content = f"running {mode}, `{policy}` …"
+
+    def progress_tick(self, scene: Scene, gen: int):
+        total, done = scene.num_frames, [0]
+        self.progress.value, self.progress.visible = 0.0, True
 
         def tick(n):
             done[0] += n
-            if done[0] % 10 == 0:
+            if done[0] % 10 == 0 and gen == self.s.state.generation:
                 self.progress.value = min(100.0, 100.0 * done[0] / total)
 
-        run = simulate(scene, planner, mode, progress=tick)
-        run = dataclasses.replace(run, events=evaluate_run(run).events)
-        self.progress.value = 100.0
+        return tick
+
+    def on_run(self, run: Run, seconds: float) -> None:
         self.progress.visible = False
-        self.runs[key] = run
-        return run
-
-    def run_selected(self) -> None:
-        scene = self.scene
-        if scene is None:
-            return
-        uri = self.scenes[self.scene_dd.value]
-        mode = MODE_LABELS[self.mode_dd.value]
-        t0 = time.perf_counter()
-        run = self.get_run(scene, uri, mode, self.policy_name())
-        with self.lock:
-            self.run = run
-            self.view = dataclasses.replace(
-                self.view, whatif=None, whatif_scene=None, whatif_sdv=None
-            )
-            n = len(run.frames)
-            self.frame_slider.max = n - 1
-            self.frame_slider.value = min(int(self.frame_slider.value), n - 1)
-            self.run_md.content = (
-                f"{mode}, `{run.policy}`: {n} frames, {len(run.events)} events "
-                f"({time.perf_counter() - t0:.1f} s)"
-            )
-            self._draw_events()
-            self._draw_plots()
-            self._whatif_choices()
-        self.update_compare()
-        self.request_frame(int(self.frame_slider.value))
-
-    def update_compare(self) -> None:
-        choice = self.compare_dd.value
-        if self.run is None or choice == "none":
-            self.compare = None
-            self.compare_md.content = ""
-        else:
-            policy = (
-                "mincost" if choice == "MinCost" else f"mincostcc:{float(self.alpha_num.value):g}"
-            )
-            mode = self.run.mode if self.run.mode != "open_loop" else "closed_loop"
-            other = self.get_run(self.scene, self.scenes[self.scene_dd.value], mode, policy)
-            with self.lock:
-                self.compare = other
-                d = np.linalg.norm(other.sdv[:, :2] - self.run.sdv[:, :2], axis=-1)
-                apart = np.flatnonzero(d > 0.5)
-                self.compare_md.content = (
-                    f"ghost: `{policy}`; diverges at frame {int(self.run.frames[apart[0]])}"
-                    if apart.size
-                    else f"ghost: `{policy}`; never more than 0.5 m apart"
-                )
-        self.request_frame(self.view.frame)
-
-    # --- playback ------------------------------------------------------------------------
+        lo, hi = int(run.frames[0]), int(run.frames[-1])
+        marks = tuple(sorted({(int(e.start), "▲") for e in run.events})) + (
+            (lo, str(lo)),
+            (hi, str(hi)),
+        )
+        self.frame_slider = self._slider(lo, hi, self.s.state.frame, marks)
+        self.run_md.content = (
+            f"{run.mode}, `{run.policy}`: frames {lo}–{hi}, {len(run.events)} events "
+            f"({seconds:.1f} s)"
+        )
 
     def _playback(self, what: str) -> None:
-        if self.run is None:
+        s = self.s
+        if s.state.run is None:
             return
-        last = len(self.run.frames) - 1
-        f = int(self.frame_slider.value)
-        if what == "play":
-            self._playing = True
-        elif what == "pause":
-            self._playing = False
+        if what == "play/pause":
+            s.playing = not s.playing
         elif what in ("-1", "+1"):
-            self.frame_slider.value = int(np.clip(f + (1 if what == "+1" else -1), 0, last))
+            s.playing = False
+            s.set_frame(s.state.frame + (1 if what == "+1" else -1))
         elif what == "start":
-            self.frame_slider.value = 0
+            s.set_frame(int(s.state.run.frames[0]))
         elif what == "end":
-            self.frame_slider.value = last
+            s.set_frame(int(s.state.run.frames[-1]))
 
-    def _play_loop(self) -> None:
-        while True:
-            speed = SPEEDS.get(self.speed_dd.value, 1.0)
-            time.sleep(0.1 / speed)
-            if self._playing and self.run is not None:
-                last = len(self.run.frames) - 1
-                f = int(self.frame_slider.value)
-                if f >= last:
-                    self._playing = False
-                else:
-                    self.frame_slider.value = f + 1
 
-    def _experts_preset(self, what: str) -> None:
-        pred = self.current_prediction()
-        order = np.argsort(-pred.plan_probs) if pred is not None else np.arange(10)
+class PlansPanel(Panel):
+    """The experts: visibility, probability, cost and first collision, and why this plan."""
+
+    def __init__(self, session: Session, container=None):
+        super().__init__(session, container)
+        g = self.gui
+        self.presets = g.add_button_group("Show", ("all", "none", "top 3"))
+        self.table = g.add_html("")
+        self._html = ""
+        with g.add_folder("Visible experts", expand_by_default=False):
+            self.expert_cb = [
+                g.add_checkbox(f"expert {k}", True) for k in range(session.shared.num_plans)
+            ]
+        self.why_md = g.add_markdown("")
+        self.cost_plot = None
+        self.presets.on_click(lambda e: self._preset(e.target.value))
+        for cb in self.expert_cb:
+            cb.on_update(lambda _: session.redraw())
+
+    def shown(self, n: int) -> np.ndarray:
+        return np.array(
+            [self.expert_cb[k].value if k < len(self.expert_cb) else True for k in range(n)]
+        )
+
+    def _preset(self, what: str) -> None:
+        pred = self.s.state.prediction()
+        order = np.argsort(-pred.plan_probs) if pred is not None else np.arange(len(self.expert_cb))
         top = set(order[:3].tolist())
-        with self.server.atomic():
+        with self.s.client.atomic():
             for k, cb in enumerate(self.expert_cb):
                 cb.value = what == "all" or (what == "top 3" and k in top)
 
-    def _inspect_default_step(self) -> None:
-        pred = self.current_prediction()
-        if pred is not None and pred.first_collision_step is not None:
-            k = int(self.insp_plan.value)
-            self.insp_step.value = int(min(pred.first_collision_step[k], 44))
-
-    # --- events, plots -------------------------------------------------------------------
-
-    def _draw_events(self) -> None:
-        for b in self.event_btns:
-            b.remove()
-        self.event_btns = []
-        run = self.run
-        if not run.events:
-            self.events_md.content = "no events in this run"
-            return
-        self.events_md.content = f"{len(run.events)} events; click one to jump to it"
-        with self.events_folder:
-            for e in sorted(run.events, key=lambda e: e.start):
-                who = f" agent {e.agent}" if e.agent >= 0 else ""
-                b = self.server.gui.add_button(f"{e.kind.replace('_', ' ')}{who} @ {e.start}")
-                b.on_click(lambda _, e=e: self.jump_to_event(e))
-                self.event_btns.append(b)
-
-    def jump_to_event(self, e) -> None:
-        with self.lock:
-            self.view.selected_agent = e.agent
-            idx = int(np.clip(e.start - self.run.frames[0], 0, len(self.run.frames) - 1))
-        self.frame_slider.value = idx
-        self.request_frame(idx)
-
-    def _draw_plots(self) -> None:
-        run = self.run
-        x = run.frames.astype(np.float64)
-        probs = np.stack([p.plan_probs for p in run.predictions]).T
-        cols = expert_rgb(probs.shape[0])
-        for p in (self.prob_plot, self.speed_plot):
-            if p is not None:
-                p.remove()
-        marker = np.full_like(x, np.nan)
-        with self._plots_folder:
-            self.prob_plot = self.server.gui.add_uplot(
-                data=(x, marker, *probs),
-                series=(
-                    {"label": "frame"},
-                    NOW_SERIES,
-                    *(
-                        {"label": f"{k}", "stroke": f"rgb({c[0]},{c[1]},{c[2]})", "width": 1.5}
-                        for k, c in enumerate(cols)
-                    ),
-                ),
-                title="plan probability per expert",
-                aspect=1.6,
+    def on_frame(self, st: State, pred: FramePrediction) -> None:
+        n, t = pred.plans_xy.shape[:2]
+        rgb = look.expert_rgb(n)
+        steps = pred.first_collision_step
+        rows = []
+        for k in np.argsort(-pred.plan_probs):
+            hit = steps[k] < t
+            tb = f"{int(steps[k]) + 1} ({(int(steps[k]) + 1) * st.scene.dt:.1f} s)" if hit else "—"
+            sel = k == pred.selected
+            style = "font-weight:700;background:#333" if sel else ""
+            rows.append(
+                f"<tr style='{style}'><td><span style='color:{look.hex_rgb(rgb[k])};"
+                f"font-size:16px'>■</span> {k}</td><td>{pred.plan_probs[k]:.3f}</td>"
+                f"<td>{pred.costs[k]:+.3f}</td><td style='color:{'#ff5050' if hit else '#aaa'}'>"
+                f"{tb}</td><td>{'◀ chosen' if sel else ''}</td></tr>"
             )
-            self.speed_plot = self.server.gui.add_uplot(
-                data=(x, marker.copy(), run.sdv[:, 3], run.scene.sdv.speed[0, run.frames]),
-                series=(
-                    {"label": "frame"},
-                    NOW_SERIES,
-                    {"label": "SDV speed (m/s)", "stroke": "rgb(255,255,255)", "width": 2},
-                    {"label": "logged", "stroke": "rgb(150,150,150)", "width": 1},
-                ),
-                title="SDV speed",
-                aspect=1.6,
+        html = (
+            "<table style='width:100%;font-size:12px;border-collapse:collapse'>"
+            "<tr style='color:#aaa'><th align=left>expert</th><th align=left>p</th>"
+            "<th align=left>cost</th><th align=left>first collision</th><th></th></tr>"
+            + "".join(rows)
+            + "</table>"
+        )
+        if html != self._html:  # the table is resent only when it changes
+            self.table.content = self._html = html
+
+    def on_rest(self, st: State, pred: FramePrediction) -> None:
+        import plotly.graph_objects as go
+
+        kind, arg = parse_policy(pred.policy or "mincost")
+        alpha = float(arg) if kind == "mincostcc" else 0.0
+        n = pred.num_plans
+        split = look.cost_split(pred, alpha)  # (N, 2): -p, -alpha * t
+        names = [f"{k}" for k in range(n)]
+        rgb = [look.hex_rgb(c) for c in look.expert_rgb(n)]
+        fig = go.Figure()
+        fig.add_bar(
+            y=names, x=-split[:, 0], orientation="h", name="p (probability)",
+            marker={"color": rgb},
+        )  # fmt: skip
+        if kind == "mincostcc":
+            fig.add_bar(
+                y=names, x=-split[:, 1], orientation="h", name="α·t̄ (time to collision)",
+                marker={"color": rgb, "opacity": 0.45, "pattern": {"shape": "/"}},
+            )  # fmt: skip
+        fig.update_layout(
+            barmode="stack",
+            title={"text": f"why plan {pred.selected}: score = −cost", "font": {"size": 12}},
+            margin={"l": 30, "r": 10, "t": 30, "b": 25},
+            height=260,
+            paper_bgcolor="rgba(0,0,0,0)",
+            plot_bgcolor="rgba(0,0,0,0)",
+            font={"color": "#ddd", "size": 10},
+            legend={"orientation": "h", "y": -0.15},
+            yaxis={"autorange": "reversed", "title": "expert"},
+        )
+        if self.cost_plot is None:
+            with self.container:
+                self.cost_plot = self.gui.add_plotly(fig, aspect=1.2, config=PLOTLY_CONFIG)
+        else:
+            self.cost_plot.figure = fig
+        if kind == "mincostcc":
+            lo, hi, below, above = look.alpha_window(pred, alpha)
+            hi_s = "∞" if not np.isfinite(hi) else f"{hi:.3f}"
+            text = f"MinCostCC keeps plan **{pred.selected}** for α in [{lo:.3f}, {hi_s}]"
+            if below >= 0:
+                text += f"; below {lo:.3f} it picks **{below}**"
+            if above >= 0:
+                text += f"; above {hi_s} it picks **{above}**"
+            self.why_md.content = text
+        elif kind == "mincost":
+            self.why_md.content = f"MinCost picks the most probable plan: **{pred.selected}**"
+        else:
+            self.why_md.content = f"fixed expert **{arg}**"
+
+
+class InspectPanel(Panel):
+    """A plan's first collision: the step, the agent, the boxes the check used; the ST graph."""
+
+    def __init__(self, session: Session, container=None):
+        super().__init__(session, container)
+        g = self.gui
+        n = session.shared.num_plans
+        self.plan_dd = g.add_dropdown("Plan", tuple(str(k) for k in range(n)), initial_value="0")
+        self.step = g.add_slider(
+            "Plan step", min=1, max=session.shared.horizon, step=1, initial_value=1
+        )
+        self.md = g.add_markdown("")
+        self.st_plot = None
+        self.plan_dd.on_update(lambda _: self._default_step())
+        self.step.on_update(lambda _: session.redraw())
+
+    def _default_step(self) -> None:
+        pred = self.s.state.prediction()
+        if pred is not None:
+            k = int(self.plan_dd.value)
+            t = pred.plans_xy.shape[1]
+            self.step.value = int(min(pred.first_collision_step[k], t - 1)) + 1
+        self.s.redraw()
+
+    def chosen(self) -> tuple[int, int]:
+        """(plan, step index 0..44) to inspect."""
+        return int(self.plan_dd.value), int(self.step.value) - 1
+
+    def on_frame(self, st: State, pred: FramePrediction) -> None:
+        k, s = self.chosen()
+        t = pred.plans_xy.shape[1]
+        steps = pred.first_collision_step
+        if steps[k] < t:
+            text = (
+                f"plan {k}: first collision at step {int(steps[k]) + 1} "
+                f"({(int(steps[k]) + 1) * st.scene.dt:.1f} s) with agent "
+                f"{int(pred.colliding_agent[k])}; showing step {s + 1} (cyan: the SDV on the plan, "
+                "red outline: the agent as the check saw it)"
             )
+        else:
+            text = f"plan {k}: no predicted collision; showing step {s + 1}"
+        if text != self.md.content:
+            self.md.content = text
 
-    def _mark_plots(self, idx: int) -> None:
-        for plot, col in ((self.prob_plot, None), (self.speed_plot, 2)):
-            if plot is None:
-                continue
-            data = list(plot.data)
-            marker = np.full_like(data[0], np.nan)
-            y = data[col][idx] if col is not None else float(np.max([d[idx] for d in data[2:]]))
-            marker[idx] = y
-            data[1] = marker
-            plot.data = tuple(data)
+    def on_rest(self, st: State, pred: FramePrediction) -> None:
+        import plotly.graph_objects as go
 
-    # --- what-if ---------------------------------------------------------------------------
+        sdv = st.whatif_sdv if st.whatif is not None else st.run.sdv[st.index()]
+        c = look.st_curves(pred, sdv[:2], st.scene.dt)
+        rgb = [look.hex_rgb(x) for x in look.expert_rgb(pred.num_plans)]
+        fig = go.Figure()
+        t = pred.plans_xy.shape[1]
+        for k in range(pred.num_plans):
+            sel = k == pred.selected
+            fig.add_scatter(
+                x=c["t"], y=c["s"][k], mode="lines", name=f"plan {k}",
+                line={"color": rgb[k], "width": 4 if sel else 1.5},
+            )  # fmt: skip
+            if pred.first_collision_step[k] < t:
+                j = int(pred.first_collision_step[k]) + 1
+                fig.add_scatter(
+                    x=[c["t"][j]], y=[c["s"][k][j]], mode="markers", showlegend=False,
+                    marker={"color": "#ff2020", "symbol": "x", "size": 10},
+                    name=f"plan {k} collides",
+                )  # fmt: skip
+        for row, aid in zip(c["agents"], c["agent_ids"]):
+            fig.add_scatter(
+                x=c["t"], y=row, mode="markers", name=f"agent {aid}",
+                marker={"color": "#bbbbbb", "size": 4},
+            )  # fmt: skip
+        fig.update_layout(
+            title={"text": "ST graph: distance along each plan over time", "font": {"size": 12}},
+            xaxis={"title": "t (s)"},
+            yaxis={"title": "s (m)"},
+            margin={"l": 40, "r": 10, "t": 30, "b": 35},
+            height=300,
+            paper_bgcolor="rgba(0,0,0,0)",
+            plot_bgcolor="rgba(0,0,0,0)",
+            font={"color": "#ddd", "size": 10},
+            showlegend=False,
+        )
+        if self.st_plot is None:
+            with self.container:
+                self.st_plot = self.gui.add_plotly(fig, aspect=1.1, config=PLOTLY_CONFIG)
+        else:
+            self.st_plot.figure = fig
 
-    def _whatif_choices(self) -> None:
-        run = self.run
+
+class AgentsPanel(Panel):
+    """Agent predictions, the compare ghost, and what-if."""
+
+    def __init__(self, session: Session, container=None):
+        super().__init__(session, container)
+        g = self.gui
+        self.pred_cb = g.add_checkbox("Show predictions", True)
+        self.pred_dd = g.add_dropdown("Modes", ("most probable", "all"), initial_value="all")
+        self.floor = g.add_slider(
+            "Probability floor", min=0.0, max=1.0, step=0.05, initial_value=0.05
+        )
+        self.compare_dd = g.add_dropdown(
+            "Ghost policy", ("none", "MinCost", "MinCostCC"), initial_value="none"
+        )
+        self.compare_md = g.add_markdown("")
+        self.diverge_btn = g.add_button("Jump to divergence", visible=False)
+        self.whatif_dd = g.add_dropdown("What-if: drag", ("off", "SDV"), initial_value="off")
+        self.whatif_reset = g.add_button("Reset what-if", icon=viser.Icon.REFRESH)
+        self.whatif_md = g.add_markdown("click an agent in the scene to select it")
+        self._diverge = None
+        for h in (self.pred_cb, self.pred_dd, self.floor):
+            h.on_update(lambda _: session.redraw())
+        self.compare_dd.on_update(lambda _: session.spawn(self.update_compare))
+        self.diverge_btn.on_click(
+            lambda _: self._diverge is not None and session.set_frame(self._diverge)
+        )
+        self.whatif_dd.on_update(lambda _: self.s.renderer.place_gizmo(self.whatif_dd.value))
+        self.whatif_reset.on_click(lambda _: self.reset())
+
+    def on_run(self, run: Run, seconds: float) -> None:
         ids = run.scene.agents.ids[run.agents_valid.any(1)]
         self.whatif_dd.options = ("off", "SDV", *(f"agent {int(i)}" for i in ids))
+        self.whatif_dd.value = "off"
 
-    def _whatif_target(self) -> None:
-        if self.gizmo is not None:
-            self.gizmo.remove()
-            self.gizmo = None
-        target = self.whatif_dd.value
-        if target == "off" or self.run is None:
-            self.reset_whatif()
+    def update_compare(self) -> None:
+        s = self.s
+        with s.lock:
+            run, uri, gen = s.state.run, s.state.uri, s.state.generation
+        choice = self.compare_dd.value
+        if run is None or choice == "none":
+            s.state.compare = None
+            self.compare_md.content = ""
+            self.diverge_btn.visible = False
+            s.redraw()
             return
-        xy, yaw = self._object_pose(target)
-        self.gizmo = self.server.scene.add_transform_controls(
-            "/whatif_gizmo",
-            scale=4.0,
-            active_axes=(True, True, False),
-            disable_sliders=True,
-            position=(float(xy[0]), float(xy[1]), 0.5),
-            wxyz=tuple(wxyz_from_yaw(yaw).tolist()),
-        )
-        self.gizmo.on_update(
-            lambda e: self.drag(
-                target,
-                np.array(e.target.position[:2]),
-                2 * np.arctan2(e.target.wxyz[3], e.target.wxyz[0]),
+        alpha = float(s.top.alpha_num.value)
+        policy = "mincost" if choice == "MinCost" else f"mincostcc:{alpha:g}"
+        mode = run.mode if run.mode != "open_loop" else "closed_loop"
+        other = s.shared.run(uri, mode, policy)
+        with s.lock:
+            if gen != s.state.generation:
+                return
+            s.state.compare = other
+        n = min(len(other.frames), len(run.frames))
+        d = np.linalg.norm(other.sdv[:n, :2] - run.sdv[:n, :2], axis=-1)
+        apart = np.flatnonzero(d > 0.5)
+        if apart.size:
+            self._diverge = int(run.frames[apart[0]])
+            self.compare_md.content = (
+                f"magenta ghost: `{policy}`; diverges at frame {self._diverge}"
             )
-        )
-
-    def _object_pose(self, target: str) -> tuple[np.ndarray, float]:
-        i = self.view.frame
-        if target == "SDV":
-            return self.run.sdv[i, :2], float(self.run.sdv[i, 2])
-        a = int(np.flatnonzero(self.run.scene.agents.ids == int(target.split()[1]))[0])
-        return self.run.agents_xy[a, i], float(self.run.agents_yaw[a, i])
+            self.diverge_btn.label = f"Jump to frame {self._diverge}"
+            self.diverge_btn.visible = True
+        else:
+            self._diverge = None
+            self.compare_md.content = f"magenta ghost: `{policy}`; never more than 0.5 m apart"
+            self.diverge_btn.visible = False
+        s.redraw()
 
     def drag(self, target: str, xy: np.ndarray, yaw: float) -> FramePrediction:
-        """Move `target` ("SDV" or "agent ID") at the current frame and re-predict it."""
+        """Move `target` ("SDV" or "agent ID", world metres) at the current frame and re-predict."""
+        s = self.s
         t0 = time.perf_counter()
-        run = self.run
-        i = self.view.frame
+        with s.lock:
+            st = s.state
+            run, i = st.run, st.index()
         f = int(run.frames[i])
-        planner = self.planner_for(run.policy if run.policy else "mincost")
+        planner = s.shared.planner_for(run.policy or "mincost")
         scene = run.scene
         sdv = run.sdv[i].copy()
         if target == "SDV":
@@ -482,287 +824,593 @@ class Debugger:
         else:
             a = int(np.flatnonzero(scene.agents.ids == int(target.split()[1]))[0])
             ag = scene.agents
-            d_xy = xy - ag.xy[a, f]
-            d_yaw = yaw - ag.yaw[a, f]
+            d_xy, d_yaw = xy - ag.xy[a, f], yaw - ag.yaw[a, f]
             new_xy, new_yaw = ag.xy.copy(), ag.yaw.copy()
-            lo = max(0, f - 10)  # move its history with it, so it keeps its motion
+            lo = max(0, f - 10)  # its history moves with it, so it keeps its motion
             new_xy[a, lo : f + 1] += d_xy
             new_yaw[a, lo : f + 1] += d_yaw
             scene = scene.replace(agents=dataclasses.replace(ag, xy=new_xy, yaw=new_yaw))
-        moving = (
-            run.scene.sdv.speed[
-                0, np.clip(f - 1 - np.arange(planner.features.sdv_history), 0, None)
-            ]
-            > 0.5
-        )
+            s.state.selected_agent = int(target.split()[1])
+        hist = np.clip(f - 1 - np.arange(planner.features.sdv_history), 0, None)
+        moving = run.scene.sdv.speed[0, hist] > 0.5
         pred = planner.predict(scene, [f], sdv_states=[sdv], sdv_moving=[moving])[0]
         pred = apply_policy(planner.policy, scene, pred)
-        with self.lock:
-            self.view.whatif, self.view.whatif_scene, self.view.whatif_sdv = pred, scene, sdv
-        self.request_frame(i)
+        with s.lock:
+            s.state.whatif, s.state.whatif_scene, s.state.whatif_sdv = pred, scene, sdv
+        s.redraw()
         ms = (time.perf_counter() - t0) * 1e3
         self.whatif_md.content = (
-            f"re-predicted frame {f} in {ms:.0f} ms; selected plan {pred.selected}"
+            f"re-predicted frame {f} in {ms:.0f} ms: plan **{pred.selected}** chosen"
         )
         return pred
 
-    def reset_whatif(self) -> None:
-        with self.lock:
-            self.view.whatif = self.view.whatif_scene = self.view.whatif_sdv = None
+    def reset(self) -> None:
+        s = self.s
+        with s.lock:
+            s.state.whatif = s.state.whatif_scene = s.state.whatif_sdv = None
         self.whatif_md.content = ""
-        if self.gizmo is not None and self.whatif_dd.value == "off":
-            self.gizmo.remove()
-            self.gizmo = None
-        self.request_frame(self.view.frame)
+        if self.whatif_dd.value != "off":
+            s.renderer.place_gizmo(self.whatif_dd.value)
+        s.redraw()
 
-    # --- export -------------------------------------------------------------------------------
+
+class EventsPanel(Panel):
+    """The run's metric events; a click jumps to the event's first frame and selects its agent."""
+
+    def __init__(self, session: Session, container=None):
+        super().__init__(session, container)
+        self.md = self.gui.add_markdown("")
+        self.folder = self.gui.add_folder("Jump to", expand_by_default=True)
+        self.buttons: list = []
+
+    def on_run(self, run: Run, seconds: float) -> None:
+        for b in self.buttons:
+            b.remove()
+        self.buttons = []
+        if not run.events:
+            self.md.content = "no events in this run"
+            return
+        self.md.content = f"{len(run.events)} events (scene frames); click one to jump to it"
+        with self.folder:
+            for e in sorted(run.events, key=lambda e: e.start):
+                who = f" agent {e.agent}" if e.agent >= 0 else ""
+                b = self.gui.add_button(f"{e.kind.replace('_', ' ')}{who} @ {e.start}")
+                b.on_click(lambda _, e=e: self.jump(e))
+                self.buttons.append(b)
+
+    def jump(self, e) -> None:
+        self.s.state.selected_agent = e.agent
+        self.s.set_frame(int(e.start))
+        self.s.redraw(int(e.start))
+
+
+class PlotsPanel(Panel):
+    """Plan probability per expert and SDV speed against the log, over the run (plotly)."""
+
+    def __init__(self, session: Session, container=None):
+        super().__init__(session, container)
+        self.prob = self.speed = None
+        self._figs = None
+
+    def on_run(self, run: Run, seconds: float) -> None:
+        import plotly.graph_objects as go
+
+        x = run.frames.astype(float)
+        probs = np.stack([p.plan_probs for p in run.predictions]).T
+        rgb = [look.hex_rgb(c) for c in look.expert_rgb(probs.shape[0])]
+        layout = dict(
+            margin={"l": 40, "r": 10, "t": 30, "b": 35},
+            height=280,
+            paper_bgcolor="rgba(0,0,0,0)",
+            plot_bgcolor="rgba(0,0,0,0)",
+            font={"color": "#ddd", "size": 10},
+            xaxis={"title": "scene frame"},
+            legend={"orientation": "h", "y": -0.25},
+        )
+        fp = go.Figure()
+        for k, y in enumerate(probs):
+            fp.add_scatter(
+                x=x, y=y, mode="lines", name=f"{k}", line={"color": rgb[k], "width": 1.5}
+            )
+        fp.update_layout(
+            title={"text": "plan probability per expert", "font": {"size": 12}}, **layout
+        )
+        fs = go.Figure()
+        fs.add_scatter(
+            x=x, y=run.sdv[:, 3], mode="lines", name="SDV", line={"color": "#ffffff", "width": 2}
+        )
+        fs.add_scatter(
+            x=x, y=run.scene.sdv.speed[0, run.frames], mode="lines", name="logged",
+            line={"color": "#999999", "width": 1, "dash": "dot"},
+        )  # fmt: skip
+        fs.update_layout(title={"text": "SDV speed (m/s)", "font": {"size": 12}}, **layout)
+        self._figs = (fp, fs)
+        self._show(int(run.frames[0]))
+
+    def _show(self, frame: int) -> None:
+        for fig in self._figs:
+            fig.update_layout(
+                shapes=[
+                    {"type": "line", "x0": frame, "x1": frame, "y0": 0, "y1": 1, "yref": "paper",
+                     "line": {"color": "#ffe600", "width": 1.5}}
+                ]
+            )  # fmt: skip
+        if self.prob is None:
+            with self.container:
+                self.prob = self.gui.add_plotly(self._figs[0], aspect=1.3, config=PLOTLY_CONFIG)
+                self.speed = self.gui.add_plotly(self._figs[1], aspect=1.3, config=PLOTLY_CONFIG)
+        else:
+            self.prob.figure, self.speed.figure = self._figs
+
+    def on_rest(self, st: State) -> None:
+        if self._figs is not None:
+            self._show(st.frame)
+
+
+class ExportPanel(Panel):
+    """The run as a rerun recording and the scene as an MCAP scene log: written under the
+    server's output folder and sent to the browser as a download."""
+
+    def __init__(self, session: Session, container=None):
+        super().__init__(session, container)
+        g = self.gui
+        self.rrd_btn = g.add_button("Run as rerun recording (.rrd)", icon=viser.Icon.DOWNLOAD)
+        self.mcap_btn = g.add_button("Scene as MCAP scene log", icon=viser.Icon.DOWNLOAD)
+        self.md = g.add_markdown("")
+        self.rrd_btn.on_click(lambda _: session.spawn(self.export_recording))
+        self.mcap_btn.on_click(lambda _: session.spawn(self.export_scene))
+
+    def _send(self, path: Path) -> Path:
+        self.md.content = f"wrote `{path}` on the server; your browser downloads it"
+        self.s.client.send_file_download(path.name, path.read_bytes())
+        return path
 
     def export_recording(self) -> Path:
         from spn_viz.recording import entity_name, record
 
-        run = self.run
+        run = self.s.state.run
         name = f"{run.scene.id}-{run.mode}-{entity_name(run.policy)}"
-        path = record(run, output_file(OUTPUT_DIR, name, ".rrd"))
-        self.export_md.content = f"wrote `{path}`"
-        return path
+        return self._send(record(run, output_file(self.s.shared.out_dir, name, ".rrd")))
 
     def export_scene(self) -> Path:
         from core.scene_log import write_scene
 
-        path = write_scene(self.scene, output_file(OUTPUT_DIR, self.scene.id, ".mcap"))
-        self.export_md.content = f"wrote `{path}`"
-        return path
+        scene = self.s.state.scene
+        return self._send(write_scene(scene, output_file(self.s.shared.out_dir, scene.id, ".mcap")))
 
-    # --- rendering ------------------------------------------------------------------------------
 
-    def request_frame(self, idx: int) -> None:
-        """Ask for frame `idx` to be drawn; only the latest request is drawn."""
-        with self._wake:
-            self._want = idx
-            self._wake.notify()
+# --- drawing ------------------------------------------------------------------------------------
 
-    def _render_loop(self) -> None:
-        marked = True
-        while True:
-            with self._wake:
-                if self._want is None and not marked:
-                    # the plots' "now" marker resends the plots' data: only once scrubbing rests
-                    self._wake.wait(timeout=0.4)
-                    if self._want is None:
-                        marked = True
-                        try:
-                            self._mark_plots(self.view.frame)
-                        except Exception as e:
-                            self.server.add_notification("spn-viz", f"plots: {e}", color="red")
-                        continue
-                while self._want is None:
-                    self._wake.wait()
-                idx, self._want = self._want, None
-            try:
-                self.render(idx)
-                marked = False
-            except Exception as e:  # keep drawing later frames
-                self.server.add_notification("spn-viz", f"render: {e}", color="red")
 
-    def current_prediction(self) -> FramePrediction | None:
-        if self.run is None:
-            return None
-        if self.view.whatif is not None:
-            return self.view.whatif
-        return self.run.predictions[min(self.view.frame, len(self.run.predictions) - 1)]
+class Renderer:
+    """A session's scene nodes, all batched, drawn relative to the scene's first SDV position
+    (`origin`): world -> scene is `xy - origin`, and every placement (the gizmo included)
+    goes through `to_scene` / `to_world`."""
 
-    def _draw_map(self) -> None:
-        m = self.scene.map
-        lines, cols = [], []
-        for e in range(m.num_polylines):
-            pts = m.polyline(e)
-            lines.append(pts)
-            cols.append(np.broadcast_to(MAP_RGB[PolylineKind(int(m.kind[e]))], (len(pts) - 1, 3)))
-        seg = polyline_segments(lines, 0.0)
-        self.origin = self.scene.sdv.xy[0, 0].copy()
-        if len(seg):
-            seg[..., :2] -= self.origin
-            col = np.concatenate(cols)[:, None].repeat(2, 1).astype(np.uint8)
+    def __init__(self, session: Session):
+        self.s = session
+        sc = session.client.scene
+        sc.set_up_direction("+z")
+        self.origin = np.zeros(2)
+        e3, e2 = np.zeros((0, 2, 3), np.float32), np.zeros((0, 3), np.float32)
+
+        def lines(name, thickness, rgb=(0, 0, 0)):
+            return sc.add_line_segments(
+                name, e3, rgb, thickness=thickness, thickness_units="screen"
+            )
+
+        self.map_node = lines("/map", 1.5)
+        self.lights = lines("/lights", 7.0)
+        self.predictions = lines("/predictions", 1.5)
+        self.plans = lines("/plans", 3.0)
+        self.selected_under = lines("/plan_selected_under", 10.0, look.ROLE_RGB["selected_plan"])
+        self.selected = lines("/plan_selected", 5.0)
+        # collision rings, the inspector's outlines and the heading cues: one node
+        self.overlays = lines("/overlays", 2.5)
+        # first collisions as round red markers (point clouds keep their colours under the
+        # viewer's tone mapping, which washes out saturated line colours)
+        self.hit_points = sc.add_point_cloud(
+            "/collision_points", e2, e2.astype(np.uint8), point_size=1.4, point_shape="circle"
+        )
+        self.dots = sc.add_point_cloud(
+            "/plan_dots", e2, e2.astype(np.uint8), point_size=0.45, point_shape="circle"
+        )
+        v, f = unit_box()
+        self.boxes = sc.add_batched_meshes_simple(
+            "/boxes", v, f,
+            batched_wxyzs=np.zeros((0, 4), np.float32),
+            batched_positions=e2, batched_scales=e2,
+            batched_colors=np.zeros((0, 3), np.uint8),
+            batched_opacities=np.zeros(0, np.float32),
+            lod="off", cast_shadow=False, receive_shadow=False,
+        )  # fmt: skip
+        self.boxes.on_click(self._clicked)
+        self.labels = [
+            sc.add_label(f"/labels/{i}", "", visible=False, font_screen_scale=0.8)
+            for i in range(MAX_LABELS)
+        ]
+        self.gizmo = None
+        self._sent: dict[tuple, np.ndarray] = {}
+        self._label_state: dict[int, tuple] = {}
+        self._lights = (np.zeros((0, 2, 2)), np.zeros(0, np.int64))
+        self._cache: dict[int, tuple] = {}
+        self._agent_boxes = np.zeros((0, 5))
+        self._agent_ids = np.zeros(0, np.int64)
+
+    def to_scene(self, xy: np.ndarray) -> np.ndarray:
+        return np.asarray(xy, np.float64) - self.origin
+
+    def to_world(self, xy: np.ndarray) -> np.ndarray:
+        return np.asarray(xy, np.float64) + self.origin
+
+    def draw_map(self, scene: Scene) -> None:
+        self.origin = scene.sdv.xy[0, 0].copy()
+        self._cache.clear()
+        self._lights = look.light_geometry(scene)
+        polys, cols = look.map_polylines(scene)
+        seg, owner = _polyline_segments([self.to_scene(p) for p in polys], 0.0)
+        with self.s.client.atomic():  # colours first: the points then take them
+            self.map_node.points = seg
+            self.map_node.colors = (
+                cols[owner][:, None].repeat(2, 1) if len(seg) else np.zeros((0, 2, 3), np.uint8)
+            )
+
+    # -- per frame --
+
+    def render(self, st: State, pred: FramePrediction) -> None:
+        run, idx, f = st.run, st.index(), st.frame
+        scene = st.whatif_scene if st.whatif is not None else run.scene
+        sdv = st.whatif_sdv if st.whatif is not None else run.sdv[idx]
+        ag = scene.agents
+        if st.whatif is not None:
+            a_xy, a_yaw, a_ok = ag.xy[:, f], ag.yaw[:, f], ag.valid[:, f]
         else:
-            col = np.zeros((0, 2, 3), np.uint8)
-        self.map_node.points = seg
-        self.map_node.colors = col
-
-    def frame_arrays(self, idx: int) -> dict[str, np.ndarray]:
-        """Everything drawn at run frame index `idx`, as arrays (no viser calls)."""
-        with self.lock:
-            run, view, o = self.run, self.view, self.origin
-            idx = int(np.clip(idx, 0, len(run.frames) - 1))
-            view.frame = idx
-            pred = self.current_prediction()
-            scene = view.whatif_scene if view.whatif is not None else run.scene
-            sdv = view.whatif_sdv if view.whatif is not None else run.sdv[idx]
-            f = int(run.frames[idx])
-            ag = scene.agents
-            if view.whatif is not None:
-                a_xy, a_yaw, a_ok = ag.xy[:, f], ag.yaw[:, f], ag.valid[:, f]
-            else:
-                a_xy, a_yaw, a_ok = (
-                    run.agents_xy[:, idx],
-                    run.agents_yaw[:, idx],
-                    run.agents_valid[:, idx],
-                )
-            # boxes: agents, SDV, logged SDV, ghost, inspector SDV and agent, collision markers
-            kinds = ag.kind[a_ok]
-            h = np.array([HEIGHT[AgentKind(int(k))] for k in kinds], np.float32)
-            pos = [np.c_[a_xy[a_ok] - o, h / 2]]
-            scl = [np.c_[ag.size[a_ok], h]]
-            rot = [wxyz_from_yaw(a_yaw[a_ok])]
-            col = [np.array([KIND_RGB[AgentKind(int(k))] for k in kinds], np.uint8).reshape(-1, 3)]
-            hl = ag.ids[a_ok] == view.selected_agent
-            col[0][hl] = (255, 230, 0)
-            opa = [np.ones(len(kinds), np.float32)]
-            size = run.scene.sdv.size[0]
-
-            def box(xy, yaw, ln, wd, ht, rgb, alpha):
-                pos.append(np.array([[xy[0] - o[0], xy[1] - o[1], ht / 2]]))
-                scl.append(np.array([[ln, wd, ht]]))
-                rot.append(wxyz_from_yaw(np.array([yaw])))
-                col.append(np.array([rgb], np.uint8))
-                opa.append(np.array([alpha], np.float32))
-
-            box(sdv[:2], sdv[2], size[0], size[1], 1.6, (255, 255, 255), 1.0)
-            box(
-                run.scene.sdv.xy[0, f],
-                run.scene.sdv.yaw[0, f],
-                size[0],
-                size[1],
-                1.5,
-                (200, 200, 200),
-                0.25,
+            a_xy, a_yaw, a_ok = (
+                run.agents_xy[:, idx],
+                run.agents_yaw[:, idx],
+                run.agents_valid[:, idx],
             )
-            if self.compare is not None and view.whatif is None:
-                c = self.compare.sdv[min(idx, len(self.compare.frames) - 1)]
-                box(c[:2], c[2], size[0], size[1], 1.55, (255, 120, 255), 0.45)
-            n = pred.num_plans
-            shown = np.array([self.expert_cb[k].value for k in range(n)])
-            steps = pred.first_collision_step
-            k = int(self.insp_plan.value)
-            s = int(self.insp_step.value)
-            box(
-                pred.plans_xy[k, s],
-                pred.plans_yaw[k, s],
-                size[0],
-                size[1],
-                1.2,
-                (255, 255, 255),
-                0.5,
+        size = run.scene.sdv.size[0]
+        ids = ag.ids[a_ok]
+        agent_boxes = np.c_[a_xy[a_ok], a_yaw[a_ok], ag.size[a_ok]]
+        self._agent_boxes, self._agent_ids = agent_boxes, ids
+        kinds = ag.kind[a_ok]
+        # boxes: agents, SDV, logged SDV, compare ghost
+        rgb = KIND_TABLE[kinds].copy()
+        rgb[ids == st.selected_agent] = look.ROLE_RGB["selected_agent"]
+        heights = HEIGHT_TABLE[kinds]
+        boxes = [agent_boxes]
+        cols, alphas, hs = [rgb], [np.ones(len(ids))], [heights]
+        log_xy, log_yaw = run.scene.sdv.xy[0, f], run.scene.sdv.yaw[0, f]
+        extra = [((sdv[0], sdv[1], sdv[2]), look.ROLE_RGB["sdv"], 1.0, 1.6)]
+        extra.append(((log_xy[0], log_xy[1], log_yaw), look.ROLE_RGB["log_ghost"], 0.3, 1.5))
+        if st.compare is not None and st.whatif is None:
+            c = st.compare.sdv[min(idx, len(st.compare.frames) - 1)]
+            extra.append(((c[0], c[1], c[2]), look.ROLE_RGB["compare_ghost"], 0.45, 1.55))
+        for (x, y, yaw), c, a, h in extra:
+            boxes.append(np.array([[x, y, yaw, size[0], size[1]]]))
+            cols.append(np.array([c], np.uint8))
+            alphas.append(np.array([a]))
+            hs.append(np.array([h]))
+        bx = np.concatenate(boxes)
+        hz = np.concatenate(hs)
+        pl, sdv_boxes, ag_boxes, drawn = self._looks(scene, pred, sdv)
+        n = pred.num_plans
+        shown = self.s.plans.shown(n)
+        vis = np.flatnonzero(shown)
+        t1 = pl.xy.shape[1] - 1
+        seg_idx = (vis[:, None] * t1 + np.arange(t1)[None]).reshape(-1)
+        plan_seg, plan_col = drawn["plan_seg"][seg_idx], drawn["plan_col"][seg_idx]
+        sel = pl.selected
+        sel_idx = sel * t1 + np.arange(t1)
+        sel_seg, sel_col = drawn["sel_seg"][sel_idx], drawn["sel_col"][sel_idx]
+        dots = drawn["dots"][vis].reshape(-1, 3)
+        dot_col = drawn["dot_col"][vis].reshape(-1, 3)
+        hits = [c for c in pl.collisions if shown[c.plan]]
+        rings = _circle(
+            self.to_scene(np.array([c.sdv_box[:2] for c in hits]).reshape(-1, 2)), 1.3, 0.3
+        )
+        # inspector: the SDV on plan k at step s, and the colliding agent's box as checked
+        k, s_ = self.s.inspect.chosen()
+        k = min(k, n - 1)
+        outline_boxes, outline_rgb = [sdv_boxes[k, s_]], [look.ROLE_RGB["inspect_sdv"]]
+        if pred.colliding_agent[k] >= 0:
+            j = int(np.flatnonzero(pred.agent_ids == pred.colliding_agent[k])[0])
+            outline_boxes.append(ag_boxes[j, s_])
+            outline_rgb.append(look.ROLE_RGB["inspect_agent"])
+        ob = np.array(outline_boxes)
+        ob[:, :2] = self.to_scene(ob[:, :2])
+        out_seg = _outline(ob, 2.2)
+        out_col = np.repeat(np.array(outline_rgb, np.uint8), 4, 0)[:, None].repeat(2, 1)
+        # predictions
+        if self.s.agents.pred_cb.value:
+            pr_seg, pr_col = self._predictions(pred)
+        else:
+            pr_seg, pr_col = np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8)
+        # traffic lights, heading cues
+        bars, rows = self._lights
+        bar_rgb = look.light_colours(run.scene, rows, f)
+        bar_seg = (
+            _segments(self.to_scene(bars), 0.05) if len(bars) else np.zeros((0, 2, 3), np.float32)
+        )
+        cue_boxes = bx.copy()
+        cue_boxes[:, :2] = self.to_scene(cue_boxes[:, :2])
+        cues = look.heading_cue(cue_boxes)
+        cue_seg = (
+            np.concatenate([_segments(cues[:, :2], 0), _segments(cues[:, 1:], 0)], 0)
+            if len(cues)
+            else np.zeros((0, 2, 3), np.float32)
+        )
+        if len(cue_seg):
+            cue_seg[..., 2] = np.tile(hz + 0.02, 2)[:, None]
+        # labels: colliding agents, the selected agent, this frame's event agents
+        important = {c.agent_id: "collides" for c in hits}
+        if st.selected_agent >= 0:
+            important.setdefault(st.selected_agent, "selected")
+        for e in run.events:
+            if e.agent >= 0 and e.start <= f <= e.end:
+                important.setdefault(e.agent, e.kind.replace("_", " "))
+        with self.s.client.atomic():
+            put = self._put  # colours before points: each node takes both at once
+            ring_col = np.broadcast_to(
+                np.array(look.ROLE_RGB["collision"], np.uint8), (len(rings), 2, 3)
             )
-            hit = steps < pred.plans_xy.shape[1]
-            if hit[k] and pred.colliding_agent[k] >= 0:
-                j = int(np.flatnonzero(pred.agent_ids == pred.colliding_agent[k])[0])
-                a = int(np.flatnonzero(ag.ids == pred.colliding_agent[k])[0])
-                m = int(np.argmax(pred.agent_probs[j]))
-                ts = min(s, pred.agent_xy.shape[2] - 1)
-                box(
-                    pred.agent_xy[j, m, ts],
-                    pred.agent_yaw[j, m, ts],
-                    *ag.size[a],
-                    1.2,
-                    (255, 40, 40),
-                    0.6,
-                )
-            for kk in np.flatnonzero(hit & shown):
-                p = pred.plans_xy[kk, steps[kk]]
-                box(p, 0.0, 0.8, 0.8, 2.5, (255, 30, 30), 1.0)
-            # plans: a colour per expert, dimmer when less probable; colliding ones tinted red
-            rgb = expert_rgb(n)
-            rel = pred.plan_probs / max(pred.plan_probs.max(), 1e-9)
-            pc = shade(rgb, rel)
-            pc[hit] = (0.5 * pc[hit] + 0.5 * np.array([255, 0, 0])).astype(np.uint8)
-            vis = np.flatnonzero(shown)
-            start = np.broadcast_to(sdv[:2], (n, 2))
-            plan_seg = trajectories_segments(pred.plans_xy[vis] - o, 0.15, start[vis] - o)
-            t = pred.plans_xy.shape[1]
-            plan_col = np.repeat(pc[vis], t, 0)[:, None].repeat(2, 1)
-            sel = pred.selected
-            sel_seg = trajectories_segments(pred.plans_xy[sel : sel + 1] - o, 0.2, start[:1] - o)
-            # predictions
-            if self.pred_cb.value and len(pred.agent_ids):
-                probs = pred.agent_probs
-                keep = probs >= float(self.pred_floor.value)
-                if self.pred_dd.value == "most probable":
-                    keep &= probs == probs.max(1, keepdims=True)
-                ai, mi = np.nonzero(keep)
-                tr = pred.agent_xy[ai, mi] - o
-                pr_seg = trajectories_segments(tr, 0.1)
-                w = probs[ai, mi]
-                pr_col = np.repeat(
-                    shade(np.tile([[250, 120, 220]], (len(w), 1)), w), tr.shape[1] - 1, 0
-                )
-                pr_col = pr_col[:, None].repeat(2, 1)
-            else:
-                pr_seg, pr_col = np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8)
-            rows = []
-            for kk in range(n):
-                c = pred.costs[kk] if pred.costs is not None else float("nan")
-                tb = (
-                    f"t̄={steps[kk]} ({steps[kk] * run.scene.dt:.1f} s)"
-                    if hit[kk]
-                    else "no collision"
-                )
-                mark = " **selected**" if kk == sel else ""
-                rows.append(f"p={pred.plan_probs[kk]:.2f} cost={c:.2f} {tb}{mark}")
-            if hit[k]:
-                insp = (
-                    f"plan {k}: first collision at step {steps[k]} ({steps[k] * run.scene.dt:.1f} s) "
-                    f"with agent {int(pred.colliding_agent[k])}; showing step {s}"
-                )
-            else:
-                insp = f"plan {k}: no predicted collision; showing step {s}"
-            return {
-                "pos": np.concatenate(pos).astype(np.float32),
-                "scale": np.concatenate(scl).astype(np.float32),
-                "rot": np.concatenate(rot).astype(np.float32),
-                "col": np.concatenate(col).astype(np.uint8),
-                "opa": np.concatenate(opa).astype(np.float32),
-                "plan_seg": plan_seg,
-                "plan_col": plan_col.astype(np.uint8),
-                "sel_seg": sel_seg,
-                "pred_seg": pr_seg,
-                "pred_col": pr_col.astype(np.uint8),
-                "rows": rows,
-                "insp": insp,
-                "sdv": sdv,
-                "frame": f,
-                "idx": idx,
+            cue_col = np.full((len(cue_seg), 2, 3), 20, np.uint8)
+            put(
+                self.boxes, "batched_positions", np.c_[self.to_scene(bx[:, :2]), hz / 2], np.float32
+            )
+            put(self.boxes, "batched_scales", np.c_[bx[:, 3:5], hz], np.float32)
+            put(self.boxes, "batched_wxyzs", look.quat_wxyz(bx[:, 2]), np.float32)
+            put(self.boxes, "batched_colors", np.concatenate(cols), np.uint8)
+            put(self.boxes, "batched_opacities", np.concatenate(alphas), np.float32)
+            put(self.plans, "colors", plan_col, np.uint8)
+            put(self.selected, "colors", sel_col, np.uint8)
+            put(self.dots, "colors", dot_col, np.uint8)
+            hit_xy = self.to_scene(np.array([c.sdv_box[:2] for c in hits]).reshape(-1, 2))
+            put(
+                self.hit_points,
+                "colors",
+                np.tile(look.ROLE_RGB["collision"], (len(hits), 1)),
+                np.uint8,
+            )
+            put(self.hit_points, "points", np.c_[hit_xy, np.full(len(hits), 0.5)], np.float32)
+            put(self.overlays, "colors", np.concatenate([ring_col, out_col, cue_col]), np.uint8)
+            put(self.predictions, "colors", pr_col, np.uint8)
+            put(
+                self.lights,
+                "colors",
+                bar_rgb[:, None].repeat(2, 1) if len(bar_seg) else np.zeros((0, 2, 3)),
+                np.uint8,
+            )
+            put(self.plans, "points", plan_seg, np.float32)
+            put(self.selected_under, "points", sel_seg, np.float32)
+            put(self.selected, "points", sel_seg, np.float32)
+            put(self.dots, "points", dots, np.float32)
+            put(self.overlays, "points", np.concatenate([rings, out_seg, cue_seg]), np.float32)
+            put(self.predictions, "points", pr_seg, np.float32)
+            put(self.lights, "points", bar_seg, np.float32)
+            self._labels(important, agent_boxes, ids)
+            if self.s.top.follow_cb.value:
+                self._follow(sdv, pl)
+
+    def prepare(self, run: Run, gen: int) -> None:
+        """Compute every frame's plan drawables ahead (0.5 ms a frame), as the run itself
+        holds every frame's prediction: scrubbing then only assembles and sends."""
+        for i, pred in enumerate(run.predictions):
+            if gen != self.s.state.generation or not self.s.alive:
+                return
+            self._looks(run.scene, pred, run.sdv[i])
+
+    def _put(self, handle, attr: str, value: np.ndarray, dtype) -> None:
+        """Set a node property only when it changed since the last frame (unchanged layers,
+        such as the lights between phases, cost nothing)."""
+        value = np.ascontiguousarray(value, dtype)
+        key = (id(handle), attr)
+        last = self._sent.get(key)
+        if last is not None and last.shape == value.shape and np.array_equal(last, value):
+            return
+        self._sent[key] = value
+        setattr(handle, attr, value)
+
+    def _looks(self, scene: Scene, pred: FramePrediction, sdv: np.ndarray):
+        """(PlansLook, the SDV's boxes along each plan, the agents' boxes as checked, the
+        plans' segments and colours in scene coordinates) of a prediction, computed once per
+        prediction while scrubbing."""
+        key = ("plans", id(pred))
+        hit = self._cache.get(key)
+        if hit is None or hit[0] is not pred:
+            if len(self._cache) > 2000:
+                self._cache.clear()
+            pl = look.plans_look(scene, pred, sdv[:2])
+            t1 = pl.xy.shape[1] - 1
+            xy = self.to_scene(pl.xy)
+            rgb = _blend(pl.rgb, pl.alpha)
+            d = pl.dots.shape[1]
+            drawn = {
+                "plan_seg": _segments(xy, 0.15),
+                "plan_col": np.repeat(rgb, t1, 0)[:, None].repeat(2, 1),
+                "sel_seg": _segments(xy, 0.2),
+                "sel_col": np.repeat(pl.rgb, t1, 0)[:, None].repeat(2, 1),
+                "dots": np.concatenate(
+                    [self.to_scene(pl.dots), np.full((*pl.dots.shape[:2], 1), 0.3)], -1
+                ),
+                "dot_col": np.repeat(pl.rgb[:, None], d, 1),
             }
+            hit = (pred, pl, plan_boxes(scene, pred), checked_agent_boxes(scene, pred), drawn)
+            self._cache[key] = hit
+        return hit[1:]
 
-    def render(self, idx: int) -> float:
-        """Draw run frame `idx`; returns the server-side time taken (ms)."""
-        if self.run is None:
-            return 0.0
-        t0 = time.perf_counter()
-        d = self.frame_arrays(idx)
-        with self.server.atomic():
-            self.boxes.batched_positions = d["pos"]
-            self.boxes.batched_scales = d["scale"]
-            self.boxes.batched_wxyzs = d["rot"]
-            self.boxes.batched_colors = d["col"]
-            self.boxes.batched_opacities = d["opa"]
-            self.plans_node.points = d["plan_seg"]
-            self.plans_node.colors = d["plan_col"]
-            self.selected_node.points = d["sel_seg"]
-            self.pred_node.points = d["pred_seg"]
-            self.pred_node.colors = d["pred_col"]
-            for md, row in zip(self.expert_md, d["rows"]):
-                if md.content != row:
-                    md.content = row
-            self.insp_md.content = d["insp"]
-            if self.follow_cb.value:
-                x, y, yaw = d["sdv"][:3]
-                x, y = x - self.origin[0], y - self.origin[1]
-                for client in self.server.get_clients().values():
-                    client.camera.up_direction = (float(np.cos(yaw)), float(np.sin(yaw)), 0.0)
-                    client.camera.position = (x - 0.01 * np.cos(yaw), y - 0.01 * np.sin(yaw), 70.0)
-                    client.camera.look_at = (x, y, 0.0)
-        self.last_update_ms = (time.perf_counter() - t0) * 1e3
-        return self.last_update_ms
+    def _predictions(self, pred: FramePrediction) -> tuple[np.ndarray, np.ndarray]:
+        """The agent predictions that pass the panel's filter, as segments and colours."""
+        which, floor = self.s.agents.pred_dd.value, float(self.s.agents.floor.value)
+        key = ("pred", id(pred), which, floor)
+        hit = self._cache.get(key)
+        if hit is None or hit[0] is not pred:
+            pr = look.predictions_look(pred, which, floor)
+            if len(pr.prob):
+                seg = _segments(self.to_scene(pr.xy), 0.1)
+                pcol = _blend(np.tile(look.ROLE_RGB["prediction"], (len(pr.prob), 1)), pr.alpha)
+                col = np.repeat(pcol, pr.xy.shape[1] - 1, 0)[:, None].repeat(2, 1)
+            else:
+                seg, col = np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8)
+            hit = (pred, seg, col)
+            self._cache[key] = hit
+        return hit[1], hit[2]
+
+    def _labels(self, important: dict, boxes: np.ndarray, ids: np.ndarray) -> None:
+        items = [(aid, why) for aid, why in important.items() if aid in set(ids.tolist())]
+        for i, lab in enumerate(self.labels):
+            if i < len(items):
+                aid, why = items[i]
+                b = boxes[int(np.flatnonzero(ids == aid)[0])]
+                xy = self.to_scene(b[:2])
+                text, pos = f"{aid} {why}", (float(xy[0]), float(xy[1]), 2.5)
+                if self._label_state.get(i) != (text, pos):
+                    lab.text, lab.position = text, pos
+                    self._label_state[i] = (text, pos)
+                if not lab.visible:
+                    lab.visible = True
+            elif lab.visible:
+                lab.visible = False
+
+    # -- camera --
+
+    def _camera(self, centre_xy: np.ndarray, heading: float, height_m: float) -> None:
+        """Look straight down at `centre_xy` from the height that shows `height_m` metres top
+        to bottom, `heading` pointing up the screen.
+
+        The pose goes to the browser as viser's three camera messages; the server-side
+        camera state follows from the browser's echo. (`CameraHandle`'s setters recompute
+        the orientation on the server for each of the three, over 1 ms a frame while
+        following; the messages are what those setters send.)"""
+        cam = self.s.client.camera
+        c = self.to_scene(centre_xy)
+        h = height_m / (2 * np.tan(float(cam.fov or 1.0) / 2))
+        d = np.array([np.cos(heading), np.sin(heading)])
+        up = (float(d[0]), float(d[1]), 0.0)
+        pos = (float(c[0] - 0.01 * d[0]), float(c[1] - 0.01 * d[1]), float(h))
+        at = (float(c[0]), float(c[1]), 0.0)
+        conn = getattr(self.s.client, "_websock_connection", None)
+        if conn is None:  # pragma: no cover - another viser: the public setters
+            cam.up_direction, cam.position, cam.look_at = up, pos, at
+            return
+        from viser import _messages as m
+
+        conn.queue_message(m.SetCameraUpDirectionMessage(up))
+        conn.queue_message(m.SetCameraPositionMessage(pos))
+        conn.queue_message(m.SetCameraLookAtMessage(at))
+
+    def _follow(self, sdv: np.ndarray, pl: look.PlansLook) -> None:
+        """Top-down, heading up, the SDV in the lower third, zoomed to the plans' reach."""
+        reach = float(np.linalg.norm(pl.xy[:, -1] - sdv[:2], axis=-1).max())
+        visible = 1.15 * float(np.clip(reach, 20.0, 120.0)) / 0.75  # 3/4 of it ahead
+        d = np.array([np.cos(sdv[2]), np.sin(sdv[2])])
+        self._camera(sdv[:2] + d * visible / 4, float(sdv[2]), visible)
+
+    def frame_collision(self) -> None:
+        """Fit the SDV and the agent of the selected (or first) colliding plan."""
+        st = self.s.state
+        pred = st.prediction()
+        if pred is None:
+            return
+        scene = st.whatif_scene if st.whatif is not None else st.run.scene
+        hits = look.collisions(scene, pred)
+        if not hits:
+            self.s.notify("no predicted collision at this frame")
+            return
+        c = next((h for h in hits if h.plan == pred.selected), hits[0])
+        sdv = st.whatif_sdv if st.whatif is not None else st.run.sdv[st.index()]
+        pts = np.array([sdv[:2], c.sdv_box[:2], c.agent_box[:2]])
+        span = float(np.ptp(pts, axis=0).max())
+        self.s.top.follow_cb.value = False
+        self._camera(pts.mean(0), float(sdv[2]), max(2.2 * span, 25.0))
+
+    # -- picking and what-if --
+
+    def _clicked(self, event) -> None:
+        o, d = np.array(event.ray_origin), np.array(event.ray_direction)
+        if abs(d[2]) < 1e-6 or not len(self._agent_boxes):
+            return
+        hit = o + d * ((1.0 - o[2]) / d[2])  # the ray at 1 m above the ground
+        xy = self.to_world(hit[:2])
+        dist = np.linalg.norm(self._agent_boxes[:, :2] - xy, axis=-1)
+        i = int(np.argmin(dist))
+        if dist[i] < max(3.0, float(self._agent_boxes[i, 3])):
+            aid = int(self._agent_ids[i])
+            self.s.state.selected_agent = aid
+            self.s.agents.whatif_md.content = f"selected agent {aid}"
+            self.s.redraw()
+
+    def place_gizmo(self, target: str) -> None:
+        """The what-if gizmo on `target` ("off", "SDV" or "agent ID") at the current frame;
+        the camera stops following so the gizmo stays under the cursor while dragging."""
+        if self.gizmo is not None:
+            self.gizmo.remove()
+            self.gizmo = None
+        st = self.s.state
+        if target == "off" or st.run is None:
+            self.s.agents.reset() if target == "off" and st.whatif is not None else None
+            return
+        i = st.index()
+        if target == "SDV":
+            xy, yaw = st.run.sdv[i, :2], float(st.run.sdv[i, 2])
+        else:
+            aid = int(target.split()[1])
+            a = int(np.flatnonzero(st.run.scene.agents.ids == aid)[0])
+            xy, yaw = st.run.agents_xy[a, i], float(st.run.agents_yaw[a, i])
+            st.selected_agent = aid
+        p = self.to_scene(xy)
+        self.s.top.follow_cb.value = False
+        self.gizmo = self.s.client.scene.add_transform_controls(
+            "/whatif_gizmo",
+            scale=4.0,
+            active_axes=(True, True, False),
+            disable_sliders=True,
+            depth_test=False,
+            position=(float(p[0]), float(p[1]), 2.0),
+            wxyz=tuple(look.quat_wxyz(yaw).tolist()),
+        )
+
+        def moved(e):
+            g = e.target
+            w = self.to_world(np.array(g.position[:2]))
+            self.s.spawn(self.s.agents.drag, target, w, float(2 * np.arctan2(g.wxyz[3], g.wxyz[0])))
+
+        self.gizmo.on_update(moved)
+        self.s.redraw()
+
+
+# --- the app ----------------------------------------------------------------------------------------
+
+
+class DebuggerApp:
+    """The server and its sessions, one per connected tab (`sessions[client_id]`)."""
+
+    def __init__(self, server: viser.ViserServer, shared: Shared):
+        self.server, self.shared = server, shared
+        self.sessions: dict[int, Session] = {}
+        self.connected = threading.Condition()
+        server.on_client_connect(self._connect)
+        server.on_client_disconnect(self._disconnect)
+
+    def _connect(self, client: viser.ClientHandle) -> None:
+        s = Session(client, self.shared)
+        with self.connected:
+            self.sessions[client.client_id] = s
+            self.connected.notify_all()
+        s.load_scene(next(iter(self.shared.scenes)))
+
+    def _disconnect(self, client: viser.ClientHandle) -> None:
+        s = self.sessions.pop(client.client_id, None)
+        if s is not None:
+            s.close()
+
+    def wait_for_sessions(self, n: int, timeout: float = 30.0) -> list[Session]:
+        t0 = time.time()
+        with self.connected:
+            while len(self.sessions) < n and time.time() - t0 < timeout:
+                self.connected.wait(timeout=0.2)
+        return list(self.sessions.values())
 
 
 def default_scenes() -> dict[str, str]:
@@ -787,26 +1435,30 @@ def serve(
     host: str = "127.0.0.1",
     port: int = 8080,
     block: bool = True,
-) -> Debugger:
-    """Start the debugger on host:port (viser moves to the next free port) and load the first scene."""
+    out_dir: Path = Path("recordings"),
+) -> DebuggerApp:
+    """Start the debugger on host:port (viser moves to the next free port); each tab that
+    connects gets its own session on the first scene."""
     from core.planner import Planner
 
-    server = viser.ViserServer(host=host, port=port, label="spn-viz")
     base = (
         Planner.from_checkpoint(checkpoint, "mincost")
         if checkpoint
         else Planner.from_pretrained("mincost")
     )
     cache: dict[str, Planner] = {}
+    lock = threading.Lock()
 
     def planner_for(policy: str) -> Planner:
-        if policy not in cache:
-            cache[policy] = base.with_policy(policy)
-        return cache[policy]
+        with lock:
+            if policy not in cache:
+                cache[policy] = base.with_policy(policy)
+            return cache[policy]
 
-    app = Debugger(server, scenes, planner_for, checkpoint or "pretrained")
+    shared = Shared(scenes, planner_for, checkpoint or "pretrained", out_dir)
+    server = viser.ViserServer(host=host, port=port, label="spn-viz", verbose=False)
+    app = DebuggerApp(server, shared)
     print(f"spn-viz debugger: http://{host}:{server.get_port()}", flush=True)
-    app.load_selected_scene()
     if block:
         try:
             while True:

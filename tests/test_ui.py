@@ -1,146 +1,77 @@
-"""The viser debugger, driven through its GUI handles (setting `handle.value` fires the
-callbacks), and end to end in a real headless Chromium when one is installed."""
+"""The viser debugger, tested the way a person uses it: in Debian's Chromium (software WebGL),
+through its own controls (the slider's keys, buttons, tabs, dropdowns, the what-if gizmo
+dragged with the mouse). Each page is its own session; assertions read that session's
+state on the server."""
+
+from __future__ import annotations
 
 import os
-import shutil
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from spn_viz.ui import Debugger, scenes_from, serve
+from spn_viz.ui import scenes_from, serve
+
+CHROMIUM = "/usr/bin/chromium"
+needs_browser = pytest.mark.skipif(
+    not os.path.exists(CHROMIUM), reason="Debian's chromium is not installed (.ci/run installs it)"
+)
+SCENES = {"curved": "synth:7", "stop": "synth:1", "signal": "synth:0"}
+VIEW = {"width": 1600, "height": 1000}
 
 
-def wait_for(cond, timeout=20.0):
+def wait_for(cond, timeout=30.0, what="condition"):
     t0 = time.time()
     while time.time() - t0 < timeout:
         if cond():
             return True
-        time.sleep(0.02)
-    raise AssertionError("condition not met in time")
+        time.sleep(0.05)
+    raise AssertionError(f"{what} not met in {timeout} s")
 
 
 @pytest.fixture(scope="module")
 def app():
-    a = serve({"curved": "synth:7", "stop": "synth:1"}, None, port=8801, block=False)
+    a = serve(SCENES, None, port=8801, block=False)
     yield a
     a.server.stop()
 
 
-def test_binds_loopback_and_loads_the_first_scene(app):
-    assert isinstance(app, Debugger)
+@pytest.fixture(scope="module")
+def browser():
+    if not os.path.exists(CHROMIUM):
+        pytest.skip("no chromium")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(
+            executable_path=CHROMIUM, args=["--no-sandbox", "--use-gl=swiftshader"]
+        )
+        yield b
+        b.close()
+
+
+def open_page(app, browser):
+    """A new tab on the debugger and its session, once its first run is drawn."""
+    before = set(app.sessions)
+    page = browser.new_page(viewport=VIEW)
+    page.goto(f"http://127.0.0.1:{app.server.get_port()}")
+    wait_for(lambda: set(app.sessions) - before, what="a session for the new tab")
+    (cid,) = set(app.sessions) - before
+    s = app.sessions[cid]
+    wait_for(lambda: s.state.run is not None and s.last_update_ms > 0, 90, "the first run")
+    page.wait_for_selector("text=Frame", timeout=30000)
+    time.sleep(1.0)
+    return page, s
+
+
+def tab(page, name):
+    page.get_by_role("tab", name=name).click()
+    time.sleep(0.3)
+
+
+def test_binds_loopback(app):
     assert app.server.get_host() == "127.0.0.1"
-    assert app.scene.id == "synth-000007-curved_road" and app.run is not None
-    assert app.frame_slider.max == len(app.run.frames) - 1
-    assert app.map_node.points.shape[0] > 100
-
-
-def test_frame_slider_scrubs_without_running_the_model(app):
-    calls = []
-    real = app.planner_for
-    app.planner_for = lambda p: calls.append(p) or real(p)
-    for f in (10, 40, 77):
-        app.frame_slider.value = f
-        wait_for(lambda f=f: app.view.frame == f)
-    app.planner_for = real
-    assert calls == []
-    d = app.frame_arrays(77)
-    pred = app.run.predictions[77]
-    assert d["frame"] == int(app.run.frames[77])
-    n_vis = sum(cb.value for cb in app.expert_cb)
-    assert d["plan_seg"].shape[0] == n_vis * 45
-    assert d["rows"][pred.selected].endswith("**selected**")
-
-
-def test_expert_toggles(app):
-    app.expert_btns.value = "none"
-    app._experts_preset("none")
-    assert not any(cb.value for cb in app.expert_cb)
-    assert app.frame_arrays(30)["plan_seg"].shape[0] == 0
-    app._experts_preset("top 3")
-    assert sum(cb.value for cb in app.expert_cb) == 3
-    app._experts_preset("all")
-    app.expert_cb[4].value = False
-    assert app.frame_arrays(30)["plan_seg"].shape[0] == 9 * 45
-    app.expert_cb[4].value = True
-
-
-def test_policy_switch_and_cache(app):
-    app.policy_dd.value = "MinCost"
-    app.run_selected()
-    first = app.run
-    assert first.policy == "mincost"
-    app.run_selected()
-    assert app.run is first  # cached per (scene, checkpoint, mode, policy)
-    app.policy_dd.value = "fixed expert"
-    app.expert_num.value = 2
-    app.run_selected()
-    assert (app.run.selected == 2).all()
-    app.policy_dd.value = "MinCostCC"
-    app.run_selected()
-    assert app.run.policy.startswith("mincostcc")
-
-
-def test_collision_inspector(app):
-    run = app.run
-    i = next(
-        (i for i, p in enumerate(run.predictions) if (p.first_collision_step < 45).any()), None
-    )
-    if i is None:
-        pytest.skip("no predicted collision in this run")
-    app.frame_slider.value = i
-    wait_for(lambda: app.view.frame == i)
-    k = int(np.flatnonzero(run.predictions[i].first_collision_step < 45)[0])
-    app.insp_plan.value = str(k)
-    wait_for(lambda: int(app.insp_step.value) == int(run.predictions[i].first_collision_step[k]))
-    d = app.frame_arrays(i)
-    assert "first collision at step" in d["insp"]
-    red = (d["col"] == (255, 40, 40)).all(1)
-    assert red.sum() == 1  # the colliding agent's predicted box at that step
-
-
-def test_events_jump_and_select(app):
-    run = app.run
-    if not run.events:
-        pytest.skip("no events in this run")
-    e = run.events[0]
-    app.jump_to_event(e)
-    wait_for(lambda: app.view.frame == e.start - run.frames[0])
-    assert app.view.selected_agent == e.agent
-    assert len(app.event_btns) == len(run.events)
-
-
-def test_compare_ghost(app):
-    app.compare_dd.value = "MinCost"
-    wait_for(lambda: app.compare is not None and "ghost" in app.compare_md.content, timeout=60)
-    assert app.compare.policy == "mincost"
-    d = app.frame_arrays(20)
-    assert ((d["col"] == (255, 120, 255)).all(1)).sum() == 1
-    app.compare_dd.value = "none"
-
-
-def test_whatif_drag_repredicts_and_resets(app):
-    app.frame_slider.value = 60
-    wait_for(lambda: app.view.frame == 60)
-    before = app.run.predictions[60]
-    xy = app.run.sdv[60, :2] + np.array([0.0, 3.0])
-    pred = app.drag("SDV", xy, float(app.run.sdv[60, 2]))
-    assert not np.allclose(pred.plans_xy, before.plans_xy)
-    assert np.linalg.norm(pred.plans_xy[:, 0] - xy, axis=-1).max() < 3.0
-    assert app.current_prediction() is pred
-    aid = int(app.run.predictions[60].agent_ids[0])
-    pa = app.drag(f"agent {aid}", app._object_pose(f"agent {aid}")[0] + 5.0, 0.0)
-    assert pa is app.current_prediction()
-    app.reset_whatif()
-    assert app.current_prediction() is app.run.predictions[60]
-
-
-def test_exports(app, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    rrd = app.export_recording()
-    mcap = app.export_scene()
-    assert (tmp_path / rrd).stat().st_size > 0 and (tmp_path / mcap).stat().st_size > 0
 
 
 def test_scenes_from_a_folder(tmp_path):
@@ -152,44 +83,199 @@ def test_scenes_from_a_folder(tmp_path):
     assert got == {"synth:9": "synth:9", "a.mcap": str(tmp_path / "a.mcap")}
 
 
-CHROMIUM = "/usr/bin/chromium"
+@needs_browser
+def test_default_view_is_top_down_on_the_first_frame(app, browser):
+    page, s = open_page(app, browser)
+    run = s.state.run
+    assert s.state.label == "curved" and s.state.frame == int(run.frames[0])
+    cam = s.client.camera
+    pos, at = np.array(cam.position), np.array(cam.look_at)
+    assert pos[2] > 20 and np.linalg.norm(pos[:2] - at[:2]) < 0.05  # straight down
+    sdv = s.renderer.to_scene(run.sdv[0, :2])
+    yaw = run.sdv[0, 2]
+    ahead = (at[:2] - sdv) @ np.array([np.cos(yaw), np.sin(yaw)])
+    assert ahead > 5  # the view centre lies ahead: the SDV sits in the lower part
+    page.close()
 
 
-@pytest.mark.skipif(
-    not os.path.exists(CHROMIUM), reason="Debian's chromium is not installed (.ci/run installs it)"
-)
-def test_end_to_end_in_chromium(app, tmp_path):
-    from playwright.sync_api import sync_playwright
+@needs_browser
+def test_two_tabs_keep_their_own_frame(app, browser):
+    pa, sa = open_page(app, browser)
+    pb, sb = open_page(app, browser)
+    fb = sb.state.frame
+    slider = pa.get_by_role("slider").first
+    slider.focus()
+    for _ in range(6):
+        pa.keyboard.press("ArrowRight")
+    wait_for(lambda: sa.state.frame == fb + 6, what="tab A scrubbed")
+    time.sleep(0.5)
+    assert sb.state.frame == fb  # tab B did not move
+    assert pb.get_by_role("slider").first.get_attribute("aria-valuenow") == str(fb)
+    pa.close()
+    pb.close()
 
-    url = f"http://127.0.0.1:{app.server.get_port()}"
-    with sync_playwright() as pw:
-        browser = pw.chromium.launch(
-            executable_path=CHROMIUM, args=["--no-sandbox", "--use-gl=swiftshader"]
+
+@needs_browser
+def test_keyboard_shortcuts_step_and_play(app, browser):
+    page, s = open_page(app, browser)
+    f0 = s.state.frame
+    page.mouse.click(300, 500)  # focus the scene, not an input
+    page.keyboard.press("ArrowRight")
+    wait_for(lambda: s.state.frame == f0 + 1, what="→ steps one frame")
+    page.keyboard.press("End")
+    wait_for(lambda: s.state.frame == int(s.state.run.frames[-1]), what="End")
+    page.keyboard.press("Home")
+    wait_for(lambda: s.state.frame == int(s.state.run.frames[0]), what="Home")
+    page.keyboard.press(" ")
+    wait_for(lambda: s.state.frame > int(s.state.run.frames[0]) + 3, what="space plays")
+    page.keyboard.press(" ")
+    wait_for(lambda: not s.playing, what="space pauses")
+    page.close()
+
+
+@needs_browser
+def test_clicking_an_event_lands_on_its_frame(app, browser):
+    page, s = open_page(app, browser)
+    run = s.state.run
+    if not run.events:
+        pytest.skip("no events in this run")
+    tab(page, "Events")
+    e = sorted(run.events, key=lambda e: e.start)[-1]
+    who = f" agent {e.agent}" if e.agent >= 0 else ""
+    page.get_by_role("button", name=f"{e.kind.replace('_', ' ')}{who} @ {e.start}").click()
+    wait_for(lambda: s.state.frame == e.start, what="the event's frame")
+    assert s.state.selected_agent == e.agent
+    slider = page.get_by_role("slider").first
+    wait_for(lambda: slider.get_attribute("aria-valuenow") == str(e.start), 10, "the slider")
+    page.close()
+
+
+@needs_browser
+def test_switching_scenes_quickly_ends_on_the_second(app, browser):
+    page, s = open_page(app, browser)
+
+    def pick(label):
+        page.get_by_role("combobox", name="Scene").click()
+        page.get_by_role("option", name=label, exact=True).click()
+
+    pick("stop")
+    time.sleep(0.15)
+    pick("signal")
+    wait_for(lambda: s.state.run is not None and s.state.label == "signal", 120, "the second run")
+    time.sleep(2.0)  # let the first scene's work finish: it must not win
+    assert s.state.label == "signal" and s.state.run.scene.id.endswith("signalised_intersection")
+    assert s.state.frame == int(s.state.run.frames[0])
+    assert page.get_by_role("combobox", name="Scene").input_value() == "signal"
+    cached = s.shared.cached_run("synth:1", "closed_loop", s.top.policy())
+    assert cached is None or cached.scene.id.endswith("stop_intersection")
+    page.close()
+
+
+@needs_browser
+def test_plots_show_data(app, browser):
+    page, s = open_page(app, browser)
+    tab(page, "Plots")
+    plot = page.locator(".js-plotly-plot", has_text="plan probability per expert")
+    wait_for(lambda: plot.count() == 1, what="the probability chart")
+    traces = plot.locator(".scatterlayer .trace")
+    wait_for(lambda: traces.count() == 10, what="a trace per expert")
+    assert page.locator(".js-plotly-plot", has_text="SDV speed").count() == 1
+    ticks = plot.locator(".xtick text").all_text_contents()
+    ticks = [t.replace("−", "-").replace(",", "").strip() for t in ticks if t.strip()]
+    assert ticks and all(t.lstrip("-").isdigit() for t in ticks), ticks  # frames, not dates
+    page.close()
+
+
+def _to_screen(s, page, xy_scene):
+    """Where a point of the scene (scene coordinates) is drawn on the page, from the camera
+    the session set (top-down, heading up)."""
+    cam = s.client.camera
+    c, p, up = np.array(cam.look_at), np.array(cam.position), np.array(cam.up_direction)
+    u = up[:2] / np.linalg.norm(up[:2])
+    right = np.array([u[1], -u[0]])
+    h = p[2] - c[2]
+    k = VIEW["height"] / (2 * h * np.tan(cam.fov / 2))
+    rel = np.asarray(xy_scene) - c[:2]
+    return VIEW["width"] / 2 + (rel @ right) * k, VIEW["height"] / 2 - (rel @ u) * k
+
+
+@needs_browser
+def test_whatif_drag_the_gizmo_of_an_agent(app, browser):
+    page, s = open_page(app, browser)
+    run = s.state.run
+    s.set_frame(int(run.frames[0]) + 12)
+    wait_for(lambda: s.state.frame == int(run.frames[0]) + 12)
+    i = s.state.index()
+    pred = run.predictions[i]
+    # the agent nearest the SDV ahead of it
+    ids = pred.agent_ids
+    d = [
+        np.linalg.norm(
+            run.agents_xy[np.flatnonzero(run.scene.agents.ids == a)[0], i] - run.sdv[i, :2]
         )
-        page = browser.new_page(viewport={"width": 1400, "height": 900})
-        page.goto(url)
-        page.wait_for_selector("text=Frame", timeout=30000)
-        wait_for(lambda: len(app.server.get_clients()) > 0)
-        time.sleep(2.0)
-        shot0 = tmp_path / "0.png"
-        page.screenshot(path=str(shot0))
-        start = app.view.frame
-        slider = page.get_by_role("slider").first
-        slider.focus()
-        for _ in range(5):
-            page.keyboard.press("ArrowRight")
-        wait_for(lambda: app.view.frame != start)
-        page.get_by_text("expert 3", exact=True).click()
-        wait_for(lambda: app.expert_cb[3].value is False)
-        if app.event_btns:
-            page.get_by_role("button", name=app.event_btns[0].label).click()
-            e = sorted(app.run.events, key=lambda e: e.start)[0]
-            wait_for(lambda: app.view.frame == e.start - app.run.frames[0])
-        time.sleep(1.5)
-        shot1 = tmp_path / "1.png"
-        page.screenshot(path=str(shot1))
-        browser.close()
-    assert shot0.read_bytes() != shot1.read_bytes()
-    keep = Path(__file__).resolve().parents[1] / "recordings"
-    if keep.is_dir():
-        shutil.copy(shot1, keep / "ui_e2e.png")
+        for a in ids
+    ]
+    aid = int(ids[int(np.argmin(d))])
+    tab(page, "Agents")
+    page.get_by_role("combobox", name="What-if: drag").click()
+    page.get_by_role("option", name=f"agent {aid}", exact=True).click()
+    wait_for(lambda: s.renderer.gizmo is not None, what="the gizmo")
+    a = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
+    want = s.renderer.to_scene(run.agents_xy[a, i])
+    assert np.linalg.norm(np.array(s.renderer.gizmo.position[:2]) - want) < 1e-6  # on the agent
+    time.sleep(1.5)
+    yaw = run.agents_yaw[a, i]
+    axis = np.array([np.cos(yaw), np.sin(yaw)])
+    x0, y0 = _to_screen(s, page, want + axis * 4.0 * 0.8)  # on the gizmo's x arrow
+    x1, y1 = _to_screen(s, page, want + axis * 4.0 * 0.8 + axis * 6.0)
+    before = s.state.prediction().plans_xy.copy()
+    page.mouse.move(x0, y0)
+    page.mouse.down()
+    for t in np.linspace(0, 1, 12)[1:]:
+        page.mouse.move(x0 + (x1 - x0) * t, y0 + (y1 - y0) * t)
+        time.sleep(0.05)
+    page.mouse.up()
+    wait_for(lambda: s.state.whatif is not None, 20, "a re-prediction after the drag")
+    moved = np.array(s.renderer.gizmo.position[:2]) - want
+    assert np.linalg.norm(moved) > 1.0 and abs(moved @ axis) > 0.8 * np.linalg.norm(moved)
+    assert not np.allclose(s.state.prediction().plans_xy, before)
+    page.get_by_role("button", name="Reset what-if").click()
+    wait_for(lambda: s.state.whatif is None, what="reset")
+    page.close()
+
+
+@needs_browser
+def test_collision_inspector_draws_the_checked_boxes(app, browser):
+    from core.policy import checked_agent_boxes, plan_boxes
+
+    page, s = open_page(app, browser)
+    run = s.state.run
+    hit = [(i, p) for i, p in enumerate(run.predictions) if (p.first_collision_step < 45).any()]
+    if not hit:
+        pytest.skip("no predicted collision in this run")
+    i, p = max(
+        hit, key=lambda ip: ip[1].first_collision_step[ip[1].first_collision_step < 45].max()
+    )
+    s.set_frame(int(run.frames[i]))
+    wait_for(lambda: s.state.frame == int(run.frames[i]))
+    k = int(
+        np.flatnonzero(p.first_collision_step < 45)[
+            np.argmax(p.first_collision_step[p.first_collision_step < 45])
+        ]
+    )
+    tab(page, "Inspect")
+    page.get_by_role("combobox", name="Plan").click()
+    page.get_by_role("option", name=str(k), exact=True).click()
+    step = int(p.first_collision_step[k])
+    wait_for(lambda: int(s.inspect.step.value) == step + 1, what="the step of the first collision")
+    time.sleep(0.8)
+    from spn_viz.look import box_corners
+
+    seg = np.array(s.renderer.overlays.points)[:, 0, :2]  # segment starts
+    j = int(np.flatnonzero(p.agent_ids == p.colliding_agent[k])[0])
+    for box in (plan_boxes(run.scene, p)[k, step], checked_agent_boxes(run.scene, p)[j, step]):
+        want = s.renderer.to_scene(box_corners(box))  # (4, 2): the outline's 4 segments
+        found = [i for i in range(len(seg) - 3) if np.allclose(seg[i : i + 4], want, atol=1e-3)]
+        assert found, "the box the check used is not outlined"
+    assert "first collision at step" in s.inspect.md.content
+    page.close()

@@ -1,0 +1,114 @@
+"""spn_viz.look: the one description of how a run looks, checked against independent oracles
+(shapely for the collision boxes, a brute-force sweep of α for the selection window)."""
+
+import numpy as np
+import pytest
+import shapely
+
+from core.planner import Planner
+from core.policy import apply_policy
+from core.scene import LightState
+from spn_viz import look
+from tests.conftest import scene
+
+
+@pytest.fixture(scope="module")
+def frames():
+    s = scene(7)  # curved road: predicted collisions at early frames
+    planner = Planner.from_pretrained("mincostcc")
+    preds = planner.plan_frames(s, list(range(10, 200, 9)))
+    return s, preds
+
+
+def _poly(box):
+    return shapely.Polygon(look.box_corners(box))
+
+
+def test_collision_pairs_are_the_checked_boxes_and_overlap(frames):
+    s, preds = frames
+    seen = 0
+    for p in preds:
+        for c in look.collisions(s, p):
+            seen += 1
+            assert (
+                c.step == p.first_collision_step[c.plan] and c.agent_id == p.colliding_agent[c.plan]
+            )
+            assert _poly(c.sdv_box).intersects(_poly(c.agent_box))  # shapely agrees
+            from core.policy import checked_agent_boxes, plan_boxes
+
+            j = int(np.flatnonzero(p.agent_ids == c.agent_id)[0])
+            agent = checked_agent_boxes(s, p)[j]
+            np.testing.assert_allclose(c.agent_box, agent[c.step])
+            if c.step > 0:  # one step earlier this plan touched no agent at all
+                sdv_before = plan_boxes(s, p)[c.plan, c.step - 1]
+                others = checked_agent_boxes(s, p)[:, c.step - 1]
+                assert not any(_poly(sdv_before).intersects(_poly(o)) for o in others)
+            if c.step >= 30:  # beyond the 30 predicted steps: constant velocity of the last one
+                m = p.agent_probs[j].argmax()
+                last, prev = p.agent_xy[j, m, -1], p.agent_xy[j, m, -2]
+                np.testing.assert_allclose(c.agent_box[:2], last + (last - prev) * (c.step - 29))
+    assert seen > 0
+
+
+def test_every_expert_has_its_own_colour_and_opacity_follows_probability(frames):
+    s, preds = frames
+    pl = look.plans_look(s, preds[0], s.sdv.xy[0, 10])
+    assert len({tuple(c) for c in pl.rgb}) == preds[0].num_plans
+    assert not any((c == look.ROLE_RGB["collision"]).all() for c in pl.rgb)
+    order = np.argsort(preds[0].plan_probs)
+    assert np.all(np.diff(pl.alpha[order]) >= -1e-12) and pl.alpha.max() == pytest.approx(1.0)
+    assert pl.xy.shape == (preds[0].num_plans, 46, 2) and pl.dots.shape[1] == 4
+
+
+def test_alpha_window_matches_a_brute_force_sweep(frames):
+    s, preds = frames
+    for p in preds:
+        for alpha in (0.0, 0.01, 0.05, 0.2):
+            q = apply_policy(f"mincostcc:{alpha}", s, p)
+            lo, hi, below, above = look.alpha_window(q, alpha)
+            assert lo <= alpha <= hi
+
+            def pick(a, q=q):
+                return int(np.argmin(-q.plan_probs - a * q.first_collision_step))
+
+            grid = np.linspace(lo, min(hi, lo + 1.0), 50)[1:-1]
+            assert all(pick(a) == q.selected for a in grid if a > 0)
+            if below >= 0:
+                assert pick(lo * 0.999) == below != q.selected
+            if np.isfinite(hi):
+                assert pick(hi * 1.001 + 1e-9) == above != q.selected
+
+
+def test_cost_split_adds_up_to_the_policy_cost(frames):
+    s, preds = frames
+    q = apply_policy("mincostcc:0.05", s, preds[3])
+    np.testing.assert_allclose(look.cost_split(q, 0.05).sum(1), q.costs)
+
+
+def test_prediction_filter_and_light_bars(frames):
+    s, preds = frames
+    p = preds[0]
+    assert len(look.predictions_look(p).prob) == p.agent_probs.size
+    best = look.predictions_look(p, "most probable")
+    assert len(best.prob) == len(p.agent_ids) and np.unique(best.agent_id).size == len(p.agent_ids)
+    assert (look.predictions_look(p, floor=0.3).prob >= 0.3).all()
+    sig = scene(0)  # the signalised intersection
+    bars, rgb = look.light_bars(sig, 50)
+    assert len(bars) == len(sig.lights.lane_ids) > 0
+    states = {LightState(int(v)) for v in sig.lights.state[:, 50]}
+    assert {tuple(c) for c in rgb} <= {look.LIGHT_RGB[x] for x in states}
+
+
+def test_st_curves_are_distance_along_each_plan(frames):
+    s, preds = frames
+    p = preds[2]
+    c = look.st_curves(p, s.sdv.xy[0, 28], s.dt)
+    assert c["s"].shape == (p.num_plans, 46) and (np.diff(c["s"], axis=1) >= 0).all()
+    assert c["t"][-1] == pytest.approx(4.5)
+
+
+def test_quaternions_agree_between_orders():
+    yaw = np.array([0.0, 0.5, -2.0])
+    w, x = look.quat_wxyz(yaw), look.quat_xyzw(yaw)
+    np.testing.assert_allclose(w[:, [1, 2, 3, 0]], x)
+    np.testing.assert_allclose(2 * np.arctan2(w[:, 3], w[:, 0]), yaw, atol=1e-6)
