@@ -11,7 +11,7 @@ import torch
 from core.checkpoint import PRETRAINED, load_model
 from core.features import FeatureConfig, collate, featurize, from_frame, map_pieces
 from core.model import SafePathNet
-from core.policy import apply_policy, parse_policy
+from core.policy import Policy, apply_policy, parse_policy
 from core.prediction import FramePrediction
 from core.scene import Scene
 
@@ -24,13 +24,12 @@ class Planner:
         model: SafePathNet,
         meta: dict | None = None,
         features: FeatureConfig | None = None,
-        policy: str = "mincostcc",
+        policy: str | Policy = "mincostcc",
     ):
         self.model = model.eval()
         self.meta = meta or {}
         self.features = features or FeatureConfig(**self.meta.get("features", {}))
-        parse_policy(policy, model.cfg.num_plans)  # fail early on a bad name or expert
-        self.policy = policy
+        self.policy: Policy = parse_policy(policy, model.cfg.num_plans)  # parsed once, here
         self._pieces_cache: tuple = ()
 
     @staticmethod
@@ -38,7 +37,7 @@ class Planner:
         model, meta = load_model(path)
         return Planner(model, meta, policy=policy)
 
-    def with_policy(self, policy: str) -> Planner:
+    def with_policy(self, policy: str | Policy) -> Planner:
         """The same network and features under another policy (no reload)."""
         return Planner(self.model, self.meta, self.features, policy=policy)
 

@@ -5,7 +5,9 @@
                   with any agent's most probable trajectory (SAT box check), the full horizon
                   (45) when none.
 - FixedExpert(k): always plan k (c_i = 0 for k, 1 otherwise).
-Ties go to the lowest index (np.argmin).
+Ties go to the lowest index (np.argmin). A policy is a frozen value (`MinCost`,
+`MinCostCC(alpha)`, `FixedExpert(k)`) parsed once from its name (`parse_policy`); applying
+it gives the prediction its `Decision`.
 
 Agents are predicted for 30 steps and plans for 45: over plan steps 31-45 each agent's most
 probable trajectory is extended at the constant velocity of its last predicted step.
@@ -14,12 +16,13 @@ probable trajectory is extended at the constant velocity of its last predicted s
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 
 import numpy as np
 
 from core.collision import first_collision
 from core.errors import SpnVizError
-from core.prediction import FramePrediction
+from core.prediction import Decision, FramePrediction
 from core.scene import Scene
 
 DEFAULT_ALPHA = 0.05  # cost per step of earlier collision
@@ -82,51 +85,89 @@ class PolicyError(SpnVizError):
     """A policy name that does not parse, or names an expert the model lacks."""
 
 
+@dataclass(frozen=True)
+class MinCost:
+    """c_i = -p_i: the most probable plan."""
+
+    def __str__(self) -> str:
+        return "mincost"
+
+
+@dataclass(frozen=True)
+class MinCostCC:
+    """c_i = -p_i - alpha * t_i, t_i the step of plan i's first predicted collision."""
+
+    alpha: float = DEFAULT_ALPHA
+
+    def __str__(self) -> str:
+        return f"mincostcc:{self.alpha:g}"
+
+
+@dataclass(frozen=True)
+class FixedExpert:
+    """Always plan k."""
+
+    k: int
+
+    def __str__(self) -> str:
+        return f"fixed:{self.k}"
+
+
+Policy = MinCost | MinCostCC | FixedExpert
+"""A selection policy: a frozen value, parsed once from its name at the edge."""
+
 _ALPHA = re.compile(r"[0-9]+(\.[0-9]*)?([eE][-+]?[0-9]+)?|\.[0-9]+([eE][-+]?[0-9]+)?")
 _INDEX = re.compile(r"[0-9]{1,6}")
 
 
-def parse_policy(name: str, num_plans: int | None = None) -> tuple[str, float | int | None]:
-    """`mincost`, `mincostcc`, `mincostcc:ALPHA` (a finite ALPHA >= 0), `fixed:K` -> (kind,
-    parameter); with `num_plans`, K must also name one of the model's experts."""
+def parse_policy(name: str | Policy, num_plans: int | None = None) -> Policy:
+    """`mincost`, `mincostcc`, `mincostcc:ALPHA` (a finite ALPHA >= 0), `fixed:K` -> the
+    policy value; with `num_plans`, K must also name one of the model's experts."""
+    if isinstance(name, (MinCost, MinCostCC, FixedExpert)):
+        policy = name
+    else:
+        policy = _parse(str(name))
+    if isinstance(policy, FixedExpert) and num_plans is not None and policy.k >= num_plans:
+        raise PolicyError(
+            f"policy {str(policy)!r}: the model has experts 0..{num_plans - 1}, there is no {policy.k}"
+        )
+    return policy
+
+
+def _parse(name: str) -> Policy:
     kind, _, arg = name.partition(":")
     if kind == "mincost" and not arg:
-        return "mincost", None
+        return MinCost()
     if kind == "mincostcc" and not arg:
-        return "mincostcc", DEFAULT_ALPHA
+        return MinCostCC()
     if kind == "mincostcc":
         alpha = float(arg) if _ALPHA.fullmatch(arg) else float("nan")
         if not (np.isfinite(alpha) and alpha >= 0):
             raise PolicyError(f"policy {name!r}: ALPHA must be a finite number >= 0, got {arg!r}")
-        return "mincostcc", alpha
+        return MinCostCC(alpha)
     if kind == "fixed" and _INDEX.fullmatch(arg):
-        k = int(arg)
-        if num_plans is not None and k >= num_plans:
-            raise PolicyError(
-                f"policy {name!r}: the model has experts 0..{num_plans - 1}, there is no {k}"
-            )
-        return "fixed", k
+        return FixedExpert(int(arg))
     raise PolicyError(f"unknown policy {name!r} (known: mincost, mincostcc[:ALPHA], fixed:K)")
 
 
-def apply_policy(name: str, scene: Scene, pred: FramePrediction) -> FramePrediction:
-    """The prediction with its decision: costs, selected plan, collision steps, policy name."""
-    kind, arg = parse_policy(name)
+def apply_policy(policy: Policy | str, scene: Scene, pred: FramePrediction) -> FramePrediction:
+    """The prediction with its `Decision`: costs, selected plan, collision steps, policy."""
+    policy = parse_policy(policy, pred.num_plans)
     step, agent = collision_steps(scene, pred)
     p = pred.plan_probs
-    if kind == "mincost":
+    if isinstance(policy, MinCost):
         costs = -p
-    elif kind == "mincostcc":
-        costs = -p - arg * step
+    elif isinstance(policy, MinCostCC):
+        costs = -p - policy.alpha * step
     else:
-        if not 0 <= arg < len(p):
-            raise ValueError(f"policy {name!r}: expert index outside 0..{len(p) - 1}")
         costs = np.ones_like(p)
-        costs[arg] = 0.0
+        costs[policy.k] = 0.0
     return pred.replace(
-        costs=costs,
-        selected=int(np.argmin(costs)),
-        first_collision_step=step,
-        colliding_agent=agent,
-        policy=name,
+        decision=Decision(
+            costs=costs,
+            selected=int(np.argmin(costs)),
+            first_collision_step=step,
+            colliding_agent=agent,
+            policy=str(policy),
+        )
     )

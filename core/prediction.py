@@ -9,6 +9,25 @@ import numpy as np
 
 
 @dataclass(frozen=True, eq=False)
+class Decision:
+    """A policy's decision at one frame, beside the prediction it was made from.
+
+    costs:                (N,) float64, the policy's cost per plan (lowest wins).
+    selected:             the chosen plan.
+    first_collision_step: (N,) int64, step index 0..T-1 of each plan's first predicted
+                          collision, T (the horizon) where none.
+    colliding_agent:      (N,) int64, the agent id of that collision, or -1.
+    policy:               the policy's name, e.g. `mincostcc:0.05`.
+    """
+
+    costs: np.ndarray
+    selected: int
+    first_collision_step: np.ndarray
+    colliding_agent: np.ndarray
+    policy: str
+
+
+@dataclass(frozen=True, eq=False)
 class FramePrediction:
     """The network's plans and agent predictions at one frame, world frame.
 
@@ -24,8 +43,9 @@ class FramePrediction:
     agent_xy:     (A', M, 30, 2) float64, metres.
     agent_yaw:    (A', M, 30) float64, radians.
     agent_probs:  (A', M) float64, softmax per agent.
-    Decision fields (filled by a policy; see core.policy): costs (N,), selected, policy,
-    first_collision_step (N,) (45 where none), colliding_agent (N,) (an agent id, or -1).
+    decision:     what a policy made of it (`Decision`, see core.policy), or None before one
+                  is applied; `costs`, `selected`, `first_collision_step`, `colliding_agent`
+                  and `policy` read through to it.
     """
 
     frame: int
@@ -39,14 +59,30 @@ class FramePrediction:
     agent_xy: np.ndarray
     agent_yaw: np.ndarray
     agent_probs: np.ndarray
-    costs: np.ndarray | None = None
-    selected: int = -1
-    first_collision_step: np.ndarray | None = None
-    colliding_agent: np.ndarray | None = None
-    policy: str = ""
+    decision: Decision | None = None
 
     def replace(self, **changes) -> FramePrediction:
         return dataclasses.replace(self, **changes)
+
+    @property
+    def costs(self) -> np.ndarray | None:
+        return None if self.decision is None else self.decision.costs
+
+    @property
+    def selected(self) -> int:
+        return -1 if self.decision is None else self.decision.selected
+
+    @property
+    def first_collision_step(self) -> np.ndarray | None:
+        return None if self.decision is None else self.decision.first_collision_step
+
+    @property
+    def colliding_agent(self) -> np.ndarray | None:
+        return None if self.decision is None else self.decision.colliding_agent
+
+    @property
+    def policy(self) -> str:
+        return "" if self.decision is None else self.decision.policy
 
     @property
     def num_plans(self) -> int:

@@ -301,7 +301,7 @@ def simulate(
         return Run(
             scene,
             mode,
-            planner.policy,
+            str(planner.policy),
             frames,
             sdv,
             scene.agents.xy[:, frames],
@@ -327,7 +327,7 @@ def simulate(
     return Run(
         scene,
         mode,
-        planner.policy,
+        str(planner.policy),
         frames,
         np.stack(sdv),
         np.stack(axy, 1),

@@ -27,7 +27,7 @@ import viser
 
 from core.fileio import output_file
 from core.metrics import evaluate_run
-from core.policy import apply_policy, checked_agent_boxes, parse_policy, plan_boxes
+from core.policy import MinCostCC, apply_policy, checked_agent_boxes, parse_policy, plan_boxes
 from core.prediction import FramePrediction
 from core.scene import AgentKind, Scene
 from core.sim import Run, simulate
@@ -604,8 +604,9 @@ class PlansPanel(Panel):
     def on_rest(self, st: State, pred: FramePrediction) -> None:
         import plotly.graph_objects as go
 
-        kind, arg = parse_policy(pred.policy or "mincost")
-        alpha = float(arg) if kind == "mincostcc" else 0.0
+        policy = parse_policy(pred.policy or "mincost")
+        kind = type(policy).__name__
+        alpha = policy.alpha if isinstance(policy, MinCostCC) else 0.0
         n = pred.num_plans
         split = look.cost_split(pred, alpha)  # (N, 2): -p, -alpha * t
         names = [f"{k}" for k in range(n)]
@@ -615,7 +616,7 @@ class PlansPanel(Panel):
             y=names, x=-split[:, 0], orientation="h", name="p (probability)",
             marker={"color": rgb},
         )  # fmt: skip
-        if kind == "mincostcc":
+        if kind == "MinCostCC":
             fig.add_bar(
                 y=names, x=-split[:, 1], orientation="h", name="α·t̄ (time to collision)",
                 marker={"color": rgb, "opacity": 0.45, "pattern": {"shape": "/"}},
@@ -636,7 +637,7 @@ class PlansPanel(Panel):
                 self.cost_plot = self.gui.add_plotly(fig, aspect=1.2, config=PLOTLY_CONFIG)
         else:
             self.cost_plot.figure = fig
-        if kind == "mincostcc":
+        if kind == "MinCostCC":
             lo, hi, below, above = look.alpha_window(pred, alpha)
             hi_s = "∞" if not np.isfinite(hi) else f"{hi:.3f}"
             text = f"MinCostCC keeps plan **{pred.selected}** for α in [{lo:.3f}, {hi_s}]"
@@ -645,10 +646,10 @@ class PlansPanel(Panel):
             if above >= 0:
                 text += f"; above {hi_s} it picks **{above}**"
             self.why_md.content = text
-        elif kind == "mincost":
+        elif kind == "MinCost":
             self.why_md.content = f"MinCost picks the most probable plan: **{pred.selected}**"
         else:
-            self.why_md.content = f"fixed expert **{arg}**"
+            self.why_md.content = f"fixed expert **{policy.k}**"
 
 
 class InspectPanel(Panel):

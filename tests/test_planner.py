@@ -1,5 +1,6 @@
 """The Planner seam and the shipped checkpoint's learned behaviour on unseen seeds."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -7,6 +8,8 @@ import pytest
 
 from core.checkpoint import PRETRAINED
 from core.planner import Planner
+from core.policy import FixedExpert, MinCost, MinCostCC, PolicyError, apply_policy, parse_policy
+from core.prediction import Decision
 from core.training import TrainConfig, build_samples, evaluate
 from spn_viz.cli import main
 from tests.conftest import scene
@@ -21,7 +24,7 @@ def planner():
 
 def test_pretrained_loads_with_no_argument():
     p = Planner.from_pretrained()
-    assert p.policy == "mincostcc" and p.model.cfg.name == "small"
+    assert p.policy == MinCostCC(0.05) and p.model.cfg.name == "small"
     assert PRETRAINED.stat().st_size <= 10 * 2**20
 
 
@@ -45,6 +48,7 @@ def test_plan_is_in_the_world_frame(planner):
     d = np.linalg.norm(pred.agent_xy[:, :, 0] - s.agents.xy[idx, f][:, None], axis=-1)
     assert np.median(d) < 1.5
     assert pred.selected == int(np.argmax(pred.plan_probs)) and pred.policy == "mincost"
+    assert isinstance(pred.decision, Decision) and pred.decision.selected == pred.selected
 
 
 def test_batched_equals_one_by_one(planner):
@@ -97,3 +101,25 @@ def test_model_info_refuses_a_pickle(tmp_path, capsys):
     bad.write_bytes(pickle.dumps({"a": 1}))
     assert main(["model", "info", "--checkpoint", str(bad)]) == 1
     assert "pickle" in capsys.readouterr().err
+
+
+def test_policies_are_values_parsed_once():
+    assert parse_policy("mincostcc:0.2") == MinCostCC(0.2)
+    assert parse_policy("mincostcc") == MinCostCC(0.05) and parse_policy("mincost") == MinCost()
+    assert parse_policy("fixed:3") == FixedExpert(3)
+    for p in (MinCost(), MinCostCC(0.125), FixedExpert(7)):
+        assert parse_policy(str(p)) == p  # the name round-trips
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            p.x = 1  # frozen
+    with pytest.raises(PolicyError, match="experts 0..9"):
+        parse_policy("fixed:10", num_plans=10)
+
+
+def test_the_decision_sits_beside_the_prediction(planner):
+    from tests.conftest import scene
+
+    pred = planner.predict(scene(3), [40])[0]
+    assert pred.decision is None and pred.selected == -1 and pred.costs is None
+    d = apply_policy(MinCostCC(0.05), scene(3), pred)
+    assert d.plans_xy is pred.plans_xy and d.decision.policy == "mincostcc:0.05"
+    np.testing.assert_allclose(d.costs, -pred.plan_probs - 0.05 * d.first_collision_step)
