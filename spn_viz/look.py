@@ -67,16 +67,16 @@ ROLE_RGB = {
     "inspect_agent": (255, 30, 30),
     "selected_agent": (255, 230, 0),
 }
-LEGEND = {
-    "selected plan": "white underlay, thickest",
-    "plan k": "its expert's colour, opacity by probability",
-    "first collision": "red ring on the plan, red box (the agent as checked)",
-    "agent predictions": "violet, opacity by probability",
-    "logged SDV": "grey, translucent",
-    "compare ghost": "magenta, translucent",
-    "inspector": "cyan SDV box and red agent box at the chosen plan step",
-    "selected agent": "yellow",
-}
+LEGEND = (  # (role colour, what it marks): the debugger's legend
+    ("selected_plan", "selected plan: a white underlay under its expert's colour"),
+    ("collision", "a plan's first predicted collision (red dot and ring)"),
+    ("prediction", "agent predictions, opacity by probability"),
+    ("log_ghost", "the SDV as logged (translucent)"),
+    ("compare_ghost", "the compare ghost: another policy's SDV"),
+    ("inspect_sdv", "inspector: the SDV's box at the chosen plan step"),
+    ("inspect_agent", "inspector: the agent's box as the check saw it"),
+    ("selected_agent", "the selected agent"),
+)
 HEIGHT = {
     AgentKind.VEHICLE: 1.6,
     AgentKind.PEDESTRIAN: 1.75,

@@ -558,6 +558,22 @@ class PlansPanel(Panel):
             ]
         self.why_md = g.add_markdown("")
         self.cost_plot = None
+        with g.add_folder("Legend", expand_by_default=False):
+            rows = [
+                f"<div><span style='color:{look.hex_rgb(look.ROLE_RGB[role])};font-size:15px'>"
+                f"■</span> {text}</div>"
+                for role, text in look.LEGEND
+            ]
+            kinds = ", ".join(
+                f"<span style='color:{look.hex_rgb(c)}'>■</span> {k.name.lower()}"
+                for k, c in look.KIND_RGB.items()
+            )
+            g.add_html(
+                "<div style='font-size:12px'>"
+                + "".join(rows)
+                + f"<div>agents by kind: {kinds}; a chevron shows the heading</div>"
+                + "<div>plans: expert k's colour everywhere, a dot every second</div></div>"
+            )
         self.presets.on_click(lambda e: self._preset(e.target.value))
         for cb in self.expert_cb:
             cb.on_update(lambda _: session.redraw())
