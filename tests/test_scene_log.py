@@ -103,23 +103,9 @@ def test_mcap_with_another_schema(tmp_path):
 
 def _rewrite(tmp_path, s, edit):
     """Write `s`, then rewrite it with `edit(topic, dict)` applied to each message."""
-    src = write_scene(s, tmp_path / "src.mcap")
-    dst = tmp_path / "edited.mcap"
-    with open(src, "rb") as f, open(dst, "wb") as g:
-        w = Writer(g)
-        w.start()
-        chans = {}
-        for schema, channel, msg in make_reader(f).iter_messages():
-            if channel.topic not in chans:
-                sid = w.register_schema(schema.name, schema.encoding, schema.data)
-                chans[channel.topic] = w.register_channel(channel.topic, "json", sid)
-            data = edit(channel.topic, json.loads(msg.data))
-            if data is not None:
-                w.add_message(
-                    chans[channel.topic], msg.log_time, json.dumps(data).encode(), msg.publish_time
-                )
-        w.finish()
-    return dst
+    from tests.hostile import rewrite
+
+    return rewrite(write_scene(s, tmp_path / "src.mcap"), tmp_path / "edited.mcap", edit)
 
 
 def test_nan_positions_in_file(tmp_path):
