@@ -191,3 +191,50 @@ def test_export_run_for_foxglove(tmp_path):
                 assert len(plans.lines) == 10 and all(len(ln.points) == 46 for ln in plans.lines)
             n += 1
     assert frames > 100 and n == frames + 1
+
+
+@pytest.mark.parametrize("uri", URIS)
+def test_sdv_box_is_length_first_and_no_agent_sits_on_it(uri):
+    from core.collision import boxes_overlap
+    from core.evaluation import log_run
+    from core.metrics import evaluate_run
+
+    s = load_scene(uri)
+    length, width = s.sdv.size[0]
+    assert length >= width  # nuScenes via ScenarioNet gives the ego's the other way round
+    overlap = boxes_overlap(s.sdv.boxes()[0][None], s.agents.boxes()) & s.agents.valid
+    assert not overlap.any(), np.argwhere(overlap)[:3]
+    contacts = [e for e in evaluate_run(log_run(s)).events if e.kind == "estimated_contacts"]
+    assert contacts == []  # log replay is the floor: no contact
+
+
+def test_av2_sensor_ego_annotation_is_not_an_agent(tmp_path):
+    import pyarrow as pa
+    import pyarrow.feather as pf
+
+    from tests.hostile import copy_sample
+
+    root = copy_sample(sorted((SHARED_DATA / "av2/sensor").glob("*"))[0], tmp_path)
+    t = pf.read_table(root / "annotations.feather").to_pydict()
+    stamps = sorted(set(t["timestamp_ns"]))
+    n = len(stamps)
+    ego = {k: [t[k][0]] * n for k in t}  # one annotation per frame, at the ego's own pose
+    ego.update(
+        timestamp_ns=stamps,
+        track_uuid=["ego"] * n,
+        category=["EGO_VEHICLE"] * n,
+        tx_m=[0.0] * n,
+        ty_m=[0.0] * n,
+        qw=[1.0] * n,
+        qx=[0.0] * n,
+        qy=[0.0] * n,
+        qz=[0.0] * n,
+        length_m=[4.9] * n,
+        width_m=[2.0] * n,
+    )
+    merged = {k: t[k] + ego[k] for k in t}
+    schema = pf.read_table(root / "annotations.feather").schema
+    pf.write_feather(pa.table(merged, schema=schema), root / "annotations.feather")
+    s = load_scene(f"av2:{root}")
+    ref = load_scene(f"av2:{sorted((SHARED_DATA / 'av2/sensor').glob('*'))[0]}")
+    assert s.agents.num_objects == ref.agents.num_objects

@@ -254,6 +254,8 @@ def _sensor(ann: dict, pose: dict, d: Path) -> Scene:
     raws = []
     for u in dict.fromkeys(uuid.tolist()):
         m = uuid == u
+        if str(cat[m][0]) == "EGO_VEHICLE":  # the AV annotated by itself: it is the SDV
+            continue
         raws.append(
             RawTrack(
                 int(SENSOR_KINDS.get(str(cat[m][0]), AgentKind.UNKNOWN)),

@@ -4,6 +4,7 @@ lane centrelines from boundaries, and the Scene assembly."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +29,11 @@ class RawTrack:
     size: tuple[float, float]
     velocity: np.ndarray | None = None  # (K, 2)
 
+
+ELONGATED = (1, 3)  # AgentKind.VEHICLE, AgentKind.CYCLIST: boxes longer than wide
+SELF_RADIUS_M = 1.0
+"""An agent whose centre stays within this of the SDV's (in 80 % of its frames) is the SDV
+seen by its own sensors, and is dropped."""
 
 MIN_SIZE_M = 0.1
 """Real detectors report 0 for an extent they did not measure: such sizes are raised to
@@ -77,6 +83,16 @@ def check_raw(tr: RawTrack, name: str) -> None:
         raise SceneError(f"{name}: size {tuple(size.tolist())} beyond {limits.MAX_SIZE_M:g} m")
     if tr.velocity is not None and not np.isfinite(np.asarray(tr.velocity, np.float64)).all():
         raise SceneError(f"{name}: non-finite velocities (NaN or inf)")
+
+
+def length_first(tr: RawTrack, elongated: bool) -> RawTrack:
+    """Boxes are (length along the heading, width). Some sources give a vehicle's the other
+    way round (ScenarioNet's nuScenes conversion does for the ego): for vehicles and
+    cyclists, a width above the length is swapped back."""
+    length, width = tr.size
+    if elongated and width > length:
+        return dataclasses.replace(tr, size=(width, length))
+    return tr
 
 
 def fix_yaw(yaw: np.ndarray) -> np.ndarray:
@@ -174,9 +190,13 @@ def assemble(
     check_raw(sdv, "the SDV's track")
     for i, r in enumerate(agents):
         check_raw(r, f"track {i}")
+    sdv = length_first(sdv, elongated=True)
+    agents = [length_first(r, r.kind in ELONGATED) for r in agents]
     sdv_tracks = tracks_on_grid([sdv], grid, np.array([0]))
     ag = tracks_on_grid(agents, grid, np.arange(1, len(agents) + 1))
-    keep = ag.valid.any(1)
+    near = np.linalg.norm(ag.xy - sdv_tracks.xy, axis=-1) < SELF_RADIUS_M
+    itself = (near & ag.valid).sum(1) >= 0.8 * np.maximum(ag.valid.sum(1), 1)
+    keep = ag.valid.any(1) & ~itself
     ag = ag.select(np.flatnonzero(keep))
     if route is None:
         route = resample(sdv_tracks.xy[0], step=2.0) if len(grid) > 1 else sdv_tracks.xy[0]
