@@ -74,13 +74,16 @@ def _existing_ancestor(path: Path) -> Path:
     return Path(".")
 
 
-def check_writable(path: str | os.PathLike) -> Path:
+def check_writable(path: str | os.PathLike, probe: bool = True) -> Path:
     """Raise `OutputError` (one line) if `path` cannot be written as a file; return it.
-    Nothing is left behind (folders are made only when the file is written)."""
+    With `probe`, a temporary file is made and removed in the nearest existing folder (the
+    check before any work); nothing is left behind."""
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{path}: is a directory; give a file name")
-    _probe(_existing_ancestor(path), path)
+    folder = _existing_ancestor(path)
+    if probe:
+        _probe(folder, path)
     if path.exists() and not os.access(path, os.W_OK):
         raise OutputError(f"{path}: cannot overwrite (permission denied)")
     return path
@@ -93,7 +96,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     A path that cannot be written raises `OutputError` naming it before anything is
     written; an `OSError` while writing (disk full, ...) does too, and leaves the target as
     it was."""
-    path = check_writable(path)
+    path = check_writable(path, probe=False)  # its own temporary file is the real test
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         sweep_stale(path.parent)

@@ -33,12 +33,6 @@ except ImportError:  # pragma: no cover - older typer on click
     from click.exceptions import ClickException, NoArgsIsHelpError
 
 
-def check_runnable(scene):
-    from core.sim import check_runnable as check
-
-    return check(scene)
-
-
 def check_port(port: int, option: str) -> int:
     """A TCP port a server can bind: 1..65535."""
     if not 1 <= port <= 65535:
@@ -365,6 +359,7 @@ def eval_cmd(
             except ValueError as e:
                 raise SpnVizError(f"--policies: {e}") from None
     from core.fileio import check_writable
+    from core.sim import check_runnable
     from core.sources import load_scene
 
     if json_out is not None:
@@ -448,6 +443,7 @@ def record_cmd(
 ) -> None:
     """Simulate a scene and write a rerun recording of the run."""
     from core.fileio import check_writable, output_file
+    from core.sim import check_runnable
     from core.sources import load_scene
     from spn_viz.recording import entity_name, record
 
@@ -513,6 +509,7 @@ def export_run_cmd(
 ) -> None:
     """Simulate a scene and write the run for Foxglove (plans, predictions, collisions)."""
     from core.fileio import check_writable
+    from core.sim import check_runnable
     from core.sources import load_scene
     from spn_viz.foxglove_export import export_run
 

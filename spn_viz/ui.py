@@ -27,7 +27,14 @@ import viser
 
 from core.fileio import output_file
 from core.metrics import evaluate_run
-from core.policy import MinCostCC, apply_policy, checked_agent_boxes, parse_policy, plan_boxes
+from core.policy import (
+    MinCost,
+    MinCostCC,
+    apply_policy,
+    checked_agent_boxes,
+    parse_policy,
+    plan_boxes,
+)
 from core.prediction import FramePrediction
 from core.scene import AgentKind, Scene
 from core.sim import Run, simulate
@@ -228,6 +235,7 @@ class Session:
         self.last_update_ms = 0.0
         self.rendered: tuple[int, float] = (-1, 0.0)  # (frame, when) of the last render
         self.slid_at = 0.0  # when the frame slider's last change reached the server
+        self._rested: tuple | None = None
         self.render_started = 0.0
         self.alive = True
         self._want: int | None = None
@@ -370,6 +378,10 @@ class Session:
             if st.run is None:
                 return
             pred = st.prediction()
+            key = (id(pred), st.frame)
+        if key == self._rested:
+            return  # nothing the charts show has changed since they were last sent
+        self._rested = key
         self.plots.on_rest(st)
         self.plans.on_rest(st, pred)
         self.inspect.on_rest(st, pred)
@@ -549,6 +561,7 @@ class PlansPanel(Panel):
     def __init__(self, session: Session, container=None):
         super().__init__(session, container)
         g = self.gui
+        self.why_md = g.add_markdown("")  # first: the answer to "why this plan" at a glance
         self.presets = g.add_button_group("Show", ("all", "none", "top 3"))
         self.table = g.add_html("")
         self._html = ""
@@ -556,7 +569,6 @@ class PlansPanel(Panel):
             self.expert_cb = [
                 g.add_checkbox(f"expert {k}", True) for k in range(session.shared.num_plans)
             ]
-        self.why_md = g.add_markdown("")
         self.cost_plot = None
         with g.add_folder("Legend", expand_by_default=False):
             rows = [
@@ -592,6 +604,9 @@ class PlansPanel(Panel):
                 cb.value = what == "all" or (what == "top 3" and k in top)
 
     def on_frame(self, st: State, pred: FramePrediction) -> None:
+        why = self.why(st, pred)
+        if why != self.why_md.content:
+            self.why_md.content = why
         n, t = pred.plans_xy.shape[:2]
         rgb = look.expert_rgb(n)
         steps = pred.first_collision_step
@@ -621,7 +636,6 @@ class PlansPanel(Panel):
         import plotly.graph_objects as go
 
         policy = parse_policy(pred.policy or "mincost")
-        kind = type(policy).__name__
         alpha = policy.alpha if isinstance(policy, MinCostCC) else 0.0
         n = pred.num_plans
         split = look.cost_split(pred, alpha)  # (N, 2): -p, -alpha * t
@@ -632,7 +646,7 @@ class PlansPanel(Panel):
             y=names, x=-split[:, 0], orientation="h", name="p (probability)",
             marker={"color": rgb},
         )  # fmt: skip
-        if kind == "MinCostCC":
+        if isinstance(policy, MinCostCC):
             fig.add_bar(
                 y=names, x=-split[:, 1], orientation="h", name="α·t̄ (time to collision)",
                 marker={"color": rgb, "opacity": 0.45, "pattern": {"shape": "/"}},
@@ -653,19 +667,34 @@ class PlansPanel(Panel):
                 self.cost_plot = self.gui.add_plotly(fig, aspect=1.2, config=PLOTLY_CONFIG)
         else:
             self.cost_plot.figure = fig
-        if kind == "MinCostCC":
-            lo, hi, below, above = look.alpha_window(pred, alpha)
+
+    def why(self, st: State, pred: FramePrediction) -> str:
+        """One paragraph: the chosen plan, its probability rank and collision, and what
+        MinCostCC's α would have to be for another choice."""
+        policy = parse_policy(pred.policy or "mincost")
+        k, t = pred.selected, pred.plans_xy.shape[1]
+        rank = int((pred.plan_probs > pred.plan_probs[k]).sum()) + 1
+        step = int(pred.first_collision_step[k])
+        hit = (
+            f"first collision at {(step + 1) * st.scene.dt:.1f} s"
+            if step < t
+            else "no predicted collision"
+        )
+        text = (
+            f"**chosen: plan {k}** (`{policy}`): p={pred.plan_probs[k]:.3f}, rank {rank} of "
+            f"{pred.num_plans} by probability; {hit}"
+        )
+        if isinstance(policy, MinCostCC):
+            lo, hi, below, above = look.alpha_window(pred, policy.alpha)
             hi_s = "∞" if not np.isfinite(hi) else f"{hi:.3f}"
-            text = f"MinCostCC keeps plan **{pred.selected}** for α in [{lo:.3f}, {hi_s}]"
+            text += f". MinCostCC keeps it for α in [{lo:.3f}, {hi_s}]"
             if below >= 0:
-                text += f"; below {lo:.3f} it picks **{below}**"
+                text += f"; below, plan **{below}**"
             if above >= 0:
-                text += f"; above {hi_s} it picks **{above}**"
-            self.why_md.content = text
-        elif kind == "MinCost":
-            self.why_md.content = f"MinCost picks the most probable plan: **{pred.selected}**"
-        else:
-            self.why_md.content = f"fixed expert **{policy.k}**"
+                text += f"; above, plan **{above}**"
+        elif isinstance(policy, MinCost):
+            text += ": MinCost takes the most probable plan"
+        return text
 
 
 class InspectPanel(Panel):
@@ -979,7 +1008,7 @@ class ExportPanel(Panel):
 
     def _send(self, path: Path) -> Path:
         self.md.content = f"wrote `{path}` on the server; your browser downloads it"
-        self.s.client.send_file_download(path.name, path.read_bytes())
+        self.s.client.send_file_download(path.name, path.read_bytes(), save_immediately=True)
         return path
 
     def export_recording(self) -> Path:

@@ -279,3 +279,22 @@ def test_collision_inspector_draws_the_checked_boxes(app, browser):
         assert found, "the box the check used is not outlined"
     assert "first collision at step" in s.inspect.md.content
     page.close()
+
+
+@needs_browser
+def test_export_buttons_download_and_write_under_the_output_folder(app, browser, tmp_path):
+    page, s = open_page(app, browser)
+    app.shared.out_dir = tmp_path / "out"
+    tab(page, "Export")
+    for button, suffix in (
+        ("Scene as MCAP scene log", ".mcap"),
+        ("Run as rerun recording (.rrd)", ".rrd"),
+    ):
+        with page.expect_download(timeout=60000) as d:
+            page.get_by_role("button", name=button).click()
+        name = d.value.suggested_filename
+        assert name.endswith(suffix) and (tmp_path / "out" / name).stat().st_size > 0
+        saved = tmp_path / f"browser{suffix}"
+        d.value.save_as(saved)
+        assert saved.read_bytes() == (tmp_path / "out" / name).read_bytes()
+    page.close()

@@ -12,7 +12,7 @@ import numpy as np
 from core import limits
 from core.errors import SceneError
 from core.geometry import arc_length, resample, wrap_angle
-from core.scene import MapData, Scene, Tracks, TrafficLights, safe_name
+from core.scene import AgentKind, MapData, Scene, Tracks, TrafficLights, safe_name
 
 DT = 0.1
 MAX_GAP_S = 0.35  # a track is not interpolated across a longer gap
@@ -30,7 +30,7 @@ class RawTrack:
     velocity: np.ndarray | None = None  # (K, 2)
 
 
-ELONGATED = (1, 3)  # AgentKind.VEHICLE, AgentKind.CYCLIST: boxes longer than wide
+ELONGATED = (AgentKind.VEHICLE, AgentKind.CYCLIST)  # boxes longer than wide
 SELF_RADIUS_M = 1.0
 """An agent whose centre stays within this of the SDV's (in 80 % of its frames) is the SDV
 seen by its own sensors, and is dropped."""
