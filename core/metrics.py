@@ -6,15 +6,20 @@ frames it spans and the agent involved, so the front ends can jump to it.
 
 Definitions (thresholds are the module constants):
 - estimated_contacts: the SDV's box within 5 cm of an agent's box (1 cm of a static
-  obstacle). Contacts from behind (the agent's centre behind the SDV's rear, as when a
-  log-replayed agent runs into a slower SDV) are not the planner's and are not counted.
+  obstacle). Contacts from behind are not the planner's (a log-replayed agent running
+  into a slower or stopped SDV) and are not counted: decided once per agent, from the
+  geometry at its first contact frame (the overlap's centre in the SDV's rear quarter, and
+  the agent closing in along the SDV's heading); every later frame with that agent goes
+  with it, so an agent that drives on through the SDV is not counted later either.
 - close_calls: the agent ahead in the SDV's path (centre ahead of the SDV's front, lateral
   overlap of the two widths) at a time-to-collision < 1.5 s or a time headway < 1 s (the
   SDV faster than 2 m/s), without a contact.
 - discomfort_brakes: SDV deceleration beyond 4 m/s^2.
 - passiveness: slower than the log by >= 5 m/s while behind the logged position.
 - aggressiveness: faster than the log by >= 5 m/s while ahead of the logged position.
-- progress (value): distance along the logged path reached, as a fraction of the log's.
+- progress (value): distance along the logged path reached, as a fraction of the log's
+  over the same frames; not capped (the path continues straight past its logged end), so
+  a planner faster than the log reads above 1.
 - sdv_min_ade_3s / agent_min_ade_3s (values): min over plans (modes) of the average
   displacement over the next 3 s against the log, averaged over frames (and agents).
 """
@@ -91,6 +96,32 @@ def _local(run: Run) -> tuple[np.ndarray, np.ndarray]:
     return c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
 
 
+REAR_QUARTER = 0.25  # of the SDV's length from its rear: where a contact from behind lands
+
+
+def _from_behind(run: Run, a: int, i: int, sdv_box: np.ndarray, agent_box: np.ndarray) -> bool:
+    """Whether agent a's contact at run frame index i comes from behind: the centre of the
+    boxes' overlap lies in the SDV's rear quarter and the agent moves faster than the SDV
+    along the SDV's heading (it runs into the SDV, not the SDV into it)."""
+    from shapely.geometry import Polygon
+
+    from core.collision import box_corners
+
+    inter = Polygon(box_corners(sdv_box)).intersection(Polygon(box_corners(agent_box)))
+    c = np.array(inter.centroid.coords[0]) if not inter.is_empty else agent_box[:2]
+    h = run.sdv[i, 2]
+    d = c - run.sdv[i, :2]
+    lx = d[0] * np.cos(h) + d[1] * np.sin(h)
+    length = run.scene.sdv.size[0, 0]
+    if lx > -length / 2 + REAR_QUARTER * length:
+        return False
+    xy = run.agents_xy[a]
+    j0, j1 = max(i - 1, 0), min(i + 1, len(run.frames) - 1)
+    vel = (xy[j1] - xy[j0]) / max((j1 - j0) * run.scene.dt, 1e-9)
+    v_long = vel[0] * np.cos(h) + vel[1] * np.sin(h)
+    return bool(v_long > run.sdv[i, 3])
+
+
 def estimated_contacts(run: Run) -> MetricResult:
     ag = run.scene.agents
     a, f = run.agents_xy.shape[:2]
@@ -103,8 +134,10 @@ def estimated_contacts(run: Run) -> MetricResult:
     grown = np.broadcast_to(sdv[None], (a, f, 5)).copy()
     grown[..., 3:] += 2 * margin[:, None, None]
     hit = boxes_overlap(grown, boxes) & run.agents_valid  # (A, F)
-    lx, _ = _local(run)
-    hit &= ~(lx < -run.scene.sdv.size[0, 0] / 2)  # struck from behind: not the planner's
+    for k in np.flatnonzero(hit.any(1)):  # struck from behind: not the planner's
+        i = int(np.argmax(hit[k]))
+        if _from_behind(run, int(k), i, grown[k, i], boxes[k, i]):
+            hit[k] = False
     obs = run.scene.map.obstacles
     hit_obs = np.zeros(f, bool)
     if len(obs):
@@ -164,8 +197,15 @@ def discomfort_brakes(run: Run) -> MetricResult:
 
 
 def _progress_vs_log(run: Run) -> tuple[np.ndarray, np.ndarray]:
-    """SDV arc length along the logged path: simulated (F,) and logged (F,)."""
+    """SDV arc length along the logged path: simulated (F,) and logged (F,). The path goes
+    on straight for a kilometre past its logged end, so a simulated SDV ahead of the log's
+    end still measures its distance."""
     log = run.scene.sdv.xy[0]
+    step = log[-1] - log[-2] if len(log) >= 2 else np.zeros(2)
+    n = np.linalg.norm(step)
+    yaw = run.scene.sdv.yaw[0, -1]
+    ahead = step / n if n > 1e-6 else np.array([np.cos(yaw), np.sin(yaw)])
+    log = np.concatenate([log, log[-1:] + 1000.0 * ahead[None]])
     seg = np.linalg.norm(np.diff(log, axis=0), axis=-1)
     s_log_all = np.concatenate([[0.0], np.cumsum(seg)])
     # project each simulated position onto the logged polyline (nearest segment)

@@ -3,7 +3,10 @@
 - MinCost:        c_i = -p_i.
 - MinCostCC(a):   c_i = -p_i - a * t_i, t_i the step of plan i's first predicted collision
                   with any agent's most probable trajectory (SAT box check), the full horizon
-                  (45) when none.
+                  (45) when none. This project's extension (the default, `mincostcc`) also
+                  checks the map's static obstacles (cones, barriers: boxes that never move,
+                  which the paper's check leaves out); `mincostcc-agents` is the paper's
+                  agents-only check.
 - FixedExpert(k): always plan k (c_i = 0 for k, 1 otherwise).
 Ties go to the lowest index (np.argmin). A policy is a frozen value (`MinCost`,
 `MinCostCC(alpha)`, `FixedExpert(k)`) parsed once from its name (`parse_policy`); applying
@@ -11,6 +14,8 @@ it gives the prediction its `Decision`.
 
 Agents are predicted for 30 steps and plans for 45: over plan steps 31-45 each agent's most
 probable trajectory is extended at the constant velocity of its last predicted step.
+A collision's "agent" is the agent's id, or `obstacle_id(o)` (-2, -3, ...) for the map's
+static obstacle o, or -1 for none.
 """
 
 from __future__ import annotations
@@ -70,15 +75,51 @@ def checked_agent_boxes(scene: Scene, pred: FramePrediction) -> np.ndarray:
     return np.concatenate([xy, yaw[..., None], np.broadcast_to(sizes[:, None], (a, t, 2))], -1)
 
 
-def collision_steps(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np.ndarray]:
-    """(first collision step (N,), colliding agent id (N,) or -1) against most probable futures."""
+def obstacle_id(o: int | np.ndarray):
+    """The collision id of the map's static obstacle o (ids -2, -3, ...; -1 is "none")."""
+    return -2 - o
+
+
+def obstacle_index(collision_id: int) -> int | None:
+    """The static obstacle a collision id names, None for an agent or none."""
+    return -2 - int(collision_id) if collision_id <= -2 else None
+
+
+def collision_name(collision_id: int) -> str:
+    """`agent 12`, `static obstacle 3` or `nothing`, for a collision id."""
+    o = obstacle_index(collision_id)
+    if o is not None:
+        return f"static obstacle {o}"
+    return "nothing" if collision_id == -1 else f"agent {collision_id}"
+
+
+def checked_boxes(
+    scene: Scene, pred: FramePrediction, obstacles: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """(K, T, 5) every box the collision check tests the plans against, and (K,) their ids:
+    the agents' (`checked_agent_boxes`) and, with `obstacles`, the static obstacles' held
+    over the horizon (ids `obstacle_id(o)`)."""
+    t = pred.plans_xy.shape[1]
+    boxes, ids = checked_agent_boxes(scene, pred), pred.agent_ids.astype(np.int64)
+    obs = scene.map.obstacles
+    if obstacles and len(obs):
+        held = np.broadcast_to(obs[:, None, :], (len(obs), t, 5))
+        boxes = np.concatenate([boxes, held], 0)
+        ids = np.concatenate([ids, obstacle_id(np.arange(len(obs)))])
+    return boxes, ids
+
+
+def collision_steps(
+    scene: Scene, pred: FramePrediction, obstacles: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """(first collision step (N,), its collision id (N,), -1 for none) of each plan against
+    the agents' most probable futures and, with `obstacles`, the static obstacles."""
     n, t = pred.plans_xy.shape[:2]
-    if len(pred.agent_ids) == 0:
+    boxes, ids = checked_boxes(scene, pred, obstacles)
+    if len(boxes) == 0:
         return np.full(n, t, np.int64), np.full(n, -1, np.int64)
-    boxes = checked_agent_boxes(scene, pred)
-    step, agent = first_collision(plan_boxes(scene, pred), boxes, np.ones(boxes.shape[:2], bool))
-    ids = np.where(agent >= 0, pred.agent_ids[np.clip(agent, 0, None)], -1)
-    return step, ids
+    step, k = first_collision(plan_boxes(scene, pred), boxes, np.ones(boxes.shape[:2], bool))
+    return step, np.where(k >= 0, ids[np.clip(k, 0, None)], -1)
 
 
 class PolicyError(SpnVizError):
@@ -95,12 +136,14 @@ class MinCost:
 
 @dataclass(frozen=True)
 class MinCostCC:
-    """c_i = -p_i - alpha * t_i, t_i the step of plan i's first predicted collision."""
+    """c_i = -p_i - alpha * t_i, t_i the step of plan i's first predicted collision (with
+    agents and, with `obstacles`, the map's static obstacles)."""
 
     alpha: float = DEFAULT_ALPHA
+    obstacles: bool = True
 
     def __str__(self) -> str:
-        return f"mincostcc:{self.alpha:g}"
+        return f"{'mincostcc' if self.obstacles else 'mincostcc-agents'}:{self.alpha:g}"
 
 
 @dataclass(frozen=True)
@@ -121,8 +164,9 @@ _INDEX = re.compile(r"[0-9]{1,6}")
 
 
 def parse_policy(name: str | Policy, num_plans: int | None = None) -> Policy:
-    """`mincost`, `mincostcc`, `mincostcc:ALPHA` (a finite ALPHA >= 0), `fixed:K` -> the
-    policy value; with `num_plans`, K must also name one of the model's experts."""
+    """`mincost`, `mincostcc[:ALPHA]` (a finite ALPHA >= 0; agents and static obstacles),
+    `mincostcc-agents[:ALPHA]` (agents only, the paper's), `fixed:K` -> the policy value;
+    with `num_plans`, K must also name one of the model's experts."""
     if isinstance(name, (MinCost, MinCostCC, FixedExpert)):
         policy = name
     else:
@@ -138,22 +182,26 @@ def _parse(name: str) -> Policy:
     kind, _, arg = name.partition(":")
     if kind == "mincost" and not arg:
         return MinCost()
-    if kind == "mincostcc" and not arg:
-        return MinCostCC()
-    if kind == "mincostcc":
+    if kind in ("mincostcc", "mincostcc-agents"):
+        obstacles = kind == "mincostcc"
+        if not arg:
+            return MinCostCC(obstacles=obstacles)
         alpha = float(arg) if _ALPHA.fullmatch(arg) else float("nan")
         if not (np.isfinite(alpha) and alpha >= 0):
             raise PolicyError(f"policy {name!r}: ALPHA must be a finite number >= 0, got {arg!r}")
-        return MinCostCC(alpha)
+        return MinCostCC(alpha, obstacles)
     if kind == "fixed" and _INDEX.fullmatch(arg):
         return FixedExpert(int(arg))
-    raise PolicyError(f"unknown policy {name!r} (known: mincost, mincostcc[:ALPHA], fixed:K)")
+    raise PolicyError(
+        f"unknown policy {name!r} (known: mincost, mincostcc[:ALPHA], mincostcc-agents[:ALPHA], fixed:K)"
+    )
 
 
 def apply_policy(policy: Policy | str, scene: Scene, pred: FramePrediction) -> FramePrediction:
     """The prediction with its `Decision`: costs, selected plan, collision steps, policy."""
     policy = parse_policy(policy, pred.num_plans)
-    step, agent = collision_steps(scene, pred)
+    obstacles = policy.obstacles if isinstance(policy, MinCostCC) else True
+    step, agent = collision_steps(scene, pred, obstacles)
     p = pred.plan_probs
     if isinstance(policy, MinCost):
         costs = -p

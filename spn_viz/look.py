@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.policy import checked_agent_boxes, plan_boxes
+from core.policy import checked_boxes, plan_boxes
 from core.prediction import FramePrediction
 from core.scene import AgentKind, LightState, PolylineKind, Scene
 
@@ -157,8 +157,9 @@ def heading_cue(boxes: np.ndarray) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Collision:
-    """Plan `plan`'s first predicted collision: the step index into its 45 steps, the agent,
-    and the two boxes (x, y, yaw, length, width) that the check found overlapping."""
+    """Plan `plan`'s first predicted collision: the step index into its 45 steps, the agent
+    (or a static obstacle's `core.policy.obstacle_id`), and the two boxes (x, y, yaw,
+    length, width) that the check found overlapping."""
 
     plan: int
     step: int
@@ -169,21 +170,21 @@ class Collision:
 
 def collisions(scene: Scene, pred: FramePrediction) -> tuple[Collision, ...]:
     """One `Collision` per plan that has one, with exactly the boxes the policy checked
-    (agents past their 30 predicted steps extended at constant velocity)."""
+    (agents past their 30 predicted steps extended at constant velocity; static obstacles)."""
     steps, agents = pred.first_collision_step, pred.colliding_agent
     if steps is None or agents is None:
         return ()
     t = pred.plans_xy.shape[1]
-    hit = np.flatnonzero((steps < t) & (agents >= 0))
+    hit = np.flatnonzero((steps < t) & (agents != -1))
     if not hit.size:
         return ()
     sdv = plan_boxes(scene, pred)
-    ag = checked_agent_boxes(scene, pred)
+    boxes, ids = checked_boxes(scene, pred, obstacles=True)
     out = []
     for k in hit:
         s = int(steps[k])
-        j = int(np.flatnonzero(pred.agent_ids == agents[k])[0])
-        out.append(Collision(int(k), s, int(agents[k]), sdv[k, s].copy(), ag[j, s].copy()))
+        j = int(np.flatnonzero(ids == agents[k])[0])
+        out.append(Collision(int(k), s, int(agents[k]), sdv[k, s].copy(), boxes[j, s].copy()))
     return tuple(out)
 
 

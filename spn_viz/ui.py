@@ -31,7 +31,8 @@ from core.policy import (
     MinCost,
     MinCostCC,
     apply_policy,
-    checked_agent_boxes,
+    checked_boxes,
+    collision_name,
     parse_policy,
     plan_boxes,
 )
@@ -441,7 +442,9 @@ class TopPanel(Panel):
             self.scene_md = g.add_markdown("")
             self.mode_dd = g.add_dropdown("Mode", tuple(MODE_LABELS), initial_value="closed loop")
             self.policy_dd = g.add_dropdown(
-                "Policy", ("MinCostCC", "MinCost", "fixed expert"), initial_value="MinCostCC"
+                "Policy",
+                ("MinCostCC", "MinCostCC (agents only)", "MinCost", "fixed expert"),
+                initial_value="MinCostCC",
             )
             self.alpha_num = g.add_number("MinCostCC α", 0.05, min=0.0, max=10.0, step=0.01)
             self.expert_num = g.add_number(
@@ -480,7 +483,7 @@ class TopPanel(Panel):
         return h
 
     def _policy_fields(self) -> None:
-        self.alpha_num.visible = self.policy_dd.value == "MinCostCC"
+        self.alpha_num.visible = self.policy_dd.value.startswith("MinCostCC")
         self.expert_num.visible = self.policy_dd.value == "fixed expert"
 
     def _slid(self) -> None:
@@ -497,7 +500,8 @@ class TopPanel(Panel):
             return "mincost"
         if p == "fixed expert":
             return f"fixed:{int(self.expert_num.value)}"
-        return f"mincostcc:{float(self.alpha_num.value):g}"
+        name = "mincostcc-agents" if p == "MinCostCC (agents only)" else "mincostcc"
+        return f"{name}:{float(self.alpha_num.value):g}"
 
     def loading(self, label: str) -> None:
         self.scene_md.content = f"loading **{label}** …"
@@ -732,9 +736,9 @@ class InspectPanel(Panel):
         if steps[k] < t:
             text = (
                 f"plan {k}: first collision at step {int(steps[k]) + 1} "
-                f"({(int(steps[k]) + 1) * st.scene.dt:.1f} s) with agent "
-                f"{int(pred.colliding_agent[k])}; showing step {s + 1} (cyan: the SDV on the plan, "
-                "red outline: the agent as the check saw it)"
+                f"({(int(steps[k]) + 1) * st.scene.dt:.1f} s) with "
+                f"{collision_name(int(pred.colliding_agent[k]))}; showing step {s + 1} (cyan: the "
+                "SDV on the plan, red outline: the box as the check saw it)"
             )
         else:
             text = f"plan {k}: no predicted collision; showing step {s + 1}"
@@ -877,9 +881,10 @@ class AgentsPanel(Panel):
             new_yaw[a, lo : f + 1] += d_yaw
             scene = scene.replace(agents=dataclasses.replace(ag, xy=new_xy, yaw=new_yaw))
             s.state.selected_agent = int(target.split()[1])
-        hist = np.clip(f - 1 - np.arange(planner.features.sdv_history), 0, None)
-        moving = run.scene.sdv.speed[0, hist] > 0.5
-        pred = planner.predict(scene, [f], sdv_states=[sdv], sdv_moving=[moving])[0]
+        back = np.arange(1, planner.features.sdv_history + 1)  # the run's own past speeds
+        logged = run.scene.sdv.speed[0, np.clip(f - back, 0, None)]
+        speeds = np.where(i - back >= 0, run.sdv[np.clip(i - back, 0, None), 3], logged)
+        pred = planner.predict(scene, [f], sdv_states=[sdv], sdv_speeds=[speeds])[0]
         pred = apply_policy(planner.policy, scene, pred)
         with s.lock:
             s.state.whatif, s.state.whatif_scene, s.state.whatif_sdv = pred, scene, sdv
@@ -1160,9 +1165,10 @@ class Renderer:
         k, s_ = self.s.inspect.chosen()
         k = min(k, n - 1)
         outline_boxes, outline_rgb = [sdv_boxes[k, s_]], [look.ROLE_RGB["inspect_sdv"]]
-        if pred.colliding_agent[k] >= 0:
-            j = int(np.flatnonzero(pred.agent_ids == pred.colliding_agent[k])[0])
-            outline_boxes.append(ag_boxes[j, s_])
+        boxes, ids = ag_boxes
+        if pred.colliding_agent[k] != -1:
+            j = int(np.flatnonzero(ids == pred.colliding_agent[k])[0])
+            outline_boxes.append(boxes[j, s_])
             outline_rgb.append(look.ROLE_RGB["inspect_agent"])
         ob = np.array(outline_boxes)
         ob[:, :2] = self.to_scene(ob[:, :2])
@@ -1282,7 +1288,7 @@ class Renderer:
                 ),
                 "dot_col": np.repeat(pl.rgb[:, None], d, 1),
             }
-            hit = (pred, pl, plan_boxes(scene, pred), checked_agent_boxes(scene, pred), drawn)
+            hit = (pred, pl, plan_boxes(scene, pred), checked_boxes(scene, pred), drawn)
             self._cache[key] = hit
         return hit[1:]
 

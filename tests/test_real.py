@@ -238,3 +238,18 @@ def test_av2_sensor_ego_annotation_is_not_an_agent(tmp_path):
     s = load_scene(f"av2:{root}")
     ref = load_scene(f"av2:{sorted((SHARED_DATA / 'av2/sensor').glob('*'))[0]}")
     assert s.agents.num_objects == ref.agents.num_objects
+
+
+@pytest.mark.parametrize("uri", URIS)
+def test_derived_speeds_are_smooth_and_bounded(uri):
+    from core.features import sdv_state_at
+    from core.real.common import MAX_TRACK_ACCEL
+
+    s = load_scene(uri)
+    for tracks in (s.sdv, s.agents):
+        ok = tracks.valid[:, 1:] & tracks.valid[:, :-1]
+        a = np.diff(tracks.speed, axis=1) / s.dt
+        assert np.abs(a[ok]).max(initial=0.0) <= MAX_TRACK_ACCEL + 1e-6
+    a_sdv = np.array([sdv_state_at(s, f)[4] for f in range(1, s.num_frames)])
+    assert np.abs(a_sdv).max() <= MAX_TRACK_ACCEL + 1e-6  # the model's acceleration input
+    assert np.mean(np.abs(a_sdv) > 6.0) <= 0.03  # was 7-16 % of nuScenes frames

@@ -74,3 +74,23 @@ def test_agent_kind_counts_are_consistent():
     kinds = set(s.agents.kind.tolist())
     assert kinds <= {int(k) for k in AgentKind}
     assert AgentKind.PEDESTRIAN in kinds
+
+
+def test_a_one_frame_position_jump_leaves_derived_speeds_smooth():
+    import numpy as np
+
+    from core.real.common import MAX_TRACK_ACCEL, RawTrack, to_grid
+
+    t = np.arange(100) * 0.1
+    xy = np.stack([8.0 * t, np.zeros(100)], -1)
+    xy[40, 0] += 1.0  # the detector put it a metre off for one frame: a 10 m/s spike
+    _, _, vel, valid = to_grid(RawTrack(0, t, xy, np.zeros(100), (4.5, 1.9)), t)
+    speed = np.linalg.norm(vel, axis=-1)
+    assert valid.all()
+    assert np.abs(speed - 8.0).max() < 0.5  # differentiated raw it reaches 13 and 3 m/s
+    assert np.abs(np.diff(speed) / 0.1).max() <= MAX_TRACK_ACCEL + 1e-9
+    # a real stop keeps its shape: 8 m/s to 0 at 4 m/s^2
+    v = np.clip(8.0 - 4.0 * np.clip(t - 3.0, 0, None), 0, None)
+    x = np.concatenate([[0.0], np.cumsum(v[1:] * 0.1)])
+    _, _, vel, _ = to_grid(RawTrack(0, t, np.stack([x, 0 * x], -1), 0 * x, (4.5, 1.9)), t)
+    assert np.abs(np.linalg.norm(vel, axis=-1) - v).max() < 0.5

@@ -35,6 +35,17 @@ SELF_RADIUS_M = 1.0
 """An agent whose centre stays within this of the SDV's (in 80 % of its frames) is the SDV
 seen by its own sensors, and is dropped."""
 
+SPEED_FILTER_FRAMES = 5
+"""Velocities (given or derived from positions) are filtered over each stretch of a track
+observed without a gap: a median over this many frames (0.5 s; a one-frame jump of the
+detected position, which differentiates into a spike of tens of m/s, goes), then a mean
+over as many."""
+
+MAX_TRACK_ACCEL = 8.0
+"""m/s^2: then the speed changes by at most this much a second (a hard brake): the mean of
+the speed bounded forwards and bounded backwards in time (each within the bound, so their
+mean is, and their lags cancel)."""
+
 MIN_SIZE_M = 0.1
 """Real detectors report 0 for an extent they did not measure: such sizes are raised to
 this; a negative or non-finite size is refused."""
@@ -106,6 +117,43 @@ def fix_yaw(yaw: np.ndarray) -> np.ndarray:
     return yaw[0] + np.concatenate([[0.0], np.cumsum(d)])
 
 
+def _filtered(x: np.ndarray, k: int, reduce) -> np.ndarray:
+    """x (T, ...) filtered by `reduce` over a centred window of k (odd) frames, edges padded."""
+    from numpy.lib.stride_tricks import sliding_window_view
+
+    h = k // 2
+    pad = np.concatenate([np.repeat(x[:1], h, 0), x, np.repeat(x[-1:], h, 0)])
+    return reduce(sliding_window_view(pad, k, axis=0), axis=-1)
+
+
+def _rate_limited(speed: np.ndarray, step: float) -> np.ndarray:
+    """speed (T,) with |change| <= step a frame: the mean of the forward- and the
+    backward-bounded profiles."""
+    fwd, bwd = speed.copy(), speed.copy()
+    for t in range(1, len(speed)):
+        fwd[t] = np.clip(fwd[t], fwd[t - 1] - step, fwd[t - 1] + step)
+    for t in range(len(speed) - 2, -1, -1):
+        bwd[t] = np.clip(bwd[t], bwd[t + 1] - step, bwd[t + 1] + step)
+    return (fwd + bwd) / 2
+
+
+def smooth_velocity(vel: np.ndarray, valid: np.ndarray, dt: float = DT) -> np.ndarray:
+    """vel (T, 2) m/s filtered per stretch of `valid` (T,) frames: median then mean over
+    `SPEED_FILTER_FRAMES`, then the speed bounded to change by `MAX_TRACK_ACCEL`; the
+    direction kept. Frames outside `valid` are returned as they were."""
+    out = vel.copy()
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], valid.astype(np.int8), [0]])))
+    for i, j in zip(edges[::2], edges[1::2], strict=True):
+        seg = vel[i:j]
+        k = min(SPEED_FILTER_FRAMES, len(seg) - (len(seg) + 1) % 2)  # odd, <= its length
+        if k >= 3:
+            seg = _filtered(_filtered(seg, k, np.median), k, np.mean)
+        speed = np.linalg.norm(seg, axis=-1)
+        unit = np.where(speed[:, None] > 1e-6, seg / np.maximum(speed, 1e-6)[:, None], 0.0)
+        out[i:j] = unit * _rate_limited(speed, MAX_TRACK_ACCEL * dt)[:, None]
+    return out
+
+
 def to_grid(
     tr: RawTrack, grid: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -129,6 +177,7 @@ def to_grid(
         vel = np.stack([np.interp(grid, t, v[:, 0]), np.interp(grid, t, v[:, 1])], -1)
     else:  # velocities are often missing or zero: derive them from positions
         vel = np.gradient(out_xy, DT, axis=0) if n > 1 else np.zeros((n, 2))
+    vel = smooth_velocity(vel, valid)
     valid_f = valid[:, None]
     return (
         np.where(valid_f, out_xy, 0.0),
