@@ -3,6 +3,7 @@
 Everything is expressed in the SDV's frame at the current frame (x forward, y left, metres),
 then scaled by `XY_SCALE` for the network. Three element groups, each a set of points:
 - sdv:    (1, Ks + 1, F_SDV)  moving/stationary flags over the last Ks steps + current state
+          (with `FeatureConfig.speed_history`, each past point carries its own speed)
 - agents: (A, Ka + 1, F_AGENT) the nearest agents' poses, speed, size and kind over Ka steps
 - map:    (E, P, F_MAP) map pieces (lanes, boundaries, edges, crosswalks, stop lines,
           intersections), the route and static obstacles, with traffic-light states.
@@ -26,7 +27,8 @@ NUM_POLY_KINDS = len(PolylineKind)
 F_MAP = 4 + NUM_POLY_KINDS + 2 + len(LightState)
 # agent point: x, y, cos, sin, speed, length, width, time, kind one-hot
 F_AGENT = 8 + NUM_AGENT_KINDS
-# sdv point: moving flag, time, speed, acceleration, length, width
+# sdv point: moving flag, time, speed (current, or then with speed_history), acceleration,
+# length, width
 F_SDV = 6
 SDV_HORIZON = 45
 AGENT_HORIZON = 30
@@ -45,6 +47,9 @@ class FeatureConfig:
     piece_length: float = 20.0  # m, long polylines are cut into pieces this long
     points_per_piece: int = 8
     moving_speed: float = 0.5  # m/s, moving/stationary threshold
+    # each past SDV point carries the speed the SDV had then (else all carry the current
+    # speed): the driver's recent speeds, what a per-scene driving style shows itself in
+    speed_history: bool = False
 
     def __post_init__(self):
         if min(self.max_agents, self.max_map, self.points_per_piece) < 1:
@@ -174,12 +179,13 @@ def featurize(
     cfg: FeatureConfig,
     pieces: MapPieces | None = None,
     sdv_now: np.ndarray | None = None,
-    sdv_moving: np.ndarray | None = None,
+    sdv_speeds: np.ndarray | None = None,
 ) -> Features:
     """The model input at `frame`.
 
     sdv_now:    (5,) world x, y, yaw, v, a to use instead of the log (closed loop, perturbation).
-    sdv_moving: (Ks,) bool moving flags for the past steps instead of the log's.
+    sdv_speeds: (Ks,) m/s the SDV's speeds 1..Ks steps ago, newest first, instead of the
+                log's (closed loop); the moving flags follow from them.
     """
     if not 0 <= frame < scene.num_frames:
         raise IndexError(f"frame {frame} outside 0..{scene.num_frames - 1}")
@@ -191,15 +197,20 @@ def featurize(
     ks = cfg.sdv_history
     past = frame - np.arange(ks + 1)  # (Ks + 1,) now, 1 step ago, ...
     ok = past >= 0
-    if sdv_moving is None:
-        moving = scene.sdv.speed[0, np.clip(past, 0, None)] > cfg.moving_speed
+    if sdv_speeds is None:
+        speeds = scene.sdv.speed[0, np.clip(past, 0, None)].astype(np.float64)
+        speeds[0] = now[3]
     else:
-        moving = np.concatenate([[now[3] > cfg.moving_speed], sdv_moving[:ks]])
+        hist = np.asarray(sdv_speeds, np.float64)[:ks]
+        speeds = np.concatenate(
+            [[now[3]], hist, np.full(ks - len(hist), hist[-1] if len(hist) else now[3])]
+        )
+    moving = speeds > cfg.moving_speed
     length, width = scene.sdv.size[0]
     sdv = np.zeros((1, ks + 1, F_SDV), np.float32)
     sdv[0, :, 0] = moving
     sdv[0, :, 1] = -np.arange(ks + 1) / ks
-    sdv[0, :, 2] = now[3] / 10.0
+    sdv[0, :, 2] = (speeds if cfg.speed_history else now[3]) / 10.0
     sdv[0, :, 3] = now[4] / 3.0
     sdv[0, :, 4] = length / 5.0
     sdv[0, :, 5] = width / 2.0

@@ -3,8 +3,10 @@ the comfort metrics.
 
 State per step: x, y (m), theta (rad), v (m/s), a (m/s^2). Controls per step: jerk j
 (m/s^3) and curvature k (1/m). One step of length dt:
-    a' = a + j dt;  v' = max(v + a' dt, 0);  theta' = theta + k v' dt;
-    x' = x + v' cos(theta') dt;  y' = y + v' sin(theta') dt.
+    a_cmd = a + j dt;  v' = clip(v + a_cmd dt, 0, v_max);  a' = (v' - v) / dt;
+    theta' = theta + k v' dt;  x' = x + v' cos(theta') dt;  y' = y + v' sin(theta') dt.
+The acceleration is the one the speed actually had: at standstill a braking command leaves
+a' = 0 (not a negative acceleration the vehicle no longer has), and at v_max a' = 0 too.
 Works on torch tensors (differentiable) and numpy arrays.
 """
 
@@ -13,29 +15,44 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+MAX_SPEED = 40.0  # m/s (144 km/h): no plan or simulated SDV goes faster
+
 
 def _xp(x):
     return torch if isinstance(x, torch.Tensor) else np
 
 
-def unicycle_rollout(state0, jerk, curvature, dt: float):
+def unicycle_rollout(state0, jerk, curvature, dt: float, max_speed: float = MAX_SPEED):
     """Roll controls out from an initial state.
 
     state0:    (..., 5) x, y, theta, v, a at step 0.
     jerk:      (..., T) m/s^3 for steps 1..T.
     curvature: (..., T) 1/m.
+    max_speed: m/s, the speed bound.
     Returns (..., T, 5): the states at steps 1..T.
     """
     xp = _xp(jerk)
     x, y, th, v, a = (state0[..., i] for i in range(5))
-    # a and v are cumulative sums; theta, x, y follow from them.
-    a_t = a[..., None] + xp.cumsum(jerk * dt, -1)
-    v_raw = v[..., None] + xp.cumsum(a_t * dt, -1)
-    v_t = xp.clip(v_raw, 0.0, None) if xp is np else torch.clamp(v_raw, min=0.0)
-    th_t = th[..., None] + xp.cumsum(curvature * v_t * dt, -1)
-    x_t = x[..., None] + xp.cumsum(v_t * xp.cos(th_t) * dt, -1)
-    y_t = y[..., None] + xp.cumsum(v_t * xp.sin(th_t) * dt, -1)
-    return xp.stack([x_t, y_t, th_t, v_t, a_t], -1)
+    if xp is torch:
+
+        def clip(u):
+            return torch.clamp(u, 0.0, max_speed)
+    else:
+
+        def clip(u):
+            return np.clip(u, 0.0, max_speed)
+
+    out = []
+    for t in range(jerk.shape[-1]):
+        a_cmd = a + jerk[..., t] * dt
+        v_next = clip(v + a_cmd * dt)
+        a = (v_next - v) / dt  # the acceleration the speed had (0 held at standstill)
+        v = v_next
+        th = th + curvature[..., t] * v * dt
+        x = x + v * xp.cos(th) * dt
+        y = y + v * xp.sin(th) * dt
+        out.append(xp.stack([x, y, th, v, a], -1))
+    return xp.stack(out, -2)
 
 
 def unicycle_controls(state0, states, dt: float):

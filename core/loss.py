@@ -17,7 +17,7 @@ class LossConfig:
     lambda_agent: float = 0.04
     beta_agent: float = 0.0
     alpha: float = 10.0  # weight of the agent loss
-    jerk_scale: float = 10.0  # m/s^3: L_reg = sum_t (j / jerk_scale)^2 + (k / curvature_scale)^2
+    jerk_scale: float = 10.0  # m/s^3: L_reg = mean_t (j / jerk_scale)^2 + (k / curvature_scale)^2
     curvature_scale: float = 0.1  # 1/m
 
     @property
@@ -30,10 +30,10 @@ class LossConfig:
 
 
 def sdv_regulariser(controls: torch.Tensor, cfg: LossConfig) -> torch.Tensor:
-    """controls (B, N, T, 2) jerk, curvature -> (B, N)."""
+    """controls (B, N, T, 2) jerk, curvature -> (B, N), averaged per step as L_IL is."""
     return (
         (controls[..., 0] / cfg.jerk_scale) ** 2 + (controls[..., 1] / cfg.curvature_scale) ** 2
-    ).sum(-1)
+    ).mean(-1)
 
 
 def safepathnet_loss(out: dict, batch: dict, cfg: LossConfig) -> dict[str, torch.Tensor]:
@@ -44,7 +44,8 @@ def safepathnet_loss(out: dict, batch: dict, cfg: LossConfig) -> dict[str, torch
     il = imitation_cost(plans, batch["sdv_target"], batch["sdv_target_mask"])  # (B, N)
     il = il + cfg.beta_sdv * sdv_regulariser(out["controls"], cfg)
     logp = torch.log_softmax(out["plan_logits"], -1)  # (B, N)
-    win = match(il, logp.exp(), cfg.lambda_sdv)  # (B,)
+    probs = logp.exp()
+    win = match(il, probs, cfg.lambda_sdv)  # (B,)
     il_win = il.gather(1, win[:, None])[:, 0]
     nll = -logp.gather(1, win[:, None])[:, 0]
     has = batch["sdv_target_mask"].any(-1).to(il.dtype)
@@ -67,4 +68,7 @@ def safepathnet_loss(out: dict, batch: dict, cfg: LossConfig) -> dict[str, torch
         "agent": agent_loss.detach(),
         "sdv_nll": ((nll * has).sum() / n).detach(),
         "agent_nll": ((anll * avalid).sum() / na).detach(),
+        "winner": torch.where(has > 0, win, -1).detach(),
+        "winner_by_il": torch.where(has > 0, il.argmin(-1), -1).detach(),
+        "plan_probs": probs.detach(),
     }

@@ -7,15 +7,19 @@ import torch
 
 
 def imitation_cost(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Sum over steps of the L1 distance, valid steps only.
+    """Mean over the valid steps of the L1 distance (metres for x, y plus radians for theta).
 
+    Averaged per step (as the public l5kit implementation does), so the cost is a few units
+    whatever the horizon and the lambda (1 - p_i) term and the likelihood weigh on it;
+    summed over 45 steps they were two orders of magnitude below it.
     pred:   (..., K, T, D) K hypotheses (D = 3: x, y, theta).
     target: (..., T, D).
     mask:   (..., T) bool.
-    Returns (..., K).
+    Returns (..., K); 0 where no step is valid.
     """
     err = (pred - target[..., None, :, :]).abs().sum(-1)  # (..., K, T)
-    return (err * mask[..., None, :].to(err.dtype)).sum(-1)
+    m = mask[..., None, :].to(err.dtype)
+    return (err * m).sum(-1) / m.sum(-1).clamp(min=1.0)
 
 
 @torch.no_grad()

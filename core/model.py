@@ -37,6 +37,7 @@ class ModelConfig:
     prob_head: bool = True  # False: the ablation without the probability head
     max_jerk: float = 10.0  # m/s^3, the SDV head's output bound
     max_curvature: float = 0.25  # 1/m
+    max_speed: float = 40.0  # m/s, the kinematic decoder's speed bound
 
     def __post_init__(self):
         """Every field typed and bounded (`core.limits`), so a config read from a file cannot
@@ -71,7 +72,7 @@ class ModelConfig:
                 )
         if type(self.prob_head) is not bool:
             raise ValueError(f"ModelConfig {self.name}: prob_head must be true or false")
-        for key in ("max_jerk", "max_curvature"):
+        for key in ("max_jerk", "max_curvature", "max_speed"):
             v = getattr(self, key)
             if type(v) not in (int, float) or not 0 < v < 1e3:
                 raise ValueError(f"ModelConfig {self.name}: {key} must be a number in (0, 1000)")
@@ -216,7 +217,7 @@ class SafePathNet(nn.Module):
         jerk = c.max_jerk * torch.tanh(ctrl[..., 0] / c.max_jerk)
         curv = c.max_curvature * torch.tanh(ctrl[..., 1] / c.max_curvature)
         state0 = batch["sdv_state"][:, None].expand(b, c.num_plans, 5)
-        plans = unicycle_rollout(state0, jerk, curv, DT)
+        plans = unicycle_rollout(state0, jerk, curv, DT, c.max_speed)
         plan_logits = s[..., -1] if c.prob_head else torch.zeros_like(s[..., -1])
         g = self.agent_head(h_ag)  # (B, A, M, 3 T + 1)
         # agent trajectories relative to the agent's current pose (in the SDV frame)

@@ -59,12 +59,12 @@ class Planner:
         scene: Scene,
         frames: Sequence[int],
         sdv_states: Sequence[np.ndarray] | None = None,
-        sdv_moving: Sequence[np.ndarray] | None = None,
+        sdv_speeds: Sequence[np.ndarray] | None = None,
     ) -> list[FramePrediction]:
         """Raw network predictions (no decision) for each frame, batched.
 
         sdv_states: per frame (5,) world x, y, yaw, v, a replacing the log (closed loop).
-        sdv_moving: per frame (Ks,) moving flags replacing the log's.
+        sdv_speeds: per frame (Ks,) m/s past speeds, newest first, replacing the log's.
         """
         pieces = self._pieces(scene)
         feats = [
@@ -74,7 +74,7 @@ class Planner:
                 self.features,
                 pieces,
                 None if sdv_states is None else sdv_states[k],
-                None if sdv_moving is None else sdv_moving[k],
+                None if sdv_speeds is None else sdv_speeds[k],
             )
             for k, f in enumerate(frames)
         ]

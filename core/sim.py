@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from core.errors import SceneError
-from core.kinematics import unicycle_rollout
+from core.kinematics import MAX_SPEED, unicycle_rollout
 from core.prediction import FramePrediction
 from core.scene import Scene, Tracks
 
@@ -34,7 +34,7 @@ class Limits:
     max_brake: float = 8.0  # m/s^2
     max_jerk: float = 10.0  # m/s^3 (the network's bound)
     max_curvature: float = 0.25  # 1/m
-    moving_speed: float = 0.5  # m/s, moving/stationary flag threshold
+    max_speed: float = MAX_SPEED  # m/s
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,14 +43,14 @@ class SimState:
 
     frame:   the scene frame this state is at.
     sdv:     (5,) x, y, yaw (world), v (m/s), a (m/s^2).
-    moving:  (Ks,) bool moving flags of the SDV 1..Ks steps ago, newest first.
+    speeds:  (Ks,) m/s the SDV's speeds 1..Ks steps ago, newest first.
     agent_s: (A,) m progress along each agent's logged path (reactive mode), else empty.
     agent_v: (A,) m/s (reactive mode), else empty.
     """
 
     frame: int
     sdv: np.ndarray
-    moving: np.ndarray
+    speeds: np.ndarray
     agent_s: np.ndarray
     agent_v: np.ndarray
 
@@ -62,7 +62,7 @@ def sdv_step(sdv: np.ndarray, jerk: float, curvature: float, dt: float, lim: Lim
     # keep the acceleration in its limits: choose the jerk that lands inside them
     a_next = np.clip(sdv[4] + j * dt, -lim.max_brake, lim.max_accel)
     j = (a_next - sdv[4]) / dt
-    return unicycle_rollout(sdv, np.array([j]), np.array([k]), dt)[0]
+    return unicycle_rollout(sdv, np.array([j]), np.array([k]), dt, lim.max_speed)[0]
 
 
 def track_plan(
@@ -170,13 +170,13 @@ def initial_state(scene: Scene, frame: int, ks: int, mode: str, lim: Limits = Li
     from core.features import sdv_state_at
 
     past = np.clip(frame - 1 - np.arange(ks), 0, None)
-    moving = scene.sdv.speed[0, past] > lim.moving_speed
+    speeds = scene.sdv.speed[0, past].astype(np.float64)
     if mode == "closed_loop_reactive":
         prog = log_progress(scene.agents)
         s, v = prog[:, frame].copy(), scene.agents.speed[:, frame].copy()
     else:
         s, v = np.zeros(0), np.zeros(0)
-    return SimState(frame, sdv_state_at(scene, frame), moving, s, v)
+    return SimState(frame, sdv_state_at(scene, frame), speeds, s, v)
 
 
 def step(
@@ -197,11 +197,11 @@ def step(
         i = pred.selected
         j, k = track_plan(state.sdv, pred.plans_xy[i], pred.plans_accel[i], scene.dt, lim)
         sdv = sdv_step(state.sdv, j, k, scene.dt, lim)
-    moving = np.concatenate([[state.sdv[3] > lim.moving_speed], state.moving[:-1]])
+    speeds = np.concatenate([[state.sdv[3]], state.speeds[:-1]])
     s, v = state.agent_s, state.agent_v
     if mode == "closed_loop_reactive":
         s, v = reactive_agents(scene, prog, state, sdv)
-    return SimState(nxt, sdv, moving, s, v)
+    return SimState(nxt, sdv, speeds, s, v)
 
 
 @dataclass(frozen=True, eq=False)
@@ -241,6 +241,9 @@ class Run:
         sdv = self.scene.sdv
         vel = self.sdv[:, 3:4] * np.stack([np.cos(self.sdv[:, 2]), np.sin(self.sdv[:, 2])], -1)
         ag = self.scene.agents
+        a_vel = ag.velocity[:, f]
+        if self.mode == "closed_loop_reactive" and len(f) > 1:  # as simulated, not as logged
+            a_vel = np.gradient(self.agents_xy, self.scene.dt, axis=1)
         return self.scene.replace(
             sdv=replace(
                 sdv,
@@ -253,7 +256,7 @@ class Run:
                 ag,
                 xy=self.agents_xy,
                 yaw=self.agents_yaw,
-                velocity=ag.velocity[:, f],
+                velocity=a_vel,
                 valid=self.agents_valid,
             ),
             lights=replace(self.scene.lights, state=self.scene.lights.state[:, f]),
@@ -314,8 +317,9 @@ def simulate(
     for f in frames:
         xy, yaw = agents_at(scene, state, prog)
         if prog is not None:  # the planner sees the agents as simulated so far
-            obs = _observed(obs, f, xy, yaw)
-        pred = planner.plan(obs, int(f), sdv_states=[state.sdv], sdv_moving=[state.moving])
+            vel = state.agent_v[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+            obs = _observed(obs, f, xy, yaw, vel)
+        pred = planner.plan(obs, int(f), sdv_states=[state.sdv], sdv_speeds=[state.speeds])
         sdv.append(state.sdv)
         axy.append(xy)
         ayaw.append(yaw)
@@ -337,10 +341,13 @@ def simulate(
     )
 
 
-def _observed(obs: Scene, frame: int, xy: np.ndarray, yaw: np.ndarray) -> Scene:
-    """`obs` with the agents' poses at `frame` replaced (history keeps earlier replacements)."""
+def _observed(obs: Scene, frame: int, xy: np.ndarray, yaw: np.ndarray, vel: np.ndarray) -> Scene:
+    """`obs` with the agents' poses and velocities (A, 2) at `frame` replaced by the
+    simulated ones (history keeps earlier replacements)."""
     ag = obs.agents
-    new_xy, new_yaw = ag.xy.copy(), ag.yaw.copy()
-    new_xy[:, frame] = np.where(ag.valid[:, frame, None], xy, 0.0)
-    new_yaw[:, frame] = np.where(ag.valid[:, frame], yaw, 0.0)
-    return obs.replace(agents=replace(ag, xy=new_xy, yaw=new_yaw))
+    new_xy, new_yaw, new_vel = ag.xy.copy(), ag.yaw.copy(), ag.velocity.copy()
+    ok = ag.valid[:, frame]
+    new_xy[:, frame] = np.where(ok[:, None], xy, 0.0)
+    new_yaw[:, frame] = np.where(ok, yaw, 0.0)
+    new_vel[:, frame] = np.where(ok[:, None], vel, 0.0)
+    return obs.replace(agents=replace(ag, xy=new_xy, yaw=new_yaw, velocity=new_vel))

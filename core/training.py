@@ -37,18 +37,21 @@ from core.scene import Scene
 
 @dataclass(frozen=True)
 class PerturbConfig:
-    """SafetyNet-style perturbation of the SDV's current state (applied to a fraction of
-    samples): pose, speed and acceleration; the target rejoins the log smoothly."""
+    """SafetyNet-style perturbation of the SDV's current state, drawn afresh every epoch:
+    pose and speed for a fraction of the samples, acceleration for all; the target rejoins
+    the log smoothly."""
 
     probability: float = 0.5  # of a pose and speed perturbation
-    lateral: float = 1.0  # m, max lateral offset
-    longitudinal: float = 1.0  # m
+    lateral: float = 1.5  # m, max lateral offset
+    longitudinal: float = 3.0  # m
     heading: float = 0.15  # rad
-    speed: float = 0.2  # fraction
+    speed: float = 0.3  # fraction
     # every sample's current acceleration gets noise of this standard deviation (m/s^2):
     # else the current acceleration alone predicts the next seconds (a copycat shortcut),
-    # and closed loop the plans keep whatever acceleration they start with
-    accel: float = 2.0
+    # and closed loop the plans keep whatever acceleration they start with. 1.5 rather than
+    # 2: the speed history now shows the driver's recent acceleration, so less of it is
+    # hidden; fresh draws every epoch keep any one sample's noise from being memorised
+    accel: float = 1.5
     reconnect_steps: int = 20  # the target rejoins the log over this many steps (2 s)
 
 
@@ -65,9 +68,12 @@ class TrainConfig:
     init: str | None = None  # start from these weights (fine-tuning), with a fresh optimizer
     perturb: PerturbConfig | None = field(default_factory=PerturbConfig)
     features: FeatureConfig = field(
-        default_factory=lambda: FeatureConfig(max_agents=32, max_map=96)
+        default_factory=lambda: FeatureConfig(max_agents=32, max_map=96, speed_history=True)
     )
     loss: LossConfig = field(default_factory=LossConfig)
+    # DAgger-style recovery: SDV states a planner reached in closed loop on training scenes
+    # (`rollout_states`), labelled with the log's future, added to every epoch's samples
+    dagger: str | None = None  # an .npz written by `rollout_states`
 
 
 def sample_frames(scene: Scene, stride: int, history: int = 10) -> list[int]:
@@ -96,48 +102,186 @@ def perturbed_sample(
         pert[2] = wrap_angle(now[2] + rng.uniform(-1, 1) * pcfg.heading)
         pert[3] = max(0.0, now[3] * (1 + rng.uniform(-1, 1) * pcfg.speed))
     pert[4] = float(np.clip(now[4] + rng.normal(0.0, pcfg.accel), -6.0, 3.0))
-    f = featurize(scene, frame, fcfg, pieces, sdv_now=pert)
-    t = targets(scene, frame, f)
-    # the logged current pose seen from the perturbed one: where the log "is" at step 0
+    if pert[3] <= 0.0:
+        pert[4] = max(pert[4], 0.0)  # standing: no deceleration left to have
+    return rejoining_sample(scene, frame, fcfg, pieces, pert, None, pcfg.reconnect_steps)
+
+
+def rejoining_sample(
+    scene: Scene,
+    frame: int,
+    fcfg: FeatureConfig,
+    pieces,
+    sdv_now: np.ndarray,
+    sdv_speeds: np.ndarray | None,
+    reconnect_steps: int,
+) -> tuple[Features, Targets]:
+    """The sample seen from an SDV state off the log (`sdv_now`, world x, y, yaw, v, a, and
+    optionally its own past speeds): the target starts where the SDV is and rejoins the
+    logged future over `reconnect_steps` (smoothstep)."""
     from core.features import to_frame
 
-    log0 = np.array([*to_frame(now[:2], pert[:3]), wrap_angle(now[2] - pert[2])], np.float32)
-    k = np.arange(1, t.sdv.shape[0] + 1) / pcfg.reconnect_steps
+    now = sdv_state_at(scene, frame)
+    f = featurize(scene, frame, fcfg, pieces, sdv_now=sdv_now, sdv_speeds=sdv_speeds)
+    t = targets(scene, frame, f)
+    # the logged current pose seen from the SDV's: where the log "is" at step 0
+    log0 = np.array([*to_frame(now[:2], sdv_now[:3]), wrap_angle(now[2] - sdv_now[2])], np.float32)
+    k = np.arange(1, t.sdv.shape[0] + 1) / reconnect_steps
     w = np.clip(1 - k, 0, 1)
     w = (w * w * (3 - 2 * w))[:, None].astype(np.float32)  # smoothstep 1 -> 0
     sdv = t.sdv - w * log0[None]
     return f, Targets(sdv=sdv, sdv_mask=t.sdv_mask, agents=t.agents, agents_mask=t.agents_mask)
 
 
-def build_samples(seeds: range, cfg: TrainConfig, rng: np.random.Generator | None, progress=None):
+@dataclass(frozen=True, eq=False)
+class SceneSamples:
+    """A training scene, its map pieces and the frames it gives samples at."""
+
+    seed: int
+    scene: Scene
+    pieces: object
+    frames: tuple[int, ...]
+
+
+def load_scenes(seeds: range, cfg: TrainConfig, progress=None) -> list[SceneSamples]:
     from core.synth import generate
 
-    out: list[tuple[Features, Targets]] = []
+    out = []
     for seed in seeds:
         scene = generate(seed)
         pieces = map_pieces(scene, cfg.features)
-        for fr in sample_frames(scene, cfg.frame_stride):
-            if rng is not None and cfg.perturb is not None:
-                pose = bool(rng.uniform() < cfg.perturb.probability)
-                out.append(
-                    perturbed_sample(scene, fr, cfg.features, pieces, cfg.perturb, rng, pose)
-                )
-            else:
-                f = featurize(scene, fr, cfg.features, pieces)
-                out.append((f, targets(scene, fr, f)))
+        out.append(SceneSamples(seed, scene, pieces, tuple(sample_frames(scene, cfg.frame_stride))))
         if progress is not None:
             progress.update(1)
     return out
 
 
+def epoch_samples(
+    scenes: list[SceneSamples], cfg: TrainConfig, rng: np.random.Generator | None
+) -> list[tuple[Features, Targets]]:
+    """One epoch's samples: perturbed afresh with `rng` (None: the log, unperturbed)."""
+    out: list[tuple[Features, Targets]] = []
+    for sc in scenes:
+        for fr in sc.frames:
+            if rng is not None and cfg.perturb is not None:
+                pose = bool(rng.uniform() < cfg.perturb.probability)
+                out.append(
+                    perturbed_sample(sc.scene, fr, cfg.features, sc.pieces, cfg.perturb, rng, pose)
+                )
+            else:
+                f = featurize(sc.scene, fr, cfg.features, sc.pieces)
+                out.append((f, targets(sc.scene, fr, f)))
+    return out
+
+
+def build_samples(seeds: range, cfg: TrainConfig, rng: np.random.Generator | None, progress=None):
+    """Samples of the synthetic scenes `seeds` (perturbed with `rng`, None: the log)."""
+    return epoch_samples(load_scenes(seeds, cfg, progress), cfg, rng)
+
+
+# DAgger states further from the log than this are not labelled by it (the log's future
+# from 20 m back is no target for the SDV there)
+DAGGER_MAX_OFFSET_M = 12.0
+
+
+def rollout_states(
+    checkpoint: str | os.PathLike,
+    seeds: range,
+    out_path: str | os.PathLike,
+    policy: str = "mincostcc",
+    stride: int = 5,
+    progress=None,
+) -> dict:
+    """Roll `checkpoint` out closed loop (log-replay agents) on the synthetic scenes `seeds`
+    and keep, every `stride` frames where the log has 4.5 s of future, the SDV state it
+    reached and its past speeds: the states of a DAgger round. Written to `out_path` (.npz,
+    atomically); returns summary figures."""
+    from core.fileio import atomic_path
+    from core.planner import Planner
+    from core.sim import simulate
+    from core.synth import generate
+
+    planner = Planner.from_checkpoint(checkpoint, policy)
+    ks = planner.features.sdv_history
+    rows_seed, rows_frame, rows_sdv, rows_speeds, offsets = [], [], [], [], []
+    for seed in seeds:
+        scene = generate(seed)
+        run = simulate(scene, planner, "closed_loop")
+        for i, f in enumerate(run.frames):
+            if f not in range(10, scene.num_frames - 45, stride):
+                continue
+            back = np.arange(1, ks + 1)
+            logged = scene.sdv.speed[0, np.clip(f - back, 0, None)]
+            speeds = np.where(i - back >= 0, run.sdv[np.clip(i - back, 0, None), 3], logged)
+            rows_seed.append(seed)
+            rows_frame.append(int(f))
+            rows_sdv.append(run.sdv[i])
+            rows_speeds.append(speeds)
+            offsets.append(float(np.linalg.norm(run.sdv[i, :2] - scene.sdv.xy[0, f])))
+        if progress is not None:
+            progress.update(1)
+    arrays = {
+        "seed": np.array(rows_seed, np.int64),
+        "frame": np.array(rows_frame, np.int64),
+        "sdv": np.array(rows_sdv, np.float64).reshape(-1, 5),
+        "speeds": np.array(rows_speeds, np.float64).reshape(-1, ks),
+    }
+    with atomic_path(out_path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+    off = np.array(offsets)
+    return {
+        "states": len(off),
+        "median_offset_m": float(np.median(off)) if len(off) else 0.0,
+        "beyond_max_offset": int((off > DAGGER_MAX_OFFSET_M).sum()),
+    }
+
+
+def dagger_samples(
+    states: dict, scenes: dict[int, SceneSamples], cfg: TrainConfig
+) -> list[tuple[Features, Targets]]:
+    """Samples at the states a planner reached (`rollout_states`), labelled by the log's
+    future: rejoining it over 2 s, or up to 4.5 s the further off the SDV is."""
+    out = []
+    for seed, frame, sdv, speeds in zip(
+        states["seed"], states["frame"], states["sdv"], states["speeds"], strict=True
+    ):
+        sc = scenes.get(int(seed))
+        if sc is None:
+            continue
+        off = float(np.linalg.norm(sdv[:2] - sc.scene.sdv.xy[0, int(frame)]))
+        if off > DAGGER_MAX_OFFSET_M:
+            continue
+        steps = int(np.clip(20 * max(1.0, off / 3.0), 20, 45))
+        out.append(
+            rejoining_sample(sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds, steps)
+        )
+    return out
+
+
+def read_states(path: str | os.PathLike) -> dict:
+    """A DAgger states file written by `rollout_states` (no pickles)."""
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in ("seed", "frame", "sdv", "speeds")}
+
+
 @torch.no_grad()
 def evaluate(
-    model: SafePathNet, samples, batch_size: int = 128, horizon: int = 30
-) -> dict[str, float]:
-    """minADE@3s (and the most probable plan's ADE, and constant velocity's) over `samples`."""
+    model: SafePathNet,
+    samples,
+    batch_size: int = 128,
+    horizon: int = 30,
+    loss_cfg: LossConfig | None = None,
+) -> dict:
+    """Open loop over `samples`: minADE@3s, the most probable plan's ADE and constant
+    velocity's; the plan probabilities (mean p_max, entropy, mean p per expert) next to how
+    often each expert is the WTA winner (the matcher's pick) and the closest plan."""
+    loss_cfg = LossConfig() if loss_cfg is None else loss_cfg
     model.eval()
     sd_min, sd_top, sd_cv, ag_min, ag_cv, n_s, n_a = 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0
     spread, n_fast = 0.0, 0
+    n = model.cfg.num_plans
+    p_max, entropy, p_sum = 0.0, 0.0, np.zeros(n)
+    wins, closest = np.zeros(n, np.int64), np.zeros(n, np.int64)
     for i in range(0, len(samples), batch_size):
         chunk = samples[i : i + batch_size]
         batch = collate([f for f, _ in chunk], [t for _, t in chunk])
@@ -146,6 +290,13 @@ def evaluate(
         d = (out["plans"][:, :, :horizon, :2] - gt[:, None]).norm(dim=-1).mean(-1)  # (B, N)
         sd_min += d.min(1).values.sum().item()
         sd_top += d.gather(1, out["plan_logits"].argmax(1, keepdim=True)).sum().item()
+        probs = torch.softmax(out["plan_logits"], -1)
+        p_max += probs.max(-1).values.sum().item()
+        entropy += -(probs * torch.log(probs.clamp(min=1e-12))).sum(-1).sum().item()
+        p_sum += probs.sum(0).numpy()
+        closest += np.bincount(d.argmin(1).numpy(), minlength=n)
+        w = safepathnet_loss(out, batch, loss_cfg)["winner"].numpy()
+        wins += np.bincount(w[w >= 0], minlength=n)
         v = batch["sdv_state"][:, 3]
         tt = torch.arange(1, horizon + 1) * 0.1
         cv = torch.stack([v[:, None] * tt, torch.zeros_like(v[:, None] * tt)], -1)
@@ -184,6 +335,11 @@ def evaluate(
         "agent_min_ade_3s": ag_min / max(n_a, 1),
         "agent_cv_ade_3s": ag_cv / max(n_a, 1),
         "sdv_endpoint_spread_m": spread / max(n_fast, 1),
+        "plan_p_max": p_max / max(n_s, 1),
+        "plan_entropy": entropy / max(n_s, 1),
+        "mean_plan_prob": (p_sum / max(n_s, 1)).round(4).tolist(),
+        "winner_share": (wins / max(int(wins.sum()), 1)).round(4).tolist(),
+        "closest_share": (closest / max(n_s, 1)).round(4).tolist(),
         "samples": n_s,
         "agents": n_a,
     }
@@ -236,16 +392,21 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
     t0 = time.time()
     lo, hi = cfg.seeds
     bar = tqdm(total=hi - lo, desc="scenes", disable=rank != 0)
-    samples = build_samples(range(lo, hi), cfg, np.random.default_rng(cfg.seed), progress=bar)
+    scenes = load_scenes(range(lo, hi), cfg, progress=bar)
     bar.close()
+    dagger = []
+    if cfg.dagger is not None:
+        dagger = dagger_samples(read_states(cfg.dagger), {s.seed: s for s in scenes}, cfg)
     val = build_samples(range(*cfg.val_seeds), cfg, None)
+    n_samples = sum(len(s.frames) for s in scenes) + len(dagger)
     log(
-        f"{len(samples)} training samples, {len(val)} validation samples ({time.time() - t0:.0f} s)"
+        f"{n_samples} training samples a epoch ({len(dagger)} DAgger), "
+        f"{len(val)} validation samples ({time.time() - t0:.0f} s)"
     )
     net = model
     if ddp:
         net = torch.nn.parallel.DistributedDataParallel(model)
-    steps_per_epoch = math.ceil(len(samples) / (cfg.batch_size * world))
+    steps_per_epoch = math.ceil(n_samples / (cfg.batch_size * world))
     total = steps_per_epoch * cfg.epochs
     warmup = min(300, total // 10 + 1)
 
@@ -259,7 +420,11 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
 
     step = start_epoch * steps_per_epoch
     model.train()
+    n_plans = model.cfg.num_plans
     for epoch in range(start_epoch, cfg.epochs):
+        # perturbations drawn afresh every epoch (seeded by the epoch, so a resume redraws
+        # the same ones)
+        samples = epoch_samples(scenes, cfg, np.random.default_rng([cfg.seed, epoch])) + dagger
         gen = torch.Generator().manual_seed(cfg.seed * 1000 + epoch)
         perm = torch.randperm(len(samples), generator=gen).tolist()
         perm = perm[: len(perm) - len(perm) % world][
@@ -271,6 +436,9 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
             disable=rank != 0,
         )
         run = 0.0
+        wins = np.zeros(n_plans, np.int64)  # how often each expert was the WTA winner
+        changed = 0  # ... where lambda (1 - p) changed the winner L_IL alone picks
+        probs_sum = np.zeros(n_plans)
         for k, i in enumerate(bar):
             chunk = [samples[j] for j in perm[i : i + cfg.batch_size]]
             batch = {
@@ -285,15 +453,34 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
                 group["lr"] = lr_at(step)
             opt.step()
             step += 1
+            w, wil = res["winner"].cpu().numpy(), res["winner_by_il"].cpu().numpy()
+            wins += np.bincount(w[w >= 0], minlength=n_plans)
+            changed += int((w != wil).sum())
+            probs_sum += res["plan_probs"].cpu().numpy().sum(0)
             run = res["loss"].item() if k == 0 else 0.95 * run + 0.05 * res["loss"].item()
             bar.set_postfix(
                 loss=f"{run:.2f}",
-                sdv=f"{res['sdv'].item():.1f}",
-                agent=f"{res['agent'].item():.2f}",
+                sdv=f"{res['sdv'].item():.2f}",
+                agent=f"{res['agent'].item():.3f}",
+                pmax=f"{res['plan_probs'].max(-1).values.mean().item():.2f}",
             )
+        seen = max(int(wins.sum()), 1)
+        train_stats = {
+            "winner_share": (wins / seen).round(4).tolist(),
+            "mean_plan_prob": (probs_sum / max(len(perm), 1)).round(4).tolist(),
+            "winner_changed_by_prob": round(changed / seen, 4),
+        }
         if rank == 0:
-            metrics = evaluate(model, val)
-            history.append({"epoch": epoch + 1, "loss": run, **metrics, "time_s": time.time() - t0})
+            metrics = evaluate(model, val, loss_cfg=cfg.loss)
+            history.append(
+                {
+                    "epoch": epoch + 1,
+                    "loss": run,
+                    **metrics,
+                    "train": train_stats,
+                    "time_s": time.time() - t0,
+                }
+            )
             log(json.dumps(history[-1]))
             info = {
                 "epoch": epoch + 1,
@@ -302,6 +489,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
                 "world_size": world,
                 "features": asdict(cfg.features),
                 "trained_on": f"synth:{lo}..{hi}",
+                "dagger_samples": len(dagger),
                 "val_on": f"synth:{cfg.val_seeds[0]}..{cfg.val_seeds[1]}",
             }
             save_checkpoint(last, model.cpu(), info, optimizer=opt)

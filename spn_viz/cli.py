@@ -197,8 +197,19 @@ def train_cmd(
     ] = None,
     perturb_speed: Annotated[
         float, typer.Option("--perturb-speed", help="speed perturbation (fraction)")
-    ] = 0.2,
-    perturb_longitudinal: Annotated[float, typer.Option("--perturb-longitudinal", help="m")] = 1.0,
+    ] = 0.3,
+    perturb_longitudinal: Annotated[float, typer.Option("--perturb-longitudinal", help="m")] = 3.0,
+    dagger: Annotated[
+        str | None,
+        typer.Option(
+            "--dagger",
+            help="DAgger round: roll this checkpoint out closed loop on --dagger-scenes and "
+            "add the states it reaches, labelled by the log, to every epoch",
+        ),
+    ] = None,
+    dagger_scenes: Annotated[
+        str, typer.Option("--dagger-scenes", help="synth:A..B scenes for the --dagger rollouts")
+    ] = "synth:0..300",
 ) -> None:
     """Train SafePathNet on synthetic scenes (resumes from --out/last.safetensors)."""
     import math
@@ -230,6 +241,12 @@ def train_cmd(
 
     if init is not None:
         _checkpoint_arg(init)
+    states = None
+    if dagger is not None:
+        from core.checkpoint import PRETRAINED
+
+        ck = _checkpoint_arg(dagger) or str(PRETRAINED)
+        states = _dagger_states(ck, parse_synth_range(dagger_scenes), out, fresh)
     perturb = (
         None
         if no_perturb
@@ -245,8 +262,28 @@ def train_cmd(
         lr=lr,
         seed=seed,
         perturb=perturb,
+        dagger=None if states is None else str(states),
     )
     train(cfg, out, resume=not fresh)
+
+
+def _dagger_states(checkpoint: str, seeds: tuple[int, int], out: Path, fresh: bool) -> Path:
+    """`out`/dagger_states.npz: the closed-loop states of `checkpoint` on `seeds` (kept
+    across resumes unless --fresh)."""
+    import json
+
+    from tqdm import tqdm
+
+    from core.training import rollout_states
+
+    path = out / "dagger_states.npz"
+    if path.exists() and not fresh:
+        typer.echo(f"DAgger states: {path} (kept from an earlier run)")
+        return path
+    with tqdm(total=seeds[1] - seeds[0], desc="DAgger rollouts") as bar:
+        info = rollout_states(checkpoint, range(*seeds), path, progress=bar)
+    typer.echo(f"DAgger states: {path}: {json.dumps(info)}")
+    return path
 
 
 model_app = typer.Typer(help="Model and checkpoint information.", no_args_is_help=True)

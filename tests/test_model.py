@@ -56,6 +56,22 @@ def test_kinematics_straight_line_and_speed_floor():
     np.testing.assert_allclose(out[:, 1:3], 0.0)
     stop = unicycle_rollout(np.array([0, 0, 0, 1.0, -5.0]), np.zeros(20), np.zeros(20), 0.1)
     assert (stop[:, 3] >= 0).all() and stop[-1, 3] == 0.0
+    # at standstill the acceleration is the speed's (0), not the braking command's
+    assert (stop[stop[:, 3] == 0.0][1:, 4] == 0.0).all()
+    assert np.diff(stop[:, 3]) / 0.1 == pytest.approx(stop[1:, 4])
+
+
+def test_kinematics_speed_bound_and_restart_without_dead_time():
+    fast = unicycle_rollout(np.array([0, 0, 0, 39.0, 3.0]), np.full(45, 5.0), np.zeros(45), 0.1)
+    assert fast[:, 3].max() == pytest.approx(40.0) and fast[-1, 4] == 0.0
+    # stopped after braking hard, a positive command moves it at once (no negative
+    # acceleration left over to climb out of)
+    s0 = np.array([0, 0, 0, 0.0, -6.0])
+    jerk = np.concatenate([np.zeros(5), np.full(5, 10.0)])
+    out = unicycle_rollout(s0, jerk, np.zeros(10), 0.1)
+    assert (out[:5, 3] == 0).all() and out[5, 3] > 0
+    t = unicycle_rollout(torch.tensor(s0), torch.tensor(jerk), torch.zeros(10), 0.1)
+    np.testing.assert_allclose(t.numpy(), out, atol=1e-9)
 
 
 def test_matcher_matches_brute_force():
@@ -69,15 +85,13 @@ def test_matcher_matches_brute_force():
     for b in range(4):
         for a in range(3):
             costs = []
+            steps = [t for t in range(10) if mask[b, a, t]]
             for k in range(6):
-                c = sum(
-                    float((pred[b, a, k, t] - tgt[b, a, t]).abs().sum())
-                    for t in range(10)
-                    if mask[b, a, t]
-                )
+                c = sum(float((pred[b, a, k, t] - tgt[b, a, t]).abs().sum()) for t in steps)
+                c /= max(len(steps), 1)  # per-step mean
                 costs.append(c + 0.5 * (1 - float(probs[b, a, k])))
             assert int(idx[b, a]) == int(np.argmin(costs))
-            assert float(il[b, a].min()) == pytest.approx(
+            assert float(il[b, a, idx[b, a]]) == pytest.approx(
                 min(costs) - 0.5 * (1 - float(probs[b, a, idx[b, a]])), rel=1e-5
             )
 
@@ -102,13 +116,14 @@ def test_loss_on_a_hand_computed_case():
         "agent_valid": torch.ones(1, 1, dtype=torch.bool),
     }
     res = safepathnet_loss(out, batch, LossConfig())
-    # SDV: IL = [0 + 0.5, 1 + 2.5] = [0.5, 3.5]; cost + 1 * (1 - p) = [1.25, 3.75] -> plan 0
-    sdv = 0.5 + 1.0 * -math.log(0.25)
+    # SDV: IL = [0 + 0.5, 1 + 2.5] / 2 steps = [0.25, 1.75]; + 1 * (1 - p) = [1.0, 2.0] -> plan 0
+    sdv = 0.25 + 1.0 * -math.log(0.25)
     # agent: IL = [0.8 + 1.0, 0.2 + 0] = [1.8, 0.2] -> mode 1; loss 0.2 + 0.04 * log 2
     agent = 0.2 + 0.04 * math.log(2.0)
     assert float(res["sdv"]) == pytest.approx(sdv, rel=1e-6)
     assert float(res["agent"]) == pytest.approx(agent, rel=1e-6)
     assert float(res["loss"]) == pytest.approx(sdv + 10 * agent, rel=1e-6)
+    assert res["winner"].tolist() == [0] and res["winner_by_il"].tolist() == [0]
 
 
 def _feats(s, frame):

@@ -80,7 +80,7 @@ class _StandStill:
     policy = "mincost"
     features = FeatureConfig()
 
-    def plan(self, scene, frame, sdv_states, sdv_moving):
+    def plan(self, scene, frame, sdv_states, sdv_speeds):
         x, y, yaw, v, _ = sdv_states[0]
         n, t = 2, 45
         c, s_ = np.cos(yaw), np.sin(yaw)
@@ -135,3 +135,31 @@ def test_bad_mode_and_range(planner):
         simulate(scene(1), planner, "teleport")
     with pytest.raises(ValueError, match="start < end"):
         simulate(scene(1), planner, "closed_loop", start=50, end=40)
+
+
+class _Watching(_StandStill):
+    """_StandStill that keeps the agent speeds the planner was shown at each frame."""
+
+    def __init__(self):
+        self.seen = {}
+
+    def plan(self, scene, frame, sdv_states, sdv_speeds):
+        self.seen[frame] = np.linalg.norm(scene.agents.velocity[:, frame], axis=-1)
+        return super().plan(scene, frame, sdv_states, sdv_speeds)
+
+
+def test_reactive_agents_are_shown_to_the_planner_at_their_simulated_speed():
+    s = scene(6, "stop_and_go")
+    w = _Watching()
+    react = simulate(s, w, "closed_loop_reactive", start=10, end=120)
+    sim_speed = np.linalg.norm(np.gradient(react.agents_xy, s.dt, axis=1), axis=-1)  # (A, F)
+    logged = np.linalg.norm(s.agents.velocity[:, react.frames], axis=-1)
+    slowed = react.agents_valid & (logged - sim_speed > 2.0)  # held back by the SDV
+    assert slowed.any()
+    shown = np.stack([w.seen[int(f)] for f in react.frames], 1)
+    # what the planner saw is the simulated speed, not the log's
+    assert np.abs(shown - sim_speed)[slowed].mean() < 0.5
+    assert np.abs(shown - logged)[slowed].mean() > 2.0
+    # and the run's scene carries the simulated velocities too
+    v = np.linalg.norm(react.sim_scene().agents.velocity, axis=-1)
+    assert np.abs(v - sim_speed)[slowed].max() < 1e-6
