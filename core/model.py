@@ -35,6 +35,10 @@ class ModelConfig:
     sdv_horizon: int = SDV_HORIZON
     agent_horizon: int = AGENT_HORIZON
     prob_head: bool = True  # False: the ablation without the probability head
+    # the plans' logits from a head of their own (as DETR's class head beside its box head),
+    # not as the 91st output of the head that also emits the 45 x 2 controls, whose
+    # gradients swamp the logit's in the shared hidden layer
+    separate_prob_head: bool = False
     max_jerk: float = 10.0  # m/s^3, the SDV head's output bound
     max_curvature: float = 0.25  # 1/m
     max_speed: float = 40.0  # m/s, the kinematic decoder's speed bound
@@ -70,8 +74,9 @@ class ModelConfig:
                     f"ModelConfig {self.name}: {key} must be {want} (the features'), "
                     f"got {getattr(self, key)!r}"
                 )
-        if type(self.prob_head) is not bool:
-            raise ValueError(f"ModelConfig {self.name}: prob_head must be true or false")
+        for key in ("prob_head", "separate_prob_head"):
+            if type(getattr(self, key)) is not bool:
+                raise ValueError(f"ModelConfig {self.name}: {key} must be true or false")
         for key in ("max_jerk", "max_curvature", "max_speed"):
             v = getattr(self, key)
             if type(v) not in (int, float) or not 0 < v < 1e3:
@@ -102,6 +107,7 @@ CONFIGS = {
         enc_layers=2,
         dec_layers=2,
         head_hidden=256,
+        separate_prob_head=True,
     ),
     "paper-no-prob": ModelConfig(name="paper-no-prob", prob_head=False),
     "paper-n1": ModelConfig(name="paper-n1", num_plans=1),
@@ -164,7 +170,11 @@ class SafePathNet(nn.Module):
         self.decoder = nn.TransformerDecoder(dec, c.dec_layers)
         self.plan_queries = nn.Embedding(c.num_plans, c.d_model)
         self.mode_queries = nn.Embedding(c.num_modes, c.d_model)
-        self.sdv_head = _ffn(c.d_model, c.head_hidden, c.sdv_horizon * 2 + 1)
+        self.sdv_head = _ffn(
+            c.d_model, c.head_hidden, c.sdv_horizon * 2 + (0 if c.separate_prob_head else 1)
+        )
+        if c.separate_prob_head:
+            self.plan_prob_head = _ffn(c.d_model, c.head_hidden, 1)
         self.agent_head = _ffn(c.d_model, c.head_hidden, c.agent_horizon * 3 + 1)
         # start from "keep going straight at constant speed" and "stay put"
         for head in (self.sdv_head, self.agent_head):
@@ -212,13 +222,14 @@ class SafePathNet(nn.Module):
         )
         h_sdv, h_ag = out[:, : c.num_plans], out[:, c.num_plans :].reshape(b, a, c.num_modes, -1)
 
-        s = self.sdv_head(h_sdv)  # (B, N, 2 T + 1)
-        ctrl = s[..., :-1].reshape(b, c.num_plans, c.sdv_horizon, 2)
+        s = self.sdv_head(h_sdv)  # (B, N, 2 T [+ 1])
+        ctrl = s[..., : 2 * c.sdv_horizon].reshape(b, c.num_plans, c.sdv_horizon, 2)
         jerk = c.max_jerk * torch.tanh(ctrl[..., 0] / c.max_jerk)
         curv = c.max_curvature * torch.tanh(ctrl[..., 1] / c.max_curvature)
         state0 = batch["sdv_state"][:, None].expand(b, c.num_plans, 5)
         plans = unicycle_rollout(state0, jerk, curv, DT, c.max_speed)
-        plan_logits = s[..., -1] if c.prob_head else torch.zeros_like(s[..., -1])
+        logit = self.plan_prob_head(h_sdv)[..., 0] if c.separate_prob_head else s[..., -1]
+        plan_logits = logit if c.prob_head else torch.zeros_like(logit)
         g = self.agent_head(h_ag)  # (B, A, M, 3 T + 1)
         # agent trajectories relative to the agent's current pose (in the SDV frame)
         cur = batch["agents"][:, :, 0]  # (B, A, F) at the current step

@@ -48,10 +48,11 @@ class PerturbConfig:
     speed: float = 0.3  # fraction
     # every sample's current acceleration gets noise of this standard deviation (m/s^2):
     # else the current acceleration alone predicts the next seconds (a copycat shortcut),
-    # and closed loop the plans keep whatever acceleration they start with. 1.5 rather than
-    # 2: the speed history now shows the driver's recent acceleration, so less of it is
-    # hidden; fresh draws every epoch keep any one sample's noise from being memorised
-    accel: float = 1.5
+    # and closed loop the plans keep whatever acceleration they start with. 1 rather than
+    # 2: at 2 the winning expert of a sample was decided by its noise (the training
+    # winners came out near uniform while the log's own states have a clear favourite);
+    # fresh draws every epoch keep any one sample's noise from being memorised
+    accel: float = 1.0
     reconnect_steps: int = 20  # the target rejoins the log over this many steps (2 s)
 
 

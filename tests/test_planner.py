@@ -123,3 +123,37 @@ def test_the_decision_sits_beside_the_prediction(planner):
     d = apply_policy(MinCostCC(0.05), scene(3), pred)
     assert d.plans_xy is pred.plans_xy and d.decision.policy == "mincostcc:0.05"
     np.testing.assert_allclose(d.costs, -pred.plan_probs - 0.05 * d.first_collision_step)
+
+
+def test_mincostcc_checks_static_obstacles_and_the_paper_variant_does_not():
+    from core.policy import collision_name, obstacle_id, obstacle_index
+
+    s = scene(1, "parked_truck")
+    assert len(s.map.obstacles), "the parked-truck family puts cones out"
+    cone = s.map.obstacles[0]
+    # two plans at standstill: plan 0 on the cone, plan 1 well clear of it, no agents
+    n, t = 2, 45
+    xy = np.stack([np.broadcast_to(cone[:2], (t, 2)), np.broadcast_to(cone[:2] + 30, (t, 2))])
+    from core.prediction import FramePrediction
+
+    pred = FramePrediction(
+        frame=20,
+        plans_xy=xy,
+        plans_yaw=np.zeros((n, t)),
+        plans_speed=np.zeros((n, t)),
+        plans_accel=np.zeros((n, t)),
+        plans_controls=np.zeros((n, t, 2)),
+        plan_probs=np.array([0.6, 0.4]),
+        agent_ids=np.zeros(0, np.int64),
+        agent_xy=np.zeros((0, 5, 30, 2)),
+        agent_yaw=np.zeros((0, 5, 30)),
+        agent_probs=np.zeros((0, 5)),
+    )
+    d = apply_policy("mincostcc", s, pred)
+    assert d.first_collision_step.tolist() == [0, t] and d.selected == 1
+    assert d.colliding_agent[0] == obstacle_id(0) and obstacle_index(d.colliding_agent[0]) == 0
+    assert collision_name(int(d.colliding_agent[0])) == "static obstacle 0"
+    paper = apply_policy("mincostcc-agents:0.05", s, pred)
+    assert paper.first_collision_step.tolist() == [t, t] and paper.selected == 0
+    assert parse_policy("mincostcc-agents") == MinCostCC(0.05, obstacles=False)
+    assert parse_policy(str(MinCostCC(0.1, obstacles=False))) == MinCostCC(0.1, obstacles=False)

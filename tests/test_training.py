@@ -5,11 +5,20 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 import torch
 
 from core.checkpoint import load_model, read_checkpoint
 from core.features import FeatureConfig
-from core.training import TrainConfig, perturbed_sample, train
+from core.training import (
+    TrainConfig,
+    epoch_samples,
+    load_scenes,
+    perturbed_sample,
+    read_states,
+    rollout_states,
+    train,
+)
 from tests.conftest import scene
 
 TINY = dict(
@@ -89,3 +98,54 @@ def test_ddp_two_processes_gloo(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     model, meta = load_model(out / "last.safetensors")
     assert meta["epoch"] == 1 and meta["world_size"] == 2
+
+
+def test_perturbations_are_drawn_afresh_every_epoch_and_the_history_shows_the_winners(tmp_path):
+    cfg = TrainConfig(**TINY)
+    scenes = load_scenes(range(0, 2), cfg)
+    a = epoch_samples(scenes, cfg, np.random.default_rng([0, 0]))
+    b = epoch_samples(scenes, cfg, np.random.default_rng([0, 1]))
+    again = epoch_samples(scenes, cfg, np.random.default_rng([0, 0]))
+    sa, sb = (np.stack([f.sdv_state for f, _ in x]) for x in (a, b))
+    assert len(a) == len(b) and not np.allclose(sa, sb)  # another epoch, other draws
+    np.testing.assert_array_equal(sa, np.stack([f.sdv_state for f, _ in again]))  # seeded
+    train(cfg, tmp_path / "a", log=lambda *_: None)
+    _, meta = load_model(tmp_path / "a" / "last.safetensors")
+    h = meta["history"][-1]
+    n = 10
+    assert len(h["train"]["winner_share"]) == n and len(h["train"]["mean_plan_prob"]) == n
+    assert sum(h["train"]["winner_share"]) == pytest.approx(1.0, abs=1e-3)
+    assert 0.0 <= h["train"]["winner_changed_by_prob"] <= 1.0
+    assert 1 / n - 1e-6 <= h["plan_p_max"] <= 1.0 and h["plan_entropy"] <= np.log(n) + 1e-6
+    assert sum(h["winner_share"]) == pytest.approx(1.0, abs=1e-3)
+
+
+def test_speed_history_feature_carries_past_speeds():
+    from core.features import featurize
+
+    s = scene(4)
+    f = 60
+    plain = featurize(s, f, FeatureConfig())
+    hist = featurize(s, f, FeatureConfig(speed_history=True))
+    v = s.sdv.speed[0, f - np.arange(31)]
+    np.testing.assert_allclose(plain.sdv[0, :, 2], v[0] / 10.0, rtol=1e-6)
+    np.testing.assert_allclose(hist.sdv[0, :, 2], v / 10.0, rtol=1e-6)
+    # closed loop, the speeds given replace the log's (the moving flags follow them)
+    mine = featurize(s, f, FeatureConfig(speed_history=True), sdv_speeds=np.zeros(30))
+    assert (mine.sdv[0, 1:, 2] == 0).all() and (mine.sdv[0, 1:, 0] == 0).all()
+
+
+def test_dagger_round_trip(tmp_path):
+    from core.checkpoint import PRETRAINED
+    from core.training import dagger_samples
+
+    info = rollout_states(PRETRAINED, range(3, 4), tmp_path / "states.npz")
+    st = read_states(tmp_path / "states.npz")
+    assert info["states"] == len(st["seed"]) > 0 and (st["seed"] == 3).all()
+    assert st["sdv"].shape == (len(st["seed"]), 5) and st["speeds"].shape[1] == 30
+    cfg = TrainConfig(**TINY)
+    sc = load_scenes(range(3, 4), cfg)
+    samples = dagger_samples(st, {3: sc[0]}, cfg)
+    assert 0 < len(samples) <= len(st["seed"])
+    for f, t in samples:
+        assert f.sdv_state[3] >= 0 and np.isfinite(t.sdv).all()

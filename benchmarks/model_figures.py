@@ -1,0 +1,173 @@
+"""The learned behaviour's figures for one checkpoint (the model card's and the README's),
+each printed with its bar: open loop on unseen synthetic seeds, closed loop on 100 unseen
+scenes (MinCost, MinCostCC with and without static obstacles, log replay, the fixed
+experts), and the real samples in ../shared/data.
+
+    python benchmarks/model_figures.py [--checkpoint PATH] [--json OUT.json] [--jobs 2]
+
+Compare two checkpoints by running it on each (the numbers are deterministic).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from core.checkpoint import PRETRAINED, load_model
+from core.evaluation import Job, aggregate, run_jobs
+from core.features import FeatureConfig
+from core.training import TrainConfig, build_samples, evaluate
+
+OPEN_SEEDS = (300_000, 300_040)
+CLOSED_SEEDS = (300_000, 300_100)
+FIXED_SCENES = 20  # the first of the closed-loop scenes, per fixed expert
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def open_loop(checkpoint: str) -> dict:
+    model, meta = load_model(checkpoint)
+    feats = FeatureConfig(**meta.get("features", {}))
+    cfg = TrainConfig(features=feats)
+    samples = build_samples(range(*OPEN_SEEDS), cfg, None)
+    m = evaluate(model, samples)
+    m["top_vs_cv"] = m["sdv_top_ade_3s"] / m["sdv_cv_ade_3s"]
+    m["sdv_min_vs_cv"] = m["sdv_min_ade_3s"] / m["sdv_cv_ade_3s"]
+    m["agent_min_vs_cv"] = m["agent_min_ade_3s"] / m["agent_cv_ade_3s"]
+    return m
+
+
+def closed_loop(checkpoint: str, jobs: int) -> dict:
+    uris = [f"synth:{s}" for s in range(*CLOSED_SEEDS)]
+    policies = ["mincost", "mincostcc", "mincostcc-agents", "log"]
+    job_list = [Job(u, p, "closed_loop") for p in policies for u in uris]
+    job_list += [
+        Job(u, f"fixed:{k}", "closed_loop") for k in range(10) for u in uris[:FIXED_SCENES]
+    ]
+    t0 = time.perf_counter()
+    res = run_jobs(job_list, checkpoint, processes=jobs)
+    report = aggregate(res)
+    for name, entry in report["policies"].items():
+        prog = [m.values["progress"] for j, m in res if j.policy == name]
+        entry["below_half_log_progress"] = int(sum(p < 0.5 for p in prog))
+    report["time_s"] = time.perf_counter() - t0
+    return report
+
+
+def real(checkpoint: str) -> dict:
+    from core.evaluation import log_run
+    from core.metrics import evaluate_run
+    from core.planner import Planner
+    from core.sim import simulate
+    from core.sources import load_scene
+
+    uris = [f"av2:{p}" for p in sorted((SHARED / "av2/forecasting").glob("*"))]
+    uris += [f"av2:{p}" for p in sorted((SHARED / "av2/sensor").glob("*"))]
+    uris += [f"l5kit:{p}" for p in sorted((SHARED / "l5kit").glob("*.zarr"))]
+    uris += [f"scenarionet:{p}" for p in sorted((SHARED / "scenarionet").glob("*/*.pkl"))]
+    planner = Planner.from_checkpoint(checkpoint, "mincostcc")
+    out = {}
+    for uri in uris:
+        s = load_scene(uri)
+        run = simulate(s, planner, "closed_loop")
+        m, log = evaluate_run(run), evaluate_run(log_run(s))
+        out[uri.split("/")[-1][:40]] = {
+            "source": uri.split(":")[0],
+            "progress": m.values["progress"],
+            "max_plan_speed": float(max(p.plans_speed.max() for p in run.predictions)),
+            "contacts": sum(e.kind == "estimated_contacts" for e in m.events),
+            "log_contacts": sum(e.kind == "estimated_contacts" for e in log.events),
+        }
+    return out
+
+
+def _bar(ok: bool) -> str:
+    return "PASS" if ok else "FAIL"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--checkpoint", default=str(PRETRAINED))
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--skip-closed", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(2)
+    out = {"checkpoint": args.checkpoint}
+    ol = out["open_loop"] = open_loop(args.checkpoint)
+    print(f"open loop on synth:{OPEN_SEEDS[0]}..{OPEN_SEEDS[1]} ({ol['samples']} samples):")
+    print(
+        f"  top-probability plan ADE@3s {ol['top_vs_cv']:.2f} x const. vel. (bar <= 0.6): {_bar(ol['top_vs_cv'] <= 0.6)}"
+    )
+    print(
+        f"  mean p_max {ol['plan_p_max']:.3f} (bar >= 0.25): {_bar(ol['plan_p_max'] >= 0.25)}; entropy {ol['plan_entropy']:.3f} (uniform {np.log(len(ol['winner_share'])):.3f})"
+    )
+    print(
+        f"  SDV minADE@3s {ol['sdv_min_vs_cv']:.2f} x (bar <= 0.3): {_bar(ol['sdv_min_vs_cv'] <= 0.3)}"
+    )
+    print(
+        f"  agent minADE@3s {ol['agent_min_vs_cv']:.2f} x (bar <= 0.5): {_bar(ol['agent_min_vs_cv'] <= 0.5)}"
+    )
+    w = ol["winner_share"]
+    print(f"  WTA winner share per expert {w} (bar: each >= 0.02): {_bar(min(w) >= 0.02)}")
+    print(f"  mean p per expert {ol['mean_plan_prob']}")
+    if not args.skip_closed:
+        cl = out["closed_loop"] = closed_loop(args.checkpoint, args.jobs)
+        p = cl["policies"]
+        cc, mc, lg = p["mincostcc"], p["mincost"], p["log"]
+
+        def r(e, k):
+            return e[k]["per_1k_miles"]
+
+        print(f"closed loop on synth:{CLOSED_SEEDS[0]}..{CLOSED_SEEDS[1]} ({cl['time_s']:.0f} s):")
+        for name, e in p.items():
+            if name.startswith("fixed:"):
+                continue
+            print(
+                f"  {name:<18} progress {e['progress']:.3f}  contacts {r(e, 'estimated_contacts'):6.0f}"
+                f"  close calls {r(e, 'close_calls'):6.0f}  discomfort {r(e, 'discomfort_brakes'):5.0f}"
+                f"  passive {r(e, 'passiveness'):6.0f}  aggressive {r(e, 'aggressiveness'):6.0f}"
+                f"  below half progress {e['below_half_log_progress']}"
+            )
+        print(
+            f"  MinCostCC progress {cc['progress']:.3f} (bar >= 0.9): {_bar(cc['progress'] >= 0.9)}"
+        )
+        print(
+            f"  passiveness {r(cc, 'passiveness'):.0f} (bar <= 2100): {_bar(r(cc, 'passiveness') <= 2100)}"
+        )
+        ok = r(cc, "estimated_contacts") <= min(800, 0.6 * r(mc, "estimated_contacts"))
+        print(
+            f"  contacts {r(cc, 'estimated_contacts'):.0f} vs MinCost {r(mc, 'estimated_contacts'):.0f} (bar <= 800 and <= 0.6x): {_bar(ok)}"
+        )
+        ok = r(cc, "discomfort_brakes") <= 1.5 * max(r(lg, "discomfort_brakes"), 1e-9)
+        print(
+            f"  discomfort {r(cc, 'discomfort_brakes'):.0f} vs log {r(lg, 'discomfort_brakes'):.0f} (bar <= 1.5x): {_bar(ok)}"
+        )
+        print("  fixed experts: expert, aggressiveness, passiveness, progress")
+        for k in range(10):
+            e = p[f"fixed:{k}"]
+            print(
+                f"    {k}  {r(e, 'aggressiveness'):6.0f}  {r(e, 'passiveness'):6.0f}  {e['progress']:.2f}"
+            )
+    if SHARED.is_dir():
+        rl = out["real"] = real(args.checkpoint)
+        print("real samples (MinCostCC closed loop):")
+        for name, e in rl.items():
+            print(
+                f"  {e['source']:<12} {name:<40} progress {e['progress']:.2f}  max plan speed"
+                f" {e['max_plan_speed']:5.1f} m/s  contacts {e['contacts']}  log contacts {e['log_contacts']}"
+            )
+        fast = max(e["max_plan_speed"] for e in rl.values())
+        print(f"  plan speeds <= 40 m/s: {_bar(fast <= 40.0 + 1e-6)}")
+        prog = [e["progress"] for e in rl.values() if e["source"] in ("av2", "l5kit")]
+        print(f"  AV2/L5Kit progress >= 0.8: {_bar(min(prog) >= 0.8)} (lowest {min(prog):.2f})")
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
