@@ -41,6 +41,36 @@ def open_loop(checkpoint: str) -> dict:
     return m
 
 
+def lateral_spread(checkpoint: str, scenes: int = 10) -> float:
+    """Mean lateral spread (max - min, m) of the plans at 3 s, in the SDV's frame, over the
+    parked-truck scenes' frames where the truck is 5-40 m ahead: the room the experts give
+    the SDV to nudge past it."""
+    from core.planner import Planner
+    from core.synth import generate
+
+    planner = Planner.from_checkpoint(checkpoint, "mincost")
+    spreads = []
+    seeds = [s for s in range(OPEN_SEEDS[0], OPEN_SEEDS[0] + 8 * scenes) if s % 8 == 4]
+    for seed in seeds:
+        sc = generate(seed)  # family parked_truck (seed % 8 == 4)
+        parked = np.flatnonzero(sc.agents.speed.max(1) < 0.1)
+        frames = []
+        for f in range(10, sc.num_frames - 30, 5):
+            c, s_ = np.cos(sc.sdv.yaw[0, f]), np.sin(sc.sdv.yaw[0, f])
+            d = sc.agents.xy[parked, f] - sc.sdv.xy[0, f]
+            ahead = d[:, 0] * c + d[:, 1] * s_
+            side = -d[:, 0] * s_ + d[:, 1] * c
+            if ((ahead > 5) & (ahead < 40) & (np.abs(side) < 4)).any():
+                frames.append(f)
+        for p in planner.plan_frames(sc, frames):
+            f = p.frame
+            c, s_ = np.cos(sc.sdv.yaw[0, f]), np.sin(sc.sdv.yaw[0, f])
+            d = p.plans_xy[:, 29] - sc.sdv.xy[0, f]
+            lat = -d[:, 0] * s_ + d[:, 1] * c
+            spreads.append(float(lat.max() - lat.min()))
+    return float(np.mean(spreads)) if spreads else float("nan")
+
+
 def closed_loop(checkpoint: str, jobs: int) -> dict:
     uris = [f"synth:{s}" for s in range(*CLOSED_SEEDS)]
     policies = ["mincost", "mincostcc", "mincostcc-agents", "log"]
@@ -115,6 +145,8 @@ def main() -> None:
     w = ol["winner_share"]
     print(f"  WTA winner share per expert {w} (bar: each >= 0.02): {_bar(min(w) >= 0.02)}")
     print(f"  mean p per expert {ol['mean_plan_prob']}")
+    ol["parked_truck_lateral_spread_3s_m"] = lateral_spread(args.checkpoint)
+    print(f"  lateral spread of the plans at 3 s behind a parked truck: {ol['parked_truck_lateral_spread_3s_m']:.2f} m")
     if not args.skip_closed:
         cl = out["closed_loop"] = closed_loop(args.checkpoint, args.jobs)
         p = cl["policies"]

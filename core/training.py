@@ -53,6 +53,7 @@ class PerturbConfig:
     # winners came out near uniform while the log's own states have a clear favourite);
     # fresh draws every epoch keep any one sample's noise from being memorised
     accel: float = 1.0
+    accel_probability: float = 1.0  # of the samples that get the acceleration noise
     reconnect_steps: int = 20  # the target rejoins the log over this many steps (2 s)
 
 
@@ -102,7 +103,9 @@ def perturbed_sample(
         pert[1] += s * dl + c * dlat
         pert[2] = wrap_angle(now[2] + rng.uniform(-1, 1) * pcfg.heading)
         pert[3] = max(0.0, now[3] * (1 + rng.uniform(-1, 1) * pcfg.speed))
-    pert[4] = float(np.clip(now[4] + rng.normal(0.0, pcfg.accel), -6.0, 3.0))
+    noise = rng.normal(0.0, pcfg.accel)
+    if rng.uniform() < pcfg.accel_probability:
+        pert[4] = float(np.clip(now[4] + noise, -6.0, 3.0))
     if pert[3] <= 0.0:
         pert[4] = max(pert[4], 0.0)  # standing: no deceleration left to have
     return rejoining_sample(scene, frame, fcfg, pieces, pert, None, pcfg.reconnect_steps)
@@ -185,51 +188,88 @@ def build_samples(seeds: range, cfg: TrainConfig, rng: np.random.Generator | Non
 DAGGER_MAX_OFFSET_M = 12.0
 
 
+_ROLLOUT = {}
+
+
+def _rollout_init(checkpoint: str, policy: str) -> None:
+    from core.planner import Planner
+
+    torch.set_num_threads(1)
+    _ROLLOUT["planner"] = Planner.from_checkpoint(checkpoint, policy)
+
+
+def _rollout_one(args: tuple[int, int]) -> tuple[int, list[tuple[int, np.ndarray, np.ndarray]]]:
+    """One scene's closed-loop states every `stride` frames: (frame, sdv (5,), speeds (Ks,))."""
+    from core.sim import simulate
+    from core.synth import generate
+
+    seed, stride = args
+    planner = _ROLLOUT["planner"]
+    ks = planner.features.sdv_history
+    scene = generate(seed)
+    run = simulate(scene, planner, "closed_loop")
+    rows = []
+    for i, f in enumerate(run.frames):
+        if f not in range(10, scene.num_frames - 45, stride):
+            continue
+        back = np.arange(1, ks + 1)
+        logged = scene.sdv.speed[0, np.clip(f - back, 0, None)]
+        speeds = np.where(i - back >= 0, run.sdv[np.clip(i - back, 0, None), 3], logged)
+        rows.append(
+            (
+                int(f),
+                run.sdv[i].copy(),
+                speeds,
+                float(np.linalg.norm(run.sdv[i, :2] - scene.sdv.xy[0, f])),
+            )
+        )
+    return seed, rows
+
+
 def rollout_states(
     checkpoint: str | os.PathLike,
     seeds: range,
     out_path: str | os.PathLike,
     policy: str = "mincostcc",
     stride: int = 5,
+    processes: int = 1,
     progress=None,
 ) -> dict:
     """Roll `checkpoint` out closed loop (log-replay agents) on the synthetic scenes `seeds`
     and keep, every `stride` frames where the log has 4.5 s of future, the SDV state it
     reached and its past speeds: the states of a DAgger round. Written to `out_path` (.npz,
     atomically); returns summary figures."""
-    from core.fileio import atomic_path
-    from core.planner import Planner
-    from core.sim import simulate
-    from core.synth import generate
+    import multiprocessing as mp
 
-    planner = Planner.from_checkpoint(checkpoint, policy)
-    ks = planner.features.sdv_history
-    rows_seed, rows_frame, rows_sdv, rows_speeds, offsets = [], [], [], [], []
-    for seed in seeds:
-        scene = generate(seed)
-        run = simulate(scene, planner, "closed_loop")
-        for i, f in enumerate(run.frames):
-            if f not in range(10, scene.num_frames - 45, stride):
-                continue
-            back = np.arange(1, ks + 1)
-            logged = scene.sdv.speed[0, np.clip(f - back, 0, None)]
-            speeds = np.where(i - back >= 0, run.sdv[np.clip(i - back, 0, None), 3], logged)
-            rows_seed.append(seed)
-            rows_frame.append(int(f))
-            rows_sdv.append(run.sdv[i])
-            rows_speeds.append(speeds)
-            offsets.append(float(np.linalg.norm(run.sdv[i, :2] - scene.sdv.xy[0, f])))
-        if progress is not None:
-            progress.update(1)
+    from core.fileio import atomic_path
+
+    work = [(s, stride) for s in seeds]
+    results = []
+    if processes <= 1:
+        _rollout_init(str(checkpoint), policy)
+        for w in work:
+            results.append(_rollout_one(w))
+            if progress is not None:
+                progress.update(1)
+    else:
+        ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
+        with ctx.Pool(processes, _rollout_init, (str(checkpoint), policy)) as pool:
+            for r in pool.imap_unordered(_rollout_one, work):
+                results.append(r)
+                if progress is not None:
+                    progress.update(1)
+    results.sort(key=lambda r: r[0])
+    rows = [(seed, *row) for seed, rs in results for row in rs]
+    ks = len(rows[0][3]) if rows else 0
     arrays = {
-        "seed": np.array(rows_seed, np.int64),
-        "frame": np.array(rows_frame, np.int64),
-        "sdv": np.array(rows_sdv, np.float64).reshape(-1, 5),
-        "speeds": np.array(rows_speeds, np.float64).reshape(-1, ks),
+        "seed": np.array([r[0] for r in rows], np.int64),
+        "frame": np.array([r[1] for r in rows], np.int64),
+        "sdv": np.array([r[2] for r in rows], np.float64).reshape(-1, 5),
+        "speeds": np.array([r[3] for r in rows], np.float64).reshape(-1, ks),
     }
     with atomic_path(out_path) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
-    off = np.array(offsets)
+    off = np.array([r[4] for r in rows])
     return {
         "states": len(off),
         "median_offset_m": float(np.median(off)) if len(off) else 0.0,

@@ -199,6 +199,14 @@ def train_cmd(
         float, typer.Option("--perturb-speed", help="speed perturbation (fraction)")
     ] = 0.3,
     perturb_longitudinal: Annotated[float, typer.Option("--perturb-longitudinal", help="m")] = 3.0,
+    perturb_probability: Annotated[
+        float,
+        typer.Option("--perturb-probability", help="fraction of samples with a pose perturbation"),
+    ] = 0.5,
+    accel_probability: Annotated[
+        float,
+        typer.Option("--accel-probability", help="fraction of samples with acceleration noise"),
+    ] = 1.0,
     dagger: Annotated[
         str | None,
         typer.Option(
@@ -230,6 +238,12 @@ def train_cmd(
     ):
         if not (math.isfinite(v) and 0 <= v <= 10):
             raise SpnVizError(f"{name} {v}: must be a finite number in [0, 10]")
+    for name, v in (
+        ("--perturb-probability", perturb_probability),
+        ("--accel-probability", accel_probability),
+    ):
+        if not (math.isfinite(v) and 0 <= v <= 1):
+            raise SpnVizError(f"{name} {v}: must be a finite number in [0, 1]")
     output_dir(out)
     try:
         get_config(config)
@@ -250,7 +264,13 @@ def train_cmd(
     perturb = (
         None
         if no_perturb
-        else replace(PerturbConfig(), speed=perturb_speed, longitudinal=perturb_longitudinal)
+        else replace(
+            PerturbConfig(),
+            speed=perturb_speed,
+            longitudinal=perturb_longitudinal,
+            probability=perturb_probability,
+            accel_probability=accel_probability,
+        )
     )
     cfg = TrainConfig(
         init=init,
@@ -281,7 +301,7 @@ def _dagger_states(checkpoint: str, seeds: tuple[int, int], out: Path, fresh: bo
         typer.echo(f"DAgger states: {path} (kept from an earlier run)")
         return path
     with tqdm(total=seeds[1] - seeds[0], desc="DAgger rollouts") as bar:
-        info = rollout_states(checkpoint, range(*seeds), path, progress=bar)
+        info = rollout_states(checkpoint, range(*seeds), path, processes=2, progress=bar)
     typer.echo(f"DAgger states: {path}: {json.dumps(info)}")
     return path
 
