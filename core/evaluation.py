@@ -1,4 +1,5 @@
-"""Closed-loop evaluation over many scenes and policies: the paper's Table 1 and Fig. 3a."""
+"""Closed-loop evaluation over many scenes and policies: the paper's Table 1 and Fig. 3a,
+with every scene's result and events kept (the way from a rate to the failure)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,15 @@ from core.metrics import EVENT_METRICS, RunMetrics, evaluate_run, rate
 from core.sim import Run, simulate
 
 LOG = "log"
+FORMAT = "spn-viz-eval"
+VERSION = 2  # 1: totals only (before per-scene results)
+
+
+def family_of(scene) -> str:
+    """A scene's family: the synthetic family from its id, else its source (`av2`, ...)."""
+    if scene.source == "synth":
+        return scene.id.split("-", 2)[-1]
+    return scene.source
 
 
 def log_run(scene, start: int | None = None, end: int | None = None) -> Run:
@@ -61,11 +71,13 @@ def _planner(policy: str):
 
 
 def run_job(job: Job) -> tuple[Job, RunMetrics]:
+    from dataclasses import replace
+
     from core.sources import load_scene
 
     scene = load_scene(job.uri)
     run = log_run(scene) if job.policy == LOG else simulate(scene, _planner(job.policy), job.mode)
-    return job, evaluate_run(run)
+    return job, replace(evaluate_run(run), scene=scene.id, family=family_of(scene))
 
 
 def run_jobs(
@@ -91,39 +103,117 @@ def run_jobs(
     return out
 
 
+def _totals(ms: Sequence[RunMetrics]) -> dict:
+    mi = sum(m.miles for m in ms)
+    entry = {"miles": mi, "runs": len(ms)}
+    for kind in EVENT_METRICS:
+        entry[kind] = rate(sum(1 for m in ms for e in m.events if e.kind == kind), mi)
+    for key in ("sdv_min_ade_3s", "agent_min_ade_3s", "progress"):
+        vals = [m.values[key] for m in ms if m.values.get(key) is not None]
+        entry[key] = float(np.mean(vals)) if vals else None
+    return entry
+
+
+def scene_result(job: Job, m: RunMetrics) -> dict:
+    """One run's entry in the eval JSON: where it is, how far it got, and its events (scene
+    frames, the numbering the debugger uses)."""
+    return {
+        "uri": job.uri,
+        "scene": m.scene,
+        "family": m.family,
+        "mode": job.mode,
+        "miles": m.miles,
+        "progress": m.values.get("progress"),
+        "events": [
+            {
+                "metric": e.kind,
+                "start": e.start,
+                "end": e.end,
+                "agent": e.agent,
+                "severity": e.severity,
+                "value": e.value,
+            }
+            for e in m.events
+        ],
+    }
+
+
 def aggregate(results: Sequence[tuple[Job, RunMetrics]]) -> dict:
-    """The eval JSON: total miles and, per policy, rates with 95 % CIs and the ADE values."""
-    policies: dict[str, list[RunMetrics]] = {}
+    """The eval JSON: per policy, rates with 95 % CIs and the ADE values, the same per scene
+    family, and every scene's result with its events."""
+    policies: dict[str, list[tuple[Job, RunMetrics]]] = {}
     for job, m in results:
-        policies.setdefault(job.policy, []).append(m)
-    out = {"miles": 0.0, "policies": {}}
-    for name, ms in policies.items():
-        mi = sum(m.miles for m in ms)
-        entry = {"miles": mi, "runs": len(ms)}
-        for kind in EVENT_METRICS:
-            entry[kind] = rate(sum(1 for m in ms for e in m.events if e.kind == kind), mi)
-        for key in ("sdv_min_ade_3s", "agent_min_ade_3s", "progress"):
-            vals = [m.values[key] for m in ms if m.values.get(key) is not None]
-            entry[key] = float(np.mean(vals)) if vals else None
+        policies.setdefault(job.policy, []).append((job, m))
+    out = {"format": FORMAT, "version": VERSION, "miles": 0.0, "policies": {}}
+    for name, jm in policies.items():
+        jm = sorted(jm, key=lambda x: x[0].uri)
+        ms = [m for _, m in jm]
+        entry = _totals(ms)
+        fams: dict[str, list[RunMetrics]] = {}
+        for m in ms:
+            fams.setdefault(m.family, []).append(m)
+        entry["families"] = {f: _totals(v) for f, v in sorted(fams.items())}
+        entry["scenes"] = [scene_result(j, m) for j, m in jm]
         out["policies"][name] = entry
     out["miles"] = max((e["miles"] for e in out["policies"].values()), default=0.0)
     return out
 
 
-def format_table(report: dict) -> str:
-    """Table 1 layout: a row per policy, events per 1k miles with the 95 % CI."""
+def read_eval(path) -> dict:
+    """An eval JSON written by `spn-viz eval --json`; a foreign or older file is a
+    `SpnVizError` naming it (one line)."""
+    import json
+    from pathlib import Path
+
+    from core.errors import SpnVizError
+
+    try:
+        report = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise SpnVizError(f"{path}: not a readable eval JSON ({e})") from None
+    if not isinstance(report, dict) or report.get("format") != FORMAT:
+        raise SpnVizError(f"{path}: not an spn-viz eval JSON (no format {FORMAT!r})")
+    if report.get("version") != VERSION:
+        raise SpnVizError(
+            f"{path}: eval JSON version {report.get('version')!r}; this spn-viz reads version "
+            f"{VERSION} (rerun spn-viz eval)"
+        )
+    if not isinstance(report.get("policies"), dict):
+        raise SpnVizError(f"{path}: eval JSON without policies")
+    return report
+
+
+def format_table(report: dict, rows: dict | None = None, label: str = "policy") -> str:
+    """Table 1 layout: a row per policy (or per entry of `rows`), events per 1k miles with
+    the 95 % CI and the raw count."""
     cols = list(EVENT_METRICS)
-    head = f"{'policy':<12} {'miles':>7}  " + "  ".join(f"{c.replace('_', ' '):>24}" for c in cols)
+    rows = report["policies"] if rows is None else rows
+    width = max([12] + [len(k) for k in rows])
+    head = f"{label:<{width}} {'miles':>7}  " + "  ".join(
+        f"{c.replace('_', ' '):>30}" for c in cols
+    )
     lines = [head, "-" * len(head)]
-    for name, e in report["policies"].items():
+    for name, e in rows.items():
         cells = []
         for c in cols:
             r = e[c]
             cells.append(
-                f"{r['per_1k_miles']:7.0f} ({r['ci95'][0]:5.0f}, {r['ci95'][1]:5.0f})".rjust(24)
+                f"{r['per_1k_miles']:7.0f} ({r['ci95'][0]:5.0f}, {r['ci95'][1]:5.0f}) n={r['count']:<3d}".rjust(
+                    30
+                )
             )
-        lines.append(f"{name:<12} {e['miles']:7.1f}  " + "  ".join(cells))
+        lines.append(f"{name:<{width}} {e['miles']:7.1f}  " + "  ".join(cells))
     return "\n".join(lines)
+
+
+def format_families(report: dict) -> str:
+    """The rates per scene family, a table per policy."""
+    out = []
+    for name, e in report["policies"].items():
+        out.append(f"{name}:")
+        out.append(format_table(report, e["families"], label="family"))
+        out.append("")
+    return "\n".join(out).rstrip()
 
 
 def format_expert_profile(report: dict) -> str:

@@ -297,6 +297,8 @@ class RunMetrics:
     miles: float
     events: tuple[Event, ...]
     values: dict = field(default_factory=dict)
+    scene: str = ""  # the scene's id
+    family: str = ""  # its family (synthetic) or source
 
 
 def evaluate_run(run: Run) -> RunMetrics:

@@ -389,11 +389,23 @@ def eval_cmd(
     json_out: Annotated[
         Path | None, typer.Option("--json", help="write the report as JSON here")
     ] = None,
+    per_family: Annotated[
+        bool, typer.Option("--per-family", help="also print the rates per scene family")
+    ] = False,
 ) -> None:
-    """Closed-loop evaluation: the paper's Table 1 and the Fig. 3a expert profile."""
+    """Closed-loop evaluation: the paper's Table 1 and the Fig. 3a expert profile; the JSON
+    keeps every scene's result and events."""
     from tqdm import tqdm
 
-    from core.evaluation import LOG, Job, aggregate, format_expert_profile, format_table, run_jobs
+    from core.evaluation import (
+        LOG,
+        Job,
+        aggregate,
+        format_expert_profile,
+        format_families,
+        format_table,
+        run_jobs,
+    )
     from core.fileio import atomic_path
     from core.policy import parse_policy
     from core.sim import MODES
@@ -431,6 +443,9 @@ def eval_cmd(
     report["mode"] = mode
     report["scenes"] = scenes
     print(format_table(report))
+    if per_family:
+        print()
+        print(format_families(report))
     prof = format_expert_profile(report)
     if prof:
         print()

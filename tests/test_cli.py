@@ -6,6 +6,7 @@ import sys
 
 import pytest
 
+from core.errors import SpnVizError
 from spn_viz.cli import main
 
 INSPECT_KEYS = {
@@ -128,11 +129,14 @@ def test_eval_json_layout(tmp_path, capsys):
         "mincost,fixed:3,log",
         "--json",
         str(out),
+        "--per-family",
     ]
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "estimated contacts" in printed and "fixed:3" in printed
+    assert "family" in printed and "signalised_intersection" in printed and " n=" in printed
     rep = json.loads(out.read_text())
+    assert rep["format"] == "spn-viz-eval" and rep["version"] == 2
     assert rep["miles"] > 0 and set(rep["policies"]) == {"mincost", "fixed:3", "log"}
     for entry in rep["policies"].values():
         assert entry["miles"] > 0
@@ -149,7 +153,28 @@ def test_eval_json_layout(tmp_path, capsys):
                 and r["ci95"][0] <= r["per_1k_miles"] <= r["ci95"][1]
             )
         assert "sdv_min_ade_3s" in entry and "agent_min_ade_3s" in entry
+        # every scene's result, and the totals add up from them
+        assert [sc["uri"] for sc in entry["scenes"]] == [f"synth:{s}" for s in (200000, 200001)]
+        assert sum(sc["miles"] for sc in entry["scenes"]) == pytest.approx(entry["miles"])
+        for k in ("estimated_contacts", "passiveness"):
+            n = sum(ev["metric"] == k for sc in entry["scenes"] for ev in sc["events"])
+            assert n == entry[k]["count"]
+        for sc in entry["scenes"]:
+            assert sc["family"] in entry["families"] and sc["scene"].startswith("synth-")
+            for ev in sc["events"]:
+                assert set(ev) == {"metric", "start", "end", "agent", "severity", "value"}
+                assert 10 <= ev["start"] <= ev["end"]  # scene frames
     assert rep["policies"]["log"]["estimated_contacts"]["count"] == 0
+    from core.evaluation import read_eval
+
+    assert read_eval(out) == rep
+    old = dict(rep, version=1)
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    with pytest.raises(SpnVizError, match="version 1"):
+        read_eval(tmp_path / "old.json")
+    (tmp_path / "foreign.json").write_text("{}")
+    with pytest.raises(SpnVizError, match="not an spn-viz eval JSON"):
+        read_eval(tmp_path / "foreign.json")
 
 
 def test_eval_rejects_bad_policy_and_mode(capsys):
