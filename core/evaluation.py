@@ -216,6 +216,55 @@ def format_families(report: dict) -> str:
     return "\n".join(out).rstrip()
 
 
+def parse_gate(spec: str) -> list[tuple[str, float]]:
+    """`estimated_contacts>1.1,passiveness>1.2` -> [(metric, the ratio to the baseline that
+    fails)]; `SpnVizError` on an unknown metric or a ratio that is not a number > 0."""
+    from core.errors import SpnVizError
+
+    out = []
+    for part in (p.strip() for p in spec.split(",") if p.strip()):
+        metric, sep, num = part.partition(">")
+        metric = metric.strip()
+        if not sep or metric not in EVENT_METRICS:
+            raise SpnVizError(
+                f"--fail-on {part!r}: want METRIC>RATIO with METRIC one of {', '.join(EVENT_METRICS)}"
+            )
+        try:
+            ratio = float(num)
+        except ValueError:
+            ratio = float("nan")
+        if not (np.isfinite(ratio) and ratio > 0):
+            raise SpnVizError(f"--fail-on {part!r}: RATIO must be a number > 0")
+        out.append((metric, ratio))
+    if not out:
+        raise SpnVizError(f"--fail-on {spec!r}: names no metric")
+    return out
+
+
+def compare(report: dict, baseline: dict, gate: list[tuple[str, float]]) -> tuple[list, list]:
+    """Each gated metric of each policy in both reports: rows (policy, metric, rate, baseline
+    rate, ratio, limit, failed) and the one-line reasons of the failures. A baseline rate of
+    0 counts as one event over its miles (the least it could have measured), so a metric
+    that was never seen fails only beyond that."""
+    rows, fails = [], []
+    for name, e in report["policies"].items():
+        b = baseline["policies"].get(name)
+        if b is None:
+            continue
+        for metric, limit in gate:
+            new, old = e[metric]["per_1k_miles"], b[metric]["per_1k_miles"]
+            floor = old if old > 0 else 1000.0 / max(b["miles"], 1e-9)
+            ratio = new / floor
+            failed = ratio > limit
+            rows.append((name, metric, new, old, ratio, limit, failed))
+            if failed:
+                fails.append(
+                    f"regression: {name} {metric.replace('_', ' ')} {new:.0f} /1k mi vs "
+                    f"{old:.0f} in the baseline ({ratio:.2f}x > {limit:g}x)"
+                )
+    return rows, fails
+
+
 def format_expert_profile(report: dict) -> str:
     """Fig. 3a: aggressiveness and passiveness per fixed expert."""
     rows = [(k, v) for k, v in report["policies"].items() if k.startswith("fixed:")]

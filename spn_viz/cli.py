@@ -392,6 +392,18 @@ def eval_cmd(
     per_family: Annotated[
         bool, typer.Option("--per-family", help="also print the rates per scene family")
     ] = False,
+    baseline: Annotated[
+        Path | None,
+        typer.Option("--baseline", help="an earlier eval JSON to compare with (--fail-on)"),
+    ] = None,
+    fail_on: Annotated[
+        str,
+        typer.Option(
+            "--fail-on",
+            help="with --baseline: METRIC>RATIO,... fails (exit 3) when a policy's rate is "
+            "more than RATIO x the baseline's",
+        ),
+    ] = "estimated_contacts>1.1",
 ) -> None:
     """Closed-loop evaluation: the paper's Table 1 and the Fig. 3a expert profile; the JSON
     keeps every scene's result and events."""
@@ -433,6 +445,11 @@ def eval_cmd(
 
     if json_out is not None:
         check_writable(json_out)
+    gate = base = None
+    if baseline is not None:
+        from core.evaluation import parse_gate, read_eval
+
+        base, gate = read_eval(baseline), parse_gate(fail_on)
     uris = _scene_uris(scenes)
     for u in uris[:1]:
         check_runnable(load_scene(u))  # fail early on a bad scene
@@ -450,10 +467,34 @@ def eval_cmd(
     if prof:
         print()
         print(prof)
+    fails = []
+    if base is not None:
+        from core.evaluation import compare
+
+        rows, fails = compare(report, base, gate)
+        report["baseline"] = {
+            "file": str(baseline),
+            "fail_on": fail_on,
+            "rows": [
+                dict(zip(("policy", "metric", "rate", "baseline", "ratio", "limit", "failed"), r))
+                for r in rows
+            ],
+        }
+        print()
+        print(f"against {baseline}:")
+        for name, metric, new, old, ratio, limit, failed in rows:
+            print(
+                f"  {name:<14} {metric:<20} {new:7.0f} vs {old:7.0f}  {ratio:5.2f}x "
+                f"(limit {limit:g}x) {'FAIL' if failed else 'ok'}"
+            )
     if json_out is not None:
         with atomic_path(json_out) as tmp:
             tmp.write_text(json.dumps(report, indent=2) + "\n")
         print(f"wrote {json_out}")
+    if fails:
+        for line in fails:
+            typer.echo(line, err=True)
+        raise typer.Exit(3)
 
 
 def _planner(policy: str, checkpoint: str | None, base=None):

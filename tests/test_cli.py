@@ -182,3 +182,33 @@ def test_eval_rejects_bad_policy_and_mode(capsys):
     assert "unknown policy 'maxprob'" in capsys.readouterr().err
     assert main(["eval", "--scenes", "synth:0..1", "--mode", "fast"]) == 1
     assert "--mode fast: unknown mode" in capsys.readouterr().err
+
+
+def test_eval_regression_gate(tmp_path, capsys):
+    """A baseline of the same run passes; one with half the rate of a metric fails with one
+    line per regressed metric and exit 3; the comparison is kept in the JSON."""
+    base = tmp_path / "base.json"
+    args = ["eval", "--scenes", "synth:300000..300008", "--policies", "log"]
+    assert main([*args, "--json", str(base)]) == 0
+    rep = json.loads(base.read_text())
+    seen = [k for k, r in rep["policies"]["log"].items() if isinstance(r, dict) and r.get("count")]
+    assert "close_calls" in seen  # log replay has close calls in these scenes
+    capsys.readouterr()
+    same = [*args, "--baseline", str(base), "--fail-on", "close_calls>1.1,estimated_contacts>1.1"]
+    assert main([*same, "--json", str(tmp_path / "same.json")]) == 0
+    assert "1.00x (limit 1.1x) ok" in capsys.readouterr().out
+    kept = json.loads((tmp_path / "same.json").read_text())["baseline"]
+    assert {r["metric"] for r in kept["rows"]} == {"close_calls", "estimated_contacts"}
+    better = json.loads(base.read_text())
+    better["policies"]["log"]["close_calls"]["per_1k_miles"] /= 2
+    (tmp_path / "better.json").write_text(json.dumps(better))
+    worse = [*args, "--baseline", str(tmp_path / "better.json"), "--fail-on", "close_calls>1.5"]
+    assert main(worse) == 3
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("regression")]
+    assert (
+        len(err) == 1
+        and err[0].startswith("regression: log close calls")
+        and "2.00x > 1.5x" in err[0]
+    )
+    assert main([*args, "--baseline", str(base), "--fail-on", "speed>2"]) == 1
+    assert "want METRIC>RATIO" in capsys.readouterr().err
