@@ -649,22 +649,39 @@ def serve_cmd(
     out_dir: Annotated[
         Path, typer.Option("--out-dir", help="where the Export tab writes on the server")
     ] = Path("recordings"),
+    frame: Annotated[
+        int | None, typer.Option("--frame", help="open the first scene at this scene frame")
+    ] = None,
+    policy: Annotated[
+        str | None, typer.Option("--policy", help="open with this policy (default mincostcc)")
+    ] = None,
 ) -> None:
     """Serve the web debugger."""
     from core.sources import load_scene
-    from spn_viz.ui import scenes_from, serve
+    from spn_viz.ui import Start, scenes_from, serve
 
     check_port(port, "--port")
     check_host(host)
     if scenes_dir is not None and not scenes_dir.is_dir():
         raise SpnVizError(f"--scenes-dir {scenes_dir}: not a directory")
     scenes = scenes_from(list(scene or []), scenes_dir)
-    for uri in scenes.values():
-        load_scene(uri)  # every scene must load before we serve
+    loaded = [load_scene(uri) for uri in scenes.values()]  # every scene must load first
+    if frame is not None and not 0 <= frame < loaded[0].num_frames:
+        raise SpnVizError(
+            f"--frame {frame}: {loaded[0].id} has frames 0..{loaded[0].num_frames - 1}"
+        )
+    ck = _checkpoint_arg(checkpoint)
+    if policy is not None:
+        from core.policy import parse_policy
+
+        try:
+            parse_policy(policy, _num_plans(ck))
+        except ValueError as e:
+            raise SpnVizError(f"--policy: {e}") from None
     from core.fileio import output_dir
 
     output_dir(out_dir)
-    serve(scenes, _checkpoint_arg(checkpoint), host=host, port=port, out_dir=out_dir)
+    serve(scenes, ck, host=host, port=port, out_dir=out_dir, start=Start(frame, policy))
 
 
 @app.command("demo")

@@ -134,6 +134,15 @@ def unit_box() -> tuple[np.ndarray, np.ndarray]:
 # --- what every tab shares --------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class Start:
+    """Where a new tab opens: the first scene's run under `policy` at scene frame `frame`
+    (None: the defaults, MinCostCC from the run's first frame)."""
+
+    frame: int | None = None
+    policy: str | None = None
+
+
 class Shared:
     """The scene list, one planner per policy, and the cache of scenes and runs. A run is
     computed once per (scene URI, checkpoint, mode, policy); a tab asking for a run another
@@ -145,8 +154,10 @@ class Shared:
         planner_for: Callable[[str], object],
         checkpoint_name: str = "pretrained",
         out_dir: Path = Path("recordings"),
+        start: Start = Start(),
     ):
         self.scenes = scenes
+        self.start = start
         self.planner_for = planner_for
         self.checkpoint_name = checkpoint_name
         self.out_dir = Path(out_dir)
@@ -246,6 +257,9 @@ class Session:
         gui.configure_theme(control_width="large", dark_mode=True)
         gui.add_html(KEYS_JS)
         self.top = TopPanel(self)
+        self._start_frame = shared.start.frame
+        if shared.start.policy is not None:
+            self.top.set_policy(shared.start.policy)
         tabs = gui.add_tab_group()
         built = {}
         for name, cls in (
@@ -326,7 +340,10 @@ class Session:
             self.state.run = run
             self.state.whatif = self.state.whatif_scene = self.state.whatif_sdv = None
             lo, hi = int(run.frames[0]), int(run.frames[-1])
-            self.state.frame = lo if first else int(np.clip(self.state.frame, lo, hi))
+            if first and self._start_frame is not None:  # opened at a given frame, once
+                self.state.frame, self._start_frame = int(np.clip(self._start_frame, lo, hi)), None
+            else:
+                self.state.frame = lo if first else int(np.clip(self.state.frame, lo, hi))
             self.state.compare = None
         for p in self.panels:
             p.on_run(run, time.perf_counter() - t0)
@@ -493,6 +510,22 @@ class TopPanel(Panel):
 
     def mode(self) -> str:
         return MODE_LABELS[self.mode_dd.value]
+
+    def set_policy(self, policy: str) -> None:
+        """Show `policy` (a policy name) in the policy controls."""
+        from core.policy import FixedExpert, MinCost, MinCostCC
+
+        p = parse_policy(policy)
+        if isinstance(p, MinCost):
+            self.policy_dd.value = "MinCost"
+        elif isinstance(p, FixedExpert):
+            self.policy_dd.value = "fixed expert"
+            self.expert_num.value = p.k
+        else:
+            assert isinstance(p, MinCostCC)
+            self.policy_dd.value = "MinCostCC" if p.obstacles else "MinCostCC (agents only)"
+            self.alpha_num.value = p.alpha
+        self._policy_fields()
 
     def policy(self) -> str:
         p = self.policy_dd.value
@@ -1488,9 +1521,10 @@ def serve(
     port: int = 8080,
     block: bool = True,
     out_dir: Path = Path("recordings"),
+    start: Start = Start(),
 ) -> DebuggerApp:
     """Start the debugger on host:port (viser moves to the next free port); each tab that
-    connects gets its own session on the first scene."""
+    connects gets its own session on the first scene (at `start`'s frame and policy)."""
     from core.planner import Planner
 
     base = (
@@ -1507,7 +1541,7 @@ def serve(
                 cache[policy] = base.with_policy(policy)
             return cache[policy]
 
-    shared = Shared(scenes, planner_for, checkpoint or "pretrained", out_dir)
+    shared = Shared(scenes, planner_for, checkpoint or "pretrained", out_dir, start)
     server = viser.ViserServer(host=host, port=port, label="spn-viz", verbose=False)
     app = DebuggerApp(server, shared)
     print(f"spn-viz debugger: http://{host}:{server.get_port()}", flush=True)

@@ -298,3 +298,34 @@ def test_export_buttons_download_and_write_under_the_output_folder(app, browser,
         d.value.save_as(saved)
         assert saved.read_bytes() == (tmp_path / "out" / name).read_bytes()
     page.close()
+
+
+@needs_browser
+def test_serve_opens_a_scene_at_a_frame_under_a_policy(browser, tmp_path):
+    """What the report and triage links run: `spn-viz serve --scene URI --frame F --policy P`
+    opens every new tab there."""
+    import subprocess
+    import sys
+
+    port = 8806
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "spn_viz.cli", "serve", "--scene", "synth:4", "--frame", "80",
+         "--policy", "mincost", "--port", str(port), "--out-dir", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        line = proc.stdout.readline()
+        assert f"http://127.0.0.1:{port}" in line, line
+        page = browser.new_page(viewport=VIEW)
+        page.goto(f"http://127.0.0.1:{port}")
+        slider = page.get_by_role("slider").first
+        wait_for(lambda: slider.get_attribute("aria-valuenow") == "80", 120, "frame 80")
+        assert page.get_by_text("MinCost", exact=True).count() >= 1
+        assert (
+            page.get_by_text("MinCostCC α").count() == 0
+            or not page.get_by_text("MinCostCC α").first.is_visible()
+        )  # MinCost has no α to show
+        page.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
