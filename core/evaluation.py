@@ -132,8 +132,9 @@ def scene_result(job: Job, m: RunMetrics) -> dict:
                 "agent": e.agent,
                 "severity": e.severity,
                 "value": e.value,
+                "sdv_pose": list(pose) if pose else None,
             }
-            for e in m.events
+            for e, pose in zip(m.events, m.event_poses or [()] * len(m.events), strict=True)
         ],
     }
 
@@ -157,6 +158,18 @@ def aggregate(results: Sequence[tuple[Job, RunMetrics]]) -> dict:
         out["policies"][name] = entry
     out["miles"] = max((e["miles"] for e in out["policies"].values()), default=0.0)
     return out
+
+
+def event_severity(ev: dict) -> float:
+    """How bad an event (of the eval JSON) is, larger worse, comparable within a metric:
+    contacts by how many frames they last, close calls by the smallest time to collision or
+    headway, brakes by the deceleration, passiveness / aggressiveness by the speed gap."""
+    metric, v = ev["metric"], float(ev["value"])
+    if metric == "estimated_contacts":
+        return float(ev["end"] - ev["start"] + 1)
+    if metric == "aggressiveness":
+        return v
+    return -v  # close calls (s), discomfort brakes (m/s^2, < 0), passiveness (m/s, < 0)
 
 
 def read_eval(path) -> dict:

@@ -299,12 +299,16 @@ class RunMetrics:
     values: dict = field(default_factory=dict)
     scene: str = ""  # the scene's id
     family: str = ""  # its family (synthetic) or source
+    # per event, the SDV's (x, y, yaw) at the event's first frame, as simulated
+    event_poses: tuple[tuple[float, float, float], ...] = ()
 
 
 def evaluate_run(run: Run) -> RunMetrics:
     events = tuple(e for fn in EVENT_METRICS.values() for e in fn(run).events)
     values = {k: fn(run).value for k, fn in VALUE_METRICS.items()}
-    return RunMetrics(miles(run), events, values)
+    idx = {int(f): i for i, f in enumerate(run.frames)}
+    poses = tuple(tuple(float(v) for v in run.sdv[idx[e.start], :3]) for e in events)
+    return RunMetrics(miles(run), events, values, event_poses=poses)
 
 
 def _poisson_cdf(k: int, lam: float) -> float:

@@ -392,6 +392,10 @@ def eval_cmd(
     per_family: Annotated[
         bool, typer.Option("--per-family", help="also print the rates per scene family")
     ] = False,
+    report_out: Annotated[
+        Path | None,
+        typer.Option("--report", help="write a self-contained HTML report here"),
+    ] = None,
     baseline: Annotated[
         Path | None,
         typer.Option("--baseline", help="an earlier eval JSON to compare with (--fail-on)"),
@@ -443,8 +447,9 @@ def eval_cmd(
     from core.sim import check_runnable
     from core.sources import load_scene
 
-    if json_out is not None:
-        check_writable(json_out)
+    for out in (json_out, report_out):
+        if out is not None:
+            check_writable(out)
     gate = base = None
     if baseline is not None:
         from core.evaluation import parse_gate, read_eval
@@ -459,6 +464,7 @@ def eval_cmd(
     report = aggregate(results)
     report["mode"] = mode
     report["scenes"] = scenes
+    report["checkpoint"] = checkpoint or "pretrained"
     print(format_table(report))
     if per_family:
         print()
@@ -491,10 +497,31 @@ def eval_cmd(
         with atomic_path(json_out) as tmp:
             tmp.write_text(json.dumps(report, indent=2) + "\n")
         print(f"wrote {json_out}")
+    if report_out is not None:
+        from spn_viz.report import write_report
+
+        print(f"wrote {write_report(report, report_out)}")
     if fails:
         for line in fails:
             typer.echo(line, err=True)
         raise typer.Exit(3)
+
+
+@app.command("report")
+def report_cmd(
+    eval_json: Annotated[Path, typer.Argument(help="an eval JSON (spn-viz eval --json)")],
+    out: Annotated[Path, typer.Option("--out", help="the HTML file to write")] = Path(
+        "report.html"
+    ),
+) -> None:
+    """A self-contained HTML report of an evaluation (opens offline)."""
+    from core.evaluation import read_eval
+    from core.fileio import check_writable
+    from spn_viz.report import write_report
+
+    check_writable(out)
+    rep = read_eval(eval_json)
+    print(f"wrote {write_report(rep, out, f'spn-viz evaluation: {eval_json.name}')}")
 
 
 def _planner(policy: str, checkpoint: str | None, base=None):

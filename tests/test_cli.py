@@ -130,6 +130,8 @@ def test_eval_json_layout(tmp_path, capsys):
         "--json",
         str(out),
         "--per-family",
+        "--report",
+        str(tmp_path / "report.html"),
     ]
     assert main(args) == 0
     printed = capsys.readouterr().out
@@ -162,7 +164,8 @@ def test_eval_json_layout(tmp_path, capsys):
         for sc in entry["scenes"]:
             assert sc["family"] in entry["families"] and sc["scene"].startswith("synth-")
             for ev in sc["events"]:
-                assert set(ev) == {"metric", "start", "end", "agent", "severity", "value"}
+                keys = {"metric", "start", "end", "agent", "severity", "value", "sdv_pose"}
+                assert set(ev) == keys and len(ev["sdv_pose"]) == 3
                 assert 10 <= ev["start"] <= ev["end"]  # scene frames
     assert rep["policies"]["log"]["estimated_contacts"]["count"] == 0
     from core.evaluation import read_eval
@@ -175,6 +178,21 @@ def test_eval_json_layout(tmp_path, capsys):
     (tmp_path / "foreign.json").write_text("{}")
     with pytest.raises(SpnVizError, match="not an spn-viz eval JSON"):
         read_eval(tmp_path / "foreign.json")
+    # the report: one file that opens offline, with a debugger command per worst event
+    page = (tmp_path / "report.html").read_text()
+    assert "<script src=" not in page and "<link" not in page  # nothing fetched: offline
+    assert "Plotly.newPlot" in page and "Table 1" in page and "Rates per family" in page
+    from spn_viz.report import debugger_command, worst_events
+
+    worst = worst_events(rep)
+    assert worst and all(w["policy"] != "log" for w in worst)
+    for w in worst:
+        cmd = debugger_command(w)
+        assert cmd.startswith(f"spn-viz serve --scene {w['uri']} --frame {w['start']}")
+        assert cmd in page
+    assert main(["report", str(out), "--out", str(tmp_path / "again.html")]) == 0
+    assert main(["report", str(tmp_path / "old.json"), "--out", str(tmp_path / "x.html")]) == 1
+    assert "version 1" in capsys.readouterr().err and not (tmp_path / "x.html").exists()
 
 
 def test_eval_rejects_bad_policy_and_mode(capsys):

@@ -1,0 +1,312 @@
+"""An evaluation as one self-contained HTML report (plotly, its JavaScript inlined: it opens
+offline): Table 1 with the 95 % intervals, the fixed experts' Fig. 3a, the rates per family,
+the comparison with a baseline, and the worst scenes per metric, each with a small top-down
+picture at its event frame and the command that opens it there in the debugger.
+
+It reads the eval JSON (`core.evaluation.aggregate`) and the scenes it names; nothing else.
+"""
+
+from __future__ import annotations
+
+import html
+import shlex
+from pathlib import Path
+
+import numpy as np
+
+from core.evaluation import LOG, event_severity
+from core.metrics import EVENT_METRICS
+from spn_viz import look
+
+WORST_PER_METRIC = 5
+PICTURE_RADIUS_M = 35.0
+_DARK = "plotly_dark"
+
+
+def _label(metric: str) -> str:
+    return metric.replace("_", " ")
+
+
+def table1_figure(report: dict):
+    """Table 1 as bars per metric, a bar per policy with its 95 % interval."""
+    from plotly.subplots import make_subplots
+
+    metrics = list(EVENT_METRICS)
+    names = [n for n in report["policies"] if not n.startswith("fixed:")]
+    fig = make_subplots(1, len(metrics), subplot_titles=[_label(m) for m in metrics])
+    palette = [look.hex_rgb(c) for c in look.expert_rgb(max(len(names), 1))]
+    for j, name in enumerate(names):
+        e = report["policies"][name]
+        for i, m in enumerate(metrics):
+            r = e[m]
+            fig.add_bar(
+                x=[name], y=[r["per_1k_miles"]], name=name, legendgroup=name,
+                showlegend=i == 0, marker_color=palette[j],
+                error_y={"type": "data", "symmetric": False,
+                         "array": [r["ci95"][1] - r["per_1k_miles"]],
+                         "arrayminus": [r["per_1k_miles"] - r["ci95"][0]]},
+                hovertemplate=f"{name}<br>{_label(m)}: %{{y:.0f}} /1k mi (n={r['count']})"
+                f"<br>95 %: {r['ci95'][0]:.0f}–{r['ci95'][1]:.0f}<extra></extra>",
+                row=1, col=i + 1,
+            )  # fmt: skip
+    fig.update_yaxes(title_text="events per 1,000 miles", row=1, col=1)
+    fig.update_layout(template=_DARK, height=380, margin={"t": 50, "b": 30}, barmode="group")
+    return fig
+
+
+def experts_figure(report: dict):
+    """Fig. 3a: the fixed experts' aggressiveness against passiveness (None without them)."""
+    import plotly.graph_objects as go
+
+    rows = sorted(
+        ((int(k.split(":")[1]), v) for k, v in report["policies"].items() if k.startswith("fixed:"))
+    )
+    if not rows:
+        return None
+    rgb = look.expert_rgb(max(k for k, _ in rows) + 1)
+    fig = go.Figure()
+    for k, v in rows:
+        fig.add_scatter(
+            x=[v["aggressiveness"]["per_1k_miles"]], y=[v["passiveness"]["per_1k_miles"]],
+            mode="markers+text", text=[f"expert {k}"], textposition="top center",
+            marker={"size": 14, "color": look.hex_rgb(rgb[k])}, name=f"expert {k}",
+            hovertemplate=f"expert {k}: progress {v['progress'] or 0:.2f}<extra></extra>",
+        )  # fmt: skip
+    fig.update_layout(
+        template=_DARK, height=420, showlegend=False,
+        xaxis_title="aggressiveness per 1,000 miles", yaxis_title="passiveness per 1,000 miles",
+        margin={"t": 30},
+    )  # fmt: skip
+    return fig
+
+
+def families_figure(report: dict):
+    """Rates per scene family: a heatmap per policy (families x metrics)."""
+    import plotly.graph_objects as go
+    from plotly.subplots import make_subplots
+
+    names = [n for n in report["policies"] if not n.startswith("fixed:")]
+    metrics = list(EVENT_METRICS)
+    fig = make_subplots(1, len(names), subplot_titles=names, shared_yaxes=True)
+    for i, name in enumerate(names):
+        fams = report["policies"][name].get("families", {})
+        fl = list(fams)
+        z = [[fams[f][m]["per_1k_miles"] for m in metrics] for f in fl]
+        text = [
+            [f"{fams[f][m]['per_1k_miles']:.0f} (n={fams[f][m]['count']})" for m in metrics]
+            for f in fl
+        ]
+        fig.add_trace(
+            go.Heatmap(
+                z=z, x=[_label(m) for m in metrics], y=fl, text=text, texttemplate="%{text}",
+                colorscale=[[0.0, "#1d2029"], [1.0, "#ff3b3b"]], showscale=i == 0,
+                hoverinfo="text",
+            ),
+            row=1, col=i + 1,
+        )  # fmt: skip
+    fig.update_layout(template=_DARK, height=80 + 38 * max(1, len(fl)), margin={"t": 40})
+    return fig
+
+
+def worst_events(report: dict, per_metric: int = WORST_PER_METRIC) -> list[dict]:
+    """The worst events per metric over the planner policies (log replay left out), most
+    severe first: each with its policy and scene."""
+    out = []
+    for metric in EVENT_METRICS:
+        evs = [
+            dict(ev, policy=name, uri=sc["uri"], scene=sc["scene"], family=sc["family"])
+            for name, e in report["policies"].items()
+            if name != LOG
+            for sc in e.get("scenes", [])
+            for ev in sc["events"]
+            if ev["metric"] == metric
+        ]
+        evs.sort(key=event_severity, reverse=True)
+        out += evs[:per_metric]
+    return out
+
+
+def debugger_command(ev: dict, checkpoint: str | None = None) -> str:
+    """The command that opens `ev` in the debugger at its first frame."""
+    cmd = ["spn-viz", "serve", "--scene", ev["uri"], "--frame", str(ev["start"])]
+    cmd += ["--policy", ev["policy"]]
+    if checkpoint and checkpoint != "pretrained":
+        cmd += ["--checkpoint", checkpoint]
+    return shlex.join(cmd)
+
+
+def event_picture(ev: dict):
+    """A small top-down picture of the event's scene at its first frame, the SDV heading up
+    as in the debugger: the map, the agents as logged, the SDV where the run had it, the
+    agent involved highlighted."""
+    import plotly.graph_objects as go
+
+    from core.sources import load_scene
+
+    scene = load_scene(ev["uri"])
+    f = int(np.clip(ev["start"], 0, scene.num_frames - 1))
+    pose = ev.get("sdv_pose") or [*scene.sdv.xy[0, f], scene.sdv.yaw[0, f]]
+    cx, cy, yaw = pose
+    c0, s0 = np.cos(yaw), np.sin(yaw)
+
+    def up(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World (..., 2) -> the picture's axes: the SDV at the centre, heading up."""
+        d = np.asarray(xy, np.float64) - [cx, cy]
+        fwd, left = d[..., 0] * c0 + d[..., 1] * s0, -d[..., 0] * s0 + d[..., 1] * c0
+        return -left, fwd
+
+    fig = go.Figure()
+    lines, _ = look.map_polylines(scene)
+    xs, ys = [], []
+    for ln in lines:
+        near = np.hypot(ln[:, 0] - cx, ln[:, 1] - cy) < 2 * PICTURE_RADIUS_M
+        if near.any():
+            u, v = up(ln)
+            xs += [*u, None]
+            ys += [*v, None]
+    fig.add_scatter(
+        x=xs, y=ys, mode="lines", line={"color": "#5a5a64", "width": 1}, hoverinfo="skip"
+    )
+    ag = scene.agents
+    ok = np.flatnonzero(ag.valid[:, f])
+    for i in ok:
+        box = np.array([*ag.xy[i, f], ag.yaw[i, f], *ag.size[i]])
+        if np.hypot(box[0] - cx, box[1] - cy) > 1.5 * PICTURE_RADIUS_M:
+            continue
+        hit = int(ag.ids[i]) == ev["agent"]
+        rgb = look.ROLE_RGB["selected_agent"] if hit else look.KIND_RGB[int(ag.kind[i])]
+        u, v = up(look.box_corners(box))
+        fig.add_scatter(
+            x=[*u, u[0]], y=[*v, v[0]], mode="lines", fill="toself",
+            line={"color": look.hex_rgb(rgb), "width": 2 if hit else 1},
+            hovertext=f"agent {int(ag.ids[i])}", hoverinfo="text",
+        )  # fmt: skip
+    u, v = up(look.box_corners(np.array([*pose, *scene.sdv.size[0]])))
+    fig.add_scatter(
+        x=[*u, u[0]], y=[*v, v[0]], mode="lines", fill="toself",
+        line={"color": look.hex_rgb(look.ROLE_RGB["sdv"]), "width": 2}, hovertext="SDV",
+        hoverinfo="text",
+    )  # fmt: skip
+    r = PICTURE_RADIUS_M
+    fig.update_layout(
+        template=_DARK, width=260, height=260, showlegend=False,
+        margin={"l": 4, "r": 4, "t": 4, "b": 4},
+        xaxis={"range": [-r, r], "visible": False},
+        yaxis={"range": [-0.6 * r, 1.4 * r], "visible": False, "scaleanchor": "x"},
+    )  # fmt: skip
+    return fig
+
+
+def _table1_html(report: dict) -> str:
+    metrics = list(EVENT_METRICS)
+    head = "".join(f"<th>{_label(m)}</th>" for m in metrics)
+    rows = []
+    for name, e in report["policies"].items():
+        cells = "".join(
+            f"<td>{e[m]['per_1k_miles']:.0f} <small>({e[m]['ci95'][0]:.0f}–{e[m]['ci95'][1]:.0f}) "
+            f"n={e[m]['count']}</small></td>"
+            for m in metrics
+        )
+        prog = e.get("progress")
+        rows.append(
+            f"<tr><td>{html.escape(name)}</td><td>{e['miles']:.1f}</td>"
+            f"<td>{'' if prog is None else f'{prog:.2f}'}</td>{cells}</tr>"
+        )
+    return (
+        f"<table><tr><th>policy</th><th>miles</th><th>progress</th>{head}</tr>"
+        + "".join(rows)
+        + "</table>"
+    )
+
+
+def _baseline_html(report: dict) -> str:
+    b = report.get("baseline")
+    if not b:
+        return ""
+    rows = "".join(
+        f"<tr class='{'fail' if r['failed'] else ''}'><td>{html.escape(r['policy'])}</td>"
+        f"<td>{_label(r['metric'])}</td><td>{r['rate']:.0f}</td><td>{r['baseline']:.0f}</td>"
+        f"<td>{r['ratio']:.2f}×</td><td>{r['limit']:g}×</td><td>{'FAIL' if r['failed'] else 'ok'}</td></tr>"
+        for r in b["rows"]
+    )
+    return (
+        f"<h2>Against the baseline</h2><p>{html.escape(b['file'])}, gate "
+        f"<code>{html.escape(b['fail_on'])}</code></p><table><tr><th>policy</th><th>metric</th>"
+        f"<th>rate /1k mi</th><th>baseline</th><th>ratio</th><th>limit</th><th></th></tr>{rows}</table>"
+    )
+
+
+CSS = """
+body { background: #111318; color: #e6e6e6; font: 14px/1.45 system-ui, sans-serif; margin: 24px; }
+h1 { font-size: 22px; } h2 { font-size: 18px; margin-top: 28px; }
+table { border-collapse: collapse; margin: 8px 0; }
+td, th { border-bottom: 1px solid #2c2f38; padding: 4px 10px; text-align: left; vertical-align: top; }
+th { color: #9aa0aa; font-weight: 600; } small { color: #9aa0aa; }
+code { background: #1d2029; padding: 1px 4px; border-radius: 3px; font-size: 12px; }
+tr.fail td { color: #ff6b6b; } .muted { color: #9aa0aa; }
+.cards { display: flex; flex-wrap: wrap; gap: 14px; }
+.card { width: 268px; background: #181b22; border: 1px solid #2c2f38; border-radius: 6px;
+        padding: 6px; font-size: 12.5px; } .card code { word-break: break-all; }
+"""
+
+
+def render(report: dict, title: str = "spn-viz evaluation") -> str:
+    """The report as one HTML document (plotly's JavaScript inlined once)."""
+    parts: list[str] = []
+    first = [True]
+
+    def fig_html(fig) -> str:
+        s = fig.to_html(full_html=False, include_plotlyjs=first[0], config={"displaylogo": False})
+        first[0] = False
+        return s
+
+    miles = report.get("miles", 0.0)
+    parts.append(
+        f"<h1>{html.escape(title)}</h1><p class='muted'>scenes <code>"
+        f"{html.escape(str(report.get('scenes', '')))}</code>, mode {html.escape(str(report.get('mode', '')))}, "
+        f"checkpoint {html.escape(str(report.get('checkpoint', 'pretrained')))}, up to {miles:.1f} miles a "
+        "policy; events per 1,000 miles with exact (Garwood) 95 % intervals and raw counts; one event "
+        "per metric per scene at most.</p>"
+    )
+    parts.append("<h2>Table 1</h2>" + _table1_html(report) + fig_html(table1_figure(report)))
+    ex = experts_figure(report)
+    if ex is not None:
+        parts.append("<h2>Fixed experts (Fig. 3a)</h2>" + fig_html(ex))
+    parts.append("<h2>Rates per family</h2>" + fig_html(families_figure(report)))
+    parts.append(_baseline_html(report))
+    worst = worst_events(report)
+    parts.append(
+        "<h2>Worst scenes per metric</h2><p class='muted'>Most severe first (contacts: longest; "
+        "close calls: smallest time to collision or headway; brakes: hardest; passive / "
+        "aggressive: largest speed gap to the log). Run the command to open the debugger there; "
+        "the picture shows the SDV where the run had it (white) and the agent involved "
+        "(yellow).</p>"
+    )
+    cards = []
+    for ev in worst:
+        agent = "" if ev["agent"] < 0 else str(ev["agent"])
+        cards.append(
+            f"<div class='card'>{fig_html(event_picture(ev))}<b>{_label(ev['metric'])}</b> · "
+            f"{html.escape(ev['policy'])}<br>{html.escape(ev['scene'])}<br>"
+            f"frames {ev['start']}–{ev['end']}{', agent ' + agent if agent else ''}, value "
+            f"{ev['value']:.2f}<br><code>{html.escape(debugger_command(ev, report.get('checkpoint')))}"
+            "</code></div>"
+        )
+    parts.append(
+        "<div class='cards'>" + "".join(cards) + "</div>" if cards else "<p>No events.</p>"
+    )
+    body = "\n".join(parts)
+    return (
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+        f"<style>{CSS}</style></head><body>{body}</body></html>\n"
+    )
+
+
+def write_report(report: dict, out: str | Path, title: str = "spn-viz evaluation") -> Path:
+    """Render and write atomically; returns the path."""
+    from core.fileio import atomic_path
+
+    text = render(report, title)
+    with atomic_path(out) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+    return Path(out)
