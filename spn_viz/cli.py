@@ -560,7 +560,19 @@ def _simulate(scene, planner, mode: str, desc: str):
 
 @app.command("record")
 def record_cmd(
-    scene: Annotated[str, typer.Option("--scene", help="scene URI")],
+    scene: Annotated[str | None, typer.Option("--scene", help="scene URI")] = None,
+    scenes: Annotated[
+        str | None,
+        typer.Option(
+            "--scenes",
+            help="many scenes (synth:A..B, or comma-separated URIs) into --out-dir, with "
+            "index.json and index.html",
+        ),
+    ] = None,
+    out_dir: Annotated[
+        Path, typer.Option("--out-dir", help="with --scenes: the folder to write")
+    ] = Path("recordings"),
+    jobs: Annotated[int, typer.Option("--jobs", help="with --scenes: parallel processes")] = 1,
     policy: PolicyOpt = "mincostcc",
     mode: ModeOpt = "closed_loop",
     experts: Annotated[
@@ -581,7 +593,7 @@ def record_cmd(
         int, typer.Option("--grpc-port", help="rerun's gRPC data port with --serve")
     ] = 9876,
 ) -> None:
-    """Simulate a scene and write a rerun recording of the run."""
+    """Simulate a scene (or many) and write a rerun recording of each run."""
     from core.fileio import check_writable, output_file
     from core.sim import check_runnable
     from core.sources import load_scene
@@ -589,6 +601,11 @@ def record_cmd(
 
     if experts not in (None, "all"):
         raise SpnVizError(f"--experts {experts}: only 'all' is known")
+    if (scene is None) == (scenes is None):
+        raise SpnVizError("record: give --scene URI or --scenes LIST (one of the two)")
+    if scenes is not None:
+        _record_many(scenes, out_dir, jobs, policy, mode, experts == "all", checkpoint)
+        return
     if serve:
         check_port(port, "--port")
         check_port(grpc_port, "--grpc-port")
@@ -617,6 +634,46 @@ def record_cmd(
         from spn_viz.recording import open_viewer
 
         open_viewer(path, serve=serve, port=port, grpc_port=grpc_port)
+
+
+def _record_many(
+    scenes: str, out_dir: Path, jobs: int, policy: str, mode: str, experts: bool, checkpoint
+) -> None:
+    from tqdm import tqdm
+
+    from core.fileio import output_dir
+    from core.limits import MAX_JOBS
+    from core.sim import MODES
+    from spn_viz.batch import RecordJob, record_many, write_index
+
+    if not 1 <= jobs <= MAX_JOBS:
+        raise SpnVizError(f"--jobs {jobs}: must be in 1..{MAX_JOBS}")
+    if mode not in MODES:
+        raise SpnVizError(f"--mode {mode}: unknown mode (known: {', '.join(MODES)})")
+    ck = _checkpoint_arg(checkpoint)
+    from core.policy import parse_policy
+
+    try:
+        parse_policy(policy, _num_plans(ck))
+    except ValueError as e:
+        raise SpnVizError(f"--policy: {e}") from None
+    uris = _scene_uris(scenes)
+    folder = output_dir(out_dir)
+    todo = [RecordJob(u, policy, mode, experts, str(folder)) for u in uris]
+    with tqdm(total=len(todo), desc="recordings", unit="scene") as bar:
+
+        def tick(entry: dict) -> None:
+            bar.update(1)
+            if entry.get("error"):
+                tqdm.write(f"failed: {entry['error']}")
+
+        entries = record_many(todo, ck, processes=jobs, progress=tick)
+    js, page = write_index(entries, folder)
+    failed = [e for e in entries if e.get("error")]
+    print(f"wrote {len(entries) - len(failed)} recordings, {js} and {page}")
+    if failed:
+        typer.echo(f"error: {len(failed)} of {len(entries)} scenes failed (see {js})", err=True)
+        raise typer.Exit(4)
 
 
 @app.command("import")

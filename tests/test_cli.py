@@ -230,3 +230,27 @@ def test_eval_regression_gate(tmp_path, capsys):
     )
     assert main([*args, "--baseline", str(base), "--fail-on", "speed>2"]) == 1
     assert "want METRIC>RATIO" in capsys.readouterr().err
+
+
+def test_record_many_scenes_with_an_index_and_partial_results(tmp_path, capsys):
+    """`record --scenes` for a user's CI: one .rrd per scene, index.json and index.html; a
+    scene that fails is listed with its error, the others are written, exit code 4."""
+    bad = tmp_path / "missing.mcap"
+    out = tmp_path / "recs"
+    args = ["record", "--scenes", f"synth:300003,{bad},synth:300004", "--out-dir", str(out)]
+    assert main([*args, "--jobs", "2", "--policy", "mincost"]) == 4
+    assert "1 of 3 scenes failed" in capsys.readouterr().err
+    index = json.loads((out / "index.json").read_text())
+    assert index["format"] == "spn-viz-recordings" and index["version"] == 1
+    recs = index["recordings"]
+    assert [r["scene"] for r in recs] == ["synth:300003", str(bad), "synth:300004"]
+    assert recs[1]["error"].startswith(str(bad)) and recs[1]["file"] is None
+    page = (out / "index.html").read_text()
+    for r in (recs[0], recs[2]):
+        assert r["error"] is None and (out / r["file"]).stat().st_size > 10_000
+        assert r["policy"] == "mincost" and r["frames"][0] == 10
+        assert {"miles", "progress"} <= set(r["metrics"])
+        assert f"href='{r['file']}'" in page
+    assert "failed: " in page
+    assert main(["record", "--scene", "synth:1", "--scenes", "synth:0..2"]) == 1
+    assert "one of the two" in capsys.readouterr().err

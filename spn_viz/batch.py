@@ -1,0 +1,177 @@
+"""Many scenes to rerun recordings in one command, for a user's CI: one `.rrd` per scene,
+`index.json` (scene, policy, file, frames, events, metrics per recording) and `index.html`
+linking each file with its events. A scene that fails is kept in the index with its error;
+the others are still written."""
+
+from __future__ import annotations
+
+import html
+import json
+import multiprocessing as mp
+import os
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+INDEX_FORMAT = "spn-viz-recordings"
+INDEX_VERSION = 1
+
+
+@dataclass(frozen=True)
+class RecordJob:
+    uri: str
+    policy: str
+    mode: str
+    experts: bool  # also every FixedExpert(k), closed loop
+    out_dir: str
+
+
+_STATE: dict = {}
+
+
+def _init(checkpoint: str | None) -> None:
+    import torch
+
+    torch.set_num_threads(1)
+    _STATE["checkpoint"] = checkpoint
+
+
+def _planner(policy: str):
+    from core.planner import Planner
+
+    if "base" not in _STATE:
+        ck = _STATE.get("checkpoint")
+        _STATE["base"] = (
+            Planner.from_checkpoint(ck, "mincost") if ck else Planner.from_pretrained("mincost")
+        )
+    return _STATE["base"].with_policy(policy)
+
+
+def record_one(job: RecordJob) -> dict:
+    """Simulate and record one scene; its index entry (with `error` set if it failed)."""
+    from core.errors import SpnVizError
+    from core.evaluation import family_of
+    from core.fileio import output_file
+    from core.metrics import evaluate_run
+    from core.sim import check_runnable, simulate
+    from core.sources import load_scene
+    from spn_viz.recording import entity_name, record
+
+    entry = {"scene": job.uri, "policy": job.policy, "mode": job.mode, "file": None}
+    try:
+        scene = check_runnable(load_scene(job.uri))
+        planner = _planner(job.policy)
+        run = simulate(scene, planner, job.mode)
+        m = evaluate_run(run)
+        run = replace(run, events=m.events)
+        extra = {}
+        if job.experts:
+            mode = "closed_loop" if job.mode == "open_loop" else job.mode
+            for k in range(planner.model.cfg.num_plans):
+                extra[f"fixed:{k}"] = simulate(scene, _planner(f"fixed:{k}"), mode)
+        tail = "-experts" if extra else ""
+        out = output_file(
+            job.out_dir, f"{scene.id}-{job.mode}-{entity_name(job.policy)}{tail}", ".rrd"
+        )
+        path = record(run, out, extra)
+        entry.update(
+            scene_id=scene.id,
+            family=family_of(scene),
+            file=path.name,
+            bytes=path.stat().st_size,
+            frames=[int(run.frames[0]), int(run.frames[-1])],
+            events=[
+                {
+                    "metric": e.kind,
+                    "start": e.start,
+                    "end": e.end,
+                    "agent": e.agent,
+                    "value": e.value,
+                }
+                for e in m.events
+            ],
+            metrics={"miles": m.miles, **{k: v for k, v in m.values.items()}},
+            error=None,
+        )
+    except (SpnVizError, OSError, ValueError) as e:
+        entry["error"] = " ".join(str(e).split())
+    return entry
+
+
+def record_many(
+    jobs: Sequence[RecordJob],
+    checkpoint: str | None,
+    processes: int = 1,
+    progress: Callable[[dict], None] | None = None,
+) -> list[dict]:
+    """Every job's index entry, in the jobs' order (processes > 1: a pool, the checkpoint
+    loaded once per process)."""
+    out: dict[int, dict] = {}
+    if processes <= 1:
+        _init(checkpoint)
+        for i, j in enumerate(jobs):
+            out[i] = record_one(j)
+            if progress:
+                progress(out[i])
+    else:
+        ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
+        with ctx.Pool(processes, initializer=_init, initargs=(checkpoint,)) as pool:
+            for i, e in pool.imap_unordered(_indexed, list(enumerate(jobs)), chunksize=1):
+                out[i] = e
+                if progress:
+                    progress(e)
+    return [out[i] for i in range(len(jobs))]
+
+
+def _indexed(arg: tuple[int, RecordJob]) -> tuple[int, dict]:
+    return arg[0], record_one(arg[1])
+
+
+def index_html(index: dict) -> str:
+    """A page linking each recording with its events and the command that opens it."""
+    rows = []
+    for r in index["recordings"]:
+        if r.get("error"):
+            rows.append(
+                f"<tr class='fail'><td>{html.escape(r['scene'])}</td><td>{html.escape(r['policy'])}</td>"
+                f"<td colspan='4'>failed: {html.escape(r['error'])}</td></tr>"
+            )
+            continue
+        evs = "<br>".join(
+            f"{html.escape(e['metric'].replace('_', ' '))} frames {e['start']}–{e['end']}"
+            + (f", agent {e['agent']}" if e["agent"] >= 0 else "")
+            for e in r["events"]
+        )
+        prog = r["metrics"].get("progress")
+        rows.append(
+            f"<tr><td>{html.escape(r['scene_id'])}</td><td>{html.escape(r['policy'])}</td>"
+            f"<td><a href='{html.escape(r['file'])}'>{html.escape(r['file'])}</a><br>"
+            f"<code>rerun {html.escape(r['file'])}</code></td>"
+            f"<td>{r['frames'][0]}–{r['frames'][1]}</td>"
+            f"<td>{'' if prog is None else f'{prog:.2f}'}</td><td>{evs or '—'}</td></tr>"
+        )
+    failed = sum(1 for r in index["recordings"] if r.get("error"))
+    return (
+        "<!doctype html><html><head><meta charset='utf-8'><title>spn-viz recordings</title><style>"
+        "body{background:#111318;color:#e6e6e6;font:14px/1.45 system-ui,sans-serif;margin:24px}"
+        "a{color:#8ab4ff}td,th{border-bottom:1px solid #2c2f38;padding:4px 10px;text-align:left;"
+        "vertical-align:top}table{border-collapse:collapse}code{background:#1d2029;padding:1px 4px;"
+        "font-size:12px}tr.fail td{color:#ff6b6b}th{color:#9aa0aa}</style></head><body>"
+        f"<h1>spn-viz recordings</h1><p>{len(index['recordings'])} recordings, {failed} failed; "
+        "open a file with <code>rerun FILE.rrd</code> (rerun-sdk's viewer).</p>"
+        "<table><tr><th>scene</th><th>policy</th><th>file</th><th>frames</th><th>progress</th>"
+        f"<th>events</th></tr>{''.join(rows)}</table></body></html>\n"
+    )
+
+
+def write_index(entries: list[dict], out_dir: str | Path) -> tuple[Path, Path]:
+    """DIR/index.json and DIR/index.html, written atomically."""
+    from core.fileio import atomic_path
+
+    out_dir = Path(out_dir)
+    index = {"format": INDEX_FORMAT, "version": INDEX_VERSION, "recordings": entries}
+    with atomic_path(out_dir / "index.json") as tmp:
+        tmp.write_text(json.dumps(index, indent=1) + "\n")
+    with atomic_path(out_dir / "index.html") as tmp:
+        tmp.write_text(index_html(index), encoding="utf-8")
+    return out_dir / "index.json", out_dir / "index.html"
