@@ -7,6 +7,7 @@ import multiprocessing as mp
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -139,9 +140,96 @@ def scene_result(job: Job, m: RunMetrics) -> dict:
     }
 
 
-def aggregate(results: Sequence[tuple[Job, RunMetrics]]) -> dict:
+def run_jobs_ray(
+    jobs: Sequence[Job],
+    checkpoint: str | None = None,
+    address: str | None = None,
+    progress: Callable[[], None] | None = None,
+    workers: int | None = None,
+) -> tuple[list[tuple[Job, RunMetrics]], list[tuple[Job, str]]]:
+    """The jobs as Ray tasks on `address` (None: a local Ray started here, stopped after).
+
+    One actor per CPU of the cluster (or `workers`) holds the planner: the checkpoint's
+    bytes go into Ray's object store once and each actor reads them once, not once per
+    task. Scenes are generated or read on the workers. Results stream back as they finish;
+    a task or worker that fails marks its job failed, with the reason, and the rest go on.
+    Returns (results, failures)."""
+    try:
+        import ray
+    except ImportError:
+        from core.errors import SpnVizError
+
+        raise SpnVizError(
+            '--executor ray: Ray is not installed (pip install -e ".[ray]")'
+        ) from None
+    from core.checkpoint import PRETRAINED
+
+    started = not ray.is_initialized()
+    if started:
+        ray.init(
+            address=address,
+            include_dashboard=False,
+            log_to_driver=False,
+            configure_logging=False,
+            ignore_reinit_error=True,
+        )
+    try:
+        blob = ray.put(Path(checkpoint or PRETRAINED).read_bytes())
+        n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+        worker = ray.remote(num_cpus=1)(_EvalWorker)
+        actors = [worker.remote(blob) for _ in range(n)]
+        pending, results, failures = {}, [], []
+        queue = list(jobs)
+        for actor in actors:  # one task in flight per actor; refill as they finish
+            if queue:
+                job = queue.pop(0)
+                pending[actor.run.remote(job)] = (job, actor)
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            ref = done[0]
+            job, actor = pending.pop(ref)
+            try:
+                results.append(ray.get(ref))
+            except Exception as e:  # a task that raised, or a worker that died
+                failures.append((job, f"{type(e).__name__}: {' '.join(str(e).split())[:300]}"))
+                if isinstance(e, ray.exceptions.RayActorError):  # replace the dead worker
+                    actor = worker.remote(blob)
+            if progress:
+                progress()
+            if queue:
+                nxt = queue.pop(0)
+                pending[actor.run.remote(nxt)] = (nxt, actor)
+        return results, failures
+    finally:
+        if started:
+            ray.shutdown()
+
+
+class _EvalWorker:
+    """A Ray actor: the planner built once from the checkpoint's bytes."""
+
+    def __init__(self, blob: bytes):
+        import tempfile
+
+        import torch
+
+        torch.set_num_threads(1)
+        fd, path = tempfile.mkstemp(suffix=".safetensors")
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(blob)
+        _init(path)
+        _planner("mincost")  # load now, once
+        os.unlink(path)
+
+    def run(self, job: Job) -> tuple[Job, RunMetrics]:
+        return run_job(job)
+
+
+def aggregate(
+    results: Sequence[tuple[Job, RunMetrics]], failures: Sequence[tuple[Job, str]] = ()
+) -> dict:
     """The eval JSON: per policy, rates with 95 % CIs and the ADE values, the same per scene
-    family, and every scene's result with its events."""
+    family, and every scene's result with its events; the jobs that failed, with why."""
     policies: dict[str, list[tuple[Job, RunMetrics]]] = {}
     for job, m in results:
         policies.setdefault(job.policy, []).append((job, m))
@@ -157,6 +245,9 @@ def aggregate(results: Sequence[tuple[Job, RunMetrics]]) -> dict:
         entry["scenes"] = [scene_result(j, m) for j, m in jm]
         out["policies"][name] = entry
     out["miles"] = max((e["miles"] for e in out["policies"].values()), default=0.0)
+    out["failed"] = [
+        {"uri": j.uri, "policy": j.policy, "mode": j.mode, "error": why} for j, why in failures
+    ]
     return out
 
 

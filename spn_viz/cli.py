@@ -386,6 +386,18 @@ def eval_cmd(
     mode: ModeOpt = "closed_loop",
     checkpoint: CheckpointOpt = None,
     jobs: Annotated[int, typer.Option("--jobs", help="parallel processes")] = 1,
+    executor: Annotated[
+        str,
+        typer.Option(
+            "--executor", help="processes (--jobs on this machine) or ray (pip install -e .[ray])"
+        ),
+    ] = "processes",
+    address: Annotated[
+        str | None,
+        typer.Option(
+            "--address", help="with --executor ray: a cluster's address (default: a local Ray)"
+        ),
+    ] = None,
     json_out: Annotated[
         Path | None, typer.Option("--json", help="write the report as JSON here")
     ] = None,
@@ -459,13 +471,25 @@ def eval_cmd(
     for u in uris[:1]:
         check_runnable(load_scene(u))  # fail early on a bad scene
     todo = [Job(u, p, mode) for p in names for u in uris]
+    if executor not in ("processes", "ray"):
+        raise SpnVizError(f"--executor {executor}: unknown (known: processes, ray)")
+    if address is not None and executor != "ray":
+        raise SpnVizError("--address: only with --executor ray")
+    failures = []
     with tqdm(total=len(todo), desc="runs", unit="run") as bar:
-        results = run_jobs(todo, ck, processes=jobs, progress=bar.update)
-    report = aggregate(results)
+        if executor == "ray":
+            from core.evaluation import run_jobs_ray
+
+            results, failures = run_jobs_ray(todo, ck, address, progress=bar.update)
+        else:
+            results = run_jobs(todo, ck, processes=jobs, progress=bar.update)
+    report = aggregate(results, failures)
     report["mode"] = mode
     report["scenes"] = scenes
     report["checkpoint"] = checkpoint or "pretrained"
     print(format_table(report))
+    for f in report["failed"]:
+        print(f"failed: {f['policy']} {f['uri']}: {f['error']}")
     if per_family:
         print()
         print(format_families(report))
@@ -505,6 +529,9 @@ def eval_cmd(
         for line in fails:
             typer.echo(line, err=True)
         raise typer.Exit(3)
+    if report["failed"]:
+        typer.echo(f"error: {len(report['failed'])} of {len(todo)} runs failed", err=True)
+        raise typer.Exit(4)
 
 
 @app.command("report")

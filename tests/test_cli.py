@@ -254,3 +254,26 @@ def test_record_many_scenes_with_an_index_and_partial_results(tmp_path, capsys):
     assert "failed: " in page
     assert main(["record", "--scene", "synth:1", "--scenes", "synth:0..2"]) == 1
     assert "one of the two" in capsys.readouterr().err
+
+
+def test_ray_executor_gives_the_process_executors_json(tmp_path, capsys):
+    """`eval --executor ray` (a local Ray started by the command) writes the same JSON as
+    `--jobs 2`; a scene that fails on a worker is marked failed, the rest are kept."""
+    pytest.importorskip("ray", reason="the ray extra is not installed (CI installs it)")
+    scenes = "synth:300005,synth:300006"
+    common = ["eval", "--scenes", scenes, "--policies", "mincostcc,log"]
+    assert main([*common, "--jobs", "2", "--json", str(tmp_path / "p.json")]) == 0
+    assert main([*common, "--executor", "ray", "--json", str(tmp_path / "r.json")]) == 0
+    p, r = (json.loads((tmp_path / f).read_text()) for f in ("p.json", "r.json"))
+    assert p == r and p["failed"] == []
+    capsys.readouterr()
+    bad = tmp_path / "gone.mcap"
+    args = ["eval", "--scenes", f"synth:300005,{bad}", "--policies", "log", "--executor", "ray"]
+    assert main([*args, "--json", str(tmp_path / "f.json")]) == 4
+    f = json.loads((tmp_path / "f.json").read_text())
+    assert [x["uri"] for x in f["failed"]] == [str(bad)] and "no such file" in f["failed"][0][
+        "error"
+    ]
+    assert [s["uri"] for s in f["policies"]["log"]["scenes"]] == ["synth:300005"]
+    out = capsys.readouterr()
+    assert f"failed: log {bad}" in out.out and "1 of 2 runs failed" in out.err
