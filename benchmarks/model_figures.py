@@ -79,7 +79,8 @@ def closed_loop(checkpoint: str, jobs: int) -> dict:
         Job(u, f"fixed:{k}", "closed_loop") for k in range(10) for u in uris[:FIXED_SCENES]
     ]
     t0 = time.perf_counter()
-    res = run_jobs(job_list, checkpoint, processes=jobs)
+    res, failed = run_jobs(job_list, checkpoint, processes=jobs)
+    assert not failed, failed
     report = aggregate(res)
     for name, entry in report["policies"].items():
         prog = [m.values["progress"] for j, m in res if j.policy == name]
@@ -146,7 +147,9 @@ def main() -> None:
     print(f"  WTA winner share per expert {w} (bar: each >= 0.02): {_bar(min(w) >= 0.02)}")
     print(f"  mean p per expert {ol['mean_plan_prob']}")
     ol["parked_truck_lateral_spread_3s_m"] = lateral_spread(args.checkpoint)
-    print(f"  lateral spread of the plans at 3 s behind a parked truck: {ol['parked_truck_lateral_spread_3s_m']:.2f} m")
+    print(
+        f"  lateral spread of the plans at 3 s behind a parked truck: {ol['parked_truck_lateral_spread_3s_m']:.2f} m"
+    )
     if not args.skip_closed:
         cl = out["closed_loop"] = closed_loop(args.checkpoint, args.jobs)
         p = cl["policies"]

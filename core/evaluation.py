@@ -81,27 +81,41 @@ def run_job(job: Job) -> tuple[Job, RunMetrics]:
     return job, replace(evaluate_run(run), scene=scene.id, family=family_of(scene))
 
 
+def _try_job(job: Job) -> tuple[Job, RunMetrics | str]:
+    """`run_job`, with a scene that cannot be read or run reported as its one-line reason."""
+    from core.errors import SpnVizError
+
+    try:
+        return run_job(job)
+    except (SpnVizError, OSError, ValueError) as e:
+        return job, " ".join(str(e).split())
+
+
 def run_jobs(
     jobs: Sequence[Job],
     checkpoint: str | None = None,
     processes: int = 1,
     progress: Callable[[], None] | None = None,
-) -> list[tuple[Job, RunMetrics]]:
+) -> tuple[list[tuple[Job, RunMetrics]], list[tuple[Job, str]]]:
+    """The jobs in this process or a pool of `processes` (the checkpoint loaded once per
+    process). Returns (results, failures): a scene that fails is reported with why, the
+    others are kept."""
     out = []
     if processes <= 1:
         _init(checkpoint)
         for j in jobs:
-            out.append(run_job(j))
+            out.append(_try_job(j))
             if progress:
                 progress()
-        return out
-    ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
-    with ctx.Pool(processes, initializer=_init, initargs=(checkpoint,)) as pool:
-        for res in pool.imap_unordered(run_job, jobs, chunksize=1):
-            out.append(res)
-            if progress:
-                progress()
-    return out
+    else:
+        ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
+        with ctx.Pool(processes, initializer=_init, initargs=(checkpoint,)) as pool:
+            for res in pool.imap_unordered(_try_job, jobs, chunksize=1):
+                out.append(res)
+                if progress:
+                    progress()
+    ok = [(j, m) for j, m in out if not isinstance(m, str)]
+    return ok, [(j, m) for j, m in out if isinstance(m, str)]
 
 
 def _totals(ms: Sequence[RunMetrics]) -> dict:
@@ -189,7 +203,11 @@ def run_jobs_ray(
             ref = done[0]
             job, actor = pending.pop(ref)
             try:
-                results.append(ray.get(ref))
+                job, got = ray.get(ref)
+                if isinstance(got, str):  # the scene could not be read or run
+                    failures.append((job, got))
+                else:
+                    results.append((job, got))
             except Exception as e:  # a task that raised, or a worker that died
                 failures.append((job, f"{type(e).__name__}: {' '.join(str(e).split())[:300]}"))
                 if isinstance(e, ray.exceptions.RayActorError):  # replace the dead worker
@@ -221,8 +239,8 @@ class _EvalWorker:
         _planner("mincost")  # load now, once
         os.unlink(path)
 
-    def run(self, job: Job) -> tuple[Job, RunMetrics]:
-        return run_job(job)
+    def run(self, job: Job) -> tuple[Job, RunMetrics | str]:
+        return _try_job(job)
 
 
 def aggregate(

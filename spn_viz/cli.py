@@ -482,7 +482,7 @@ def eval_cmd(
 
             results, failures = run_jobs_ray(todo, ck, address, progress=bar.update)
         else:
-            results = run_jobs(todo, ck, processes=jobs, progress=bar.update)
+            results, failures = run_jobs(todo, ck, processes=jobs, progress=bar.update)
     report = aggregate(results, failures)
     report["mode"] = mode
     report["scenes"] = scenes

@@ -258,7 +258,8 @@ def test_record_many_scenes_with_an_index_and_partial_results(tmp_path, capsys):
 
 def test_ray_executor_gives_the_process_executors_json(tmp_path, capsys):
     """`eval --executor ray` (a local Ray started by the command) writes the same JSON as
-    `--jobs 2`; a scene that fails on a worker is marked failed, the rest are kept."""
+    `--jobs 2`; a scene that fails on a worker is marked failed, the rest are kept, with
+    either executor."""
     pytest.importorskip("ray", reason="the ray extra is not installed (CI installs it)")
     scenes = "synth:300005,synth:300006"
     common = ["eval", "--scenes", scenes, "--policies", "mincostcc,log"]
@@ -277,3 +278,6 @@ def test_ray_executor_gives_the_process_executors_json(tmp_path, capsys):
     assert [s["uri"] for s in f["policies"]["log"]["scenes"]] == ["synth:300005"]
     out = capsys.readouterr()
     assert f"failed: log {bad}" in out.out and "1 of 2 runs failed" in out.err
+    args[-1] = "processes"
+    assert main([*args, "--json", str(tmp_path / "g.json")]) == 4
+    assert json.loads((tmp_path / "g.json").read_text()) == f
