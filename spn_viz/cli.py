@@ -766,10 +766,24 @@ def serve_cmd(
     policy: Annotated[
         str | None, typer.Option("--policy", help="open with this policy (default mincostcc)")
     ] = None,
+    eval_json: Annotated[
+        Path | None,
+        typer.Option("--eval", help="an eval JSON: a Triage tab walks through its events"),
+    ] = None,
 ) -> None:
     """Serve the web debugger."""
     from core.sources import load_scene
-    from spn_viz.ui import Start, scenes_from, serve
+    from spn_viz.ui import Start, scenes_from, serve, triage_events
+
+    triage = None
+    if eval_json is not None:
+        from core.evaluation import read_eval
+
+        triage = triage_events(read_eval(eval_json))
+        if not triage:
+            raise SpnVizError(f"--eval {eval_json}: the evaluation has no events to triage")
+        if not scene and scenes_dir is None:  # open on the worst event's scene
+            scene = [triage[0]["uri"]]
 
     check_port(port, "--port")
     check_host(host)
@@ -792,7 +806,9 @@ def serve_cmd(
     from core.fileio import output_dir
 
     output_dir(out_dir)
-    serve(scenes, ck, host=host, port=port, out_dir=out_dir, start=Start(frame, policy))
+    serve(
+        scenes, ck, host=host, port=port, out_dir=out_dir, start=Start(frame, policy), triage=triage
+    )
 
 
 @app.command("demo")

@@ -155,9 +155,11 @@ class Shared:
         checkpoint_name: str = "pretrained",
         out_dir: Path = Path("recordings"),
         start: Start = Start(),
+        triage: list[dict] | None = None,
     ):
         self.scenes = scenes
         self.start = start
+        self.triage = triage  # an evaluation's events, most severe first (`triage_events`)
         self.planner_for = planner_for
         self.checkpoint_name = checkpoint_name
         self.out_dir = Path(out_dir)
@@ -258,23 +260,28 @@ class Session:
         gui.add_html(KEYS_JS)
         self.top = TopPanel(self)
         self._start_frame = shared.start.frame
+        self._start_agent = -1
         if shared.start.policy is not None:
             self.top.set_policy(shared.start.policy)
         tabs = gui.add_tab_group()
         built = {}
-        for name, cls in (
+        panels = [
             ("Plans", PlansPanel),
             ("Inspect", InspectPanel),
             ("Agents", AgentsPanel),
             ("Events", EventsPanel),
             ("Plots", PlotsPanel),
             ("Export", ExportPanel),
-        ):
+        ]
+        if shared.triage is not None:
+            panels.insert(0, ("Triage", TriagePanel))
+        for name, cls in panels:
             tab = tabs.add_tab(name)
             with tab:
                 built[name] = cls(self, tab)
         self.plans, self.inspect, self.agents = built["Plans"], built["Inspect"], built["Agents"]
         self.events, self.plots, self.export = built["Events"], built["Plots"], built["Export"]
+        self.triage = built.get("Triage")
         self.panels = [self.top, self.plans, self.inspect, self.agents, self.events, self.plots]
         self.renderer = Renderer(self)
         threading.Thread(target=self._render_loop, daemon=True).start()
@@ -342,6 +349,7 @@ class Session:
             lo, hi = int(run.frames[0]), int(run.frames[-1])
             if first and self._start_frame is not None:  # opened at a given frame, once
                 self.state.frame, self._start_frame = int(np.clip(self._start_frame, lo, hi)), None
+                self.state.selected_agent, self._start_agent = self._start_agent, -1
             else:
                 self.state.frame = lo if first else int(np.clip(self.state.frame, lo, hi))
             self.state.compare = None
@@ -350,6 +358,17 @@ class Session:
         self.agents.update_compare()
         self.redraw()
         self.spawn(self.renderer.prepare, run, gen)
+
+    def open_at(self, label: str, mode: str, policy: str, frame: int, agent: int = -1) -> None:
+        """Load scene `label`'s run under `mode` and `policy` and show scene frame `frame`
+        with `agent` selected (what a triage event opens)."""
+        self.top.mode_dd.value = next(k for k, v in MODE_LABELS.items() if v == mode)
+        self.top.set_policy(policy)
+        self._start_frame, self._start_agent = int(frame), int(agent)
+        if self.top.scene_dd.value != label:
+            self.top.scene_dd.value = label  # its callback loads the scene (and the run)
+        else:
+            self.spawn(self.load_scene, label)
 
     # -- frames --
 
@@ -938,6 +957,115 @@ class AgentsPanel(Panel):
         s.redraw()
 
 
+def triage_events(report: dict) -> list[dict]:
+    """An eval JSON's events over the planner policies, each with its policy, scene and
+    family, most severe first within each metric (contacts first)."""
+    from core.evaluation import LOG, event_severity
+    from core.metrics import EVENT_METRICS
+
+    out = []
+    order = {m: i for i, m in enumerate(EVENT_METRICS)}
+    for name, e in report["policies"].items():
+        if name == LOG:
+            continue
+        for sc in e.get("scenes", []):
+            for ev in sc["events"]:
+                out.append(
+                    dict(ev, policy=name, uri=sc["uri"], scene=sc["scene"],
+                         family=sc["family"], mode=sc["mode"])
+                )  # fmt: skip
+    out.sort(key=lambda ev: (order.get(ev["metric"], 99), -event_severity(ev)))
+    return out
+
+
+ALL = "all"
+
+
+class TriagePanel(Panel):
+    """An evaluation's events (`serve --eval`): filter by metric, policy and family, most
+    severe first; choosing one opens its scene's run under its policy at its first frame
+    with its agent selected; previous / next walk through them."""
+
+    LIMIT = 300  # events listed at once (the filters narrow the rest)
+
+    def __init__(self, session: Session, container=None):
+        super().__init__(session, container)
+        g = self.gui
+        self.events = session.shared.triage or []
+        ev = self.events
+
+        def opts(key):
+            return (ALL, *sorted({e[key] for e in ev}))
+
+        self.metric_dd = g.add_dropdown("Metric", opts("metric"), initial_value=ALL)
+        self.policy_dd = g.add_dropdown("Policy", opts("policy"), initial_value=ALL)
+        self.family_dd = g.add_dropdown("Family", opts("family"), initial_value=ALL)
+        self.count_md = g.add_markdown("")
+        self.event_dd = g.add_dropdown("Event", ("—",), initial_value="—")
+        self.walk = g.add_button_group("Walk", ("◀ previous", "open", "next ▶"))
+        self.detail_md = g.add_markdown("")
+        self.shown: list[dict] = []
+        self._labels: list[str] = []
+        for dd in (self.metric_dd, self.policy_dd, self.family_dd):
+            dd.on_update(lambda _: self.refilter())
+        self.event_dd.on_update(lambda _: self.open_selected())
+        self.walk.on_click(lambda e: self.step(e.target.value))
+        self.refilter()
+
+    @staticmethod
+    def label(k: int, e: dict) -> str:
+        who = f" agent {e['agent']}" if e["agent"] >= 0 else ""
+        return (
+            f"{k + 1}. {e['metric'].replace('_', ' ')} · {e['policy']} · {e['scene']} "
+            f"@ {e['start']}{who}"
+        )
+
+    def refilter(self) -> None:
+        want = {"metric": self.metric_dd.value, "policy": self.policy_dd.value,
+                "family": self.family_dd.value}  # fmt: skip
+        self.shown = [e for e in self.events if all(v == ALL or e[k] == v for k, v in want.items())]
+        self._labels = [self.label(k, e) for k, e in enumerate(self.shown[: self.LIMIT])]
+        n = len(self.shown)
+        self.count_md.content = f"**{n}** events, most severe first" + (
+            f" (first {self.LIMIT} listed)" if n > self.LIMIT else ""
+        )
+        self.event_dd.options = ("—", *self._labels)
+        self.event_dd.value = "—"
+
+    def index(self) -> int:
+        v = self.event_dd.value
+        return self._labels.index(v) if v in self._labels else -1
+
+    def step(self, what: str) -> None:
+        if not self._labels:
+            return
+        k = self.index()
+        if what.startswith("next"):
+            k = min(k + 1, len(self._labels) - 1)
+        elif what.startswith("◀"):
+            k = max(k - 1, 0)
+        else:
+            k = max(k, 0)
+            if self.event_dd.value == self._labels[k]:
+                self.open_selected()
+                return
+        self.event_dd.value = self._labels[k]  # its callback opens it
+
+    def open_selected(self) -> None:
+        k = self.index()
+        if k < 0:
+            return
+        e = self.shown[k]
+        s = self.s
+        label = next((lb for lb, u in s.shared.scenes.items() if u == e["uri"]), e["uri"])
+        who = f", agent **{e['agent']}**" if e["agent"] >= 0 else ""
+        self.detail_md.content = (
+            f"**{e['metric'].replace('_', ' ')}** under `{e['policy']}` in {e['scene']} "
+            f"({e['family']}): frames {e['start']}–{e['end']}{who}, value {e['value']:.2f}"
+        )
+        s.open_at(label, e["mode"], e["policy"], e["start"], e["agent"])
+
+
 class EventsPanel(Panel):
     """The run's metric events; a click jumps to the event's first frame and selects its agent."""
 
@@ -1522,9 +1650,11 @@ def serve(
     block: bool = True,
     out_dir: Path = Path("recordings"),
     start: Start = Start(),
+    triage: list[dict] | None = None,
 ) -> DebuggerApp:
     """Start the debugger on host:port (viser moves to the next free port); each tab that
-    connects gets its own session on the first scene (at `start`'s frame and policy)."""
+    connects gets its own session on the first scene (at `start`'s frame and policy); with
+    `triage` (`triage_events` of an evaluation) a Triage tab walks through its events."""
     from core.planner import Planner
 
     base = (
@@ -1541,7 +1671,12 @@ def serve(
                 cache[policy] = base.with_policy(policy)
             return cache[policy]
 
-    shared = Shared(scenes, planner_for, checkpoint or "pretrained", out_dir, start)
+    if triage is not None:  # every scene an event names can be opened
+        scenes = dict(scenes)
+        for e in triage:
+            if e["uri"] not in scenes.values():
+                scenes[e["uri"]] = e["uri"]
+    shared = Shared(scenes, planner_for, checkpoint or "pretrained", out_dir, start, triage)
     server = viser.ViserServer(host=host, port=port, label="spn-viz", verbose=False)
     app = DebuggerApp(server, shared)
     print(f"spn-viz debugger: http://{host}:{server.get_port()}", flush=True)

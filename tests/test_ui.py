@@ -314,8 +314,10 @@ def test_serve_opens_a_scene_at_a_frame_under_a_policy(browser, tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
-        line = proc.stdout.readline()
-        assert f"http://127.0.0.1:{port}" in line, line
+        lines = []
+        while not any(f"spn-viz debugger: http://127.0.0.1:{port}" in ln for ln in lines):
+            lines.append(proc.stdout.readline())
+            assert lines[-1] and len(lines) < 100, lines  # it said where it serves
         page = browser.new_page(viewport=VIEW)
         page.goto(f"http://127.0.0.1:{port}")
         slider = page.get_by_role("slider").first
@@ -329,3 +331,49 @@ def test_serve_opens_a_scene_at_a_frame_under_a_policy(browser, tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+@needs_browser
+def test_triage_opens_the_worst_event_at_its_frame_and_walks_on(browser, tmp_path):
+    """`serve --eval`: the Triage tab lists an evaluation's events; picking the worst
+    contact (or, without contacts, the worst event) opens its scene under its policy at its
+    first frame with its agent selected; "next" opens the next one."""
+    from core.evaluation import read_eval
+    from spn_viz.cli import main
+    from spn_viz.ui import triage_events
+
+    ev_json = tmp_path / "eval.json"
+    args = ["eval", "--scenes", "synth:300000..300008", "--policies", "mincost", "--jobs", "2"]
+    assert main([*args, "--json", str(ev_json)]) == 0
+    events = triage_events(read_eval(ev_json))
+    assert len(events) >= 2
+    a = serve({events[0]["uri"]: events[0]["uri"]}, None, port=8807, block=False, triage=events)
+    try:
+        page, s = open_page(a, browser)
+        tab(page, "Triage")
+        metrics = {e["metric"] for e in events}
+        want = [e for e in events if e["metric"] == "estimated_contacts"] or events
+        if "estimated_contacts" in metrics:
+            page.get_by_role("combobox", name="Metric").click()
+            page.get_by_role("option", name="estimated_contacts", exact=True).click()
+        time.sleep(0.5)
+        first = want[0]
+        page.get_by_role("combobox", name="Event").click()
+        page.get_by_role("option", name=s.triage.label(0, first), exact=True).click()
+
+        def opened(e):
+            st = s.state
+            return (
+                st.run is not None and st.uri == e["uri"] and st.run.policy == e["policy"]
+                and st.frame == e["start"] and st.selected_agent == e["agent"]
+            )  # fmt: skip
+
+        wait_for(lambda: opened(first), 120, "the worst event opened at its frame")
+        slider = page.get_by_role("slider").first
+        wait_for(lambda: slider.get_attribute("aria-valuenow") == str(first["start"]), 30, "slider")
+        if len(want) > 1:
+            page.get_by_role("button", name="next ▶").click()
+            wait_for(lambda: opened(want[1]), 120, "the next event opened")
+        page.close()
+    finally:
+        a.server.stop()
