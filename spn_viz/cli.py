@@ -361,6 +361,13 @@ def _scene_uris(spec: str) -> list[str]:
     return uris
 
 
+def _checkpoint_labels(given: list[str]) -> list[str]:
+    """Short names for checkpoints compared in one table: their file stems (or
+    `pretrained`), numbered where two would read the same."""
+    stems = ["pretrained" if c in (None, "pretrained") else Path(c).stem for c in given]
+    return [s if stems.count(s) == 1 else f"{s}{k}" for k, s in enumerate(stems)]
+
+
 def _checkpoint_arg(checkpoint: str | None) -> str | None:
     if checkpoint in (None, "pretrained"):
         return None
@@ -384,7 +391,14 @@ def eval_cmd(
         str, typer.Option("--policies", help="mincost,mincostcc[:ALPHA],fixed:K,...,log")
     ] = "mincost,mincostcc,log",
     mode: ModeOpt = "closed_loop",
-    checkpoint: CheckpointOpt = None,
+    checkpoint: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--checkpoint",
+            help="pretrained or a .safetensors path; repeat it to compare checkpoints on the "
+            "same scenes in one table",
+        ),
+    ] = None,
     jobs: Annotated[int, typer.Option("--jobs", help="parallel processes")] = 1,
     executor: Annotated[
         str,
@@ -447,14 +461,17 @@ def eval_cmd(
     names = [p.strip() for p in policies.split(",") if p.strip()]
     if not names:
         raise SpnVizError(f"--policies {policies!r}: names no policy")
-    ck = _checkpoint_arg(checkpoint)
-    n_plans = _num_plans(ck)
-    for name in names:
-        if name != LOG:
-            try:
-                parse_policy(name, n_plans)
-            except ValueError as e:
-                raise SpnVizError(f"--policies: {e}") from None
+    given = list(checkpoint or ["pretrained"])
+    cks = [_checkpoint_arg(c) for c in given]
+    labels = _checkpoint_labels(given)
+    for ck in cks:
+        n_plans = _num_plans(ck)
+        for name in names:
+            if name != LOG:
+                try:
+                    parse_policy(name, n_plans)
+                except ValueError as e:
+                    raise SpnVizError(f"--policies: {e}") from None
     from core.fileio import check_writable
     from core.sim import check_runnable
     from core.sources import load_scene
@@ -470,23 +487,41 @@ def eval_cmd(
     uris = _scene_uris(scenes)
     for u in uris[:1]:
         check_runnable(load_scene(u))  # fail early on a bad scene
-    todo = [Job(u, p, mode) for p in names for u in uris]
     if executor not in ("processes", "ray"):
         raise SpnVizError(f"--executor {executor}: unknown (known: processes, ray)")
     if address is not None and executor != "ray":
         raise SpnVizError("--address: only with --executor ray")
-    failures = []
-    with tqdm(total=len(todo), desc="runs", unit="run") as bar:
-        if executor == "ray":
-            from core.evaluation import run_jobs_ray
+    from dataclasses import replace
 
-            results, failures = run_jobs_ray(todo, ck, address, progress=bar.update)
-        else:
-            results, failures = run_jobs(todo, ck, processes=jobs, progress=bar.update)
+    multi = len(cks) > 1
+    results, failures = [], []
+    total = len(uris) * (len([n for n in names if n != LOG]) * len(cks) + (LOG in names))
+    with tqdm(total=total, desc="runs", unit="run") as bar:
+        for i, (ck, label) in enumerate(zip(cks, labels, strict=True)):
+            # log replay does not depend on the checkpoint: once
+            todo = [Job(u, p, mode) for p in names if p != LOG or i == 0 for u in uris]
+            if executor == "ray":
+                from core.evaluation import run_jobs_ray
+
+                res, fail = run_jobs_ray(todo, ck, address, progress=bar.update)
+            else:
+                res, fail = run_jobs(todo, ck, processes=jobs, progress=bar.update)
+            if multi:  # policies named by checkpoint: "new/mincostcc"
+                res = [
+                    (j if j.policy == LOG else replace(j, policy=f"{label}/{j.policy}"), m)
+                    for j, m in res
+                ]
+                fail = [
+                    (j if j.policy == LOG else replace(j, policy=f"{label}/{j.policy}"), w)
+                    for j, w in fail
+                ]
+            results += res
+            failures += fail
     report = aggregate(results, failures)
     report["mode"] = mode
     report["scenes"] = scenes
-    report["checkpoint"] = checkpoint or "pretrained"
+    report["checkpoint"] = given[0] if not multi else None
+    report["checkpoints"] = dict(zip(labels, given, strict=True))
     print(format_table(report))
     for f in report["failed"]:
         print(f"failed: {f['policy']} {f['uri']}: {f['error']}")
@@ -530,7 +565,7 @@ def eval_cmd(
             typer.echo(line, err=True)
         raise typer.Exit(3)
     if report["failed"]:
-        typer.echo(f"error: {len(report['failed'])} of {len(todo)} runs failed", err=True)
+        typer.echo(f"error: {len(report['failed'])} of {total} runs failed", err=True)
         raise typer.Exit(4)
 
 

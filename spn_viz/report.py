@@ -126,10 +126,17 @@ def worst_events(report: dict, per_metric: int = WORST_PER_METRIC) -> list[dict]
     return out
 
 
-def debugger_command(ev: dict, checkpoint: str | None = None) -> str:
-    """The command that opens `ev` in the debugger at its first frame."""
+def debugger_command(
+    ev: dict, checkpoint: str | None = None, checkpoints: dict | None = None
+) -> str:
+    """The command that opens `ev` in the debugger at its first frame (a policy named
+    `label/policy` comes from the checkpoint `checkpoints[label]` of a comparison)."""
+    policy = ev["policy"]
+    if "/" in policy and checkpoints:
+        label, policy = policy.split("/", 1)
+        checkpoint = checkpoints.get(label, checkpoint)
     cmd = ["spn-viz", "serve", "--scene", ev["uri"], "--frame", str(ev["start"])]
-    cmd += ["--policy", ev["policy"]]
+    cmd += ["--policy", policy]
     if checkpoint and checkpoint != "pretrained":
         cmd += ["--checkpoint", checkpoint]
     return shlex.join(cmd)
@@ -264,7 +271,7 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
     parts.append(
         f"<h1>{html.escape(title)}</h1><p class='muted'>scenes <code>"
         f"{html.escape(str(report.get('scenes', '')))}</code>, mode {html.escape(str(report.get('mode', '')))}, "
-        f"checkpoint {html.escape(str(report.get('checkpoint', 'pretrained')))}, up to {miles:.1f} miles a "
+        f"checkpoint {html.escape(', '.join(f'{k}: {v}' for k, v in (report.get('checkpoints') or {'': report.get('checkpoint', 'pretrained')}).items()))}, up to {miles:.1f} miles a "
         "policy; events per 1,000 miles with exact (Garwood) 95 % intervals and raw counts; one event "
         "per metric per scene at most.</p>"
     )
@@ -289,7 +296,7 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
             f"<div class='card'>{fig_html(event_picture(ev))}<b>{_label(ev['metric'])}</b> · "
             f"{html.escape(ev['policy'])}<br>{html.escape(ev['scene'])}<br>"
             f"frames {ev['start']}–{ev['end']}{', agent ' + agent if agent else ''}, value "
-            f"{ev['value']:.2f}<br><code>{html.escape(debugger_command(ev, report.get('checkpoint')))}"
+            f"{ev['value']:.2f}<br><code>{html.escape(debugger_command(ev, report.get('checkpoint'), report.get('checkpoints')))}"
             "</code></div>"
         )
     parts.append(

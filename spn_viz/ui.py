@@ -966,7 +966,7 @@ def triage_events(report: dict) -> list[dict]:
     out = []
     order = {m: i for i, m in enumerate(EVENT_METRICS)}
     for name, e in report["policies"].items():
-        if name == LOG:
+        if name == LOG or "/" in name:  # a checkpoint comparison's: not this server's model
             continue
         for sc in e.get("scenes", []):
             for ev in sc["events"]:

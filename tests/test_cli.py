@@ -281,3 +281,35 @@ def test_ray_executor_gives_the_process_executors_json(tmp_path, capsys):
     args[-1] = "processes"
     assert main([*args, "--json", str(tmp_path / "g.json")]) == 4
     assert json.loads((tmp_path / "g.json").read_text()) == f
+
+
+def test_eval_compares_checkpoints_on_the_same_scenes(tmp_path, capsys):
+    import shutil
+
+    from core.checkpoint import PRETRAINED
+
+    twin = tmp_path / "twin.safetensors"
+    shutil.copy(PRETRAINED, twin)
+    args = ["eval", "--scenes", "synth:300002..300004", "--policies", "mincostcc,log"]
+    args += [
+        "--checkpoint",
+        "pretrained",
+        "--checkpoint",
+        str(twin),
+        "--json",
+        str(tmp_path / "c.json"),
+    ]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "pretrained/mincostcc" in printed and "twin/mincostcc" in printed
+    rep = json.loads((tmp_path / "c.json").read_text())
+    assert set(rep["policies"]) == {"pretrained/mincostcc", "twin/mincostcc", "log"}
+    assert rep["checkpoints"] == {"pretrained": "pretrained", "twin": str(twin)}
+    a, b = rep["policies"]["pretrained/mincostcc"], rep["policies"]["twin/mincostcc"]
+    assert a["scenes"] == b["scenes"]  # the same weights: the same runs
+    from spn_viz.report import debugger_command
+
+    ev = {"uri": "synth:1", "start": 40, "policy": "twin/mincostcc"}
+    assert debugger_command(ev, None, rep["checkpoints"]).endswith(
+        f"--policy mincostcc --checkpoint {twin}"
+    )
