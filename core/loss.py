@@ -19,6 +19,10 @@ class LossConfig:
     alpha: float = 10.0  # weight of the agent loss
     jerk_scale: float = 10.0  # m/s^3: L_reg = mean_t (j / jerk_scale)^2 + (k / curvature_scale)^2
     curvature_scale: float = 0.1  # 1/m
+    # relaxed winner-takes-all (Rupprecht et al. 2017) for the SDV's plans: the winner's
+    # imitation weighs 1 - relax and every plan's relax / N, so an expert that never wins
+    # still drifts towards the data until it does (0: the paper's hard WTA)
+    relax_sdv: float = 0.0
 
     @property
     def mu_sdv(self) -> float:  # mu = lambda, as DETR
@@ -47,6 +51,8 @@ def safepathnet_loss(out: dict, batch: dict, cfg: LossConfig) -> dict[str, torch
     probs = logp.exp()
     win = match(il, probs, cfg.lambda_sdv)  # (B,)
     il_win = il.gather(1, win[:, None])[:, 0]
+    if cfg.relax_sdv > 0:
+        il_win = (1 - cfg.relax_sdv) * il_win + cfg.relax_sdv * il.mean(-1)
     nll = -logp.gather(1, win[:, None])[:, 0]
     has = batch["sdv_target_mask"].any(-1).to(il.dtype)
     n = has.sum().clamp(min=1)

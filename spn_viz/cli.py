@@ -207,6 +207,14 @@ def train_cmd(
         float,
         typer.Option("--accel-probability", help="fraction of samples with acceleration noise"),
     ] = 1.0,
+    relax_wta: Annotated[
+        float,
+        typer.Option(
+            "--relax-wta",
+            help="relaxed winner-takes-all for the plans: every plan's imitation weighs "
+            "this much in all (0: the paper's hard WTA)",
+        ),
+    ] = 0.0,
     dagger: Annotated[
         str | None,
         typer.Option(
@@ -241,6 +249,7 @@ def train_cmd(
     for name, v in (
         ("--perturb-probability", perturb_probability),
         ("--accel-probability", accel_probability),
+        ("--relax-wta", relax_wta),
     ):
         if not (math.isfinite(v) and 0 <= v <= 1):
             raise SpnVizError(f"{name} {v}: must be a finite number in [0, 1]")
@@ -251,6 +260,7 @@ def train_cmd(
         raise SpnVizError(f"--config {config}: {e}") from None
     from dataclasses import replace
 
+    from core.loss import LossConfig
     from core.training import PerturbConfig
 
     if init is not None:
@@ -283,6 +293,7 @@ def train_cmd(
         seed=seed,
         perturb=perturb,
         dagger=None if states is None else str(states),
+        loss=replace(LossConfig(), relax_sdv=relax_wta),
     )
     train(cfg, out, resume=not fresh)
 

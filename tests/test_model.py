@@ -124,6 +124,10 @@ def test_loss_on_a_hand_computed_case():
     assert float(res["agent"]) == pytest.approx(agent, rel=1e-6)
     assert float(res["loss"]) == pytest.approx(sdv + 10 * agent, rel=1e-6)
     assert res["winner"].tolist() == [0] and res["winner_by_il"].tolist() == [0]
+    # relaxed WTA: the winner's imitation weighs 1 - r, every plan's r / N
+    relaxed = safepathnet_loss(out, batch, LossConfig(relax_sdv=0.5))
+    il = 0.5 * 0.25 + 0.5 * (0.25 + 1.75) / 2
+    assert float(relaxed["sdv"]) == pytest.approx(il - math.log(0.25), rel=1e-6)
 
 
 def _feats(s, frame):
