@@ -162,8 +162,10 @@ def load_model(
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: bad config in metadata ({e})") from None
     if config is not None and config != cfg:
+        a, b = cfg.to_dict(), config.to_dict()
+        diff = ", ".join(f"{k} {a[k]!r} here, {b[k]!r} wanted" for k in a if a[k] != b[k])
         raise CheckpointError(
-            f"{path}: config {cfg.name!r} does not match the requested {config.name!r}"
+            f"{path}: config {cfg.name!r} does not match the requested {config.name!r} ({diff})"
         )
     # the config is bounded; check it against the tensors on the meta device (no memory)
     # before anything is allocated for real

@@ -562,7 +562,7 @@ CASES.update(
             "1..65535",
         ),
         # usage errors
-        "missing option": (lambda t: ["record"], "Missing option '--scene'"),
+        "missing option": (lambda t: ["record"], "give --scene URI or --scenes LIST"),
         "unknown option": (lambda t: ["scenes", "inspect", "synth:1", "--bogus"], "No such option"),
         # checkpoints
         "checkpoint heads=0": (
