@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -35,6 +36,18 @@ def open_loop(checkpoint: str) -> dict:
     cfg = TrainConfig(features=feats)
     samples = build_samples(range(*OPEN_SEEDS), cfg, None)
     m = evaluate(model, samples)
+    # the same seeds as training sees them: perturbed (the default recipe's perturbations)
+    from core.training import PerturbConfig
+
+    pert = evaluate(
+        model,
+        build_samples(
+            range(*OPEN_SEEDS),
+            TrainConfig(features=feats, perturb=PerturbConfig()),
+            np.random.default_rng(0),
+        ),
+    )
+    m["perturbed_winner_share"] = pert["winner_share"]
     m["top_vs_cv"] = m["sdv_top_ade_3s"] / m["sdv_cv_ade_3s"]
     m["sdv_min_vs_cv"] = m["sdv_min_ade_3s"] / m["sdv_cv_ade_3s"]
     m["agent_min_vs_cv"] = m["agent_min_ade_3s"] / m["agent_cv_ade_3s"]
@@ -127,7 +140,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--skip-closed", action="store_true")
     args = ap.parse_args()
-    torch.set_num_threads(2)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     out = {"checkpoint": args.checkpoint}
     ol = out["open_loop"] = open_loop(args.checkpoint)
     print(f"open loop on synth:{OPEN_SEEDS[0]}..{OPEN_SEEDS[1]} ({ol['samples']} samples):")
@@ -145,6 +158,8 @@ def main() -> None:
     )
     w = ol["winner_share"]
     print(f"  WTA winner share per expert {w} (bar: each >= 0.02): {_bar(min(w) >= 0.02)}")
+    wp = ol["perturbed_winner_share"]
+    print(f"  ... on the same seeds perturbed as in training {wp}: {_bar(min(wp) >= 0.02)}")
     print(f"  mean p per expert {ol['mean_plan_prob']}")
     ol["parked_truck_lateral_spread_3s_m"] = lateral_spread(args.checkpoint)
     print(

@@ -74,15 +74,29 @@ def test_permuting_scene_agents_gives_the_same_predictions_by_id(planner):
 
 
 def test_learned_behaviour_on_unseen_seeds(planner):
-    """The issue's bar: minADE@3s <= 0.5 x constant velocity (SDV, 10 plans), <= 0.6 x (agents,
-    5 modes), the top plan beats constant velocity, and plans spread >= 3 m when moving."""
+    """The bars of the learned-behaviour issue, open loop on seeds training never saw:
+    minADE@3s <= 0.3 x constant velocity (SDV, 10 plans) and <= 0.5 x (agents, 5 modes), the
+    most probable plan's ADE <= 0.6 x, probabilities that carry information (mean p_max >=
+    0.25), and plans that still spread >= 3 m when moving."""
     cfg = TrainConfig(features=planner.features)
     samples = build_samples(range(*HELD_OUT), cfg, None)
     m = evaluate(planner.model, samples)
-    assert m["sdv_min_ade_3s"] <= 0.5 * m["sdv_cv_ade_3s"], m
-    assert m["agent_min_ade_3s"] <= 0.6 * m["agent_cv_ade_3s"], m
-    assert m["sdv_top_ade_3s"] < m["sdv_cv_ade_3s"], m
+    assert m["sdv_min_ade_3s"] <= 0.3 * m["sdv_cv_ade_3s"], m
+    assert m["agent_min_ade_3s"] <= 0.5 * m["agent_cv_ade_3s"], m
+    assert m["sdv_top_ade_3s"] <= 0.6 * m["sdv_cv_ade_3s"], m
+    assert m["plan_p_max"] >= 0.25, m
     assert m["sdv_endpoint_spread_m"] >= 3.0, m
+
+
+def test_plans_stay_within_the_speed_bound_and_hold_still(planner):
+    """Nothing in the decoder let plans reach 74-119 m/s on real scenes; now 40 m/s bounds
+    them, and a plan from standstill never carries a negative acceleration."""
+    s = scene(6, "stop_and_go")
+    preds = planner.plan_frames(s, list(range(10, s.num_frames - 1, 7)))
+    for p in preds:
+        assert p.plans_speed.max() <= 40.0 + 1e-9
+        stopped = p.plans_speed <= 0.0
+        assert (p.plans_accel[stopped] >= -1e-9).all()
 
 
 def test_model_info_json(capsys):

@@ -43,6 +43,8 @@ def test_imports_validate_and_plan(uri, planner, tmp_path):
     assert all(np.isfinite(p.plans_xy).all() and np.isfinite(p.agent_xy).all() for p in preds)
     run = simulate(s, planner, "closed_loop", start=10, end=40)
     assert np.isfinite(run.sdv).all()
+    # plans reached 74-119 m/s here before the decoder bounded speed
+    assert max(p.plans_speed.max() for p in (*preds, *run.predictions)) <= 40.0 + 1e-9
     from spn_viz.recording import record
 
     path = record(run, tmp_path / "real.rrd")
