@@ -33,6 +33,15 @@ def unicycle_rollout(state0, jerk, curvature, dt: float, max_speed: float = MAX_
     """
     xp = _xp(jerk)
     x, y, th, v, a = (state0[..., i] for i in range(5))
+    # where no step reaches a speed bound, the closed form (cumulative sums) is the same
+    # rollout, and much faster than stepping
+    a_t = a[..., None] + xp.cumsum(jerk * dt, -1)
+    v_t = v[..., None] + xp.cumsum(a_t * dt, -1)
+    if not bool(((v_t < 0.0) | (v_t > max_speed)).any()):
+        th_t = th[..., None] + xp.cumsum(curvature * v_t * dt, -1)
+        x_t = x[..., None] + xp.cumsum(v_t * xp.cos(th_t) * dt, -1)
+        y_t = y[..., None] + xp.cumsum(v_t * xp.sin(th_t) * dt, -1)
+        return xp.stack([x_t, y_t, th_t, v_t, a_t], -1)
     if xp is torch:
 
         def clip(u):
