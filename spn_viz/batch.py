@@ -26,25 +26,8 @@ class RecordJob:
     out_dir: str
 
 
-_STATE: dict = {}
-
-
-def _init(checkpoint: str | None) -> None:
-    import torch
-
-    torch.set_num_threads(1)
-    _STATE["checkpoint"] = checkpoint
-
-
-def _planner(policy: str):
-    from core.planner import Planner
-
-    if "base" not in _STATE:
-        ck = _STATE.get("checkpoint")
-        _STATE["base"] = (
-            Planner.from_checkpoint(ck, "mincost") if ck else Planner.from_pretrained("mincost")
-        )
-    return _STATE["base"].with_policy(policy)
+# the worker processes load the checkpoint once, as the evaluation's do
+from core.evaluation import _init, _planner  # noqa: E402
 
 
 def record_one(job: RecordJob) -> dict:
