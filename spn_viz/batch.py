@@ -13,6 +13,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+# worker processes load the checkpoint once, as the evaluation's do
+from core.evaluation import _init, _planner
+
 INDEX_FORMAT = "spn-viz-recordings"
 INDEX_VERSION = 1
 
@@ -24,10 +27,6 @@ class RecordJob:
     mode: str
     experts: bool  # also every FixedExpert(k), closed loop
     out_dir: str
-
-
-# the worker processes load the checkpoint once, as the evaluation's do
-from core.evaluation import _init, _planner  # noqa: E402
 
 
 def record_one(job: RecordJob) -> dict:
