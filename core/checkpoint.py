@@ -197,3 +197,23 @@ def load_model(
     model.load_state_dict(tensors)
     model.eval()
     return model, meta
+
+
+def provenance(path: str | os.PathLike | None) -> dict[str, str]:
+    """What names a checkpoint in a recording or report: its path (`pretrained` for the
+    shipped one), the SHA-256 of the file, its model config and what it was trained on."""
+    import hashlib
+
+    p = PRETRAINED if path in (None, "pretrained") else Path(path)
+    h = hashlib.sha256()
+    with open(p, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    _, meta = read_checkpoint(p)
+    return {
+        "checkpoint": "pretrained" if path in (None, "pretrained") else str(path),
+        "sha256": h.hexdigest(),
+        "config": str((meta.get("config") or {}).get("name", "?")),
+        "epoch": str(meta.get("epoch", "?")),
+        "trained_on": str(meta.get("trained_on", "?")),
+    }

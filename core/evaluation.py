@@ -56,6 +56,7 @@ def _init(checkpoint: str | None) -> None:
     import torch
 
     torch.set_num_threads(1)
+    _PLANNER.clear()  # a planner of another checkpoint, loaded earlier in this process, goes
     _PLANNER["checkpoint"] = checkpoint
 
 

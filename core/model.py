@@ -113,6 +113,12 @@ CONFIGS = {
     "paper-n1": ModelConfig(name="paper-n1", num_plans=1),
     "paper-m1": ModelConfig(name="paper-m1", num_modes=1),
 }
+# Table 2's ablations at `small` size (the studies train these: `core.study`)
+CONFIGS["small-no-prob"] = dataclasses.replace(
+    CONFIGS["small"], name="small-no-prob", prob_head=False
+)
+CONFIGS["small-n1"] = dataclasses.replace(CONFIGS["small"], name="small-n1", num_plans=1)
+CONFIGS["small-m1"] = dataclasses.replace(CONFIGS["small"], name="small-m1", num_modes=1)
 
 
 def get_config(name: str) -> ModelConfig:

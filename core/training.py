@@ -76,6 +76,7 @@ class TrainConfig:
     # DAgger-style recovery: SDV states a planner reached in closed loop on training scenes
     # (`rollout_states`), labelled with the log's future, added to every epoch's samples
     dagger: str | None = None  # an .npz written by `rollout_states`
+    val_every: int = 1  # validate every this many epochs (and after the last)
 
 
 def sample_frames(scene: Scene, stride: int, history: int = 10) -> list[int]:
@@ -512,7 +513,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
             "winner_changed_by_prob": round(changed / seen, 4),
         }
         if rank == 0:
-            metrics = evaluate(model, val, loss_cfg=cfg.loss)
+            due = (epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs
+            metrics = evaluate(model, val, loss_cfg=cfg.loss) if due else {}
             history.append(
                 {
                     "epoch": epoch + 1,

@@ -14,7 +14,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 # worker processes load the checkpoint once, as the evaluation's do
-from core.evaluation import _init, _planner
+from core.evaluation import _PLANNER, _init, _planner
 
 INDEX_FORMAT = "spn-viz-recordings"
 INDEX_VERSION = 1
@@ -27,6 +27,15 @@ class RecordJob:
     mode: str
     experts: bool  # also every FixedExpert(k), closed loop
     out_dir: str
+
+
+def _provenance() -> dict[str, str]:
+    """This process's checkpoint as the recordings name it (hashed once per process)."""
+    from core.checkpoint import provenance
+
+    if "provenance" not in _PLANNER:
+        _PLANNER["provenance"] = provenance(_PLANNER.get("checkpoint"))
+    return _PLANNER["provenance"]
 
 
 def record_one(job: RecordJob) -> dict:
@@ -55,7 +64,7 @@ def record_one(job: RecordJob) -> dict:
         out = output_file(
             job.out_dir, f"{scene.id}-{job.mode}-{entity_name(job.policy)}{tail}", ".rrd"
         )
-        path = record(run, out, extra)
+        path = record(run, out, extra, checkpoint=_provenance())
         entry.update(
             scene_id=scene.id,
             family=family_of(scene),

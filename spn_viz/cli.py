@@ -298,6 +298,74 @@ def train_cmd(
     train(cfg, out, resume=not fresh)
 
 
+@app.command("study")
+def study_cmd(
+    name: Annotated[str, typer.Argument(help="ablations (Table 2) or scaling (Fig. 3b)")],
+    out: Annotated[
+        Path, typer.Option("--out", help="checkpoints and per-run results (kept for resuming)")
+    ] = Path("runs/studies"),
+    docs: Annotated[
+        Path, typer.Option("--docs", help="where <study>.md, .png and .json go")
+    ] = Path("docs/studies"),
+    seeds: Annotated[int, typer.Option("--seeds", help="training seeds per variant")] = 1,
+    jobs: Annotated[int, typer.Option("--jobs", help="processes for the closed loop")] = 2,
+    train_scenes: Annotated[
+        str | None, typer.Option("--train-scenes", help="synth:A..B (100 % of the data)")
+    ] = None,
+    epochs: Annotated[
+        int | None, typer.Option("--epochs", help="epochs at 100 % of the data")
+    ] = None,
+    eval_scenes: Annotated[
+        str | None, typer.Option("--eval-scenes", help="synth:A..B for the closed loop")
+    ] = None,
+    open_loop_scenes: Annotated[
+        str | None, typer.Option("--open-loop-scenes", help="synth:A..B for the open loop")
+    ] = None,
+) -> None:
+    """Train and evaluate a study's variants with one reduced recipe (a rerun skips what is
+    done), then write docs/studies/<study>.md with its tables, plot and raw JSON."""
+    import shlex
+    from dataclasses import replace
+
+    from core.fileio import output_dir
+    from core.limits import MAX_JOBS
+    from core.study import STUDIES, Recipe, run_study
+    from spn_viz.studies import write_docs
+
+    if name not in STUDIES:
+        raise SpnVizError(f"study {name!r}: unknown (known: {', '.join(STUDIES)})")
+    if not 1 <= seeds <= 10:
+        raise SpnVizError(f"--seeds {seeds}: must be in 1..10")
+    if not 1 <= jobs <= MAX_JOBS:
+        raise SpnVizError(f"--jobs {jobs}: must be in 1..{MAX_JOBS}")
+    if epochs is not None and not 1 <= epochs <= 1000:
+        raise SpnVizError(f"--epochs {epochs}: must be in 1..1000")
+    def scenes_of(option: str, spec: str | None) -> tuple[int, int] | None:
+        try:
+            return None if spec is None else parse_synth_range(spec)
+        except SceneError as e:
+            raise SpnVizError(f"{option} {spec}: {e}") from None
+
+    changes = {
+        "train_scenes": scenes_of("--train-scenes", train_scenes),
+        "eval_scenes": scenes_of("--eval-scenes", eval_scenes),
+        "open_loop_scenes": scenes_of("--open-loop-scenes", open_loop_scenes),
+        "epochs": epochs,
+    }
+    recipe = replace(Recipe(), **{k: v for k, v in changes.items() if v is not None})
+    output_dir(out)
+    output_dir(docs)
+    result = run_study(name, out, recipe, seeds=seeds, jobs=jobs, log=typer.echo)
+    rng = "synth:{0}..{1}".format  # the exact command, every recipe value spelled out
+    args = ["study", name, "--out", str(out), "--docs", str(docs), "--seeds", str(seeds),
+            "--train-scenes", rng(*recipe.train_scenes), "--epochs", str(recipe.epochs),
+            "--eval-scenes", rng(*recipe.eval_scenes),
+            "--open-loop-scenes", rng(*recipe.open_loop_scenes)]  # fmt: skip
+    command = "spn-viz " + " ".join(shlex.quote(a) for a in args)
+    for path in write_docs(result, docs, command):
+        print(f"wrote {path}")
+
+
 def _dagger_states(checkpoint: str, seeds: tuple[int, int], out: Path, fresh: bool) -> Path:
     """`out`/dagger_states.npz: the closed-loop states of `checkpoint` on `seeds` (kept
     across resumes unless --fresh)."""
@@ -698,7 +766,9 @@ def record_cmd(
     if out is None:
         tail = "-experts" if extra else ""
         out = output_file("recordings", f"{sc.id}-{mode}-{entity_name(policy)}{tail}", ".rrd")
-    path = record(run, out, extra)
+    from core.checkpoint import provenance
+
+    path = record(run, out, extra, checkpoint=provenance(checkpoint))
     print(
         f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {len(run.frames)} frames, "
         f"{len(run.events)} events)"
@@ -816,6 +886,13 @@ def serve_cmd(
         Path | None,
         typer.Option("--eval", help="an eval JSON: a Triage tab walks through its events"),
     ] = None,
+    ghost_checkpoint: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--ghost-checkpoint",
+            help="another checkpoint (or pretrained) the Compare ghost can drive (repeatable)",
+        ),
+    ] = None,
 ) -> None:
     """Serve the web debugger."""
     from core.sources import load_scene
@@ -842,6 +919,10 @@ def serve_cmd(
             f"--frame {frame}: {loaded[0].id} has frames 0..{loaded[0].num_frames - 1}"
         )
     ck = _checkpoint_arg(checkpoint)
+    ghosts = None
+    if ghost_checkpoint:
+        labels = _checkpoint_labels([checkpoint or "pretrained", *ghost_checkpoint])[1:]
+        ghosts = {lb: _checkpoint_arg(c) for lb, c in zip(labels, ghost_checkpoint, strict=True)}
     if policy is not None:
         from core.policy import parse_policy
 
@@ -853,8 +934,9 @@ def serve_cmd(
 
     output_dir(out_dir)
     serve(
-        scenes, ck, host=host, port=port, out_dir=out_dir, start=Start(frame, policy), triage=triage
-    )
+        scenes, ck, host=host, port=port, out_dir=out_dir, start=Start(frame, policy),
+        triage=triage, ghosts=ghosts,
+    )  # fmt: skip
 
 
 @app.command("demo")

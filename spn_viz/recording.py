@@ -403,8 +403,11 @@ def record(
     path: str | Path,
     extra_runs: dict[str, Run] | None = None,
     application_id: str = "spn_viz",
+    checkpoint: dict[str, str] | None = None,
 ) -> Path:
-    """Write `run` (and `extra_runs` under /runs/<name>) to a .rrd file at `path`, atomically."""
+    """Write `run` (and `extra_runs` under /runs/<name>) to a .rrd file at `path`, atomically.
+    `checkpoint` (`core.checkpoint.provenance`) names the weights in the recording's
+    properties (the viewer's recording panel), beside the scene, mode and policy."""
     extra_runs = extra_runs or {}
     path = Path(path)
     origin = run.sdv[0, :2].copy()
@@ -414,6 +417,10 @@ def record(
             application_id, recording_id=f"{run.scene.id}-{run.mode}-{run.policy}"
         )
         rec.save(str(tmp), default_blueprint=blueprint(list(extra_runs)))
+        rec.send_recording_name(f"{run.scene.id} {run.mode} {run.policy}")
+        props = {"scene": run.scene.id, "source": run.scene.source, "mode": run.mode,
+                 "policy": run.policy, **(checkpoint or {})}  # fmt: skip
+        rec.send_property("spn_viz", rr.AnyValues(**props))
         rec.log(
             "/world",
             rr.AnnotationContext(
@@ -431,6 +438,12 @@ def record(
                 f"scene {run.scene.id} ({run.scene.source}), mode {run.mode}, policy {run.policy}, "
                 f"frames {int(run.frames[0])}-{int(run.frames[-1])}; positions relative to "
                 f"({origin[0]:.2f}, {origin[1]:.2f}) m"
+                + (
+                    f"; checkpoint {checkpoint['checkpoint']} (config {checkpoint['config']}, "
+                    f"sha256 {checkpoint['sha256'][:12]})"
+                    if checkpoint
+                    else ""
+                )
             ),
             static=True,
         )

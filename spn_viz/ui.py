@@ -151,17 +151,21 @@ class Shared:
     def __init__(
         self,
         scenes: dict[str, str],
-        planner_for: Callable[[str], object],
+        planner_for: Callable[..., object],
         checkpoint_name: str = "pretrained",
         out_dir: Path = Path("recordings"),
         start: Start = Start(),
         triage: list[dict] | None = None,
+        ghosts: tuple[str, ...] = (),
     ):
         self.scenes = scenes
         self.start = start
         self.triage = triage  # an evaluation's events, most severe first (`triage_events`)
+        # planner_for(policy) is the checkpoint's; planner_for(policy, label) another's,
+        # one of `ghosts` (the labels of the checkpoints the Compare ghost can drive)
         self.planner_for = planner_for
         self.checkpoint_name = checkpoint_name
+        self.ghosts = tuple(ghosts)
         self.out_dir = Path(out_dir)
         base = planner_for("mincost")
         self.num_plans = int(base.model.cfg.num_plans)  # the model's, never a literal
@@ -184,8 +188,12 @@ class Shared:
         with self._lock:
             return self._runs.get((uri, self.checkpoint_name, mode, policy))
 
-    def run(self, uri: str, mode: str, policy: str, progress=None) -> Run:
-        key = (uri, self.checkpoint_name, mode, policy)
+    def run(
+        self, uri: str, mode: str, policy: str, progress=None, checkpoint: str | None = None
+    ) -> Run:
+        """The run of `uri` under `mode` and `policy` (cached), driven by this debugger's
+        checkpoint or, given its label, one of the `ghosts`."""
+        key = (uri, checkpoint or self.checkpoint_name, mode, policy)
         while True:
             with self._lock:
                 if key in self._runs:
@@ -197,7 +205,12 @@ class Shared:
             wait.wait()
         try:
             scene = self.scene(uri)
-            run = simulate(scene, self.planner_for(policy), mode, progress=progress)
+            planner = (
+                self.planner_for(policy)
+                if checkpoint is None
+                else self.planner_for(policy, checkpoint)
+            )
+            run = simulate(scene, planner, mode, progress=progress)
             run = dataclasses.replace(run, events=evaluate_run(run).events)
             with self._lock:
                 self._runs[key] = run
@@ -852,8 +865,9 @@ class AgentsPanel(Panel):
         self.floor = g.add_slider(
             "Probability floor", min=0.0, max=1.0, step=0.05, initial_value=0.05
         )
+        ghosts = [f"{c}: {p}" for c in session.shared.ghosts for p in ("MinCost", "MinCostCC")]
         self.compare_dd = g.add_dropdown(
-            "Ghost policy", ("none", "MinCost", "MinCostCC"), initial_value="none"
+            "Ghost", ("none", "MinCost", "MinCostCC", *ghosts), initial_value="none"
         )
         self.compare_md = g.add_markdown("")
         self.diverge_btn = g.add_button("Jump to divergence", visible=False)
@@ -887,9 +901,13 @@ class AgentsPanel(Panel):
             s.redraw()
             return
         alpha = float(s.top.alpha_num.value)
-        policy = "mincost" if choice == "MinCost" else f"mincostcc:{alpha:g}"
+        checkpoint, _, name = choice.rpartition(": ")  # "LABEL: MinCost": another checkpoint's
+        policy = "mincost" if name == "MinCost" else f"mincostcc:{alpha:g}"
         mode = run.mode if run.mode != "open_loop" else "closed_loop"
-        other = s.shared.run(uri, mode, policy)
+        self.compare_md.content = f"running `{choice}` ..."
+        other = s.shared.run(uri, mode, policy, checkpoint=checkpoint or None)
+        if checkpoint:
+            policy = f"{checkpoint}/{policy}"
         with s.lock:
             if gen != s.state.generation:
                 return
@@ -1651,32 +1669,38 @@ def serve(
     out_dir: Path = Path("recordings"),
     start: Start = Start(),
     triage: list[dict] | None = None,
+    ghosts: dict[str, str | None] | None = None,
 ) -> DebuggerApp:
     """Start the debugger on host:port (viser moves to the next free port); each tab that
     connects gets its own session on the first scene (at `start`'s frame and policy); with
-    `triage` (`triage_events` of an evaluation) a Triage tab walks through its events."""
+    `triage` (`triage_events` of an evaluation) a Triage tab walks through its events;
+    `ghosts` ({label: checkpoint path, None the shipped one}) are other checkpoints the
+    Compare ghost can drive."""
     from core.planner import Planner
 
-    base = (
-        Planner.from_checkpoint(checkpoint, "mincost")
-        if checkpoint
-        else Planner.from_pretrained("mincost")
-    )
-    cache: dict[str, Planner] = {}
+    def load(ck: str | None) -> Planner:
+        return Planner.from_checkpoint(ck, "mincost") if ck else Planner.from_pretrained("mincost")
+
+    bases = {None: load(checkpoint)}
+    for label, ck in (ghosts or {}).items():
+        bases[label] = load(ck)
+    cache: dict[tuple, Planner] = {}
     lock = threading.Lock()
 
-    def planner_for(policy: str) -> Planner:
+    def planner_for(policy: str, label: str | None = None) -> Planner:
         with lock:
-            if policy not in cache:
-                cache[policy] = base.with_policy(policy)
-            return cache[policy]
+            if (label, policy) not in cache:
+                cache[label, policy] = bases[label].with_policy(policy)
+            return cache[label, policy]
 
     if triage is not None:  # every scene an event names can be opened
         scenes = dict(scenes)
         for e in triage:
             if e["uri"] not in scenes.values():
                 scenes[e["uri"]] = e["uri"]
-    shared = Shared(scenes, planner_for, checkpoint or "pretrained", out_dir, start, triage)
+    shared = Shared(
+        scenes, planner_for, checkpoint or "pretrained", out_dir, start, triage, tuple(ghosts or {})
+    )
     server = viser.ViserServer(host=host, port=port, label="spn-viz", verbose=False)
     app = DebuggerApp(server, shared)
     print(f"spn-viz debugger: http://{host}:{server.get_port()}", flush=True)

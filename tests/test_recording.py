@@ -183,3 +183,38 @@ def test_ci_recordings():
     assert len(paths) >= 9
     for p in paths:
         assert check_recording(p) > 100, p
+
+
+def _properties(path) -> dict:
+    """The recording's spn_viz properties (/__properties/spn_viz), one value each."""
+    for c in RrdReader(str(path)).stream():
+        if c.entity_path == "/__properties/spn_viz":
+            row = c.to_record_batch().to_pylist()[0]
+            return {k: v[0] for k, v in row.items() if not k.startswith("rerun.")}
+    return {}
+
+
+def test_recordings_name_their_checkpoint(tmp_path):
+    """`record --checkpoint` and `record --scenes` name the weights in the recording's
+    properties: the path given, the file's SHA-256 and its config."""
+    import hashlib
+
+    from core.checkpoint import PRETRAINED
+    from spn_viz.cli import main
+
+    twin = tmp_path / "twin.safetensors"
+    shutil.copy(PRETRAINED, twin)
+    sha = hashlib.sha256(twin.read_bytes()).hexdigest()
+    one = tmp_path / "one.rrd"
+    args = ["record", "--scene", "synth:300001", "--policy", "mincost", "--checkpoint", str(twin)]
+    assert main([*args, "--out", str(one)]) == 0
+    props = _properties(one)
+    assert props["checkpoint"] == str(twin) and props["sha256"] == sha
+    assert props["config"] == "small" and props["policy"] == "mincost"
+    assert props["scene"].startswith("synth-300001")
+    many = tmp_path / "many"
+    assert main(["record", "--scenes", "synth:300001", "--out-dir", str(many)]) == 0
+    (rrd,) = many.glob("*.rrd")
+    props = _properties(rrd)
+    assert props["checkpoint"] == "pretrained"
+    assert props["sha256"] == hashlib.sha256(PRETRAINED.read_bytes()).hexdigest()

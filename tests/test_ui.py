@@ -377,3 +377,47 @@ def test_triage_opens_the_worst_event_at_its_frame_and_walks_on(browser, tmp_pat
         page.close()
     finally:
         a.server.stop()
+
+
+@needs_browser
+def test_compare_ghost_drives_another_checkpoint(browser, tmp_path):
+    """`serve --ghost-checkpoint`: the Agents tab's Ghost dropdown offers the other
+    checkpoint's policies; picking one drives the magenta ghost with that checkpoint's run
+    (not this one's) and names the frame where the two SDVs part, which its button opens."""
+    import torch
+
+    from core.checkpoint import PRETRAINED, load_model, save_checkpoint
+
+    model, meta = load_model(PRETRAINED)
+    with torch.no_grad():  # the same network with its plan probabilities turned upside down
+        model.plan_prob_head[-1].weight.neg_()
+        model.plan_prob_head[-1].bias.neg_()
+    inverse = tmp_path / "inverse.safetensors"
+    save_checkpoint(inverse, model, {k: v for k, v in meta.items() if k != "config"})
+    a = serve({"lead": "synth:2"}, None, port=8808, block=False, ghosts={"inverse": str(inverse)})
+    try:
+        page, s = open_page(a, browser)
+        tab(page, "Agents")
+        page.get_by_role("combobox", name="Ghost").click()
+        page.get_by_role("option", name="inverse: MinCost", exact=True).click()
+        wait_for(lambda: s.state.compare is not None, 120, "the ghost's run")
+        ghost = s.state.compare
+        assert ghost.policy == "mincost"
+        mine = a.shared.run("synth:2", ghost.mode, "mincost")  # this checkpoint's MinCost
+        assert not np.allclose(ghost.sdv, mine.sdv)  # the other weights drove it
+        n = min(len(ghost.frames), len(s.state.run.frames))
+        apart = np.flatnonzero(
+            np.linalg.norm(ghost.sdv[:n, :2] - s.state.run.sdv[:n, :2], axis=-1) > 0.5
+        )
+        assert apart.size, "the inverted checkpoint should part from MinCostCC"
+        frame = int(s.state.run.frames[apart[0]])
+        page.get_by_text(f"inverse/mincost; diverges at frame {frame}").wait_for(timeout=30000)
+        page.get_by_role("button", name=f"Jump to frame {frame}").click()
+        slider = page.get_by_role("slider").first
+        wait_for(
+            lambda: slider.get_attribute("aria-valuenow") == str(frame), 30, "the divergence frame"
+        )
+        page.screenshot(path=str(tmp_path / "ghost.png"))
+        page.close()
+    finally:
+        a.server.stop()
