@@ -340,6 +340,7 @@ def study_cmd(
         raise SpnVizError(f"--jobs {jobs}: must be in 1..{MAX_JOBS}")
     if epochs is not None and not 1 <= epochs <= 1000:
         raise SpnVizError(f"--epochs {epochs}: must be in 1..1000")
+
     def scenes_of(option: str, spec: str | None) -> tuple[int, int] | None:
         try:
             return None if spec is None else parse_synth_range(spec)

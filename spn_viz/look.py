@@ -379,3 +379,12 @@ def st_curves(pred: FramePrediction, start_xy: np.ndarray, dt: float) -> dict[st
     if rows:
         out["agents"], out["agent_ids"] = np.array(rows), np.array(ids, np.int64)
     return out
+
+
+def ghost_offset(sdv: np.ndarray, ghost: np.ndarray) -> tuple[float, float, float]:
+    """Where the compare ghost is, seen from the SDV: (ahead, left) metres of the ghost's
+    centre in the SDV's frame and the ghost's speed minus the SDV's (m/s). `sdv`, `ghost`:
+    (5,) x, y, yaw, v, a as in `Run.sdv`."""
+    d = np.asarray(ghost[:2], float) - np.asarray(sdv[:2], float)
+    c, s = np.cos(sdv[2]), np.sin(sdv[2])
+    return float(c * d[0] + s * d[1]), float(-s * d[0] + c * d[1]), float(ghost[3] - sdv[3])

@@ -448,6 +448,7 @@ class Session:
         self.renderer.render(st, pred)
         self.plans.on_frame(st, pred)
         self.inspect.on_frame(st, pred)
+        self.agents.on_frame(st, pred)
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
         self.rendered = (st.frame, time.perf_counter())
         return self.last_update_ms
@@ -870,6 +871,7 @@ class AgentsPanel(Panel):
             "Ghost", ("none", "MinCost", "MinCostCC", *ghosts), initial_value="none"
         )
         self.compare_md = g.add_markdown("")
+        self.ghost_now_md = g.add_markdown("")
         self.diverge_btn = g.add_button("Jump to divergence", visible=False)
         self.whatif_dd = g.add_dropdown("What-if: drag", ("off", "SDV"), initial_value="off")
         self.whatif_reset = g.add_button("Reset what-if", icon=viser.Icon.REFRESH)
@@ -883,6 +885,24 @@ class AgentsPanel(Panel):
         )
         self.whatif_dd.on_update(lambda _: self.s.renderer.place_gizmo(self.whatif_dd.value))
         self.whatif_reset.on_click(lambda _: self.reset())
+
+    def on_frame(self, st: State, pred: FramePrediction) -> None:
+        """Where the ghost is at this frame, seen from the SDV, and the plan it took."""
+        ghost = st.compare
+        if ghost is None or st.whatif is not None:
+            text = ""
+        else:
+            i = min(st.index(), len(ghost.frames) - 1)
+            ahead, left, dv = look.ghost_offset(st.run.sdv[st.index()], ghost.sdv[i])
+            gp = ghost.predictions[i]
+            text = (
+                f"frame {st.frame}: ghost {abs(ahead):.1f} m {'ahead' if ahead >= 0 else 'behind'}, "
+                f"{abs(left):.1f} m {'left' if left >= 0 else 'right'}, {dv:+.1f} m/s; "
+                f"it takes plan {gp.selected} (p={gp.plan_probs[gp.selected]:.2f}), "
+                f"this run's plan {pred.selected} (p={pred.plan_probs[pred.selected]:.2f})"
+            )
+        if self.ghost_now_md.content != text:
+            self.ghost_now_md.content = text
 
     def on_run(self, run: Run, seconds: float) -> None:
         ids = run.scene.agents.ids[run.agents_valid.any(1)]
@@ -1374,6 +1394,16 @@ class Renderer:
         )
         if len(cue_seg):
             cue_seg[..., 2] = np.tile(hz + 0.02, 2)[:, None]
+        # the compare ghost's chosen plan at this frame (magenta), beside this run's
+        ghost_seg = np.zeros((0, 2, 3), np.float32)
+        if st.compare is not None and st.whatif is None and st.compare.predictions:
+            gp = st.compare.predictions[min(idx, len(st.compare.predictions) - 1)]
+            line = np.r_[st.compare.sdv[min(idx, len(st.compare.frames) - 1)][None, :2],
+                         gp.plans_xy[gp.selected]]  # fmt: skip
+            ghost_seg = _segments(self.to_scene(line)[None], 0.1)
+        ghost_col = np.broadcast_to(
+            np.array(look.ROLE_RGB["compare_ghost"], np.uint8), (len(ghost_seg), 2, 3)
+        )
         # labels: colliding agents, the selected agent, this frame's event agents
         important = {c.agent_id: "collides" for c in hits}
         if st.selected_agent >= 0:
@@ -1405,7 +1435,12 @@ class Renderer:
                 np.uint8,
             )
             put(self.hit_points, "points", np.c_[hit_xy, np.full(len(hits), 0.5)], np.float32)
-            put(self.overlays, "colors", np.concatenate([ring_col, out_col, cue_col]), np.uint8)
+            put(
+                self.overlays,
+                "colors",
+                np.concatenate([ring_col, out_col, cue_col, ghost_col]),
+                np.uint8,
+            )
             put(self.predictions, "colors", pr_col, np.uint8)
             put(
                 self.lights,
@@ -1417,7 +1452,12 @@ class Renderer:
             put(self.selected_under, "points", sel_seg, np.float32)
             put(self.selected, "points", sel_seg, np.float32)
             put(self.dots, "points", dots, np.float32)
-            put(self.overlays, "points", np.concatenate([rings, out_seg, cue_seg]), np.float32)
+            put(
+                self.overlays,
+                "points",
+                np.concatenate([rings, out_seg, cue_seg, ghost_seg]),
+                np.float32,
+            )
             put(self.predictions, "points", pr_seg, np.float32)
             put(self.lights, "points", bar_seg, np.float32)
             self._labels(important, agent_boxes, ids)

@@ -112,3 +112,14 @@ def test_quaternions_agree_between_orders():
     w, x = look.quat_wxyz(yaw), look.quat_xyzw(yaw)
     np.testing.assert_allclose(w[:, [1, 2, 3, 0]], x)
     np.testing.assert_allclose(2 * np.arctan2(w[:, 3], w[:, 0]), yaw, atol=1e-6)
+
+
+def test_ghost_offset_is_in_the_sdvs_frame():
+    # the SDV at the origin heading north (+y); the ghost 10 m north and 2 m west: ahead, left
+    sdv = np.array([0.0, 0.0, np.pi / 2, 8.0, 0.0])
+    ghost = np.array([-2.0, 10.0, np.pi / 2, 11.0, 0.0])
+    ahead, left, dv = look.ghost_offset(sdv, ghost)
+    assert (ahead, left, dv) == pytest.approx((10.0, 2.0, 3.0))
+    # swapped: behind and to the right, slower
+    ahead, left, dv = look.ghost_offset(ghost, sdv)
+    assert (ahead, left, dv) == pytest.approx((-10.0, -2.0, -3.0))

@@ -417,7 +417,7 @@ def test_compare_ghost_drives_another_checkpoint(browser, tmp_path):
         wait_for(
             lambda: slider.get_attribute("aria-valuenow") == str(frame), 30, "the divergence frame"
         )
-        page.screenshot(path=str(tmp_path / "ghost.png"))
+        page.get_by_text(f"frame {frame}: ghost ").wait_for(timeout=30000)  # where it is now
         page.close()
     finally:
         a.server.stop()
