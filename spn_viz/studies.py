@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 
 from core.fileio import atomic_path
+from core.policy import DEFAULT_ALPHA
 from core.study import PAPER, rate_p_value
 
 CONTACTS = "estimated_contacts"
@@ -261,7 +262,7 @@ def markdown(result: dict, command: str, png: str, raw: str) -> str:
         "second stage), so these are weaker than `spn_small`.",
         f"- Closed loop: `synth:{ev[0]}..{ev[1]}` ({ev[1] - ev[0]} scenes no variant trained "
         f"on), log-replay agents, policies {', '.join(POLICY_LABEL.get(p, p) for p in pols)} "
-        f"(α 0.05); log replay on the same scenes: {log_e[CONTACTS]['per_1k_miles']:.0f} "
+        f"(α {DEFAULT_ALPHA:g}); log replay on the same scenes: {log_e[CONTACTS]['per_1k_miles']:.0f} "
         f"estimated contacts /1k mi over {log_e['miles']:.1f} miles.",
         f"- Open loop: `synth:{ol[0]}..{ol[1]}`, every 0.5 s, unperturbed: minADE@3s of the "
         "plans and of the agents' modes, and the ADE@3s of the plan MinCost picks (the most "
