@@ -14,6 +14,7 @@ from core.study import PAPER, rate_p_value
 CONTACTS = "estimated_contacts"
 POLICY_LABEL = {"mincost": "MinCost", "mincostcc": "MinCostCC"}
 SIGNIFICANCE = 0.05
+SLOW_PROGRESS = 0.7  # below this share of the log's distance a run's rates say little
 
 
 def _rate(e: dict) -> str:
@@ -100,10 +101,13 @@ def findings(result: dict) -> list[str]:
                 "No probability head → lower SDV minADE@3s (paper: 0.081 vs 0.157: without "
                 "the likelihood term the experts specialise freely): "
                 f"{'**holds**' if a < b else '**does not hold here**'} ({a:.3f} vs {b:.3f} m). "
-                "But the plan it drives (its first: all are equally probable) is worse than "
-                f"the full model's most probable plan: ADE@3s {ta:.3f} vs {tb:.3f} m "
-                f"({'so it is' if ta > tb else 'yet here it is not'} the planner that cannot "
-                "tell the good plan)."
+                "The plan it drives (its first: all are equally probable) against the full "
+                f"model's most probable plan: ADE@3s {ta:.3f} vs {tb:.3f} m"
+                + (
+                    ": without its head the planner cannot tell its good plans from its bad."
+                    if ta > tb
+                    else ": here its first plan happens to be no worse."
+                )
             )
         if "n1" in vs:
             n1 = vs["n1"]
@@ -154,6 +158,21 @@ def findings(result: dict) -> list[str]:
             f"({', '.join(f'{s:.3f}' for s in seq)} m), agents "
             f"{'**holds**' if aseq[-1] < aseq[0] else '**does not hold here**'} "
             f"({', '.join(f'{s:.3f}' for s in aseq)} m), from 10 % to 100 %."
+        )
+    slow = [
+        (v["variant"], v["closed_loop"][p]["progress"], POLICY_LABEL.get(p, p))
+        for v in result["variants"]
+        for p in pols
+        if (v["closed_loop"][p].get("progress") or 0) < SLOW_PROGRESS
+    ]
+    if slow:
+        out.append(
+            "Read contacts with progress: "
+            + ", ".join(
+                f"{k} under {name} covers {pr:.2f} of the log's distance" for k, pr, name in slow
+            )
+            + "; a planner that barely moves meets few agents, so a low contact rate there "
+            "is passiveness, not safety (the table's passiveness column)."
         )
     return out
 
@@ -276,16 +295,19 @@ def markdown(result: dict, command: str, png: str, raw: str) -> str:
         "",
         "| variant | seeds | "
         + " | ".join(f"contacts /1k mi, {POLICY_LABEL.get(p, p)} (95 %)" for p in pols)
-        + " | progress (MinCostCC) | SDV minADE@3s (m) | picked plan ADE@3s (m) "
+        + f" | progress vs log ({' / '.join(POLICY_LABEL.get(p, p) for p in pols)}) "
+        "| passiveness /1k mi, MinCostCC | SDV minADE@3s (m) | picked plan ADE@3s (m) "
         "| agent minADE@3s (m) | mean p_max |",
-        "|---|---|" + "---|" * len(pols) + "---|---|---|---|---|",
+        "|---|---|" + "---|" * len(pols) + "---|---|---|---|---|---|",
     ]
     for v in result["variants"]:
         cc = v["closed_loop"].get("mincostcc") or v["closed_loop"][pols[-1]]
+        progress = " / ".join(f"{v['closed_loop'][p]['progress']:.2f}" for p in pols)
         lines.append(
             f"| {v['variant']}: {v['label']} | {v['seeds']} | "
             + " | ".join(_rate(v["closed_loop"][p]) for p in pols)
-            + f" | {cc['progress']:.2f} | {_ol(v, 'sdv_min_ade_3s')} | "
+            + f" | {progress} | {cc['passiveness']['per_1k_miles']:.0f} | "
+            f"{_ol(v, 'sdv_min_ade_3s')} | "
             f"{_ol(v, 'sdv_top_ade_3s')} | {_ol(v, 'agent_min_ade_3s')} | "
             f"{_ol(v, 'plan_p_max')} |"
         )
