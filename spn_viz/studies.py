@@ -14,6 +14,7 @@ from core.study import PAPER, rate_p_value
 CONTACTS = "estimated_contacts"
 POLICY_LABEL = {"mincost": "MinCost", "mincostcc": "MinCostCC"}
 SIGNIFICANCE = 0.05
+CLEAR_CHANGE = 0.02  # an open-loop figure that moves less than this share has not moved
 SLOW_PROGRESS = 0.7  # below this share of the log's distance a run's rates say little
 
 
@@ -55,6 +56,15 @@ def _pfmt(p: float) -> str:
     return "p < 0.001" if p < 0.001 else f"p = {p:.3f}"
 
 
+def _trend(seq: list[float]) -> str:
+    """Whether a figure falls from the first variant to the last, by more than
+    `CLEAR_CHANGE` of its value."""
+    change = (seq[-1] - seq[0]) / max(abs(seq[0]), 1e-9)
+    if abs(change) < CLEAR_CHANGE:
+        return f"**no clear change here** ({change:+.0%})"
+    return f"**holds** ({change:+.0%})" if change < 0 else f"**does not hold here** ({change:+.0%})"
+
+
 def findings(result: dict) -> list[str]:
     """One sentence per claim of the paper this study can test, worded from the numbers."""
     vs, out = _by_key(result), []
@@ -74,10 +84,30 @@ def findings(result: dict) -> list[str]:
         ok = all(d == "lower" for _, d, _ in multi)
         same = all(d == "equal" for _, d, _ in multi)
         worst_p = max((p for _, _, p in multi), default=1.0)
+        pooled, verdict_p = "", worst_p
+        if len(multi) > 1:  # every multi-plan variant's runs together
+            both = [v["closed_loop"] for k, _, _, v in cc_lower if k != "n1"]
+            cc = {
+                "miles": sum(b["mincostcc"]["miles"] for b in both),
+                CONTACTS: {"count": sum(b["mincostcc"][CONTACTS]["count"] for b in both)},
+            }
+            mc = {"miles": sum(b["mincost"]["miles"] for b in both),
+                  CONTACTS: {"count": sum(b["mincost"][CONTACTS]["count"] for b in both)}}  # fmt: skip
+            pp = rate_p_value(
+                cc[CONTACTS]["count"], cc["miles"], mc[CONTACTS]["count"], mc["miles"]
+            )
+            rcc = 1000 * cc[CONTACTS]["count"] / max(cc["miles"], 1e-9)
+            rmc = 1000 * mc[CONTACTS]["count"] / max(mc["miles"], 1e-9)
+            verdict_p = pp  # every variant in the direction: the pooled test decides
+            pooled = (
+                f"; all these variants pooled: {rcc:.0f} vs {rmc:.0f} /1k mi "
+                f"({rcc / max(rmc, 1e-9):.2f}×, {_pfmt(pp)}: "
+                f"{'significant' if pp < SIGNIFICANCE else 'not significant'})"
+            )
         out.append(
             "MinCostCC has fewer estimated contacts than MinCost for every variant with more "
-            f"than one plan (paper: 183 vs 300): {_verdict(ok, worst_p, same)} "
-            f"(MinCostCC vs MinCost /1k mi, {'; '.join(parts)})."
+            f"than one plan (paper: 183 vs 300): {_verdict(ok, verdict_p, same)} "
+            f"(MinCostCC vs MinCost /1k mi, {'; '.join(parts)}{pooled})."
         )
     if result["study"] == "ablations" and "full" in vs:
         full = vs["full"]
@@ -153,10 +183,8 @@ def findings(result: dict) -> list[str]:
         seq = [v["open_loop"]["sdv_min_ade_3s"]["mean"] for v in ordered]
         aseq = [v["open_loop"]["agent_min_ade_3s"]["mean"] for v in ordered]
         out.append(
-            "More data → lower minADE@3s: SDV "
-            f"{'**holds**' if seq[-1] < seq[0] else '**does not hold here**'} "
-            f"({', '.join(f'{s:.3f}' for s in seq)} m), agents "
-            f"{'**holds**' if aseq[-1] < aseq[0] else '**does not hold here**'} "
+            f"More data → lower minADE@3s: SDV {_trend(seq)} "
+            f"({', '.join(f'{s:.3f}' for s in seq)} m), agents {_trend(aseq)} "
             f"({', '.join(f'{s:.3f}' for s in aseq)} m), from 10 % to 100 %."
         )
     slow = [

@@ -89,8 +89,13 @@ def test_default_view_is_top_down_on_the_first_frame(app, browser):
     run = s.state.run
     assert s.state.label == "curved" and s.state.frame == int(run.frames[0])
     cam = s.client.camera
-    pos, at = np.array(cam.position), np.array(cam.look_at)
-    assert pos[2] > 20 and np.linalg.norm(pos[:2] - at[:2]) < 0.05  # straight down
+
+    def top_down():
+        pos, at = np.array(cam.position), np.array(cam.look_at)
+        return pos[2] > 20 and np.linalg.norm(pos[:2] - at[:2]) < 0.05  # straight down
+
+    wait_for(top_down, 30, "the camera looking straight down")  # the browser reports it back
+    at = np.array(cam.look_at)
     sdv = s.renderer.to_scene(run.sdv[0, :2])
     yaw = run.sdv[0, 2]
     ahead = (at[:2] - sdv) @ np.array([np.cos(yaw), np.sin(yaw)])
