@@ -161,6 +161,8 @@ def _closed_loop(checkpoint: str | None, policies, recipe: Recipe, jobs: int) ->
 
     uris = [f"synth:{s}" for s in range(*recipe.eval_scenes)]
     todo = [Job(u, p, "closed_loop") for p in policies for u in uris]
+    # always a pool: run in this process, the workers' one-thread torch setting would stay
+    # and slow the next variant's training
     results, failures = run_jobs(todo, checkpoint, processes=max(2, jobs))
     if failures:
         j, why = failures[0]
@@ -226,6 +228,8 @@ def run_study(
                     f"{v.key} seed {seed}: training {cfg.epochs} epochs on synth:"
                     f"{cfg.seeds[0]}..{cfg.seeds[1]} ({'from epoch ' + str(done) if done else 'new'})"
                 )
+                for stale in ("open_loop.json", "closed_loop.json"):  # of earlier weights
+                    (run / stale).unlink(missing_ok=True)
                 train(cfg, run, resume=True, log=lambda s: None)
             key = {
                 "checkpoint_epochs": cfg.epochs,

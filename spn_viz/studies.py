@@ -261,6 +261,8 @@ def plot(result: dict, path: Path) -> None:
             bx.bar(idx + (j - 1) * w2, [v["open_loop"][key]["mean"] for v in vs], w2, label=name)
         bx.set_xticks(idx, [v["variant"] for v in vs])
     ax.axhline(log_rate, color="grey", ls="-.", lw=1, label="log replay")
+    cv = sum(v["open_loop"]["sdv_cv_ade_3s"]["mean"] for v in vs) / len(vs)  # same samples
+    bx.axhline(cv, color="grey", ls=":", lw=1.2, label="SDV constant velocity ADE@3s")
     ax.set_ylabel("estimated contacts per 1,000 miles")
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3, ls="--")
