@@ -130,8 +130,8 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], d
     return tensors, meta
 
 
-def read_config(path: str | os.PathLike) -> ModelConfig:
-    """The model config stored in a checkpoint's metadata (no weights are loaded)."""
+def read_metadata(path: str | os.PathLike) -> dict:
+    """A checkpoint's spn_viz metadata, without loading its weights."""
     from safetensors import safe_open
 
     path = Path(path)
@@ -141,8 +141,19 @@ def read_config(path: str | os.PathLike) -> ModelConfig:
     try:
         with safe_open(str(path), "pt") as f:
             meta = json.loads((f.metadata() or {}).get("spn_viz", "{}"))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: unreadable spn_viz metadata ({e})") from None
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{path}: unreadable spn_viz metadata (not an object)")
+    return meta
+
+
+def read_config(path: str | os.PathLike) -> ModelConfig:
+    """The model config stored in a checkpoint's metadata (no weights are loaded)."""
+    meta = read_metadata(path)
+    try:
         return ModelConfig.from_dict(meta["config"])
-    except (SafetensorError, OSError, KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: no readable model config ({e})") from None
 
 
@@ -209,7 +220,7 @@ def provenance(path: str | os.PathLike | None) -> dict[str, str]:
     with open(p, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
-    _, meta = read_checkpoint(p)
+    meta = read_metadata(p)
     return {
         "checkpoint": "pretrained" if path in (None, "pretrained") else str(path),
         "sha256": h.hexdigest(),

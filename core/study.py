@@ -124,12 +124,12 @@ def train_config(recipe: Recipe, variant: Variant, seed: int):
 def _trained_epochs(checkpoint: Path, cfg) -> int:
     """Epochs done in `checkpoint` (0: none); a checkpoint of another recipe is an error,
     never silently reused."""
-    from core.checkpoint import read_checkpoint
+    from core.checkpoint import read_metadata
     from core.training import _cfg_json
 
     if not checkpoint.exists():
         return 0
-    _, meta = read_checkpoint(checkpoint)
+    meta = read_metadata(checkpoint)
     want, got = _cfg_json(cfg), meta.get("train")
     if got != want:
         diff = sorted(k for k in want if not isinstance(got, dict) or got.get(k) != want[k])
