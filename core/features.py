@@ -143,12 +143,14 @@ class Targets:
 
     sdv:         (T_s, 3) x, y, theta;  sdv_mask (T_s,)
     agents:      (A, T_a, 3);           agents_mask (A, T_a)
+    on_log:      the SDV's state is the log's own (not perturbed, not a closed-loop state)
     """
 
     sdv: np.ndarray
     sdv_mask: np.ndarray
     agents: np.ndarray
     agents_mask: np.ndarray
+    on_log: bool = True
 
 
 def to_frame(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
@@ -317,7 +319,7 @@ def collate(feats: list[Features], tgts: list[Targets] | None = None) -> dict[st
     Keys: sdv (B, 1, Ks+1, F), sdv_mask, agents (B, A, Ka+1, F), agents_mask, agent_valid
     (B, A), map (B, E, P, F), map_mask, map_valid (B, E), sdv_state (B, 5) and, with targets,
     sdv_target (B, T_s, 3), sdv_target_mask (B, T_s), agent_target (B, A, T_a, 3),
-    agent_target_mask (B, A, T_a).
+    agent_target_mask (B, A, T_a), sdv_on_log (B,).
     """
     b = len(feats)
     a = max([f.agents.shape[0] for f in feats] + [1])
@@ -356,5 +358,6 @@ def collate(feats: list[Features], tgts: list[Targets] | None = None) -> dict[st
             sdv_target_mask=torch.from_numpy(np.stack([t.sdv_mask for t in tgts])),
             agent_target=torch.from_numpy(at),
             agent_target_mask=torch.from_numpy(atm),
+            sdv_on_log=torch.tensor([t.on_log for t in tgts], dtype=torch.bool),
         )
     return out

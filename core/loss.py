@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
-from core.matcher import imitation_cost, match
+from core.matcher import imitation_cost, match, match_with_floor
 
 
 @dataclass(frozen=True)
@@ -23,6 +23,19 @@ class LossConfig:
     # imitation weighs 1 - relax and every plan's relax / N, so an expert that never wins
     # still drifts towards the data until it does (0: the paper's hard WTA)
     relax_sdv: float = 0.0
+    # load balancing of the plans' experts: on the batch's samples at the log's own state
+    # (`sdv_on_log`), every expert wins at least this share (`match_with_floor`; 0: off)
+    min_winner_share: float = 0.0
+    # weight of the lateral (y, SDV frame) error in the plans' L_IL, x and theta weigh 1:
+    # lateral errors are metres small next to speed's, yet decide whether the SDV clears a
+    # parked car (1: the paper's plain L1)
+    lateral_weight_sdv: float = 1.0
+
+    def __post_init__(self):
+        if not 0.0 <= self.min_winner_share <= 0.1:
+            raise ValueError(f"min_winner_share {self.min_winner_share}: must be in [0, 0.1]")
+        if not 0.0 < self.lateral_weight_sdv <= 10.0:
+            raise ValueError(f"lateral_weight_sdv {self.lateral_weight_sdv}: must be in (0, 10]")
 
     @property
     def mu_sdv(self) -> float:  # mu = lambda, as DETR
@@ -45,16 +58,22 @@ def safepathnet_loss(out: dict, batch: dict, cfg: LossConfig) -> dict[str, torch
     with targets. Returns {"loss", "sdv", "agent", "sdv_nll", "agent_nll"} (scalars)."""
     # --- SDV
     plans = out["plans"][..., :3]  # (B, N, T, 3)
-    il = imitation_cost(plans, batch["sdv_target"], batch["sdv_target_mask"])  # (B, N)
+    weights = plans.new_tensor([1.0, cfg.lateral_weight_sdv, 1.0])
+    il = imitation_cost(plans, batch["sdv_target"], batch["sdv_target_mask"], weights)  # (B, N)
     il = il + cfg.beta_sdv * sdv_regulariser(out["controls"], cfg)
     logp = torch.log_softmax(out["plan_logits"], -1)  # (B, N)
     probs = logp.exp()
-    win = match(il, probs, cfg.lambda_sdv)  # (B,)
+    has = batch["sdv_target_mask"].any(-1).to(il.dtype)
+    wta = match(il, probs, cfg.lambda_sdv)  # (B,)
+    win = wta
+    if cfg.min_winner_share > 0 and "sdv_on_log" in batch:
+        cost = il.detach() + cfg.lambda_sdv * (1.0 - probs.detach())
+        floored = match_with_floor(cost, batch["sdv_on_log"] & (has > 0), cfg.min_winner_share)
+        win = wta if floored is None else floored
     il_win = il.gather(1, win[:, None])[:, 0]
     if cfg.relax_sdv > 0:
         il_win = (1 - cfg.relax_sdv) * il_win + cfg.relax_sdv * il.mean(-1)
     nll = -logp.gather(1, win[:, None])[:, 0]
-    has = batch["sdv_target_mask"].any(-1).to(il.dtype)
     n = has.sum().clamp(min=1)
     sdv_loss = ((il_win + cfg.mu_sdv * nll) * has).sum() / n
     # --- agents
@@ -74,7 +93,8 @@ def safepathnet_loss(out: dict, batch: dict, cfg: LossConfig) -> dict[str, torch
         "agent": agent_loss.detach(),
         "sdv_nll": ((nll * has).sum() / n).detach(),
         "agent_nll": ((anll * avalid).sum() / na).detach(),
-        "winner": torch.where(has > 0, win, -1).detach(),
+        "winner": torch.where(has > 0, win, -1).detach(),  # the one trained
+        "winner_wta": torch.where(has > 0, wta, -1).detach(),  # the plain matcher's
         "winner_by_il": torch.where(has > 0, il.argmin(-1), -1).detach(),
         "plan_probs": probs.detach(),
     }

@@ -7,6 +7,10 @@
                   checks the map's static obstacles (cones, barriers: boxes that never move,
                   which the paper's check leaves out); `mincostcc-agents` is the paper's
                   agents-only check.
+- MinCostCC(a, margin=m): the check with the SDV's box grown by m metres on every side
+                  (this project's extension: the contact metric counts 5 cm as contact and
+                  the tracker strays a few cm from the plan, so a plan that clears an agent
+                  by 1 cm is no safe plan; `mincostcc:A:M`, 0 for the paper's exact check).
 - FixedExpert(k): always plan k (c_i = 0 for k, 1 otherwise).
 Ties go to the lowest index (np.argmin). A policy is a frozen value (`MinCost`,
 `MinCostCC(alpha)`, `FixedExpert(k)`) parsed once from its name (`parse_policy`); applying
@@ -31,6 +35,8 @@ from core.prediction import Decision, FramePrediction
 from core.scene import Scene
 
 DEFAULT_ALPHA = 0.05  # cost per step of earlier collision
+DEFAULT_MARGIN = 0.0  # m the SDV's box grows on every side in the check
+MAX_MARGIN = 2.0  # m
 
 
 def extend_constant_velocity(
@@ -48,10 +54,20 @@ def extend_constant_velocity(
     )
 
 
-def plan_boxes(scene: Scene, pred: FramePrediction) -> np.ndarray:
-    """(N, T, 5) the SDV's box along each plan (x, y, yaw, length, width)."""
+def check_margin(pred: FramePrediction) -> float:
+    """The margin (m) the collision check of `pred`'s decision grew the SDV's box by."""
+    if pred.decision is None:
+        return DEFAULT_MARGIN
+    policy = parse_policy(pred.decision.policy)
+    return policy.margin if isinstance(policy, MinCostCC) else DEFAULT_MARGIN
+
+
+def plan_boxes(scene: Scene, pred: FramePrediction, margin: float | None = None) -> np.ndarray:
+    """(N, T, 5) the SDV's box along each plan (x, y, yaw, length, width), grown by `margin`
+    m on every side (None: the margin `pred`'s decision was checked with)."""
     n, t = pred.plans_xy.shape[:2]
-    size = scene.sdv.size[0]
+    margin = check_margin(pred) if margin is None else margin
+    size = scene.sdv.size[0] + 2.0 * margin
     return np.concatenate(
         [pred.plans_xy, pred.plans_yaw[..., None], np.broadcast_to(size, (n, t, 2))], -1
     )
@@ -110,15 +126,17 @@ def checked_boxes(
 
 
 def collision_steps(
-    scene: Scene, pred: FramePrediction, obstacles: bool = True
+    scene: Scene, pred: FramePrediction, obstacles: bool = True, margin: float = DEFAULT_MARGIN
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(first collision step (N,), its collision id (N,), -1 for none) of each plan against
-    the agents' most probable futures and, with `obstacles`, the static obstacles."""
+    """(first collision step (N,), its collision id (N,), -1 for none) of each plan, its box
+    grown by `margin`, against the agents' most probable futures and, with `obstacles`, the
+    static obstacles."""
     n, t = pred.plans_xy.shape[:2]
     boxes, ids = checked_boxes(scene, pred, obstacles)
     if len(boxes) == 0:
         return np.full(n, t, np.int64), np.full(n, -1, np.int64)
-    step, k = first_collision(plan_boxes(scene, pred), boxes, np.ones(boxes.shape[:2], bool))
+    sdv = plan_boxes(scene, pred, margin)
+    step, k = first_collision(sdv, boxes, np.ones(boxes.shape[:2], bool))
     return step, np.where(k >= 0, ids[np.clip(k, 0, None)], -1)
 
 
@@ -137,13 +155,16 @@ class MinCost:
 @dataclass(frozen=True)
 class MinCostCC:
     """c_i = -p_i - alpha * t_i, t_i the step of plan i's first predicted collision (with
-    agents and, with `obstacles`, the map's static obstacles)."""
+    agents and, with `obstacles`, the map's static obstacles) of the SDV's box grown by
+    `margin` m on every side."""
 
     alpha: float = DEFAULT_ALPHA
     obstacles: bool = True
+    margin: float = DEFAULT_MARGIN
 
     def __str__(self) -> str:
-        return f"{'mincostcc' if self.obstacles else 'mincostcc-agents'}:{self.alpha:g}"
+        name = f"{'mincostcc' if self.obstacles else 'mincostcc-agents'}:{self.alpha:g}"
+        return name if self.margin == 0 else f"{name}:{self.margin:g}"
 
 
 @dataclass(frozen=True)
@@ -164,8 +185,9 @@ _INDEX = re.compile(r"[0-9]{1,6}")
 
 
 def parse_policy(name: str | Policy, num_plans: int | None = None) -> Policy:
-    """`mincost`, `mincostcc[:ALPHA]` (a finite ALPHA >= 0; agents and static obstacles),
-    `mincostcc-agents[:ALPHA]` (agents only, the paper's), `fixed:K` -> the policy value;
+    """`mincost`, `mincostcc[:ALPHA[:MARGIN]]` (a finite ALPHA >= 0, a MARGIN in metres in
+    [0, 2]; agents and static obstacles), `mincostcc-agents[:ALPHA[:MARGIN]]` (agents only,
+    the paper's), `fixed:K` -> the policy value;
     with `num_plans`, K must also name one of the model's experts."""
     if isinstance(name, (MinCost, MinCostCC, FixedExpert)):
         policy = name
@@ -186,22 +208,33 @@ def _parse(name: str) -> Policy:
         obstacles = kind == "mincostcc"
         if not arg:
             return MinCostCC(obstacles=obstacles)
+        arg, _, marg = arg.partition(":")
         alpha = float(arg) if _ALPHA.fullmatch(arg) else float("nan")
         if not (np.isfinite(alpha) and alpha >= 0):
             raise PolicyError(f"policy {name!r}: ALPHA must be a finite number >= 0, got {arg!r}")
-        return MinCostCC(alpha, obstacles)
+        if not marg:
+            return MinCostCC(alpha, obstacles)
+        margin = float(marg) if _ALPHA.fullmatch(marg) else float("nan")
+        if not (np.isfinite(margin) and 0 <= margin <= MAX_MARGIN):
+            raise PolicyError(
+                f"policy {name!r}: MARGIN must be a number of metres in [0, {MAX_MARGIN:g}], got {marg!r}"
+            )
+        return MinCostCC(alpha, obstacles, margin)
     if kind == "fixed" and _INDEX.fullmatch(arg):
         return FixedExpert(int(arg))
     raise PolicyError(
-        f"unknown policy {name!r} (known: mincost, mincostcc[:ALPHA], mincostcc-agents[:ALPHA], fixed:K)"
+        f"unknown policy {name!r} (known: mincost, mincostcc[:ALPHA[:MARGIN]], "
+        "mincostcc-agents[:ALPHA[:MARGIN]], fixed:K)"
     )
 
 
 def apply_policy(policy: Policy | str, scene: Scene, pred: FramePrediction) -> FramePrediction:
     """The prediction with its `Decision`: costs, selected plan, collision steps, policy."""
     policy = parse_policy(policy, pred.num_plans)
-    obstacles = policy.obstacles if isinstance(policy, MinCostCC) else True
-    step, agent = collision_steps(scene, pred, obstacles)
+    cc = isinstance(policy, MinCostCC)
+    step, agent = collision_steps(
+        scene, pred, policy.obstacles if cc else True, policy.margin if cc else DEFAULT_MARGIN
+    )
     p = pred.plan_probs
     if isinstance(policy, MinCost):
         costs = -p

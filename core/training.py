@@ -135,7 +135,8 @@ def rejoining_sample(
     w = np.clip(1 - k, 0, 1)
     w = (w * w * (3 - 2 * w))[:, None].astype(np.float32)  # smoothstep 1 -> 0
     sdv = t.sdv - w * log0[None]
-    return f, Targets(sdv=sdv, sdv_mask=t.sdv_mask, agents=t.agents, agents_mask=t.agents_mask)
+    on_log = sdv_speeds is None and bool(np.array_equal(sdv_now, now))
+    return f, Targets(sdv, t.sdv_mask, t.agents, t.agents_mask, on_log)
 
 
 @dataclass(frozen=True, eq=False)
@@ -337,7 +338,7 @@ def evaluate(
         entropy += -(probs * torch.log(probs.clamp(min=1e-12))).sum(-1).sum().item()
         p_sum += probs.sum(0).numpy()
         closest += np.bincount(d.argmin(1).numpy(), minlength=n)
-        w = safepathnet_loss(out, batch, loss_cfg)["winner"].numpy()
+        w = safepathnet_loss(out, batch, loss_cfg)["winner_wta"].numpy()
         wins += np.bincount(w[w >= 0], minlength=n)
         v = batch["sdv_state"][:, 3]
         tt = torch.arange(1, horizon + 1) * 0.1
@@ -480,6 +481,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
         run = 0.0
         wins = np.zeros(n_plans, np.int64)  # how often each expert was the WTA winner
         changed = 0  # ... where lambda (1 - p) changed the winner L_IL alone picks
+        moved = 0  # ... where the winners' floor (`min_winner_share`) moved the winner
         probs_sum = np.zeros(n_plans)
         for k, i in enumerate(bar):
             chunk = [samples[j] for j in perm[i : i + cfg.batch_size]]
@@ -496,8 +498,10 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
             opt.step()
             step += 1
             w, wil = res["winner"].cpu().numpy(), res["winner_by_il"].cpu().numpy()
+            wta = res["winner_wta"].cpu().numpy()
             wins += np.bincount(w[w >= 0], minlength=n_plans)
-            changed += int((w != wil).sum())
+            changed += int((wta != wil).sum())
+            moved += int((w != wta).sum())
             probs_sum += res["plan_probs"].cpu().numpy().sum(0)
             run = res["loss"].item() if k == 0 else 0.95 * run + 0.05 * res["loss"].item()
             bar.set_postfix(
@@ -511,6 +515,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
             "winner_share": (wins / seen).round(4).tolist(),
             "mean_plan_prob": (probs_sum / max(len(perm), 1)).round(4).tolist(),
             "winner_changed_by_prob": round(changed / seen, 4),
+            "winner_moved_by_floor": round(moved / seen, 4),
         }
         if rank == 0:
             due = (epoch + 1) % cfg.val_every == 0 or epoch + 1 == cfg.epochs

@@ -215,6 +215,21 @@ def train_cmd(
             "this much in all (0: the paper's hard WTA)",
         ),
     ] = 0.0,
+    min_winner_share: Annotated[
+        float,
+        typer.Option(
+            "--min-winner-share",
+            help="load balancing: on each batch's samples at the log's own state every "
+            "expert wins at least this share (an exact assignment; 0: off)",
+        ),
+    ] = 0.0,
+    lateral_weight: Annotated[
+        float,
+        typer.Option(
+            "--lateral-weight",
+            help="weight of the plans' lateral error in the imitation loss (1: plain L1)",
+        ),
+    ] = 1.0,
     dagger: Annotated[
         str | None,
         typer.Option(
@@ -253,6 +268,12 @@ def train_cmd(
     ):
         if not (math.isfinite(v) and 0 <= v <= 1):
             raise SpnVizError(f"{name} {v}: must be a finite number in [0, 1]")
+    if not (math.isfinite(min_winner_share) and 0 <= min_winner_share <= 0.1):
+        raise SpnVizError(
+            f"--min-winner-share {min_winner_share}: must be a finite number in [0, 0.1]"
+        )
+    if not (math.isfinite(lateral_weight) and 0 < lateral_weight <= 10):
+        raise SpnVizError(f"--lateral-weight {lateral_weight}: must be a finite number in (0, 10]")
     output_dir(out)
     try:
         get_config(config)
@@ -293,7 +314,12 @@ def train_cmd(
         seed=seed,
         perturb=perturb,
         dagger=None if states is None else str(states),
-        loss=replace(LossConfig(), relax_sdv=relax_wta),
+        loss=replace(
+            LossConfig(),
+            relax_sdv=relax_wta,
+            min_winner_share=min_winner_share,
+            lateral_weight_sdv=lateral_weight,
+        ),
     )
     train(cfg, out, resume=not fresh)
 

@@ -96,6 +96,50 @@ def test_matcher_matches_brute_force():
             )
 
 
+def test_matcher_floor_is_the_cheapest_assignment_meeting_it():
+    """Against a brute force over every assignment: each expert wins >= floor(share * n) of
+    the eligible samples at the least total cost; the others keep their argmin."""
+    import itertools
+
+    from core.matcher import match_with_floor
+
+    rng = np.random.default_rng(0)
+    for trial in range(40):
+        b, k = int(rng.integers(3, 8)), int(rng.integers(2, 4))
+        cost = torch.tensor(rng.exponential(1.0, (b, k)))
+        cost[:, 0] -= 2.0  # expert 0 wins (nearly) everything: the floor has to bind
+        eligible = torch.tensor(rng.uniform(size=b) < 0.8)
+        share = float(rng.choice([0.2, 0.34, 0.5]))
+        n = int(eligible.sum())
+        q = int(share * n)
+        got = match_with_floor(cost, eligible, share)
+        wta = cost.argmin(-1)
+        if q == 0 or k * q > n or (torch.bincount(wta[eligible], minlength=k) >= q).all():
+            assert got is None
+            continue
+        assert got is not None
+        assert (got[~eligible] == wta[~eligible]).all()
+        counts = torch.bincount(got[eligible], minlength=k)
+        assert (counts >= q).all(), (trial, counts, q)
+        idx = torch.nonzero(eligible).flatten().tolist()
+        best = min(
+            sum(float(cost[i, a]) for i, a in zip(idx, combo, strict=True))
+            for combo in itertools.product(range(k), repeat=n)
+            if min(np.bincount(combo, minlength=k)) >= q
+        )
+        assert sum(float(cost[i, got[i]]) for i in idx) == pytest.approx(best)
+
+
+def test_lateral_weight_scales_the_plans_lateral_error():
+    pred = torch.zeros(1, 2, 4, 3)
+    pred[0, 0, :, 1] = 1.0  # plan 0 is 1 m off sideways
+    pred[0, 1, :, 0] = 1.5  # plan 1 is 1.5 m off lengthwise
+    tgt, mask = torch.zeros(1, 4, 3), torch.ones(1, 4, dtype=torch.bool)
+    plain = imitation_cost(pred, tgt, mask)
+    weighted = imitation_cost(pred, tgt, mask, torch.tensor([1.0, 2.0, 1.0]))
+    assert plain.tolist() == [[1.0, 1.5]] and weighted.tolist() == [[2.0, 1.5]]
+
+
 def test_loss_on_a_hand_computed_case():
     # one sample, two plans of two steps; one agent with two modes of one step
     plans = torch.zeros(1, 2, 2, 5)

@@ -170,3 +170,52 @@ def test_mincostcc_checks_static_obstacles_and_the_paper_variant_does_not():
     assert paper.first_collision_step.tolist() == [t, t] and paper.selected == 0
     assert parse_policy("mincostcc-agents") == MinCostCC(0.05, obstacles=False)
     assert parse_policy(str(MinCostCC(0.1, obstacles=False))) == MinCostCC(0.1, obstacles=False)
+
+
+def test_the_check_margin_catches_a_plan_that_grazes():
+    """A plan passing 0.1 m beside a cone is clear for the exact check and a collision for
+    a 0.2 m margin (shapely's distance between the boxes is the oracle); the boxes the
+    inspector draws are the ones the decision was checked with."""
+    from shapely.geometry import Polygon
+
+    from core.collision import box_corners
+    from core.policy import plan_boxes
+
+    s = next(sc for sc in (scene(k, "parked_truck") for k in range(40)) if len(sc.map.obstacles))
+    cone = s.map.obstacles[0]
+    width = float(s.sdv.size[0, 1])
+    gap = 0.1
+    n, t = 2, 45
+    side = cone[4] / 2 + width / 2 + gap  # to the cone's left, the same heading: side by side
+    beside = cone[:2] + side * np.array([-np.sin(cone[2]), np.cos(cone[2])])
+    xy = np.stack([np.broadcast_to(beside, (t, 2)), np.broadcast_to(cone[:2] + 30, (t, 2))])
+    from core.prediction import FramePrediction
+
+    pred = FramePrediction(
+        frame=20,
+        plans_xy=xy,
+        plans_yaw=np.full((n, t), cone[2]),
+        plans_speed=np.zeros((n, t)),
+        plans_accel=np.zeros((n, t)),
+        plans_controls=np.zeros((n, t, 2)),
+        plan_probs=np.array([0.6, 0.4]),
+        agent_ids=np.zeros(0, np.int64),
+        agent_xy=np.zeros((0, 5, 30, 2)),
+        agent_yaw=np.zeros((0, 5, 30)),
+        agent_probs=np.zeros((0, 5)),
+    )
+    sdv0 = plan_boxes(s, apply_policy("mincostcc", s, pred))[0, 0]
+    dist = Polygon(box_corners(sdv0)).distance(Polygon(box_corners(cone)))
+    assert dist == pytest.approx(gap, abs=1e-6)
+    exact = apply_policy("mincostcc", s, pred)
+    assert exact.first_collision_step.tolist() == [t, t] and exact.selected == 0
+    wide = apply_policy("mincostcc:0.05:0.2", s, pred)
+    assert wide.first_collision_step.tolist() == [0, t] and wide.selected == 1
+    grown = plan_boxes(s, wide)[0, 0]  # the decision's own margin
+    assert grown[3:].tolist() == pytest.approx((s.sdv.size[0] + 0.4).tolist())
+    assert parse_policy("mincostcc:0.05:0.2") == MinCostCC(0.05, True, 0.2)
+    assert str(MinCostCC(0.05, False, 0.25)) == "mincostcc-agents:0.05:0.25"
+    assert parse_policy(str(MinCostCC(0.05, False, 0.25))) == MinCostCC(0.05, False, 0.25)
+    for bad in ("mincostcc:0.05:-1", "mincostcc:0.05:3", "mincostcc:0.05:x", "mincostcc:0.05:nan"):
+        with pytest.raises(PolicyError, match="MARGIN"):
+            parse_policy(bad)
