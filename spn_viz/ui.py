@@ -28,6 +28,8 @@ import viser
 from core.fileio import output_file
 from core.metrics import evaluate_run
 from core.policy import (
+    DEFAULT_MARGIN,
+    MAX_MARGIN,
     MinCost,
     MinCostCC,
     apply_policy,
@@ -497,6 +499,15 @@ class TopPanel(Panel):
                 initial_value="MinCostCC",
             )
             self.alpha_num = g.add_number("MinCostCC α", 0.05, min=0.0, max=10.0, step=0.01)
+            self.margin_num = g.add_number(
+                "Check margin (m)",
+                DEFAULT_MARGIN,
+                min=0.0,
+                max=MAX_MARGIN,
+                step=0.05,
+                hint="the SDV's box grows this much on every side in MinCostCC's collision "
+                "check (0: the paper's exact check)",
+            )
             self.expert_num = g.add_number(
                 "Expert k", 0, min=0, max=session.shared.num_plans - 1, step=1, visible=False
             )
@@ -534,6 +545,7 @@ class TopPanel(Panel):
 
     def _policy_fields(self) -> None:
         self.alpha_num.visible = self.policy_dd.value.startswith("MinCostCC")
+        self.margin_num.visible = self.alpha_num.visible
         self.expert_num.visible = self.policy_dd.value == "fixed expert"
 
     def _slid(self) -> None:
@@ -558,6 +570,7 @@ class TopPanel(Panel):
             assert isinstance(p, MinCostCC)
             self.policy_dd.value = "MinCostCC" if p.obstacles else "MinCostCC (agents only)"
             self.alpha_num.value = p.alpha
+            self.margin_num.value = p.margin
         self._policy_fields()
 
     def policy(self) -> str:
@@ -567,7 +580,17 @@ class TopPanel(Panel):
         if p == "fixed expert":
             return f"fixed:{int(self.expert_num.value)}"
         name = "mincostcc-agents" if p == "MinCostCC (agents only)" else "mincostcc"
-        return f"{name}:{float(self.alpha_num.value):g}"
+        return self.mincostcc(name)
+
+    def mincostcc(self, name: str = "mincostcc") -> str:
+        """The MinCostCC policy name with the controls' α and check margin."""
+        return str(
+            MinCostCC(
+                float(self.alpha_num.value),
+                name == "mincostcc",
+                float(np.clip(self.margin_num.value, 0.0, MAX_MARGIN)),
+            )
+        )
 
     def loading(self, label: str) -> None:
         self.scene_md.content = f"loading **{label}** …"
@@ -920,9 +943,8 @@ class AgentsPanel(Panel):
             self.diverge_btn.visible = False
             s.redraw()
             return
-        alpha = float(s.top.alpha_num.value)
         checkpoint, _, name = choice.rpartition(": ")  # "LABEL: MinCost": another checkpoint's
-        policy = "mincost" if name == "MinCost" else f"mincostcc:{alpha:g}"
+        policy = "mincost" if name == "MinCost" else s.top.mincostcc()
         mode = run.mode if run.mode != "open_loop" else "closed_loop"
         self.compare_md.content = f"running `{choice}` ..."
         other = s.shared.run(uri, mode, policy, checkpoint=checkpoint or None)

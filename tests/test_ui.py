@@ -287,6 +287,25 @@ def test_collision_inspector_draws_the_checked_boxes(app, browser):
 
 
 @needs_browser
+def test_check_margin_typed_in_the_controls_reruns_with_a_wider_check(app, browser):
+    """Type a check margin in the Scene-and-run controls and press Run: the run is
+    MinCostCC with that margin, and from the same first state every plan's first predicted
+    collision comes no later than under the exact check (a grown box overlaps sooner)."""
+    page, s = open_page(app, browser)
+    before = s.state.run
+    assert before.policy == "mincostcc:0.05"
+    box = page.get_by_label("Check margin (m)")
+    box.fill("0.3")
+    box.press("Enter")
+    page.get_by_role("button", name="Run").click()
+    wait_for(lambda: s.state.run is not before and s.state.run.policy == "mincostcc:0.05:0.3", 120,
+             "the run with a 0.3 m margin")  # fmt: skip
+    a, b = before.predictions[0], s.state.run.predictions[0]
+    assert (b.first_collision_step <= a.first_collision_step).all()
+    page.close()
+
+
+@needs_browser
 def test_export_buttons_download_and_write_under_the_output_folder(app, browser, tmp_path):
     page, s = open_page(app, browser)
     app.shared.out_dir = tmp_path / "out"
