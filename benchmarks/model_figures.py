@@ -86,7 +86,9 @@ def lateral_spread(checkpoint: str, scenes: int = 10) -> float:
 
 def closed_loop(checkpoint: str, jobs: int) -> dict:
     uris = [f"synth:{s}" for s in range(*CLOSED_SEEDS)]
-    policies = ["mincost", "mincostcc", "mincostcc-agents", "log"]
+    # MinCostCC as shipped (static obstacles, a 0.1 m margin), without the margin, and the
+    # paper's exact agents-only check
+    policies = ["mincost", "mincostcc", "mincostcc:0.05:0", "mincostcc-agents:0.05:0", "log"]
     job_list = [Job(u, p, "closed_loop") for p in policies for u in uris]
     job_list += [
         Job(u, f"fixed:{k}", "closed_loop") for k in range(10) for u in uris[:FIXED_SCENES]

@@ -8,9 +8,10 @@
                   which the paper's check leaves out); `mincostcc-agents` is the paper's
                   agents-only check.
 - MinCostCC(a, margin=m): the check with the SDV's box grown by m metres on every side
-                  (this project's extension: the contact metric counts 5 cm as contact and
-                  the tracker strays a few cm from the plan, so a plan that clears an agent
-                  by 1 cm is no safe plan; `mincostcc:A:M`, 0 for the paper's exact check).
+                  (this project's extension, 0.1 m by default: the contact metric counts
+                  5 cm as contact and the tracker strays a few cm from the plan, so a plan
+                  that clears an agent by 1 cm is no safe plan; `mincostcc:A:M`;
+                  `mincostcc-agents:A:0` is the paper's exact, agents-only check).
 - FixedExpert(k): always plan k (c_i = 0 for k, 1 otherwise).
 Ties go to the lowest index (np.argmin). A policy is a frozen value (`MinCost`,
 `MinCostCC(alpha)`, `FixedExpert(k)`) parsed once from its name (`parse_policy`); applying
@@ -35,7 +36,10 @@ from core.prediction import Decision, FramePrediction
 from core.scene import Scene
 
 DEFAULT_ALPHA = 0.05  # cost per step of earlier collision
-DEFAULT_MARGIN = 0.0  # m the SDV's box grows on every side in the check
+# m the SDV's box grows on every side in the check: the contact metric's 5 cm
+# (`core.metrics.CONTACT_AGENT_M`) and about as much again for the tracker, which strays a
+# mean 2-5 cm from the plan over 0.5 s
+DEFAULT_MARGIN = 0.1
 MAX_MARGIN = 2.0  # m
 
 
@@ -163,8 +167,8 @@ class MinCostCC:
     margin: float = DEFAULT_MARGIN
 
     def __str__(self) -> str:
-        name = f"{'mincostcc' if self.obstacles else 'mincostcc-agents'}:{self.alpha:g}"
-        return name if self.margin == 0 else f"{name}:{self.margin:g}"
+        kind = "mincostcc" if self.obstacles else "mincostcc-agents"
+        return f"{kind}:{self.alpha:g}:{self.margin:g}"
 
 
 @dataclass(frozen=True)

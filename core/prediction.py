@@ -17,7 +17,7 @@ class Decision:
     first_collision_step: (N,) int64, step index 0..T-1 of each plan's first predicted
                           collision, T (the horizon) where none.
     colliding_agent:      (N,) int64, the agent id of that collision, or -1.
-    policy:               the policy's name, e.g. `mincostcc:0.05`.
+    policy:               the policy's name, e.g. `mincostcc:0.05:0.1` (alpha, check margin).
     """
 
     costs: np.ndarray

@@ -23,7 +23,7 @@ CheckpointOpt = Annotated[
 ModeOpt = Annotated[
     str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
 ]
-PolicyOpt = Annotated[str, typer.Option("--policy", help="mincostcc[:ALPHA] | mincost | fixed:K")]
+PolicyOpt = Annotated[str, typer.Option("--policy", help="mincostcc[:ALPHA[:MARGIN]] | mincost | fixed:K")]
 
 scenes_app = typer.Typer(help="Inspect, export and generate scenes.", no_args_is_help=True)
 
@@ -494,7 +494,7 @@ def _num_plans(checkpoint: str | None) -> int:
 def eval_cmd(
     scenes: Annotated[str, typer.Option("--scenes", help="synth:A..B, or comma-separated URIs")],
     policies: Annotated[
-        str, typer.Option("--policies", help="mincost,mincostcc[:ALPHA],fixed:K,...,log")
+        str, typer.Option("--policies", help="mincost,mincostcc[:ALPHA[:MARGIN]],fixed:K,...,log")
     ] = "mincost,mincostcc,log",
     mode: ModeOpt = "closed_loop",
     checkpoint: Annotated[

@@ -135,7 +135,7 @@ def test_the_decision_sits_beside_the_prediction(planner):
     pred = planner.predict(scene(3), [40])[0]
     assert pred.decision is None and pred.selected == -1 and pred.costs is None
     d = apply_policy(MinCostCC(0.05), scene(3), pred)
-    assert d.plans_xy is pred.plans_xy and d.decision.policy == "mincostcc:0.05"
+    assert d.plans_xy is pred.plans_xy and d.decision.policy == "mincostcc:0.05:0.1"
     np.testing.assert_allclose(d.costs, -pred.plan_probs - 0.05 * d.first_collision_step)
 
 
@@ -173,13 +173,13 @@ def test_mincostcc_checks_static_obstacles_and_the_paper_variant_does_not():
 
 
 def test_the_check_margin_catches_a_plan_that_grazes():
-    """A plan passing 0.1 m beside a cone is clear for the exact check and a collision for
-    a 0.2 m margin (shapely's distance between the boxes is the oracle); the boxes the
+    """A plan passing 0.1 m beside a cone is clear for the exact check (margin 0) and a
+    collision for a 0.2 m margin (shapely's distance between the boxes is the oracle); the boxes the
     inspector draws are the ones the decision was checked with."""
     from shapely.geometry import Polygon
 
     from core.collision import box_corners
-    from core.policy import plan_boxes
+    from core.policy import DEFAULT_MARGIN, plan_boxes
 
     s = next(sc for sc in (scene(k, "parked_truck") for k in range(40)) if len(sc.map.obstacles))
     cone = s.map.obstacles[0]
@@ -204,16 +204,18 @@ def test_the_check_margin_catches_a_plan_that_grazes():
         agent_yaw=np.zeros((0, 5, 30)),
         agent_probs=np.zeros((0, 5)),
     )
-    sdv0 = plan_boxes(s, apply_policy("mincostcc", s, pred))[0, 0]
+    sdv0 = plan_boxes(s, apply_policy("mincostcc:0.05:0", s, pred))[0, 0]
     dist = Polygon(box_corners(sdv0)).distance(Polygon(box_corners(cone)))
     assert dist == pytest.approx(gap, abs=1e-6)
-    exact = apply_policy("mincostcc", s, pred)
+    exact = apply_policy("mincostcc:0.05:0", s, pred)
     assert exact.first_collision_step.tolist() == [t, t] and exact.selected == 0
     wide = apply_policy("mincostcc:0.05:0.2", s, pred)
     assert wide.first_collision_step.tolist() == [0, t] and wide.selected == 1
     grown = plan_boxes(s, wide)[0, 0]  # the decision's own margin
     assert grown[3:].tolist() == pytest.approx((s.sdv.size[0] + 0.4).tolist())
     assert parse_policy("mincostcc:0.05:0.2") == MinCostCC(0.05, True, 0.2)
+    assert parse_policy("mincostcc") == MinCostCC(0.05, True, DEFAULT_MARGIN)
+    assert str(MinCostCC(0.05, True, 0.0)) == "mincostcc:0.05:0"  # the margin always named
     assert str(MinCostCC(0.05, False, 0.25)) == "mincostcc-agents:0.05:0.25"
     assert parse_policy(str(MinCostCC(0.05, False, 0.25))) == MinCostCC(0.05, False, 0.25)
     for bad in ("mincostcc:0.05:-1", "mincostcc:0.05:3", "mincostcc:0.05:x", "mincostcc:0.05:nan"):

@@ -64,7 +64,7 @@ def test_closed_loop_is_deterministic_and_physical(planner):
     step = np.linalg.norm(np.diff(a.sdv[:, :2], axis=0), axis=-1)
     assert (step <= a.sdv[1:, 3] * 0.1 + 1e-6).all()  # moved by its speed
     for p in a.predictions:
-        assert p.policy == "mincostcc:0.05" and 0 <= p.selected < 10
+        assert p.policy == "mincostcc:0.05:0.1" and 0 <= p.selected < 10
         assert p.first_collision_step.shape == (10,)
 
 

@@ -293,7 +293,7 @@ def test_check_margin_typed_in_the_controls_reruns_with_a_wider_check(app, brows
     collision comes no later than under the exact check (a grown box overlaps sooner)."""
     page, s = open_page(app, browser)
     before = s.state.run
-    assert before.policy == "mincostcc:0.05"
+    assert before.policy == "mincostcc:0.05:0.1"
     box = page.get_by_label("Check margin (m)")
     box.fill("0.3")
     box.press("Enter")
