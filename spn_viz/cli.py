@@ -452,6 +452,28 @@ def model_info(
             print(f"{k:<11} {v}")
 
 
+@model_app.command("export")
+def model_export(
+    checkpoint: Annotated[str, typer.Argument(help="a training checkpoint (.safetensors)")],
+    out: Annotated[Path, typer.Option("--out", help="where to write the weights")],
+) -> None:
+    """The weights and metadata of a training checkpoint without its optimizer state: what
+    ships (a third of the size), written atomically with its .json beside it."""
+    from core.checkpoint import load_model, save_checkpoint
+    from core.fileio import check_writable
+
+    src = _checkpoint_arg(checkpoint)
+    if src is None:
+        raise SpnVizError("model export: name a training checkpoint, not the shipped one")
+    if out.suffix != ".safetensors":
+        raise SpnVizError(f"--out {out}: must end in .safetensors")
+    dest = check_writable(out)
+    model, meta = load_model(src)
+    meta = {k: v for k, v in meta.items() if k not in ("config", "optimizer")}
+    save_checkpoint(dest, model, meta)
+    print(f"wrote {dest} ({dest.stat().st_size / 2**20:.1f} MB)")
+
+
 def _scene_uris(spec: str) -> list[str]:
     """`synth:A..B` -> one URI per seed; anything else (comma separated) as given."""
     from core.limits import MAX_EVAL_SCENES
