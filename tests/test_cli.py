@@ -313,3 +313,36 @@ def test_eval_compares_checkpoints_on_the_same_scenes(tmp_path, capsys):
     assert debugger_command(ev, None, rep["checkpoints"]).endswith(
         f"--policy mincostcc --checkpoint {twin}"
     )
+
+
+def test_model_export_drops_the_optimizer_state(tmp_path, capsys):
+    """A training checkpoint (weights + optimizer state in one file) exported for shipping:
+    the same weights and metadata, no optimizer tensors, a fraction of the size; a wrong
+    suffix or the shipped checkpoint is refused in one line."""
+    import torch
+    from safetensors import safe_open
+
+    from core.checkpoint import OPTIMIZER_PREFIX, load_model, save_checkpoint
+    from core.model import SafePathNet, get_config
+
+    model = SafePathNet(get_config("small"))
+    opt = torch.optim.Adam(model.parameters())
+    for p in model.parameters():
+        p.grad = torch.ones_like(p)
+    opt.step()  # the optimizer now has state to save
+    src = save_checkpoint(tmp_path / "last.safetensors", model, {"epoch": 2}, optimizer=opt)
+    out = tmp_path / "ship" / "w.safetensors"
+    assert main(["model", "export", str(src), "--out", str(out)]) == 0
+    assert "wrote" in capsys.readouterr().out
+    with safe_open(out, "pt") as f:
+        assert not any(k.startswith(OPTIMIZER_PREFIX) for k in f.keys())
+    assert out.stat().st_size < 0.5 * src.stat().st_size
+    a, meta = load_model(out)
+    b, _ = load_model(src)
+    assert meta["epoch"] == 2 and "optimizer" not in meta
+    for (k, x), (_, y) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert torch.equal(x, y), k
+    assert main(["model", "export", str(src), "--out", str(tmp_path / "w.pt")]) == 1
+    assert main(["model", "export", "pretrained", "--out", str(out)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and all(e.startswith("error:") for e in err)
