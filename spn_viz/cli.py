@@ -23,7 +23,9 @@ CheckpointOpt = Annotated[
 ModeOpt = Annotated[
     str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
 ]
-PolicyOpt = Annotated[str, typer.Option("--policy", help="mincostcc[:ALPHA[:MARGIN]] | mincost | fixed:K")]
+PolicyOpt = Annotated[
+    str, typer.Option("--policy", help="mincostcc[:ALPHA[:MARGIN]] | mincost | fixed:K")
+]
 
 scenes_app = typer.Typer(help="Inspect, export and generate scenes.", no_args_is_help=True)
 
