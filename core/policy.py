@@ -38,7 +38,7 @@ from core.scene import Scene
 DEFAULT_ALPHA = 0.05  # cost per step of earlier collision
 # m the SDV's box grows on every side in the check: the contact metric's 5 cm
 # (`core.metrics.CONTACT_AGENT_M`) and about as much again for the tracker, which strays a
-# mean 2-5 cm from the plan over 0.5 s
+# mean of at most 5 cm from the plan over 0.5 s (measured on v2, 18 cm at worst)
 DEFAULT_MARGIN = 0.1
 MAX_MARGIN = 2.0  # m
 

@@ -232,7 +232,7 @@ def rollout_states(
     checkpoint: str | os.PathLike,
     seeds: range,
     out_path: str | os.PathLike,
-    policy: str = "mincostcc",
+    policy: str = "mincostcc:0.05:0",
     stride: int = 5,
     processes: int = 1,
     progress=None,

@@ -243,6 +243,14 @@ def train_cmd(
     dagger_scenes: Annotated[
         str, typer.Option("--dagger-scenes", help="synth:A..B scenes for the --dagger rollouts")
     ] = "synth:0..300",
+    dagger_policy: Annotated[
+        str,
+        typer.Option(
+            "--dagger-policy",
+            help="the policy the --dagger rollouts drive (the shipped recipe's rounds: "
+            "MinCostCC with the exact check)",
+        ),
+    ] = "mincostcc:0.05:0",
 ) -> None:
     """Train SafePathNet on synthetic scenes (resumes from --out/last.safetensors)."""
     import math
@@ -293,7 +301,10 @@ def train_cmd(
         from core.checkpoint import PRETRAINED
 
         ck = _checkpoint_arg(dagger) or str(PRETRAINED)
-        states = _dagger_states(ck, parse_synth_range(dagger_scenes), out, fresh)
+        from core.policy import parse_policy
+
+        policy = str(parse_policy(dagger_policy, _num_plans(ck)))
+        states = _dagger_states(ck, parse_synth_range(dagger_scenes), policy, out, fresh)
     perturb = (
         None
         if no_perturb
@@ -395,9 +406,11 @@ def study_cmd(
         print(f"wrote {path}")
 
 
-def _dagger_states(checkpoint: str, seeds: tuple[int, int], out: Path, fresh: bool) -> Path:
-    """`out`/dagger_states.npz: the closed-loop states of `checkpoint` on `seeds` (kept
-    across resumes unless --fresh)."""
+def _dagger_states(
+    checkpoint: str, seeds: tuple[int, int], policy: str, out: Path, fresh: bool
+) -> Path:
+    """`out`/dagger_states.npz: the closed-loop states of `checkpoint` driving `policy` on
+    `seeds` (kept across resumes unless --fresh)."""
     import json
 
     from tqdm import tqdm
@@ -409,7 +422,9 @@ def _dagger_states(checkpoint: str, seeds: tuple[int, int], out: Path, fresh: bo
         typer.echo(f"DAgger states: {path} (kept from an earlier run)")
         return path
     with tqdm(total=seeds[1] - seeds[0], desc="DAgger rollouts") as bar:
-        info = rollout_states(checkpoint, range(*seeds), path, processes=2, progress=bar)
+        info = rollout_states(
+            checkpoint, range(*seeds), path, policy=policy, processes=2, progress=bar
+        )
     typer.echo(f"DAgger states: {path}: {json.dumps(info)}")
     return path
 
