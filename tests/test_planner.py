@@ -77,7 +77,8 @@ def test_learned_behaviour_on_unseen_seeds(planner):
     """The bars of the learned-behaviour issue, open loop on seeds training never saw:
     minADE@3s <= 0.3 x constant velocity (SDV, 10 plans) and <= 0.5 x (agents, 5 modes), the
     most probable plan's ADE <= 0.6 x, probabilities that carry information (mean p_max >=
-    0.25), and plans that still spread >= 3 m when moving."""
+    0.25), plans that still spread >= 3 m when moving, and every expert the winner of the
+    paper's matcher in >= 2 % of the samples (no expert dead on the log's own states)."""
     cfg = TrainConfig(features=planner.features)
     samples = build_samples(range(*HELD_OUT), cfg, None)
     m = evaluate(planner.model, samples)
@@ -86,6 +87,7 @@ def test_learned_behaviour_on_unseen_seeds(planner):
     assert m["sdv_top_ade_3s"] <= 0.6 * m["sdv_cv_ade_3s"], m
     assert m["plan_p_max"] >= 0.25, m
     assert m["sdv_endpoint_spread_m"] >= 3.0, m
+    assert min(m["winner_share"]) >= 0.02, m["winner_share"]
 
 
 def test_plans_stay_within_the_speed_bound_and_hold_still(planner):
