@@ -33,6 +33,7 @@ from core.policy import (
     MinCost,
     MinCostCC,
     apply_policy,
+    check_margin,
     checked_boxes,
     collision_name,
     parse_policy,
@@ -827,7 +828,8 @@ class InspectPanel(Panel):
                 f"plan {k}: first collision at step {int(steps[k]) + 1} "
                 f"({(int(steps[k]) + 1) * st.scene.dt:.1f} s) with "
                 f"{collision_name(int(pred.colliding_agent[k]))}; showing step {s + 1} (cyan: the "
-                "SDV on the plan, red outline: the box as the check saw it)"
+                f"SDV on the plan, grown by the check's {check_margin(pred):g} m margin; red "
+                "outline: the box as the check saw it)"
             )
         else:
             text = f"plan {k}: no predicted collision; showing step {s + 1}"
