@@ -284,6 +284,9 @@ def train_cmd(
         )
     if not (math.isfinite(lateral_weight) and 0 < lateral_weight <= 10):
         raise SpnVizError(f"--lateral-weight {lateral_weight}: must be a finite number in (0, 10]")
+    from core.policy import parse_policy
+
+    parse_policy(dagger_policy)  # a bad name fails here, before anything is written
     output_dir(out)
     try:
         get_config(config)
@@ -301,8 +304,6 @@ def train_cmd(
         from core.checkpoint import PRETRAINED
 
         ck = _checkpoint_arg(dagger) or str(PRETRAINED)
-        from core.policy import parse_policy
-
         policy = str(parse_policy(dagger_policy, _num_plans(ck)))
         states = _dagger_states(ck, parse_synth_range(dagger_scenes), policy, out, fresh)
     perturb = (

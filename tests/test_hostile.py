@@ -541,6 +541,34 @@ CASES.update(
             lambda t: ["train", "--out", str(t / "r"), "--epochs", "-1"],
             "--epochs -1",
         ),
+        "train --min-winner-share nan": (
+            lambda t: ["train", "--out", str(t / "r"), "--min-winner-share", "nan"],
+            "--min-winner-share nan",
+        ),
+        "train --min-winner-share 0.5": (
+            lambda t: ["train", "--out", str(t / "r"), "--min-winner-share", "0.5"],
+            "[0, 0.1]",
+        ),
+        "train --lateral-weight 0": (
+            lambda t: ["train", "--out", str(t / "r"), "--lateral-weight", "0"],
+            "--lateral-weight 0",
+        ),
+        "train --dagger-policy bogus": (
+            lambda t: [
+                "train",
+                "--out",
+                str(t / "r"),
+                "--dagger",
+                "pretrained",
+                "--dagger-policy",
+                "bogus",
+            ],
+            "unknown policy 'bogus'",
+        ),  # fmt: skip
+        "mincostcc margin 5 m": (
+            lambda t: ["eval", "--scenes", "synth:1", "--policies", "mincostcc:0.05:5"],
+            "MARGIN must be",
+        ),
         # servers
         "serve --port 70000": (lambda t: ["serve", "--port", "70000"], "1..65535"),
         "serve --port -5": (lambda t: ["serve", "--port", "-5"], "1..65535"),
