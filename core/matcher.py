@@ -57,7 +57,8 @@ def match_with_floor(
 
     cost:     (B, K) the matcher's cost (L_IL^i + beta L_reg^i + lambda (1 - p_i)).
     eligible: (B,) bool, the samples the floor counts (the others keep their argmin).
-    Returns (B,) int64 winners, or None when the floor changes nothing (q = 0 or already met).
+    Returns (B,) int64 winners, or None when the floor changes nothing (q = 0, already met,
+    or more than the n samples: K q > n).
     """
     from scipy.optimize import linear_sum_assignment
 
