@@ -9,7 +9,7 @@ import pytest
 from core.checkpoint import PRETRAINED
 from core.planner import Planner
 from core.policy import FixedExpert, MinCost, MinCostCC, PolicyError, apply_policy, parse_policy
-from core.prediction import Decision
+from core.prediction import Decision, FramePrediction
 from core.training import TrainConfig, build_samples, evaluate
 from spn_viz.cli import main
 from tests.conftest import scene
@@ -141,29 +141,33 @@ def test_the_decision_sits_beside_the_prediction(planner):
     np.testing.assert_allclose(d.costs, -pred.plan_probs - 0.05 * d.first_collision_step)
 
 
+def standing_plans(xy: np.ndarray, yaw: float, probs) -> FramePrediction:
+    """A prediction of plans standing still at `xy` (N, T, 2), heading `yaw`, no agents."""
+    n, t = xy.shape[:2]
+    return FramePrediction(
+        frame=20,
+        plans_xy=xy,
+        plans_yaw=np.full((n, t), yaw),
+        plans_speed=np.zeros((n, t)),
+        plans_accel=np.zeros((n, t)),
+        plans_controls=np.zeros((n, t, 2)),
+        plan_probs=np.asarray(probs, float),
+        agent_ids=np.zeros(0, np.int64),
+        agent_xy=np.zeros((0, 5, 30, 2)),
+        agent_yaw=np.zeros((0, 5, 30)),
+        agent_probs=np.zeros((0, 5)),
+    )
+
+
 def test_mincostcc_checks_static_obstacles_and_the_paper_variant_does_not():
     from core.policy import collision_name, obstacle_id, obstacle_index
 
     s = next(sc for sc in (scene(k, "parked_truck") for k in range(40)) if len(sc.map.obstacles))
     cone = s.map.obstacles[0]
     # two plans at standstill: plan 0 on the cone, plan 1 well clear of it, no agents
-    n, t = 2, 45
+    t = 45
     xy = np.stack([np.broadcast_to(cone[:2], (t, 2)), np.broadcast_to(cone[:2] + 30, (t, 2))])
-    from core.prediction import FramePrediction
-
-    pred = FramePrediction(
-        frame=20,
-        plans_xy=xy,
-        plans_yaw=np.zeros((n, t)),
-        plans_speed=np.zeros((n, t)),
-        plans_accel=np.zeros((n, t)),
-        plans_controls=np.zeros((n, t, 2)),
-        plan_probs=np.array([0.6, 0.4]),
-        agent_ids=np.zeros(0, np.int64),
-        agent_xy=np.zeros((0, 5, 30, 2)),
-        agent_yaw=np.zeros((0, 5, 30)),
-        agent_probs=np.zeros((0, 5)),
-    )
+    pred = standing_plans(xy, 0.0, [0.6, 0.4])
     d = apply_policy("mincostcc", s, pred)
     assert d.first_collision_step.tolist() == [0, t] and d.selected == 1
     assert d.colliding_agent[0] == obstacle_id(0) and obstacle_index(d.colliding_agent[0]) == 0
@@ -187,25 +191,11 @@ def test_the_check_margin_catches_a_plan_that_grazes():
     cone = s.map.obstacles[0]
     width = float(s.sdv.size[0, 1])
     gap = 0.1
-    n, t = 2, 45
+    t = 45
     side = cone[4] / 2 + width / 2 + gap  # to the cone's left, the same heading: side by side
     beside = cone[:2] + side * np.array([-np.sin(cone[2]), np.cos(cone[2])])
     xy = np.stack([np.broadcast_to(beside, (t, 2)), np.broadcast_to(cone[:2] + 30, (t, 2))])
-    from core.prediction import FramePrediction
-
-    pred = FramePrediction(
-        frame=20,
-        plans_xy=xy,
-        plans_yaw=np.full((n, t), cone[2]),
-        plans_speed=np.zeros((n, t)),
-        plans_accel=np.zeros((n, t)),
-        plans_controls=np.zeros((n, t, 2)),
-        plan_probs=np.array([0.6, 0.4]),
-        agent_ids=np.zeros(0, np.int64),
-        agent_xy=np.zeros((0, 5, 30, 2)),
-        agent_yaw=np.zeros((0, 5, 30)),
-        agent_probs=np.zeros((0, 5)),
-    )
+    pred = standing_plans(xy, cone[2], [0.6, 0.4])
     sdv0 = plan_boxes(s, apply_policy("mincostcc:0.05:0", s, pred))[0, 0]
     dist = Polygon(box_corners(sdv0)).distance(Polygon(box_corners(cone)))
     assert dist == pytest.approx(gap, abs=1e-6)
