@@ -156,11 +156,17 @@ def _write_json(path: Path, obj: dict) -> None:
         tmp.write_text(json.dumps(obj, indent=2) + "\n")
 
 
+# The policy each of a recipe's names runs: MinCostCC with exact boxes (no check margin, as the
+# paper's), the check every study result so far was computed with; results keep the names.
+STUDY_POLICY = {"mincost": "mincost", "mincostcc": "mincostcc:0.05:0"}
+
+
 def _closed_loop(checkpoint: str | None, policies, recipe: Recipe, jobs: int) -> dict:
     from core.evaluation import Job, aggregate, run_jobs
 
     uris = [f"synth:{s}" for s in range(*recipe.eval_scenes)]
-    todo = [Job(u, p, "closed_loop") for p in policies for u in uris]
+    named = {STUDY_POLICY.get(p, p): p for p in policies}
+    todo = [Job(u, run, "closed_loop") for run in named for u in uris]
     # always a pool: run in this process, the workers' one-thread torch setting would stay
     # and slow the next variant's training
     results, failures = run_jobs(todo, checkpoint, processes=max(2, jobs))
@@ -171,7 +177,7 @@ def _closed_loop(checkpoint: str | None, policies, recipe: Recipe, jobs: int) ->
     for entry in report["policies"].values():  # the study keeps totals, not every event
         entry.pop("scenes", None)
         entry.pop("families", None)
-    return report["policies"]
+    return {named[run]: entry for run, entry in report["policies"].items()}
 
 
 def _open_loop(checkpoint: Path, samples) -> dict:
