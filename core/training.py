@@ -76,6 +76,7 @@ class TrainConfig:
     # DAgger-style recovery: SDV states a planner reached in closed loop on training scenes
     # (`rollout_states`), labelled with the log's future, added to every epoch's samples
     dagger: str | None = None  # an .npz written by `rollout_states`
+    dagger_retime: bool = False  # label far-behind states by `retimed_target`
     val_every: int = 1  # validate every this many epochs (and after the last)
 
 
@@ -139,6 +140,111 @@ def rejoining_sample(
     return f, Targets(sdv, t.sdv_mask, t.agents, t.agents_mask, on_log)
 
 
+# A DAgger state far behind the log on the log's own path (further than DAGGER_MAX_OFFSET_M
+# from where the log is now, within RETIME_PATH_M of where it passed): the label drives on
+# along the log's path, the log's speeds from the point it passed taken as the speeds to
+# reach, with the acceleration bounded (the SDV cannot jump to the log's speed); kept only
+# where that drive is safe in the world as it is now (no logged agent or static obstacle hit,
+# no stop line crossed on a light that is not green).
+RETIME_PATH_M = 2.0
+RETIME_HEADING_RAD = 0.5
+RETIME_ACCEL = 2.0  # m/s^2, the most the label speeds up by
+RETIME_DECEL = 3.0  # m/s^2, the most it slows down by (below the 4 m/s^2 discomfort brake)
+
+
+def retimed_target(scene: Scene, frame: int, sdv_now: np.ndarray) -> np.ndarray | None:
+    """The label for an SDV state far behind the log on its path: (45, 3) world x, y, yaw,
+    joining the path from the SDV's pose over 2 s; None where the state is not behind the log on its path, the path runs out, or the
+    drive would hit something or cross a stop line on a light that is not green."""
+    from core.collision import boxes_overlap
+    from core.geometry import arc_length
+    from core.scene import LightState
+
+    xy, yaw, v_log = scene.sdv.xy[0], scene.sdv.yaw[0], scene.sdv.speed[0]
+    ok = scene.sdv.valid[0].copy()
+    ok[frame:] = False  # a point the log passed before now
+    near = np.linalg.norm(xy - sdv_now[:2], axis=1)
+    near[~ok | (np.abs(wrap_angle(yaw - sdv_now[2])) > RETIME_HEADING_RAD)] = np.inf
+    j = int(near.argmin())
+    if not near[j] <= RETIME_PATH_M:
+        return None
+    path = xy[j:][scene.sdv.valid[0, j:]]
+    s_path = arc_length(path)
+    speeds_to_reach = v_log[j:][scene.sdv.valid[0, j:]]
+    horizon, dt = 45, scene.dt
+    v, s = float(sdv_now[3]), 0.0
+    s_k = np.empty(horizon)
+    for k in range(horizon):
+        want = speeds_to_reach[min(k + 1, len(speeds_to_reach) - 1)]
+        v = max(0.0, v + float(np.clip(want - v, -RETIME_DECEL * dt, RETIME_ACCEL * dt)))
+        s += v * dt
+        s_k[k] = s
+    if s_k[-1] > s_path[-1]:
+        return None  # the log's path ends before the drive does
+    px = np.interp(s_k, s_path, path[:, 0])
+    py = np.interp(s_k, s_path, path[:, 1])
+    heading = np.interp(s_k, s_path, np.unwrap(yaw[j:][scene.sdv.valid[0, j:]]))
+    # from where the SDV is onto the path over 2 s (smoothstep), as `rejoining_sample` does
+    w = np.clip(1 - np.arange(1, horizon + 1) / 20, 0, 1)
+    w = (w * w * (3 - 2 * w))[:, None]
+    start = np.array([*(sdv_now[:2] - xy[j]), wrap_angle(sdv_now[2] - yaw[j])])
+    target = np.stack([px, py, heading], -1) + w * start
+    # safe in the world as it is from `frame` on: the logged agents and static obstacles
+    fut = frame + 1 + np.arange(horizon)
+    if fut[-1] >= scene.num_frames:
+        return None
+    sdv_boxes = np.concatenate(
+        [target, np.broadcast_to(scene.sdv.size[0], (horizon, 2))], -1
+    )  # (45, 5)
+    agents = scene.agents.boxes()[:, fut]  # (A, 45, 5)
+    if (boxes_overlap(sdv_boxes[None], agents) & scene.agents.valid[:, fut]).any():
+        return None
+    obs = scene.map.obstacles
+    if len(obs) and boxes_overlap(sdv_boxes[:, None], obs[None]).any():
+        return None
+    # no stop line crossed on a light that is not green at the step it is crossed
+    m = scene.map
+    steps = np.concatenate([sdv_now[None, :2], target[:, :2]])
+    for row, lane in enumerate(scene.lights.lane_ids):
+        for e in np.flatnonzero(m.lane_id == lane):
+            pts = m.points[m.starts[e] : m.starts[e + 1]]
+            if len(pts) < 2:
+                continue
+            u = pts[-1] - pts[-2]
+            u = u / max(np.linalg.norm(u), 1e-9)
+            d = steps - pts[-1]
+            lon = d @ u
+            lat = np.abs(d[:, 0] * u[1] - d[:, 1] * u[0])
+            crossed = np.flatnonzero((lon[:-1] < 0) & (lon[1:] >= 0) & (lat[1:] < 2.5))
+            if any(scene.lights.state[row, fut[k]] != LightState.GREEN for k in crossed):
+                return None
+    return target
+
+
+def retimed_sample(
+    scene: Scene,
+    frame: int,
+    fcfg: FeatureConfig,
+    pieces,
+    sdv_now: np.ndarray,
+    sdv_speeds: np.ndarray | None,
+) -> tuple[Features, Targets] | None:
+    """The sample at an SDV state far behind the log on its path, labelled by
+    `retimed_target`, or None."""
+    from core.features import to_frame
+
+    target = retimed_target(scene, frame, sdv_now)
+    if target is None:
+        return None
+    f = featurize(scene, frame, fcfg, pieces, sdv_now=sdv_now, sdv_speeds=sdv_speeds)
+    t = targets(scene, frame, f)
+    sdv = np.concatenate(
+        [to_frame(target[:, :2], f.pose), np.unwrap(wrap_angle(target[:, 2] - f.pose[2]))[:, None]],
+        -1,
+    ).astype(np.float32)
+    return f, Targets(sdv, np.ones(len(sdv), bool), t.agents, t.agents_mask, False)
+
+
 @dataclass(frozen=True, eq=False)
 class SceneSamples:
     """A training scene, its map pieces and the frames it gives samples at."""
@@ -184,6 +290,9 @@ def build_samples(seeds: range, cfg: TrainConfig, rng: np.random.Generator | Non
     """Samples of the synthetic scenes `seeds` (perturbed with `rng`, None: the log)."""
     return epoch_samples(load_scenes(seeds, cfg, progress), cfg, rng)
 
+
+# the policy a DAgger round's rollouts drive unless told: MinCostCC with the exact check
+DEFAULT_DAGGER_POLICY = "mincostcc:0.05:0"
 
 # DAgger states further from the log than this are not labelled by it (the log's future
 # from 20 m back is no target for the SDV there)
@@ -232,7 +341,7 @@ def rollout_states(
     checkpoint: str | os.PathLike,
     seeds: range,
     out_path: str | os.PathLike,
-    policy: str = "mincostcc:0.05:0",
+    policy: str = DEFAULT_DAGGER_POLICY,
     stride: int = 5,
     processes: int = 1,
     progress=None,
@@ -283,7 +392,9 @@ def dagger_samples(
     states: dict, scenes: dict[int, SceneSamples], cfg: TrainConfig
 ) -> list[tuple[Features, Targets]]:
     """Samples at the states a planner reached (`rollout_states`), labelled by the log's
-    future: rejoining it over 2 s, or up to 4.5 s the further off the SDV is."""
+    future: rejoining it over 2 s, or up to 4.5 s the further off the SDV is; with
+    `cfg.dagger_retime`, states further off than DAGGER_MAX_OFFSET_M but behind the log on
+    its path are labelled by `retimed_target` where that drive is safe (else dropped)."""
     out = []
     for seed, frame, sdv, speeds in zip(
         states["seed"], states["frame"], states["sdv"], states["speeds"], strict=True
@@ -293,6 +404,10 @@ def dagger_samples(
             continue
         off = float(np.linalg.norm(sdv[:2] - sc.scene.sdv.xy[0, int(frame)]))
         if off > DAGGER_MAX_OFFSET_M:
+            if cfg.dagger_retime:
+                s = retimed_sample(sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds)
+                if s is not None:
+                    out.append(s)
             continue
         steps = int(np.clip(20 * max(1.0, off / 3.0), 20, 45))
         out.append(

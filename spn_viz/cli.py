@@ -244,13 +244,21 @@ def train_cmd(
         str, typer.Option("--dagger-scenes", help="synth:A..B scenes for the --dagger rollouts")
     ] = "synth:0..300",
     dagger_policy: Annotated[
-        str,
+        str | None,
         typer.Option(
             "--dagger-policy",
-            help="the policy the --dagger rollouts drive (the shipped recipe's rounds: "
+            help="the policy the --dagger rollouts drive (default: the shipped recipe's, "
             "MinCostCC with the exact check)",
         ),
-    ] = "mincostcc:0.05:0",
+    ] = None,
+    dagger_retime: Annotated[
+        bool,
+        typer.Option(
+            "--dagger-retime",
+            help="also label the --dagger states far behind the log on its path: drive on "
+            "along it toward the log's speeds (acceleration bounded), where that is safe now",
+        ),
+    ] = False,
 ) -> None:
     """Train SafePathNet on synthetic scenes (resumes from --out/last.safetensors)."""
     import math
@@ -285,7 +293,11 @@ def train_cmd(
     if not (math.isfinite(lateral_weight) and 0 < lateral_weight <= 10):
         raise SpnVizError(f"--lateral-weight {lateral_weight}: must be a finite number in (0, 10]")
     from core.policy import parse_policy
+    from core.training import DEFAULT_DAGGER_POLICY
 
+    dagger_policy = DEFAULT_DAGGER_POLICY if dagger_policy is None else dagger_policy
+    if dagger_retime and dagger is None:
+        raise SpnVizError("--dagger-retime labels DAgger states: it needs --dagger CHECKPOINT")
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
     output_dir(out)
     try:
@@ -328,6 +340,7 @@ def train_cmd(
         seed=seed,
         perturb=perturb,
         dagger=None if states is None else str(states),
+        dagger_retime=dagger_retime,
         loss=replace(
             LossConfig(),
             relax_sdv=relax_wta,

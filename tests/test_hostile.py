@@ -565,6 +565,22 @@ CASES.update(
             ],
             "unknown policy 'bogus'",
         ),  # fmt: skip
+        "train --dagger-policy ''": (
+            lambda t: [
+                "train",
+                "--out",
+                str(t / "r"),
+                "--dagger",
+                "pretrained",
+                "--dagger-policy",
+                "",
+            ],
+            "unknown policy ''",
+        ),
+        "train --dagger-retime without --dagger": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-retime"],
+            "needs --dagger",
+        ),
         "mincostcc margin 5 m": (
             lambda t: ["eval", "--scenes", "synth:1", "--policies", "mincostcc:0.05:5"],
             "MARGIN must be",

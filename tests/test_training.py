@@ -149,3 +149,99 @@ def test_dagger_round_trip(tmp_path):
     assert 0 < len(samples) <= len(st["seed"])
     for f, t in samples:
         assert f.sdv_state[3] >= 0 and np.isfinite(t.sdv).all()
+
+
+def _behind(sc, frame: int, back: int, speed: float) -> np.ndarray:
+    """The SDV where the log was `back` frames before `frame`, at `speed`."""
+    from core.features import sdv_state_at
+
+    st = sdv_state_at(sc, frame - back)
+    st[3] = speed
+    return st
+
+
+def test_retimed_label_drives_on_along_the_log_path_within_its_acceleration():
+    from core.geometry import arc_length
+    from core.training import RETIME_ACCEL, RETIME_DECEL, retimed_target
+
+    sc = scene(4)
+    frame, now = 120, _behind(scene(4), 120, 60, 0.0)  # stopped, 6 s of log behind
+    tgt = retimed_target(sc, frame, now)
+    assert tgt is not None and tgt.shape == (45, 3)
+    xy = np.concatenate([now[None, :2], tgt[:, :2]])
+    v = np.linalg.norm(np.diff(xy, axis=0), axis=1) / sc.dt
+    a = np.diff(np.concatenate([[now[3]], v])) / sc.dt
+    # from standstill, never faster than the bounded acceleration allows (a little for the
+    # rejoin's smoothstep and the path's curvature), never braking harder than allowed
+    assert a.max() <= RETIME_ACCEL * 1.2 and a.min() >= -RETIME_DECEL * 1.2
+    assert v[-1] > 3.0  # it does drive on
+    # on the path the log drove: every point within 5 cm of it after the 2 s rejoin
+    path = sc.sdv.xy[0, frame - 60 :]
+    dense = np.linspace(0, arc_length(path)[-1], 4000)
+    s = arc_length(path)
+    pts = np.stack([np.interp(dense, s, path[:, 0]), np.interp(dense, s, path[:, 1])], -1)
+    d = np.linalg.norm(tgt[20:, None, :2] - pts[None], axis=-1).min(1)
+    assert d.max() < 0.05
+    # behind the log all the way: at 4.5 s short of where the log is then
+    end = dense[np.linalg.norm(pts - tgt[-1, :2], axis=-1).argmin()]
+    assert end < s[60 + 45]
+
+
+def test_retimed_label_is_refused_where_the_drive_is_not_safe_now():
+    import dataclasses
+
+    from core.scene import LightState
+    from core.training import retimed_target
+
+    sc = scene(4)
+    frame, now = 120, _behind(sc, 120, 60, 0.0)
+    tgt = retimed_target(sc, frame, now)
+    assert tgt is not None
+    # a static obstacle on the label's path at step 30
+    box = np.array([[*tgt[30, :2], tgt[30, 2], 4.5, 2.0]])
+    walled = sc.replace(map=dataclasses.replace(sc.map, obstacles=box))
+    assert retimed_target(walled, frame, now) is None
+    # a logged agent standing there from now on
+    ag = sc.agents
+    xy, valid = ag.xy.copy(), ag.valid.copy()
+    xy[0, frame:], valid[0, frame:] = tgt[30, :2], True
+    parked = sc.replace(agents=dataclasses.replace(ag, xy=xy, valid=valid))
+    assert retimed_target(parked, frame, now) is None
+    # ahead of the log (where it has not been yet) or off its path: no label
+    assert retimed_target(sc, frame, _behind(sc, frame, -30, 10.0)) is None
+    off = now.copy()
+    off[:2] += 3.0 * np.array([-np.sin(now[2]), np.cos(now[2])])
+    assert retimed_target(sc, frame, off) is None
+    # a stop line crossed on red: refused; the same drive on green: a label
+    s0 = scene(0, "signalised_intersection")
+    frame, now = 170, _behind(s0, 170, 30, 2.0)
+
+    def lit(state):
+        st = np.full_like(s0.lights.state, state)
+        return s0.replace(lights=dataclasses.replace(s0.lights, state=st))
+
+    assert retimed_target(lit(LightState.GREEN), frame, now) is not None
+    assert retimed_target(lit(LightState.RED), frame, now) is None
+    assert retimed_target(lit(LightState.YELLOW), frame, now) is None
+
+
+def test_dagger_retime_labels_far_states_that_were_dropped(tmp_path):
+    from dataclasses import replace
+
+    from core.training import DAGGER_MAX_OFFSET_M, dagger_samples
+
+    cfg = TrainConfig(**TINY)
+    sc = load_scenes(range(4, 5), cfg)[0]
+    far = _behind(sc.scene, 120, 60, 0.0)
+    assert np.linalg.norm(far[:2] - sc.scene.sdv.xy[0, 120]) > DAGGER_MAX_OFFSET_M
+    st = {
+        "seed": np.array([4]),
+        "frame": np.array([120]),
+        "sdv": far[None],
+        "speeds": np.zeros((1, 30)),
+    }
+    assert dagger_samples(st, {4: sc}, cfg) == []
+    ((f, t),) = dagger_samples(st, {4: sc}, replace(cfg, dagger_retime=True))
+    assert not t.on_log and t.sdv_mask.all() and np.isfinite(t.sdv).all()
+    assert abs(t.sdv[0, 0]) < 0.1 and abs(t.sdv[0, 1]) < 0.1  # starts where the SDV is
+    assert t.sdv[-1, 0] > 10  # and drives on ahead of it
