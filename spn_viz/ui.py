@@ -448,6 +448,8 @@ class Session:
                 return 0.0
             st.frame = int(np.clip(frame, st.run.frames[0], st.run.frames[-1]))
             pred = st.prediction()
+        if pred is not None:
+            self.inspect.follow_collision(pred)
         self.renderer.render(st, pred)
         self.plans.on_frame(st, pred)
         self.inspect.on_frame(st, pred)
@@ -804,16 +806,40 @@ class InspectPanel(Panel):
         )
         self.md = g.add_markdown("")
         self.st_plot = None
+        # the step shows the plan's first collision, frame after frame, until the user moves
+        # it (then it holds); choosing a plan follows its collision again
+        self.follow = True
+        self._syncing = False
         self.plan_dd.on_update(lambda _: self._default_step())
-        self.step.on_update(lambda _: session.redraw())
+        self.step.on_update(self._step_moved)
+
+    def _step_moved(self, event) -> None:
+        if self._syncing:
+            return  # set by follow_collision, drawn by the render that set it
+        if event.client is not None:
+            self.follow = False
+        self.s.redraw()
 
     def _default_step(self) -> None:
+        self.follow = True
         pred = self.s.state.prediction()
         if pred is not None:
-            k = int(self.plan_dd.value)
-            t = pred.plans_xy.shape[1]
-            self.step.value = int(min(pred.first_collision_step[k], t - 1)) + 1
+            self.follow_collision(pred)
         self.s.redraw()
+
+    def follow_collision(self, pred: FramePrediction) -> None:
+        """While following, put the step at the chosen plan's first collision (its last step
+        where it has none)."""
+        if not self.follow:
+            return
+        k = int(self.plan_dd.value)
+        want = int(min(pred.first_collision_step[k], pred.plans_xy.shape[1] - 1)) + 1
+        if int(self.step.value) != want:
+            self._syncing = True
+            try:
+                self.step.value = want
+            finally:
+                self._syncing = False
 
     def chosen(self) -> tuple[int, int]:
         """(plan, step index 0..44) to inspect."""
@@ -833,6 +859,11 @@ class InspectPanel(Panel):
             )
         else:
             text = f"plan {k}: no predicted collision; showing step {s + 1}"
+        text += (
+            "; the step follows the first collision frame after frame (move it to hold it)"
+            if self.follow
+            else "; the step holds (choose the plan again to follow its collision)"
+        )
         if text != self.md.content:
             self.md.content = text
 

@@ -287,6 +287,62 @@ def test_collision_inspector_draws_the_checked_boxes(app, browser):
 
 
 @needs_browser
+def test_inspector_step_follows_the_collision_until_the_user_moves_it(app, browser):
+    """Choose a plan in the Inspect tab: its step sits at the plan's first collision and
+    stays on it as the frame steps on (+1); move the step and it holds across frames; choose
+    the plan again and it follows again."""
+    page, s = open_page(app, browser)
+    run = s.state.run
+    n = len(run.predictions)
+    # a plan that collides at two frames in a row, at steps apart
+    pick = [
+        (i, k)
+        for i in range(n - 1)
+        for k in range(10)
+        if 0 < run.predictions[i].first_collision_step[k] < 44
+        and 0 < run.predictions[i + 1].first_collision_step[k] < 44
+        and run.predictions[i + 1].first_collision_step[k]
+        - run.predictions[i].first_collision_step[k]
+        not in (0, 1)  # so that the step held (one less than frame i + 1's) is not frame i's
+    ]
+    if not pick:
+        pytest.skip("no plan collides at two frames in a row here")
+    i, k = pick[0]
+    s.set_frame(int(run.frames[i]))
+    wait_for(lambda: s.state.frame == int(run.frames[i]))
+    tab(page, "Inspect")
+    other = (k + 1) % 10  # choose another plan first, so that choosing k is a change
+    page.get_by_role("combobox", name="Plan").click()
+    page.get_by_role("option", name=str(other), exact=True).click()
+    page.get_by_role("combobox", name="Plan").click()
+    page.get_by_role("option", name=str(k), exact=True).click()
+    first = lambda j: int(run.predictions[j].first_collision_step[k]) + 1  # noqa: E731
+    wait_for(lambda: int(s.inspect.step.value) == first(i), what="the plan's collision step")
+    page.get_by_role("button", name="+1", exact=True).click()
+    wait_for(lambda: s.state.frame == int(run.frames[i + 1]), what="one frame on")
+    wait_for(lambda: int(s.inspect.step.value) == first(i + 1), what="the step follows")
+    assert "follows the first collision" in s.inspect.md.content
+    # the user moves the step (the slider, by keyboard): it holds as the frame moves
+    held = first(i + 1) - 1
+    step = page.locator('[role="slider"][aria-valuemax="45"]').first
+    step.focus()
+    page.keyboard.press("ArrowLeft")
+    wait_for(lambda: int(s.inspect.step.value) == held and not s.inspect.follow, what="moved")
+    page.get_by_role("button", name="-1", exact=True).click()
+    wait_for(lambda: s.state.frame == int(run.frames[i]), what="one frame back")
+    time.sleep(0.5)
+    assert int(s.inspect.step.value) == held
+    wait_for(lambda: "the step holds" in s.inspect.md.content, what="the inspector says so")
+    # choosing the plan again follows its collision again
+    page.get_by_role("combobox", name="Plan").click()
+    page.get_by_role("option", name=str(other), exact=True).click()
+    page.get_by_role("combobox", name="Plan").click()
+    page.get_by_role("option", name=str(k), exact=True).click()
+    wait_for(lambda: int(s.inspect.step.value) == first(i) and s.inspect.follow, what="again")
+    page.close()
+
+
+@needs_browser
 def test_check_margin_typed_in_the_controls_reruns_with_a_wider_check(app, browser):
     """Type a check margin in the Scene-and-run controls and press Run: the run is
     MinCostCC with that margin, and from the same first state every plan's first predicted
