@@ -154,8 +154,9 @@ RETIME_DECEL = 3.0  # m/s^2, the most it slows down by (below the 4 m/s^2 discom
 
 def retimed_target(scene: Scene, frame: int, sdv_now: np.ndarray) -> np.ndarray | None:
     """The label for an SDV state far behind the log on its path: (45, 3) world x, y, yaw,
-    joining the path from the SDV's pose over 2 s; None where the state is not behind the log on its path, the path runs out, or the
-    drive would hit something or cross a stop line on a light that is not green."""
+    joining the path from the SDV's pose over 2 s. None where the state is not behind the
+    log on its path, the path runs out, or the drive would hit something or cross a stop
+    line on a light that is not green."""
     from core.collision import boxes_overlap
     from core.geometry import arc_length
     from core.scene import LightState
@@ -202,7 +203,8 @@ def retimed_target(scene: Scene, frame: int, sdv_now: np.ndarray) -> np.ndarray 
     obs = scene.map.obstacles
     if len(obs) and boxes_overlap(sdv_boxes[:, None], obs[None]).any():
         return None
-    # no stop line crossed on a light that is not green at the step it is crossed
+    # no stop line crossed on a light that is not green at the step it is crossed (a light's
+    # stop line is at the end of the lane it controls, `TrafficLights`)
     m = scene.map
     steps = np.concatenate([sdv_now[None, :2], target[:, :2]])
     for row, lane in enumerate(scene.lights.lane_ids):
