@@ -113,6 +113,13 @@ def perturbed_sample(
     return rejoining_sample(scene, frame, fcfg, pieces, pert, None, pcfg.reconnect_steps)
 
 
+def fade_out(horizon: int, steps: int) -> np.ndarray:
+    """(horizon, 1) weights of steps 1..horizon easing from 1 to 0 over `steps` (smoothstep):
+    how much of an offset at step 0 a target still carries as it rejoins a path."""
+    w = np.clip(1 - np.arange(1, horizon + 1) / steps, 0, 1)
+    return (w * w * (3 - 2 * w))[:, None]
+
+
 def rejoining_sample(
     scene: Scene,
     frame: int,
@@ -132,10 +139,7 @@ def rejoining_sample(
     t = targets(scene, frame, f)
     # the logged current pose seen from the SDV's: where the log "is" at step 0
     log0 = np.array([*to_frame(now[:2], sdv_now[:3]), wrap_angle(now[2] - sdv_now[2])], np.float32)
-    k = np.arange(1, t.sdv.shape[0] + 1) / reconnect_steps
-    w = np.clip(1 - k, 0, 1)
-    w = (w * w * (3 - 2 * w))[:, None].astype(np.float32)  # smoothstep 1 -> 0
-    sdv = t.sdv - w * log0[None]
+    sdv = t.sdv - fade_out(t.sdv.shape[0], reconnect_steps).astype(np.float32) * log0[None]
     on_log = sdv_speeds is None and bool(np.array_equal(sdv_now, now))
     return f, Targets(sdv, t.sdv_mask, t.agents, t.agents_mask, on_log)
 
@@ -185,11 +189,9 @@ def retimed_target(scene: Scene, frame: int, sdv_now: np.ndarray) -> np.ndarray 
     px = np.interp(s_k, s_path, path[:, 0])
     py = np.interp(s_k, s_path, path[:, 1])
     heading = np.interp(s_k, s_path, np.unwrap(yaw[j:][scene.sdv.valid[0, j:]]))
-    # from where the SDV is onto the path over 2 s (smoothstep), as `rejoining_sample` does
-    w = np.clip(1 - np.arange(1, horizon + 1) / 20, 0, 1)
-    w = (w * w * (3 - 2 * w))[:, None]
+    # from where the SDV is onto the path over 2 s, as `rejoining_sample` does
     start = np.array([*(sdv_now[:2] - xy[j]), wrap_angle(sdv_now[2] - yaw[j])])
-    target = np.stack([px, py, heading], -1) + w * start
+    target = np.stack([px, py, heading], -1) + fade_out(horizon, 20) * start
     # safe in the world as it is from `frame` on: the logged agents and static obstacles
     fut = frame + 1 + np.arange(horizon)
     if fut[-1] >= scene.num_frames:
