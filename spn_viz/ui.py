@@ -1515,7 +1515,7 @@ class Renderer:
             )
             put(self.predictions, "points", pr_seg, np.float32)
             put(self.lights, "points", bar_seg, np.float32)
-            self._labels(important, agent_boxes, ids)
+            self._labels(self._label_items(pred, scene.dt, important, agent_boxes, ids))
             if self.s.top.follow_cb.value:
                 self._follow(sdv, pl)
 
@@ -1583,14 +1583,36 @@ class Renderer:
             self._cache[key] = hit
         return hit[1], hit[2]
 
-    def _labels(self, important: dict, boxes: np.ndarray, ids: np.ndarray) -> None:
-        items = [(aid, why) for aid, why in important.items() if aid in set(ids.tolist())]
+    def _label_items(
+        self,
+        pred: FramePrediction,
+        dt: float,
+        important: dict,
+        boxes: np.ndarray,
+        ids: np.ndarray,
+    ) -> list[tuple[str, np.ndarray]]:
+        """(text, world xy) of the scene's labels: the chosen plan at its end (which plan, its
+        probability, its first predicted collision), then the agents in `important`."""
+        items = []
+        k = pred.selected
+        if k >= 0:
+            t = pred.plans_xy.shape[1]
+            step = int(pred.first_collision_step[k])
+            hit = f", collides at {(step + 1) * dt:.1f} s" if step < t else ", clear"
+            text = f"chosen: plan {k}, p {pred.plan_probs[k]:.2f}{hit}"
+            items.append((text, pred.plans_xy[k, -1]))
+        known = set(ids.tolist())
+        for aid, why in important.items():
+            if aid in known:
+                items.append((f"{aid} {why}", boxes[int(np.flatnonzero(ids == aid)[0]), :2]))
+        return items
+
+    def _labels(self, items: list[tuple[str, np.ndarray]]) -> None:
         for i, lab in enumerate(self.labels):
             if i < len(items):
-                aid, why = items[i]
-                b = boxes[int(np.flatnonzero(ids == aid)[0])]
-                xy = self.to_scene(b[:2])
-                text, pos = f"{aid} {why}", (float(xy[0]), float(xy[1]), 2.5)
+                text, at = items[i]
+                xy = self.to_scene(at)
+                pos = (float(xy[0]), float(xy[1]), 2.5)
                 if self._label_state.get(i) != (text, pos):
                     lab.text, lab.position = text, pos
                     self._label_state[i] = (text, pos)

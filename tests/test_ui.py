@@ -287,6 +287,32 @@ def test_collision_inspector_draws_the_checked_boxes(app, browser):
 
 
 @needs_browser
+def test_the_scene_labels_the_chosen_plan_at_its_end(app, browser):
+    """In the 3D view, a label at the end of the chosen plan says which plan, its
+    probability and whether it is predicted to collide; it follows the frame (+1)."""
+    page, s = open_page(app, browser)
+    run = s.state.run
+
+    def label_of(i):
+        p = run.predictions[i]
+        k = p.selected
+        return f"chosen: plan {k}, p {p.plan_probs[k]:.2f}", s.renderer.to_scene(p.plans_xy[k, -1])
+
+    def shown():
+        return [(lab.text, lab.position) for lab in s.renderer.labels if lab.visible]
+
+    def matches(i):
+        text, xy = label_of(i)
+        return any(t.startswith(text) and np.allclose(pos[:2], xy, atol=1e-3) for t, pos in shown())
+
+    i = s.state.index()
+    wait_for(lambda: matches(i), what="the chosen plan's label")
+    page.get_by_role("button", name="+1", exact=True).click()
+    wait_for(lambda: s.state.index() == i + 1 and matches(i + 1), what="the label follows")
+    page.close()
+
+
+@needs_browser
 def test_inspector_step_follows_the_collision_until_the_user_moves_it(app, browser):
     """Choose a plan in the Inspect tab: its step sits at the plan's first collision and
     stays on it as the frame steps on (+1); move the step and it holds across frames; choose
