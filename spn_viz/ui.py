@@ -45,6 +45,8 @@ from core.sim import Run, simulate
 from core.sources import load_scene
 from core.summary import summarize
 from spn_viz import look
+from spn_viz.cache import MB, BoundedCache, nbytes, release_memory
+from spn_viz.display import line_rgb
 
 SPEEDS = {"0.25x": 0.25, "0.5x": 0.5, "1x": 1.0, "2x": 2.0, "4x": 4.0}
 MODE_LABELS = {
@@ -52,13 +54,23 @@ MODE_LABELS = {
     "open loop": "open_loop",
     "reactive": "closed_loop_reactive",
 }
-BACKGROUND = np.array([25, 25, 25], np.float64)
+BACKGROUND = np.array([20, 20, 20], np.float64)  # the canvas, as Chromium shows it
+# line colours as sent, so that each shows its role's colour (spn_viz.display)
+LINE_ROLE = {k: line_rgb(np.array(v, np.uint8)) for k, v in look.ROLE_RGB.items()}
+CUE_LINE = line_rgb(np.array([20, 20, 20], np.uint8))  # the heading chevrons on box tops
 KIND_TABLE = np.array([look.KIND_RGB[k] for k in sorted(AgentKind)], np.uint8)
 HEIGHT_TABLE = np.array([look.HEIGHT[k] for k in sorted(AgentKind)], np.float64)
 PLAY_BUTTONS = ("start", "-1", "play/pause", "+1", "end")
 REST_S = 0.4  # plots refresh once scrubbing rests this long
 PLOTLY_CONFIG = {"displayModeBar": False}
 MAX_LABELS = 12
+# what outlives a tab, each bounded (least recently used goes first): runs (a 24 s scene's
+# run is about 20 MB), scenes, the per-frame drawables every tab showing a run shares
+# (about 85 KB a frame: 3,000 frames), and planners (one per policy typed)
+MAX_RUNS, RUN_BYTES = 32, 768 * MB
+MAX_SCENES, SCENE_BYTES = 32, 256 * MB
+MAX_DRAWABLES, DRAWABLE_BYTES = 4000, 256 * MB
+MAX_PLANNERS = 32
 KEYS_JS = """<img src="data:," style="display:none" onerror="
 if (!window.__spnKeys) { window.__spnKeys = true;
   const click = (t) => { const b = [...document.querySelectorAll('button')]
@@ -75,7 +87,8 @@ if (!window.__spnKeys) { window.__spnKeys = true;
 
 
 def _blend(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Opacity on a line node without per-segment alpha: blend towards the background."""
+    """Opacity on a line node without per-segment alpha: blend towards the background (in
+    the colours shown; `line_rgb` then turns them into what to send)."""
     a = np.asarray(alpha, np.float64)[..., None]
     return (BACKGROUND + (rgb.astype(np.float64) - BACKGROUND) * a).astype(np.uint8)
 
@@ -147,9 +160,11 @@ class Start:
 
 
 class Shared:
-    """The scene list, one planner per policy, and the cache of scenes and runs. A run is
-    computed once per (scene URI, checkpoint, mode, policy); a tab asking for a run another
-    tab is computing waits for it."""
+    """The scene list, one planner per policy, and the caches of scenes, runs and per-frame
+    drawables that every tab shares (each bounded: `MAX_RUNS`, `MAX_SCENES`,
+    `MAX_DRAWABLES` and their byte budgets). A run is computed once per (scene URI,
+    checkpoint, mode, policy); a tab asking for a run another tab is computing waits for it.
+    Nothing here refers to a tab, so a closed tab's session is freed with it."""
 
     def __init__(
         self,
@@ -174,22 +189,22 @@ class Shared:
         self.num_plans = int(base.model.cfg.num_plans)  # the model's, never a literal
         self.horizon = int(base.model.cfg.sdv_horizon)
         self._lock = threading.Lock()
-        self._scenes: dict[str, Scene] = {}
-        self._runs: dict[tuple, Run] = {}
+        self.scene_cache: BoundedCache[Scene] = BoundedCache(MAX_SCENES, SCENE_BYTES)
+        self.runs: BoundedCache[Run] = BoundedCache(MAX_RUNS, RUN_BYTES)
+        # (prediction, its drawables): the prediction is the run's, counted there
+        self.drawables: BoundedCache[tuple] = BoundedCache(
+            MAX_DRAWABLES, DRAWABLE_BYTES, size=lambda hit: nbytes(hit[1:])
+        )
         self._busy: dict[tuple, threading.Event] = {}
 
     def scene(self, uri: str) -> Scene:
-        with self._lock:
-            hit = self._scenes.get(uri)
+        hit = self.scene_cache.get(uri)
         if hit is None:
-            hit = load_scene(uri)
-            with self._lock:
-                self._scenes[uri] = hit
+            hit = self.scene_cache.put(uri, load_scene(uri))
         return hit
 
     def cached_run(self, uri: str, mode: str, policy: str) -> Run | None:
-        with self._lock:
-            return self._runs.get((uri, self.checkpoint_name, mode, policy))
+        return self.runs.get((uri, self.checkpoint_name, mode, policy))
 
     def run(
         self, uri: str, mode: str, policy: str, progress=None, checkpoint: str | None = None
@@ -199,8 +214,9 @@ class Shared:
         key = (uri, checkpoint or self.checkpoint_name, mode, policy)
         while True:
             with self._lock:
-                if key in self._runs:
-                    return self._runs[key]
+                hit = self.runs.get(key)
+                if hit is not None:
+                    return hit
                 wait = self._busy.get(key)
                 if wait is None:
                     self._busy[key] = threading.Event()
@@ -215,9 +231,7 @@ class Shared:
             )
             run = simulate(scene, planner, mode, progress=progress)
             run = dataclasses.replace(run, events=evaluate_run(run).events)
-            with self._lock:
-                self._runs[key] = run
-            return run
+            return self.runs.put(key, run)
         finally:
             with self._lock:
                 self._busy.pop(key).set()
@@ -321,8 +335,13 @@ class Session:
             pass
 
     def close(self) -> None:
+        """The tab is gone: stop its threads and drop what it shows (a thread still busy for
+        it, such as a run in progress, then holds no frame data of it)."""
         self.alive = False
         self.playing = False
+        with self.lock:
+            self.state = State(generation=self.state.generation + 1)
+        self.renderer.forget()
         with self._wake:
             self._wake.notify()
 
@@ -1299,21 +1318,27 @@ class Renderer:
         self.origin = np.zeros(2)
         e3, e2 = np.zeros((0, 2, 3), np.float32), np.zeros((0, 3), np.float32)
 
-        def lines(name, thickness, rgb=(0, 0, 0)):
+        def lines(name, thickness):
+            # Every line node is created with a per-vertex colour array (empty here), never
+            # with one colour: viser's client (Line.tsx) builds a line's LineMaterial once,
+            # and one created with a single colour compiles its shader without vertex
+            # colours; per-vertex colours given later flip `material.vertexColors` without
+            # `needsUpdate`, so three.js keeps the old program and the line draws in its
+            # base colour, white (tests/test_ui.py reads the pixels).
             return sc.add_line_segments(
-                name, e3, rgb, thickness=thickness, thickness_units="screen"
-            )
+                name, e3, np.zeros((0, 2, 3), np.uint8), thickness=thickness,
+                thickness_units="screen",
+            )  # fmt: skip
 
         self.map_node = lines("/map", 1.5)
         self.lights = lines("/lights", 7.0)
         self.predictions = lines("/predictions", 1.5)
         self.plans = lines("/plans", 3.0)
-        self.selected_under = lines("/plan_selected_under", 10.0, look.ROLE_RGB["selected_plan"])
+        self.selected_under = lines("/plan_selected_under", 10.0)
         self.selected = lines("/plan_selected", 5.0)
         # collision rings, the inspector's outlines and the heading cues: one node
         self.overlays = lines("/overlays", 2.5)
-        # first collisions as round red markers (point clouds keep their colours under the
-        # viewer's tone mapping, which washes out saturated line colours)
+        # first collisions as round red markers
         self.hit_points = sc.add_point_cloud(
             "/collision_points", e2, e2.astype(np.uint8), point_size=1.4, point_shape="circle"
         )
@@ -1338,9 +1363,14 @@ class Renderer:
         self._sent: dict[tuple, np.ndarray] = {}
         self._label_state: dict[int, tuple] = {}
         self._lights = (np.zeros((0, 2, 2)), np.zeros(0, np.int64))
-        self._cache: dict[int, tuple] = {}
         self._agent_boxes = np.zeros((0, 5))
         self._agent_ids = np.zeros(0, np.int64)
+
+    def forget(self) -> None:
+        """Drop the copies of what was last sent (the tab is closed)."""
+        self._sent.clear()
+        self._label_state.clear()
+        self._agent_boxes, self._agent_ids = np.zeros((0, 5)), np.zeros(0, np.int64)
 
     def to_scene(self, xy: np.ndarray) -> np.ndarray:
         return np.asarray(xy, np.float64) - self.origin
@@ -1350,14 +1380,15 @@ class Renderer:
 
     def draw_map(self, scene: Scene) -> None:
         self.origin = scene.sdv.xy[0, 0].copy()
-        self._cache.clear()
         self._lights = look.light_geometry(scene)
         polys, cols = look.map_polylines(scene)
         seg, owner = _polyline_segments([self.to_scene(p) for p in polys], 0.0)
         with self.s.client.atomic():  # colours first: the points then take them
             self.map_node.points = seg
             self.map_node.colors = (
-                cols[owner][:, None].repeat(2, 1) if len(seg) else np.zeros((0, 2, 3), np.uint8)
+                line_rgb(cols)[owner][:, None].repeat(2, 1)
+                if len(seg)
+                else np.zeros((0, 2, 3), np.uint8)
             )
 
     # -- per frame --
@@ -1407,7 +1438,8 @@ class Renderer:
         seg_idx = (vis[:, None] * t1 + np.arange(t1)[None]).reshape(-1)
         plan_seg, plan_col = drawn["plan_seg"][seg_idx], drawn["plan_col"][seg_idx]
         sel = pl.selected
-        sel_idx = sel * t1 + np.arange(t1)
+        # a hidden expert draws nothing, chosen or not: no line, no underlay, no marker
+        sel_idx = sel * t1 + np.arange(t1 if shown[sel] else 0)
         sel_seg, sel_col = drawn["sel_seg"][sel_idx], drawn["sel_col"][sel_idx]
         dots = drawn["dots"][vis].reshape(-1, 3)
         dot_col = drawn["dot_col"][vis].reshape(-1, 3)
@@ -1416,6 +1448,7 @@ class Renderer:
             self.to_scene(np.array([c.sdv_box[:2] for c in hits]).reshape(-1, 2)), 1.3, 0.3
         )
         # inspector: the SDV on plan k at step s, and the colliding agent's box as checked
+        # (a hidden plan gets none: its boxes would sit on nothing drawn)
         k, s_ = self.s.inspect.chosen()
         k = min(k, n - 1)
         outline_boxes, outline_rgb = [sdv_boxes[k, s_]], [look.ROLE_RGB["inspect_sdv"]]
@@ -1424,10 +1457,11 @@ class Renderer:
             j = int(np.flatnonzero(ids == pred.colliding_agent[k])[0])
             outline_boxes.append(boxes[j, s_])
             outline_rgb.append(look.ROLE_RGB["inspect_agent"])
-        ob = np.array(outline_boxes)
+        ob = np.array(outline_boxes)[: len(outline_boxes) if shown[k] else 0].reshape(-1, 5)
         ob[:, :2] = self.to_scene(ob[:, :2])
         out_seg = _outline(ob, 2.2)
-        out_col = np.repeat(np.array(outline_rgb, np.uint8), 4, 0)[:, None].repeat(2, 1)
+        out_col = np.repeat(line_rgb(np.array(outline_rgb, np.uint8)), 4, 0)[: len(out_seg)]
+        out_col = out_col[:, None].repeat(2, 1)
         # predictions
         if self.s.agents.pred_cb.value:
             pr_seg, pr_col = self._predictions(pred)
@@ -1435,7 +1469,7 @@ class Renderer:
             pr_seg, pr_col = np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8)
         # traffic lights, heading cues
         bars, rows = self._lights
-        bar_rgb = look.light_colours(run.scene, rows, f)
+        bar_rgb = line_rgb(look.light_colours(run.scene, rows, f))
         bar_seg = (
             _segments(self.to_scene(bars), 0.05) if len(bars) else np.zeros((0, 2, 3), np.float32)
         )
@@ -1456,9 +1490,7 @@ class Renderer:
             line = np.r_[st.compare.sdv[min(idx, len(st.compare.frames) - 1)][None, :2],
                          gp.plans_xy[gp.selected]]  # fmt: skip
             ghost_seg = _segments(self.to_scene(line)[None], 0.1)
-        ghost_col = np.broadcast_to(
-            np.array(look.ROLE_RGB["compare_ghost"], np.uint8), (len(ghost_seg), 2, 3)
-        )
+        ghost_col = np.broadcast_to(LINE_ROLE["compare_ghost"], (len(ghost_seg), 2, 3))
         # labels: colliding agents, the selected agent, this frame's event agents
         important = {c.agent_id: "collides" for c in hits}
         if st.selected_agent >= 0:
@@ -1468,10 +1500,8 @@ class Renderer:
                 important.setdefault(e.agent, e.kind.replace("_", " "))
         with self.s.client.atomic():
             put = self._put  # colours before points: each node takes both at once
-            ring_col = np.broadcast_to(
-                np.array(look.ROLE_RGB["collision"], np.uint8), (len(rings), 2, 3)
-            )
-            cue_col = np.full((len(cue_seg), 2, 3), 20, np.uint8)
+            ring_col = np.broadcast_to(LINE_ROLE["collision"], (len(rings), 2, 3))
+            cue_col = np.broadcast_to(CUE_LINE, (len(cue_seg), 2, 3))
             put(
                 self.boxes, "batched_positions", np.c_[self.to_scene(bx[:, :2]), hz / 2], np.float32
             )
@@ -1481,6 +1511,8 @@ class Renderer:
             put(self.boxes, "batched_opacities", np.concatenate(alphas), np.float32)
             put(self.plans, "colors", plan_col, np.uint8)
             put(self.selected, "colors", sel_col, np.uint8)
+            under = np.broadcast_to(LINE_ROLE["selected_plan"], sel_col.shape)
+            put(self.selected_under, "colors", under, np.uint8)
             put(self.dots, "colors", dot_col, np.uint8)
             hit_xy = self.to_scene(np.array([c.sdv_box[:2] for c in hits]).reshape(-1, 2))
             put(
@@ -1541,46 +1573,46 @@ class Renderer:
     def _looks(self, scene: Scene, pred: FramePrediction, sdv: np.ndarray):
         """(PlansLook, the SDV's boxes along each plan, the agents' boxes as checked, the
         plans' segments and colours in scene coordinates) of a prediction, computed once per
-        prediction while scrubbing."""
-        key = ("plans", id(pred))
-        hit = self._cache.get(key)
+        prediction and scene origin, and shared by every tab that shows it."""
+        key = ("plans", id(pred), *self.origin.tolist())
+        hit = self.s.shared.drawables.get(key)
         if hit is None or hit[0] is not pred:
-            if len(self._cache) > 2000:
-                self._cache.clear()
             pl = look.plans_look(scene, pred, sdv[:2])
             t1 = pl.xy.shape[1] - 1
             xy = self.to_scene(pl.xy)
-            rgb = _blend(pl.rgb, pl.alpha)
+            rgb = line_rgb(_blend(pl.rgb, pl.alpha))
             d = pl.dots.shape[1]
             drawn = {
                 "plan_seg": _segments(xy, 0.15),
                 "plan_col": np.repeat(rgb, t1, 0)[:, None].repeat(2, 1),
                 "sel_seg": _segments(xy, 0.2),
-                "sel_col": np.repeat(pl.rgb, t1, 0)[:, None].repeat(2, 1),
+                "sel_col": np.repeat(line_rgb(pl.rgb), t1, 0)[:, None].repeat(2, 1),
                 "dots": np.concatenate(
                     [self.to_scene(pl.dots), np.full((*pl.dots.shape[:2], 1), 0.3)], -1
                 ),
                 "dot_col": np.repeat(pl.rgb[:, None], d, 1),
             }
             hit = (pred, pl, plan_boxes(scene, pred), checked_boxes(scene, pred), drawn)
-            self._cache[key] = hit
+            self.s.shared.drawables.put(key, hit)
         return hit[1:]
 
     def _predictions(self, pred: FramePrediction) -> tuple[np.ndarray, np.ndarray]:
         """The agent predictions that pass the panel's filter, as segments and colours."""
         which, floor = self.s.agents.pred_dd.value, float(self.s.agents.floor.value)
-        key = ("pred", id(pred), which, floor)
-        hit = self._cache.get(key)
+        key = ("pred", id(pred), which, floor, *self.origin.tolist())
+        hit = self.s.shared.drawables.get(key)
         if hit is None or hit[0] is not pred:
             pr = look.predictions_look(pred, which, floor)
             if len(pr.prob):
                 seg = _segments(self.to_scene(pr.xy), 0.1)
-                pcol = _blend(np.tile(look.ROLE_RGB["prediction"], (len(pr.prob), 1)), pr.alpha)
+                pcol = line_rgb(
+                    _blend(np.tile(look.ROLE_RGB["prediction"], (len(pr.prob), 1)), pr.alpha)
+                )
                 col = np.repeat(pcol, pr.xy.shape[1] - 1, 0)[:, None].repeat(2, 1)
             else:
                 seg, col = np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8)
             hit = (pred, seg, col)
-            self._cache[key] = hit
+            self.s.shared.drawables.put(key, hit)
         return hit[1], hit[2]
 
     def _label_items(
@@ -1732,12 +1764,17 @@ class Renderer:
 
 
 class DebuggerApp:
-    """The server and its sessions, one per connected tab (`sessions[client_id]`)."""
+    """The server and its sessions, one per connected tab (`sessions[client_id]`). A tab
+    that closes takes its session with it: the session is dropped here, its threads end, and
+    once tabs stop closing for `RELEASE_S` the memory they freed is handed back."""
+
+    RELEASE_S = 1.0
 
     def __init__(self, server: viser.ViserServer, shared: Shared):
         self.server, self.shared = server, shared
         self.sessions: dict[int, Session] = {}
         self.connected = threading.Condition()
+        self._release: threading.Timer | None = None
         server.on_client_connect(self._connect)
         server.on_client_disconnect(self._disconnect)
 
@@ -1749,9 +1786,17 @@ class DebuggerApp:
         s.load_scene(next(iter(self.shared.scenes)))
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
-        s = self.sessions.pop(client.client_id, None)
-        if s is not None:
-            s.close()
+        with self.connected:
+            s = self.sessions.pop(client.client_id, None)
+        if s is None:
+            return
+        s.close()
+        with self.connected:  # one release after a burst of closing tabs
+            if self._release is not None:
+                self._release.cancel()
+            self._release = threading.Timer(self.RELEASE_S, release_memory)
+            self._release.daemon = True
+            self._release.start()
 
     def wait_for_sessions(self, n: int, timeout: float = 30.0) -> list[Session]:
         t0 = time.time()
@@ -1801,14 +1846,14 @@ def serve(
     bases = {None: load(checkpoint)}
     for label, ck in (ghosts or {}).items():
         bases[label] = load(ck)
-    cache: dict[tuple, Planner] = {}
-    lock = threading.Lock()
+    # a planner per policy typed shares its checkpoint's network: small, but bounded too
+    planners: BoundedCache[Planner] = BoundedCache(MAX_PLANNERS, 1, size=lambda _: 0)
 
     def planner_for(policy: str, label: str | None = None) -> Planner:
-        with lock:
-            if (label, policy) not in cache:
-                cache[label, policy] = bases[label].with_policy(policy)
-            return cache[label, policy]
+        hit = planners.get((label, policy))
+        if hit is None:
+            hit = planners.put((label, policy), bases[label].with_policy(policy))
+        return hit
 
     if triage is not None:  # every scene an event names can be opened
         scenes = dict(scenes)

@@ -387,6 +387,203 @@ def test_check_margin_typed_in_the_controls_reruns_with_a_wider_check(app, brows
     page.close()
 
 
+PANEL_X = 1190  # the control panel covers the canvas right of this (at VIEW's width)
+
+
+def screenshot(page) -> np.ndarray:
+    """The page as Chromium shows it: (H, W, 3) int RGB."""
+    import io
+
+    from PIL import Image
+
+    return np.array(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(int)
+
+
+def along(s, page, polyline_world: np.ndarray, px: float = 6.0) -> np.ndarray:
+    """Screen points every `px` pixels along a world polyline, where the page shows it."""
+    xy = s.renderer.to_scene(np.asarray(polyline_world, np.float64))
+    sx, sy = _to_screen(s, page, xy)
+    pts = np.c_[sx, sy]
+    out = [pts[:1]]
+    for a, b in zip(pts[:-1], pts[1:]):
+        n = max(1, int(np.linalg.norm(b - a) // px))
+        out.append(a + (b - a) * (np.arange(1, n + 1) / n)[:, None])
+    return np.concatenate(out)
+
+
+def colour_share(img, pts, want, tol=40.0, r=2) -> tuple[float, int]:
+    """Of the on-canvas screen points `pts`, the share with a pixel within `r` px whose
+    colour is within `tol` (RGB distance) of `want`; and how many points were on canvas."""
+    h, w = img.shape[:2]
+    hits = n = 0
+    for x, y in np.round(pts).astype(int):
+        if not (r <= x < min(w, PANEL_X) - r and r <= y < h - r):
+            continue
+        n += 1
+        win = img[y - r : y + r + 1, x - r : x + r + 1].reshape(-1, 3)
+        hits += bool(np.linalg.norm(win - np.asarray(want), axis=1).min() <= tol)
+    return (hits / n if n else 0.0), n
+
+
+def box_outline(box: np.ndarray) -> np.ndarray:
+    from spn_viz.look import box_corners
+
+    c = box_corners(np.asarray(box, np.float64).reshape(1, 5))[0]
+    return np.r_[c, c[:1]]
+
+
+@needs_browser
+def test_lines_show_their_colours_in_the_browser(app, browser):
+    """Read the canvas's pixels in Chromium: each plan shows its expert's colour (blended
+    by its probability's opacity), the agents' predictions violet, the inspector's SDV
+    outline cyan and the checked agent's red, a red light's bar red and a green one's green
+    (they once all drew white: lines created with one colour, recoloured later)."""
+    from core.scene import LightState
+    from spn_viz import look
+    from spn_viz.display import line_rgb, shown_rgb
+    from spn_viz.ui import BACKGROUND
+
+    page, s = open_page(app, browser)
+    run = s.state.run
+    # a frame where a plan is predicted to collide, inspected through the Inspect tab
+    hits = [(i, p) for i, p in enumerate(run.predictions) if (p.first_collision_step < 45).any()]
+    assert hits, "the curved-road run has a predicted collision"
+    i, p = hits[len(hits) // 2]
+    s.set_frame(int(run.frames[i]))
+    wait_for(lambda: s.state.frame == int(run.frames[i]) and s.rendered[0] == s.state.frame)
+    k_hit = int(np.flatnonzero(p.first_collision_step < 45)[0])
+    tab(page, "Inspect")
+    page.get_by_role("combobox", name="Plan").click()
+    page.get_by_role("option", name=str(k_hit), exact=True).click()
+    step = int(p.first_collision_step[k_hit])
+    wait_for(lambda: int(s.inspect.step.value) == step + 1, what="the inspector on the collision")
+    time.sleep(1.5)
+    img = screenshot(page)
+    from core.policy import checked_agent_boxes, plan_boxes
+
+    j = int(np.flatnonzero(p.agent_ids == p.colliding_agent[k_hit])[0])
+    sdv_box = plan_boxes(run.scene, p)[k_hit, step]
+    agent_box = checked_agent_boxes(run.scene, p)[j, step]
+    # the colour each shows is its role's, or the nearest the viewer's tone curve can show
+    # (saturated cyan is out of its reach): that colour, and cyan / red at first sight
+    for box, role, (hi, lo) in (
+        (sdv_box, "inspect_sdv", ([1, 2], [0])),
+        (agent_box, "inspect_agent", ([0], [1, 2])),
+    ):
+        want = shown_rgb(line_rgb(np.array(look.ROLE_RGB[role], np.uint8))).astype(int)
+        assert want[hi].min() > want[lo].max() + 80, (role, want)
+        share, n = colour_share(img, along(s, page, box_outline(box)[:, :2]), want, 30)
+        assert n >= 8 and share >= 0.6, (role, share, n)
+    # predictions: violet, blended by probability; the most probable mode of each agent
+    tab(page, "Agents")
+    pr = look.predictions_look(p, "all", float(s.agents.floor.value))
+    on = []  # moving agents' trajectories in view, most probable first, past their boxes
+    for m in np.argsort(-pr.alpha):
+        xy = pr.xy[m]
+        past_box = np.linalg.norm(xy - xy[0], axis=1) > 5.0
+        if past_box.sum() < 2:
+            continue
+        want = BACKGROUND + (np.array(look.ROLE_RGB["prediction"]) - BACKGROUND) * pr.alpha[m]
+        share, n = colour_share(img, along(s, page, xy[past_box]), want, 30)
+        if n >= 5:
+            on.append(share)
+    assert len(on) >= 2 and np.median(on) >= 0.6, ("prediction", on)
+    # each plan alone (Plans tab: none, then its own checkbox): its expert's colour
+    tab(page, "Plans")
+    page.get_by_role("button", name="none", exact=True).click()
+    page.get_by_text("Visible experts").click()
+    pl = look.plans_look(run.scene, p, run.sdv[i, :2])
+    for k in range(p.num_plans):
+        box = page.get_by_label(f"expert {k}", exact=True)
+        box.check()
+        wait_for(
+            lambda k=k: s.plans.shown(p.num_plans).sum() == 1 and s.plans.shown(p.num_plans)[k]
+        )
+        time.sleep(1.2)
+        img = screenshot(page)
+        rgb = np.array(pl.rgb[k], np.float64)
+        want = rgb if k == p.selected else BACKGROUND + (rgb - BACKGROUND) * pl.alpha[k]
+        share, n = colour_share(img, along(s, page, pl.xy[k]), want, 45)
+        assert n >= 10 and share >= 0.6, (f"plan {k}", share, n, want)
+        box.uncheck()
+    page.get_by_role("button", name="all", exact=True).click()
+    # lights (the signalised intersection): scrub until a red and a green bar are in view
+    page.get_by_role("combobox", name="Scene").click()
+    page.get_by_role("option", name="signal", exact=True).click()
+    wait_for(lambda: s.state.label == "signal" and s.state.run is not None, 120, "the signal run")
+    bars, rows = look.light_geometry(s.state.run.scene)
+    slider = page.get_by_role("slider").first
+    seen: dict[tuple, list] = {}
+
+    def uncovered(st, pts):
+        """The bar's points that no box (an agent waiting at the line, the SDV) covers."""
+        i = st.index()
+        ok = st.run.agents_valid[:, i]
+        boxes = np.c_[
+            st.run.agents_xy[ok, i], st.run.agents_yaw[ok, i], st.run.scene.agents.size[ok]
+        ]
+        boxes = np.r_[boxes, [np.r_[st.run.sdv[i, :3], st.run.scene.sdv.size[0]]]]
+        d = pts[:, None] - boxes[None, :, :2]
+        c, sn = np.cos(boxes[:, 2]), np.sin(boxes[:, 2])
+        along_, across = d[..., 0] * c + d[..., 1] * sn, -d[..., 0] * sn + d[..., 1] * c
+        inside = (np.abs(along_) < boxes[:, 3] / 2 + 0.3) & (np.abs(across) < boxes[:, 4] / 2 + 0.3)
+        return pts[~inside.any(1)]
+
+    for _ in range(12):
+        time.sleep(1.5)
+        st = s.state
+        img = screenshot(page)
+        for bar, c in zip(bars, look.light_colours(st.run.scene, rows, st.frame)):
+            pts = uncovered(st, bar[0] + (bar[1] - bar[0]) * np.linspace(0, 1, 25)[:, None])
+            if len(pts) < 4:
+                continue
+            share, n = colour_share(
+                img, np.c_[_to_screen(s, page, s.renderer.to_scene(pts))], c, 30
+            )
+            if n >= 4:
+                seen.setdefault(tuple(int(v) for v in c), []).append(share)
+        red, green = look.LIGHT_RGB[LightState.RED], look.LIGHT_RGB[LightState.GREEN]
+        if red in seen and green in seen:
+            break
+        slider.focus()
+        for _ in range(8):
+            page.keyboard.press("ArrowRight")
+    assert look.LIGHT_RGB[LightState.RED] in seen and look.LIGHT_RGB[LightState.GREEN] in seen, seen
+    for c, shares in seen.items():
+        assert max(shares) >= 0.8, (c, shares)
+    page.close()
+
+
+@needs_browser
+def test_a_closed_tab_lets_go_of_its_session(app, browser):
+    """Open a tab, use it (scrub, a what-if drag target), close it: the server drops its
+    session, its threads end, and nothing keeps it alive (a weak reference to it dies)."""
+    import gc
+    import threading
+    import weakref
+
+    page, s = open_page(app, browser)
+    cid = s.client.client_id
+    page.get_by_role("slider").first.focus()
+    for _ in range(5):
+        page.keyboard.press("ArrowRight")
+    ref, want = weakref.ref(s), int(s.state.run.frames[0]) + 5
+    wait_for(lambda: ref().state.frame == want, what="scrubbed")
+    threads = {t for t in threading.enumerate() if getattr(t, "_target", None) is not None
+               and getattr(t._target, "__self__", None) is s}  # fmt: skip
+    assert threads  # its render and play loops
+    del s
+    page.close()
+    wait_for(lambda: cid not in app.sessions, what="the session dropped on disconnect")
+    wait_for(lambda: not any(t.is_alive() for t in threads), what="its threads ended")
+
+    def collected():
+        gc.collect()
+        return ref() is None
+
+    wait_for(collected, 20, "the closed tab's session collected")
+
+
 @needs_browser
 def test_export_buttons_download_and_write_under_the_output_folder(app, browser, tmp_path):
     page, s = open_page(app, browser)
