@@ -114,14 +114,25 @@ class BoundedCache(Generic[V]):
         )
 
 
-def _libc_trim():
+def _libc():
     try:
-        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
-    except (OSError, AttributeError):  # not glibc (macOS, musl): nothing to hand back
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return libc if hasattr(libc, "malloc_trim") and hasattr(libc, "mallopt") else None
+    except OSError:  # not glibc (macOS, musl): nothing to hand back
         return None
 
 
-_TRIM = _libc_trim()
+_LIBC = _libc()
+_M_ARENA_MAX = -8  # glibc's mallopt parameter
+
+
+def few_heaps(n: int = 2) -> None:
+    """Let glibc's malloc keep at most `n` heaps (arenas) for all threads. A server whose
+    32-thread callback pool allocates and frees a tab's arrays on many threads otherwise
+    spreads them over up to 8 heaps a core, each keeping its own freed pages; called before
+    the server's threads start. A no-op where malloc is not glibc's."""
+    if _LIBC is not None:
+        _LIBC.mallopt(_M_ARENA_MAX, int(n))
 
 
 def release_memory() -> None:
@@ -130,5 +141,5 @@ def release_memory() -> None:
     allocated on many threads' heaps and freed in pieces; glibc keeps such pages otherwise,
     so a server's resident memory would only grow."""
     gc.collect()
-    if _TRIM is not None:
-        _TRIM(0)
+    if _LIBC is not None:
+        _LIBC.malloc_trim(0)

@@ -45,7 +45,7 @@ from core.sim import Run, simulate
 from core.sources import load_scene
 from core.summary import summarize
 from spn_viz import look
-from spn_viz.cache import MB, BoundedCache, nbytes, release_memory
+from spn_viz.cache import MB, BoundedCache, few_heaps, nbytes, release_memory
 from spn_viz.display import line_rgb
 
 SPEEDS = {"0.25x": 0.25, "0.5x": 0.5, "1x": 1.0, "2x": 2.0, "4x": 4.0}
@@ -1452,10 +1452,10 @@ class Renderer:
         k, s_ = self.s.inspect.chosen()
         k = min(k, n - 1)
         outline_boxes, outline_rgb = [sdv_boxes[k, s_]], [look.ROLE_RGB["inspect_sdv"]]
-        boxes, ids = ag_boxes
+        checked, checked_ids = ag_boxes  # (the agents' boxes as the check saw them)
         if pred.colliding_agent[k] != -1:
-            j = int(np.flatnonzero(ids == pred.colliding_agent[k])[0])
-            outline_boxes.append(boxes[j, s_])
+            j = int(np.flatnonzero(checked_ids == pred.colliding_agent[k])[0])
+            outline_boxes.append(checked[j, s_])
             outline_rgb.append(look.ROLE_RGB["inspect_agent"])
         ob = np.array(outline_boxes)[: len(outline_boxes) if shown[k] else 0].reshape(-1, 5)
         ob[:, :2] = self.to_scene(ob[:, :2])
@@ -1839,6 +1839,8 @@ def serve(
     `ghosts` ({label: checkpoint path, None the shipped one}) are other checkpoints the
     Compare ghost can drive."""
     from core.planner import Planner
+
+    few_heaps()  # before the server's threads allocate (spn_viz.cache)
 
     def load(ck: str | None) -> Planner:
         return Planner.from_checkpoint(ck, "mincost") if ck else Planner.from_pretrained("mincost")

@@ -554,6 +554,64 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
     page.close()
 
 
+def _labels_at_their_agents(s) -> dict[int, str]:
+    """Every visible agent label ("ID why") sits at agent ID's box at the shown frame;
+    returns {id: why}."""
+    import re
+
+    st = s.state
+    i, out = st.index(), {}
+    for lab in s.renderer.labels:
+        m = re.fullmatch(r"(\d+) (.+)", lab.text) if lab.visible else None
+        if m is None:
+            continue
+        aid = int(m.group(1))
+        a = int(np.flatnonzero(st.run.scene.agents.ids == aid)[0])
+        want = s.renderer.to_scene(st.run.agents_xy[a, i])
+        assert np.allclose(lab.position[:2], want, atol=0.05), (lab.text, lab.position, want)
+        out[aid] = m.group(2)
+    return out
+
+
+@needs_browser
+def test_every_label_sits_at_its_own_agent(app, browser):
+    """The agents that plans collide with, the agent clicked in the scene and the event
+    agents carry labels at their own boxes, frame after frame (the collision labels once
+    sat at other agents' boxes)."""
+    page, s = open_page(app, browser)
+    run = s.state.run
+    hits = [i for i, p in enumerate(run.predictions) if (p.first_collision_step < 45).any()]
+    assert hits
+    i = hits[len(hits) // 2]
+    s.set_frame(int(run.frames[i]))
+    wait_for(lambda: s.rendered[0] == int(run.frames[i]), what="the frame drawn")
+    p = run.predictions[i]
+    colliding = {int(a) for a in p.colliding_agent[p.first_collision_step < 45]}
+    got = _labels_at_their_agents(s)
+    assert colliding <= {a for a, why in got.items() if why == "collides"}, (colliding, got)
+    # click another agent in view: it is selected and labelled at its box
+    time.sleep(1.0)
+    ok = run.agents_valid[:, i]
+    ids = run.scene.agents.ids[ok]
+    sx, sy = _to_screen(s, page, s.renderer.to_scene(run.agents_xy[ok, i]))
+    inview = [j for j in range(len(ids)) if 50 < sx[j] < PANEL_X - 50 and 50 < sy[j] < 950
+              and int(ids[j]) not in colliding]  # fmt: skip
+    assert inview
+    j = inview[0]
+    page.mouse.click(float(sx[j]), float(sy[j]))
+    wait_for(lambda: s.state.selected_agent == int(ids[j]), what="the clicked agent selected")
+    wait_for(lambda: _labels_at_their_agents(s).get(int(ids[j])) == "selected", what="its label")
+    # three frames on (the slider's keys): every label still at its own agent
+    page.get_by_role("slider").first.focus()
+    for _ in range(3):
+        page.keyboard.press("ArrowRight")
+    wait_for(lambda: s.rendered[0] == int(run.frames[i]) + 3, what="three frames on")
+    time.sleep(0.3)
+    got = _labels_at_their_agents(s)
+    assert got.get(int(ids[j])) == "selected"
+    page.close()
+
+
 @needs_browser
 def test_a_closed_tab_lets_go_of_its_session(app, browser):
     """Open a tab, use it (scrub, a what-if drag target), close it: the server drops its
