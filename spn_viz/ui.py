@@ -77,8 +77,10 @@ if (!window.__spnKeys) { window.__spnKeys = true;
       .find(b => b.textContent.trim() === t); if (b) b.click(); };
   document.addEventListener('keydown', (e) => {
     const el = document.activeElement;
-    if (el && (el.tagName === 'INPUT' || el.tagName === 'TEXTAREA' || el.isContentEditable
-        || el.getAttribute('role') === 'slider')) return;
+    if (el && (el.tagName === 'INPUT' || el.tagName === 'TEXTAREA' || el.isContentEditable))
+      return;
+    // a focused slider keeps its own arrows and Home/End; space still plays and pauses
+    if (el && el.getAttribute('role') === 'slider' && e.key !== ' ') return;
     const map = {' ': 'play/pause', 'ArrowLeft': '-1', 'ArrowRight': '+1', 'Home': 'start',
                  'End': 'end'};
     if (map[e.key]) { e.preventDefault(); click(map[e.key]); }
@@ -328,9 +330,9 @@ class Session:
 
         threading.Thread(target=run, daemon=True).start()
 
-    def notify(self, text: str) -> None:
+    def notify(self, text: str, color: str = "red") -> None:
         try:
-            self.client.add_notification("spn-viz", text, color="red", auto_close_seconds=8.0)
+            self.client.add_notification("spn-viz", text, color=color, auto_close_seconds=8.0)
         except Exception:  # the tab is gone
             pass
 
@@ -1688,7 +1690,9 @@ class Renderer:
         self._camera(sdv[:2] + d * visible / 4, float(sdv[2]), visible)
 
     def frame_collision(self) -> None:
-        """Fit the SDV and the agent of the selected (or first) colliding plan."""
+        """Fit the SDV and the agent of the plan the Inspect tab names (else the chosen
+        plan's, else the first colliding plan's first collision). Following the SDV stops,
+        or the next frame would move the camera away, and the notification says so."""
         st = self.s.state
         pred = st.prediction()
         if pred is None:
@@ -1698,11 +1702,20 @@ class Renderer:
         if not hits:
             self.s.notify("no predicted collision at this frame")
             return
-        c = next((h for h in hits if h.plan == pred.selected), hits[0])
+        inspected = self.s.inspect.chosen()[0]
+        c = next(
+            (h for want in (inspected, pred.selected) for h in hits if h.plan == want), hits[0]
+        )
         sdv = st.whatif_sdv if st.whatif is not None else st.run.sdv[st.index()]
         pts = np.array([sdv[:2], c.sdv_box[:2], c.agent_box[:2]])
         span = float(np.ptp(pts, axis=0).max())
-        self.s.top.follow_cb.value = False
+        if self.s.top.follow_cb.value:
+            self.s.top.follow_cb.value = False
+            self.s.notify(
+                f"framing plan {c.plan}'s collision with agent {c.agent_id}: following the SDV "
+                "is off (tick Follow the SDV to resume)",
+                color="blue",
+            )
         self._camera(pts.mean(0), float(sdv[2]), max(2.2 * span, 25.0))
 
     # -- picking and what-if --

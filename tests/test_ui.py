@@ -135,6 +135,11 @@ def test_keyboard_shortcuts_step_and_play(app, browser):
     wait_for(lambda: s.state.frame > int(s.state.run.frames[0]) + 3, what="space plays")
     page.keyboard.press(" ")
     wait_for(lambda: not s.playing, what="space pauses")
+    page.get_by_role("slider").first.focus()  # space plays with the frame slider focused too
+    page.keyboard.press(" ")
+    wait_for(lambda: s.playing, what="space plays from the slider")
+    page.keyboard.press(" ")
+    wait_for(lambda: not s.playing, what="space pauses from the slider")
     page.close()
 
 
@@ -609,6 +614,44 @@ def test_every_label_sits_at_its_own_agent(app, browser):
     time.sleep(0.3)
     got = _labels_at_their_agents(s)
     assert got.get(int(ids[j])) == "selected"
+    page.close()
+
+
+@needs_browser
+def test_frame_the_collision_frames_the_inspected_plan_and_says_follow_is_off(app, browser):
+    from spn_viz import look
+
+    page, s = open_page(app, browser)
+    run = s.state.run
+
+    def spread(p):  # plans colliding at points far apart
+        cs = look.collisions(run.scene, p)
+        return max(
+            (np.linalg.norm(a.sdv_box[:2] - b.sdv_box[:2]) for a in cs for b in cs), default=0
+        )
+
+    i = max(range(len(run.predictions)), key=lambda i: spread(run.predictions[i]))
+    p = run.predictions[i]
+    cs = look.collisions(run.scene, p)
+    assert spread(p) > 3.0, "the run has a frame whose plans collide apart"
+    a, b = max(
+        ((a, b) for a in cs for b in cs),
+        key=lambda ab: np.linalg.norm(ab[0].sdv_box[:2] - ab[1].sdv_box[:2]),
+    )
+    target = a if a.plan != p.selected else b  # a plan other than the chosen one
+    s.set_frame(int(run.frames[i]))
+    wait_for(lambda: s.rendered[0] == int(run.frames[i]), what="the frame drawn")
+    tab(page, "Inspect")
+    page.get_by_role("combobox", name="Plan").click()
+    page.get_by_role("option", name=str(target.plan), exact=True).click()
+    wait_for(lambda: s.inspect.chosen()[0] == target.plan)
+    page.get_by_role("button", name="Frame the collision").click()
+    sdv = run.sdv[i]
+    centre = s.renderer.to_scene(np.mean([sdv[:2], target.sdv_box[:2], target.agent_box[:2]], 0))
+    wait_for(lambda: np.linalg.norm(np.array(s.client.camera.look_at)[:2] - centre) < 0.2, 20,
+             "the camera on the inspected plan's collision")  # fmt: skip
+    assert not s.top.follow_cb.value
+    page.get_by_text("following the SDV is off").wait_for(timeout=10000)
     page.close()
 
 
