@@ -64,6 +64,7 @@ PLAY_BUTTONS = ("start", "-1", "play/pause", "+1", "end")
 REST_S = 0.4  # plots refresh once scrubbing rests this long
 PLOTLY_CONFIG = {"displayModeBar": False}
 MAX_LABELS = 12
+OFF, SDV = -2, -1  # what-if targets besides an agent id
 # what outlives a tab, each bounded (least recently used goes first): runs (a 24 s scene's
 # run is about 20 MB), scenes, the per-frame drawables every tab showing a run shares
 # (about 85 KB a frame: 3,000 frames), and planners (one per policy typed)
@@ -459,6 +460,7 @@ class Session:
         self.plots.on_rest(st)
         self.plans.on_rest(st, pred)
         self.inspect.on_rest(st, pred)
+        self.agents.on_rest(st)
 
     def render(self, frame: int) -> float:
         """Draw scene frame `frame`; returns the server-side time taken (ms)."""
@@ -951,6 +953,10 @@ class AgentsPanel(Panel):
         self.ghost_now_md = g.add_markdown("")
         self.diverge_btn = g.add_button("Jump to divergence", visible=False)
         self.whatif_dd = g.add_dropdown("What-if: drag", ("off", "SDV"), initial_value="off")
+        # each label of the dropdown maps to its target once: OFF, SDV or an agent id
+        self._targets: dict[str, int] = {"off": OFF, "SDV": SDV}
+        self._targets_at: int | None = None  # the frame the labels' distances are from
+        self._syncing = False
         self.whatif_reset = g.add_button("Reset what-if", icon=viser.Icon.REFRESH)
         self.whatif_md = g.add_markdown("click an agent in the scene to select it")
         self._diverge = None
@@ -960,7 +966,7 @@ class AgentsPanel(Panel):
         self.diverge_btn.on_click(
             lambda _: self._diverge is not None and session.set_frame(self._diverge)
         )
-        self.whatif_dd.on_update(lambda _: self.s.renderer.place_gizmo(self.whatif_dd.value))
+        self.whatif_dd.on_update(lambda _: self._target_chosen())
         self.whatif_reset.on_click(lambda _: self.reset())
 
     def on_frame(self, st: State, pred: FramePrediction) -> None:
@@ -982,9 +988,55 @@ class AgentsPanel(Panel):
             self.ghost_now_md.content = text
 
     def on_run(self, run: Run, seconds: float) -> None:
-        ids = run.scene.agents.ids[run.agents_valid.any(1)]
-        self.whatif_dd.options = ("off", "SDV", *(f"agent {int(i)}" for i in ids))
-        self.whatif_dd.value = "off"
+        self._targets_at = None
+        self.refresh_targets(self.s.state, keep=False)
+
+    def on_rest(self, st: State) -> None:
+        if st.frame != self._targets_at and st.whatif is None:
+            self.refresh_targets(st)
+
+    def target(self) -> int:
+        """The what-if target: `OFF`, `SDV` or an agent id."""
+        return self._targets.get(self.whatif_dd.value, OFF)
+
+    def _target_chosen(self) -> None:
+        if not self._syncing:
+            self.s.renderer.place_gizmo(self.target())
+
+    def refresh_targets(self, st: State, keep: bool = True) -> None:
+        """The dropdown's agents at frame `st.frame`, nearest first, each as "ID · kind ·
+        distance and side" from the SDV; the current target stays chosen (`keep`)."""
+        run = st.run
+        if run is None:
+            return
+        i = st.index()
+        ok = np.flatnonzero(run.agents_valid[:, i])
+        sdv = run.sdv[i]
+        rel = run.agents_xy[ok, i] - sdv[:2]
+        c, sn = np.cos(sdv[2]), np.sin(sdv[2])
+        lon, lat = rel @ np.array([c, sn]), rel @ np.array([-sn, c])
+        dist = np.hypot(lon, lat)
+        targets = {"off": OFF, "SDV": SDV}
+        for j in np.argsort(dist):
+            a = ok[j]
+            side = (
+                ("ahead" if lon[j] >= 0 else "behind")
+                if abs(lon[j]) >= abs(lat[j])
+                else ("left" if lat[j] > 0 else "right")
+            )
+            kind = AgentKind(int(run.scene.agents.kind[a])).name.lower()
+            aid = int(run.scene.agents.ids[a])
+            targets[f"{aid} · {kind} · {dist[j]:.0f} m {side}"] = aid
+        current = self.target() if keep else OFF
+        value = next((lb for lb, t in targets.items() if t == current), "off")
+        self._syncing = True
+        try:
+            self._targets = targets
+            self.whatif_dd.options = tuple(targets)
+            self.whatif_dd.value = value
+        finally:
+            self._syncing = False
+        self._targets_at = st.frame
 
     def update_compare(self) -> None:
         s = self.s
@@ -1024,8 +1076,9 @@ class AgentsPanel(Panel):
             self.diverge_btn.visible = False
         s.redraw()
 
-    def drag(self, target: str, xy: np.ndarray, yaw: float) -> FramePrediction:
-        """Move `target` ("SDV" or "agent ID", world metres) at the current frame and re-predict."""
+    def drag(self, target: int, xy: np.ndarray, yaw: float) -> FramePrediction:
+        """Move `target` (`SDV` or an agent id) to `xy` (world metres) and `yaw` at the
+        current frame and re-predict."""
         s = self.s
         t0 = time.perf_counter()
         with s.lock:
@@ -1035,10 +1088,10 @@ class AgentsPanel(Panel):
         planner = s.shared.planner_for(run.policy or "mincost")
         scene = run.scene
         sdv = run.sdv[i].copy()
-        if target == "SDV":
+        if target == SDV:
             sdv[:2], sdv[2] = xy, yaw
         else:
-            a = int(np.flatnonzero(scene.agents.ids == int(target.split()[1]))[0])
+            a = int(np.flatnonzero(scene.agents.ids == target)[0])
             ag = scene.agents
             d_xy, d_yaw = xy - ag.xy[a, f], yaw - ag.yaw[a, f]
             new_xy, new_yaw = ag.xy.copy(), ag.yaw.copy()
@@ -1046,7 +1099,7 @@ class AgentsPanel(Panel):
             new_xy[a, lo : f + 1] += d_xy
             new_yaw[a, lo : f + 1] += d_yaw
             scene = scene.replace(agents=dataclasses.replace(ag, xy=new_xy, yaw=new_yaw))
-            s.state.selected_agent = int(target.split()[1])
+            s.state.selected_agent = target
         back = np.arange(1, planner.features.sdv_history + 1)  # the run's own past speeds
         logged = run.scene.sdv.speed[0, np.clip(f - back, 0, None)]
         speeds = np.where(i - back >= 0, run.sdv[np.clip(i - back, 0, None), 3], logged)
@@ -1066,8 +1119,8 @@ class AgentsPanel(Panel):
         with s.lock:
             s.state.whatif = s.state.whatif_scene = s.state.whatif_sdv = None
         self.whatif_md.content = ""
-        if self.whatif_dd.value != "off":
-            s.renderer.place_gizmo(self.whatif_dd.value)
+        if self.target() != OFF:
+            s.renderer.place_gizmo(self.target())
         s.redraw()
 
 
@@ -1734,26 +1787,30 @@ class Renderer:
             self.s.agents.whatif_md.content = f"selected agent {aid}"
             self.s.redraw()
 
-    def place_gizmo(self, target: str) -> None:
-        """The what-if gizmo on `target` ("off", "SDV" or "agent ID") at the current frame;
-        the camera stops following so the gizmo stays under the cursor while dragging."""
+    def place_gizmo(self, target: int) -> None:
+        """The what-if gizmo on `target` (`OFF`, `SDV` or an agent id) at the current frame;
+        the camera stops following so the gizmo stays under the cursor while dragging. An
+        agent is selected (highlighted, labelled) and framed with the SDV."""
         if self.gizmo is not None:
             self.gizmo.remove()
             self.gizmo = None
         st = self.s.state
-        if target == "off" or st.run is None:
-            self.s.agents.reset() if target == "off" and st.whatif is not None else None
+        if target == OFF or st.run is None:
+            self.s.agents.reset() if target == OFF and st.whatif is not None else None
             return
         i = st.index()
-        if target == "SDV":
-            xy, yaw = st.run.sdv[i, :2], float(st.run.sdv[i, 2])
+        sdv = st.run.sdv[i]
+        if target == SDV:
+            xy, yaw = sdv[:2], float(sdv[2])
         else:
-            aid = int(target.split()[1])
-            a = int(np.flatnonzero(st.run.scene.agents.ids == aid)[0])
+            a = int(np.flatnonzero(st.run.scene.agents.ids == target)[0])
             xy, yaw = st.run.agents_xy[a, i], float(st.run.agents_yaw[a, i])
-            st.selected_agent = aid
+            st.selected_agent = target
         p = self.to_scene(xy)
         self.s.top.follow_cb.value = False
+        if target != SDV:  # into view: the SDV and the agent, SDV-up
+            span = float(np.linalg.norm(xy - sdv[:2]))
+            self._camera((xy + sdv[:2]) / 2, float(sdv[2]), max(1.6 * span, 30.0))
         self.gizmo = self.s.client.scene.add_transform_controls(
             "/whatif_gizmo",
             scale=4.0,

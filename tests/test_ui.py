@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 
+from core.scene import AgentKind
 from spn_viz.ui import scenes_from, serve
 
 CHROMIUM = "/usr/bin/chromium"
@@ -228,7 +229,7 @@ def test_whatif_drag_the_gizmo_of_an_agent(app, browser):
     aid = int(ids[int(np.argmin(d))])
     tab(page, "Agents")
     page.get_by_role("combobox", name="What-if: drag").click()
-    page.get_by_role("option", name=f"agent {aid}", exact=True).click()
+    page.get_by_role("option", name=f"{aid} · ").click()
     wait_for(lambda: s.renderer.gizmo is not None, what="the gizmo")
     a = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
     want = s.renderer.to_scene(run.agents_xy[a, i])
@@ -652,6 +653,47 @@ def test_frame_the_collision_frames_the_inspected_plan_and_says_follow_is_off(ap
              "the camera on the inspected plan's collision")  # fmt: skip
     assert not s.top.follow_cb.value
     page.get_by_text("following the SDV is off").wait_for(timeout=10000)
+    page.close()
+
+
+@needs_browser
+def test_whatif_target_named_by_kind_and_place_selected_and_framed(app, browser):
+    """The what-if dropdown names each agent by id, kind and where it is from the SDV,
+    nearest first; choosing one far behind selects it and brings it into view."""
+    import re
+
+    page, s = open_page(app, browser)
+    run = s.state.run
+    tab(page, "Agents")
+    page.get_by_role("combobox", name="What-if: drag").click()
+    options = page.get_by_role("option").all_inner_texts()
+    page.keyboard.press("Escape")
+    rows = [
+        re.fullmatch(r"(\d+) · (\w+) · (\d+) m (ahead|behind|left|right)", o) for o in options[2:]
+    ]
+    assert options[:2] == ["off", "SDV"] and rows and all(rows), options
+    dists = [int(r.group(3)) for r in rows]
+    assert dists == sorted(dists)  # nearest first
+    i = s.state.index()
+    for r in rows:
+        a = int(np.flatnonzero(run.scene.agents.ids == int(r.group(1)))[0])
+        assert r.group(2) == AgentKind(int(run.scene.agents.kind[a])).name.lower()
+        d = np.linalg.norm(run.agents_xy[a, i] - run.sdv[i, :2])
+        assert abs(d - int(r.group(3))) <= 0.5 + 1e-9
+    far = max(rows, key=lambda r: int(r.group(3)))
+    aid = int(far.group(1))
+    page.get_by_role("combobox", name="What-if: drag").click()
+    page.get_by_role("option", name=far.group(0), exact=True).click()
+    wait_for(lambda: s.state.selected_agent == aid and s.renderer.gizmo is not None)
+    a = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
+    at = s.renderer.to_scene(run.agents_xy[a, i])
+
+    def in_view():
+        x, y = _to_screen(s, page, at)
+        return 0 < x < PANEL_X and 0 < y < VIEW["height"]
+
+    wait_for(in_view, 20, "the chosen agent in view")
+    wait_for(lambda: _labels_at_their_agents(s).get(aid) == "selected", what="labelled")
     page.close()
 
 
