@@ -5,7 +5,7 @@ Debian's Chromium on loopback.
 For each N (tabs at once), a fresh server in its own process and `--cycles` cycles of: open
 N tabs together, wait until every tab shows its run (the time is printed), in each tab scrub
 10 frames with the slider's keys and switch to another scene through the Scene dropdown
-(waiting for its run), then close them all. After each cycle, once the tabs are gone, the
+(waiting for its run), twice, then close them all. After each cycle, once the tabs are gone, the
 server's resident memory (RSS) and thread count are printed. Target: after 10 cycles of 6
 tabs, the RSS within 60 MB of its RSS after the first cycle.
 
@@ -29,8 +29,7 @@ LABELS = [f"synth:{i}" for i in range(8)]  # the default scenes' labels start so
 
 def start_server(port: int) -> subprocess.Popen:
     code = (
-        "from spn_viz.ui import default_scenes, serve; "
-        f"serve(default_scenes(), None, port={port})"
+        f"from spn_viz.ui import default_scenes, serve; serve(default_scenes(), None, port={port})"
     )
     proc = subprocess.Popen(
         [sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
@@ -73,17 +72,16 @@ def cycle(browser, port: int, n: int, k: int) -> float:
     for p in pages:
         p.goto(f"http://127.0.0.1:{port}")
     shown = wait_all(pages, shows_run, 300, f"{n} tabs showing their run")
-    for i, p in enumerate(pages):
-        p.get_by_role("slider").first.focus()
-        for _ in range(10):
-            p.keyboard.press("ArrowRight")
-        label = LABELS[(1 + k + i) % len(LABELS)]
-        p.get_by_role("combobox", name="Scene").click()
-        p.get_by_role("option", name=label, exact=False).first.click()
-    ids = [f"synth-{(1 + k + i) % len(LABELS):06d}" for i in range(n)]
-    wait_all(
-        list(zip(pages, ids)), lambda pi: shows_run(*pi), 300, "every tab on its next scene"
-    )
+    for switch in range(2):  # two scene switches a tab: 6 tabs visit every scene each cycle
+        seeds = [(1 + k + 2 * i + switch) % len(LABELS) for i in range(n)]
+        for p, seed in zip(pages, seeds):
+            p.get_by_role("slider").first.focus()
+            for _ in range(10):
+                p.keyboard.press("ArrowRight")
+            p.get_by_role("combobox", name="Scene").click()
+            p.get_by_role("option", name=LABELS[seed], exact=False).first.click()
+        ids = [f"synth-{seed:06d}" for seed in seeds]
+        wait_all(list(zip(pages, ids)), lambda pi: shows_run(*pi), 300, "every tab on its scene")
     for p in pages:
         p.close()
     return shown

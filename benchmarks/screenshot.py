@@ -1,5 +1,6 @@
 """Take the README's screenshots of the debugger in headless Chromium (software WebGL):
-docs/demo.png (the default view), docs/ui-inspector.png (a plan's first collision in the
+docs/demo.png (the default view at the signalised intersection, its lights in view),
+docs/ui-inspector.png (a plan's first collision in the
 collision inspector, with the ST graph) and docs/ui-why.png (why this plan: the cost split).
 
 python benchmarks/screenshot.py
@@ -35,6 +36,17 @@ def main() -> None:
         (s,) = app.wait_for_sessions(1)
         while s.state.run is None or s.last_update_ms == 0:
             time.sleep(0.1)
+        # the default view at the signalised intersection, its lights in view: the frame
+        # where the SDV is nearest to 25 m before a light's bar
+        from spn_viz import look
+
+        run = s.state.run
+        bars, _ = look.light_geometry(run.scene)
+        gap = np.linalg.norm(bars.mean(1)[None] - run.sdv[:, None, :2], axis=-1).min(1)
+        s.set_frame(int(run.frames[int(np.argmin(np.abs(gap - 25.0)))]))
+        page.mouse.click(300, 950)  # the scene has the focus; nothing there to select
+        settle(page, s, 4.0)
+        page.screenshot(path=str(DOCS / "demo.png"))
         # the curved road with parked cars: plans that collide
         page.get_by_role("combobox", name="Scene").click()
         page.get_by_role("option", name="synth:7 (curved_road)", exact=True).click()
@@ -46,9 +58,7 @@ def main() -> None:
             12,
         )
         s.set_frame(int(run.frames[i]))
-        page.mouse.click(700, 500)
         settle(page, s, 4.0)
-        page.screenshot(path=str(DOCS / "demo.png"))
         pred = run.predictions[i]
         hit = np.flatnonzero(pred.first_collision_step < 45)
         k = int(pred.selected) if pred.selected in hit else int(hit[0])

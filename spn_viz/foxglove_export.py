@@ -140,11 +140,11 @@ def frame_update(run: Run, i: int, ns: int) -> SceneUpdate:
     ents.append(SceneEntity(timestamp=st, frame_id=FRAME_ID, id="predictions", lines=lines))
     spheres, texts, boxes = [], [], []
     for c in pl.collisions:  # the boxes the collision check used
-        x, y = c.sdv_box[:2]
+        x, y = c.contact  # where the boxes meet, small enough to leave them in view
         spheres.append(
             SpherePrimitive(
-                pose=_pose(x, y, 0.5, 0.0),
-                size=Vector3(x=1.2, y=1.2, z=1.2),
+                pose=_pose(x, y, 2.2, 0.0),
+                size=Vector3(x=0.4, y=0.4, z=0.4),
                 color=_color(ROLE_RGB["collision"], 0.9),
             )
         )

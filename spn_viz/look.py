@@ -167,6 +167,25 @@ class Collision:
     sdv_box: np.ndarray
     agent_box: np.ndarray
 
+    @property
+    def contact(self) -> np.ndarray:
+        """(2,) where the two boxes meet: the centre of their overlap (the nearest points'
+        midpoint if they only touch), so a marker there leaves both boxes in view."""
+        return contact_point(self.sdv_box, self.agent_box)
+
+
+def contact_point(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(2,) the centre of the overlap of boxes `a` and `b` (x, y, yaw, length, width), or
+    the midpoint of their nearest points where they do not overlap."""
+    from shapely import Polygon, ops
+
+    pa, pb = (Polygon(box_corners(np.asarray(x, np.float64).reshape(1, 5))[0]) for x in (a, b))
+    inter = pa.intersection(pb)
+    if not inter.is_empty and inter.area > 0:
+        return np.array(inter.centroid.coords[0])
+    p, q = ops.nearest_points(pa, pb)
+    return (np.array(p.coords[0]) + np.array(q.coords[0])) / 2
+
 
 def collisions(scene: Scene, pred: FramePrediction) -> tuple[Collision, ...]:
     """One `Collision` per plan that has one, with exactly the boxes the policy checked

@@ -269,7 +269,7 @@ def log_collisions(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
         hits = look.collisions(sc, p)  # exactly the boxes the check used
         counts.append(len(hits))
         for c in hits:
-            pos.append(c.sdv_box[:2])
+            pos.append(c.contact)  # where the boxes meet
             labels.append(
                 f"plan {c.plan}: t̄={c.step + 1} ({(c.step + 1) * sc.dt:.1f} s) agent {c.agent_id}"
             )
@@ -289,8 +289,8 @@ def log_collisions(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
         "/world/collisions/markers",
         indexes=fr.indexes(),
         columns=rr.Points3D.columns(
-            positions=_xyz(np.array(pos), 0.5, origin),
-            radii=np.full(len(pos), 0.6),
+            positions=_xyz(np.array(pos), 2.2, origin),
+            radii=np.full(len(pos), 0.25),
             colors=np.tile(ROLE_RGB["collision"], (len(pos), 1)).astype(np.uint8),
             labels=labels,
         ).partition(counts),

@@ -65,6 +65,7 @@ REST_S = 0.4  # plots refresh once scrubbing rests this long
 PLOTLY_CONFIG = {"displayModeBar": False}
 MAX_LABELS = 12
 OFF, SDV = -2, -1  # what-if targets besides an agent id
+MARK_Z = 2.2  # collision markers, above every box (the tallest is 1.6 m)
 # what outlives a tab, each bounded (least recently used goes first): runs (a 24 s scene's
 # run is about 20 MB), scenes, the per-frame drawables every tab showing a run shares
 # (about 85 KB a frame: 3,000 frames), and planners (one per policy typed)
@@ -1393,9 +1394,9 @@ class Renderer:
         self.selected = lines("/plan_selected", 5.0)
         # collision rings, the inspector's outlines and the heading cues: one node
         self.overlays = lines("/overlays", 2.5)
-        # first collisions as round red markers
+        # first collisions: a red dot where the two boxes meet
         self.hit_points = sc.add_point_cloud(
-            "/collision_points", e2, e2.astype(np.uint8), point_size=1.4, point_shape="circle"
+            "/collision_points", e2, e2.astype(np.uint8), point_size=0.3, point_shape="circle"
         )
         self.dots = sc.add_point_cloud(
             "/plan_dots", e2, e2.astype(np.uint8), point_size=0.45, point_shape="circle"
@@ -1499,9 +1500,10 @@ class Renderer:
         dots = drawn["dots"][vis].reshape(-1, 3)
         dot_col = drawn["dot_col"][vis].reshape(-1, 3)
         hits = [c for c in pl.collisions if shown[c.plan]]
-        rings = _circle(
-            self.to_scene(np.array([c.sdv_box[:2] for c in hits]).reshape(-1, 2)), 1.3, 0.3
-        )
+        # first collisions marked where the boxes meet, above the boxes, small enough to
+        # leave both in view: a ring and a dot
+        contact = self.to_scene(np.array([c.contact for c in hits]).reshape(-1, 2))
+        rings = _circle(contact, 0.6, MARK_Z)
         # inspector: the SDV on plan k at step s, and the colliding agent's box as checked
         # (a hidden plan gets none: its boxes would sit on nothing drawn)
         k, s_ = self.s.inspect.chosen()
@@ -1569,14 +1571,13 @@ class Renderer:
             under = np.broadcast_to(LINE_ROLE["selected_plan"], sel_col.shape)
             put(self.selected_under, "colors", under, np.uint8)
             put(self.dots, "colors", dot_col, np.uint8)
-            hit_xy = self.to_scene(np.array([c.sdv_box[:2] for c in hits]).reshape(-1, 2))
             put(
                 self.hit_points,
                 "colors",
                 np.tile(look.ROLE_RGB["collision"], (len(hits), 1)),
                 np.uint8,
             )
-            put(self.hit_points, "points", np.c_[hit_xy, np.full(len(hits), 0.5)], np.float32)
+            put(self.hit_points, "points", np.c_[contact, np.full(len(hits), MARK_Z)], np.float32)
             put(
                 self.overlays,
                 "colors",
