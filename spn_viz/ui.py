@@ -305,7 +305,6 @@ class Session:
             ("Agents", AgentsPanel),
             ("Events", EventsPanel),
             ("Plots", PlotsPanel),
-            ("Export", ExportPanel),
         ]
         if shared.triage is not None:
             panels.insert(0, ("Triage", TriagePanel))
@@ -313,6 +312,9 @@ class Session:
             tab = tabs.add_tab(name)
             with tab:
                 built[name] = cls(self, tab)
+            if name == "Events":  # the run's files, under its events: one row of tabs
+                with tab, gui.add_folder("Export", expand_by_default=True) as folder:
+                    built["Export"] = ExportPanel(self, folder)
         self.plans, self.inspect, self.agents = built["Plans"], built["Inspect"], built["Agents"]
         self.events, self.plots, self.export = built["Events"], built["Plots"], built["Export"]
         self.triage = built.get("Triage")
@@ -686,6 +688,16 @@ class PlansPanel(Panel):
         self.table = g.add_html("")
         self._html = ""
         with g.add_folder("Visible experts", expand_by_default=False):
+            rgb = look.expert_rgb(session.shared.num_plans)
+            g.add_html(
+                "<div style='font-size:12px'>"
+                + " ".join(
+                    f"<span style='white-space:nowrap'><span style='color:{look.hex_rgb(c)};"
+                    f"font-size:15px'>■</span> {k}</span>"
+                    for k, c in enumerate(rgb)
+                )
+                + "</div>"
+            )
             self.expert_cb = [
                 g.add_checkbox(f"expert {k}", True) for k in range(session.shared.num_plans)
             ]
@@ -1883,13 +1895,33 @@ def default_scenes() -> dict[str, str]:
     return {f"synth:{i} ({name})": f"synth:{i}" for i, name in enumerate(FAMILIES)}
 
 
+def scene_label(uri: str) -> str:
+    """What the Scene dropdown shows for `uri`: a synthetic scene with its family
+    ("synth:27 (cut_in)"), a file by its name and where it is from ("x.pkl (scenarionet)",
+    "a.mcap"), never a long path cut off."""
+    from core.synth import family_of
+
+    scheme, sep, rest = uri.partition(":")
+    if sep and scheme == "synth":
+        seed, _, query = rest.partition("?")
+        family = query.partition("family=")[2] if "family=" in query else None
+        try:
+            return f"synth:{int(seed)} ({family or family_of(int(seed))})"
+        except ValueError:
+            return uri
+    if sep and len(scheme) > 1 and "/" not in scheme:  # scenarionet:/path, av2:/path, ...
+        return f"{Path(rest).name or rest} ({scheme})"
+    return Path(uri).name or uri
+
+
 def scenes_from(uris: list[str], scenes_dir: Path | None) -> dict[str, str]:
     out: dict[str, str] = {}
     for u in uris:
-        out[u] = u
+        label = scene_label(u)
+        out[label if label not in out else u] = u  # two files of one name keep their URIs
     if scenes_dir is not None:
         for p in sorted(Path(scenes_dir).glob("*.mcap")):
-            out[p.name] = str(p)
+            out[p.name if p.name not in out else str(p)] = str(p)
     return out or default_scenes()
 
 
@@ -1932,7 +1964,8 @@ def serve(
         scenes = dict(scenes)
         for e in triage:
             if e["uri"] not in scenes.values():
-                scenes[e["uri"]] = e["uri"]
+                label = scene_label(e["uri"])
+                scenes[label if label not in scenes else e["uri"]] = e["uri"]
     shared = Shared(
         scenes, planner_for, checkpoint or "pretrained", out_dir, start, triage, tuple(ghosts or {})
     )

@@ -80,8 +80,13 @@ def test_scenes_from_a_folder(tmp_path):
     from tests.conftest import scene
 
     write_scene(scene(3), tmp_path / "a.mcap")
-    got = scenes_from(["synth:9"], tmp_path)
-    assert got == {"synth:9": "synth:9", "a.mcap": str(tmp_path / "a.mcap")}
+    got = scenes_from(["synth:9", "synth:27?family=cut_in", "scenarionet:/x/y/s.pkl"], tmp_path)
+    assert got == {
+        "synth:9 (stop_intersection)": "synth:9",
+        "synth:27 (cut_in)": "synth:27?family=cut_in",
+        "s.pkl (scenarionet)": "scenarionet:/x/y/s.pkl",
+        "a.mcap": str(tmp_path / "a.mcap"),
+    }
 
 
 @needs_browser
@@ -731,7 +736,7 @@ def test_a_closed_tab_lets_go_of_its_session(app, browser):
 def test_export_buttons_download_and_write_under_the_output_folder(app, browser, tmp_path):
     page, s = open_page(app, browser)
     app.shared.out_dir = tmp_path / "out"
-    tab(page, "Export")
+    tab(page, "Events")  # the Export folder sits under the run's events
     for button, suffix in (
         ("Scene as MCAP scene log", ".mcap"),
         ("Run as rerun recording (.rrd)", ".rrd"),
@@ -793,9 +798,14 @@ def test_triage_opens_the_worst_event_at_its_frame_and_walks_on(browser, tmp_pat
     assert main([*args, "--json", str(ev_json)]) == 0
     events = triage_events(read_eval(ev_json))
     assert len(events) >= 2
-    a = serve({events[0]["uri"]: events[0]["uri"]}, None, port=8807, block=False, triage=events)
+    a = serve(scenes_from([events[0]["uri"]], None), None, port=8807, block=False, triage=events)
     try:
         page, s = open_page(a, browser)
+        tops = {round(t.bounding_box()["y"]) for t in page.get_by_role("tab").all()}
+        assert len(tops) == 1, "the tab row wraps onto two lines with the Triage tab"
+        label = page.get_by_role("combobox", name="Scene").input_value()
+        seed = int(events[0]["uri"].split(":")[1])
+        assert label == f"synth:{seed} ({events[0]['family']})"  # with its family
         tab(page, "Triage")
         metrics = {e["metric"] for e in events}
         want = [e for e in events if e["metric"] == "estimated_contacts"] or events
