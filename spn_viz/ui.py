@@ -34,10 +34,8 @@ from core.policy import (
     MinCostCC,
     apply_policy,
     check_margin,
-    checked_boxes,
     collision_name,
     parse_policy,
-    plan_boxes,
 )
 from core.prediction import FramePrediction
 from core.scene import AgentKind, Scene
@@ -46,6 +44,13 @@ from core.sources import load_scene
 from core.summary import summarize
 from spn_viz import look
 from spn_viz.cache import MB, BoundedCache, few_heaps, nbytes, release_memory
+from spn_viz.debugger.drawables import (
+    LABEL_Z,
+    frame_drawables,
+    plan_layers,
+    polyline_segments,
+)
+from spn_viz.debugger.state import State, ViewOptions
 from spn_viz.display import line_rgb
 
 SPEEDS = {"0.25x": 0.25, "0.5x": 0.5, "1x": 1.0, "2x": 2.0, "4x": 4.0}
@@ -54,18 +59,11 @@ MODE_LABELS = {
     "open loop": "open_loop",
     "reactive": "closed_loop_reactive",
 }
-BACKGROUND = np.array([20, 20, 20], np.float64)  # the canvas, as Chromium shows it
-# line colours as sent, so that each shows its role's colour (spn_viz.display)
-LINE_ROLE = {k: line_rgb(np.array(v, np.uint8)) for k, v in look.ROLE_RGB.items()}
-CUE_LINE = line_rgb(np.array([20, 20, 20], np.uint8))  # the heading chevrons on box tops
-KIND_TABLE = np.array([look.KIND_RGB[k] for k in sorted(AgentKind)], np.uint8)
-HEIGHT_TABLE = np.array([look.HEIGHT[k] for k in sorted(AgentKind)], np.float64)
 PLAY_BUTTONS = ("start", "-1", "play/pause", "+1", "end")
 REST_S = 0.4  # plots refresh once scrubbing rests this long
 PLOTLY_CONFIG = {"displayModeBar": False}
 MAX_LABELS = 12
 OFF, SDV = -2, -1  # what-if targets besides an agent id
-MARK_Z = 2.2  # collision markers, above every box (the tallest is 1.6 m)
 # what outlives a tab, each bounded (least recently used goes first): runs (a 24 s scene's
 # run is about 20 MB), scenes, the per-frame drawables every tab showing a run shares
 # (about 85 KB a frame: 3,000 frames), and planners (one per policy typed)
@@ -88,54 +86,6 @@ if (!window.__spnKeys) { window.__spnKeys = true;
     if (map[e.key]) { e.preventDefault(); click(map[e.key]); }
   });
 }">"""
-
-
-def _blend(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Opacity on a line node without per-segment alpha: blend towards the background (in
-    the colours shown; `line_rgb` then turns them into what to send)."""
-    a = np.asarray(alpha, np.float64)[..., None]
-    return (BACKGROUND + (rgb.astype(np.float64) - BACKGROUND) * a).astype(np.uint8)
-
-
-def _segments(lines: np.ndarray, z: float) -> np.ndarray:
-    """(K, P, 2) polylines -> (K * (P - 1), 2, 3) segments at height z."""
-    lines = np.asarray(lines, np.float64)
-    if lines.ndim != 3 or lines.shape[0] == 0 or lines.shape[1] < 2:
-        return np.zeros((0, 2, 3), np.float32)
-    seg = np.stack([lines[:, :-1], lines[:, 1:]], 2).reshape(-1, 2, 2)
-    return np.concatenate([seg, np.full((len(seg), 2, 1), z)], -1).astype(np.float32)
-
-
-def _polyline_segments(lines: list[np.ndarray], z: float) -> tuple[np.ndarray, np.ndarray]:
-    """Ragged polylines -> (S, 2, 3) segments and (S,) the polyline index of each."""
-    segs, owner = [], []
-    for i, p in enumerate(lines):
-        if len(p) >= 2:
-            segs.append(np.stack([p[:-1], p[1:]], 1))
-            owner.append(np.full(len(p) - 1, i))
-    if not segs:
-        return np.zeros((0, 2, 3), np.float32), np.zeros(0, np.int64)
-    s = np.concatenate(segs)
-    return (
-        np.concatenate([s, np.full((*s.shape[:2], 1), z)], -1).astype(np.float32),
-        np.concatenate(owner),
-    )
-
-
-def _outline(boxes: np.ndarray, z: float) -> np.ndarray:
-    """(K, 5) boxes -> (4 K, 2, 3) their outlines as segments."""
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 5)
-    if not len(boxes):
-        return np.zeros((0, 2, 3), np.float32)
-    c = look.box_corners(boxes)  # (K, 4, 2)
-    closed = np.concatenate([c, c[:, :1]], 1)
-    return _segments(closed, z)
-
-
-def _circle(xy: np.ndarray, r: float, z: float, n: int = 16) -> np.ndarray:
-    a = np.linspace(0, 2 * np.pi, n + 1)
-    ring = np.asarray(xy, np.float64)[:, None] + r * np.stack([np.cos(a), np.sin(a)], -1)[None]
-    return _segments(ring, z)
 
 
 def unit_box() -> tuple[np.ndarray, np.ndarray]:
@@ -239,35 +189,6 @@ class Shared:
         finally:
             with self._lock:
                 self._busy.pop(key).set()
-
-
-@dataclass
-class State:
-    """One tab's view: what it shows and where it is. `frame` is a scene frame."""
-
-    label: str | None = None
-    uri: str | None = None
-    scene: Scene | None = None
-    run: Run | None = None
-    compare: Run | None = None
-    frame: int = 0
-    selected_agent: int = -1
-    whatif: FramePrediction | None = None
-    whatif_scene: Scene | None = None
-    whatif_sdv: np.ndarray | None = None
-    generation: int = 0  # bumped by every scene / run request; stale results are dropped
-
-    def index(self) -> int:
-        """The run index of `frame`."""
-        f0 = int(self.run.frames[0])
-        return int(np.clip(self.frame - f0, 0, len(self.run.frames) - 1))
-
-    def prediction(self) -> FramePrediction | None:
-        if self.run is None:
-            return None
-        if self.whatif is not None:
-            return self.whatif
-        return self.run.predictions[self.index()]
 
 
 # --- one tab ------------------------------------------------------------------------------------
@@ -476,13 +397,25 @@ class Session:
             pred = st.prediction()
         if pred is not None:
             self.inspect.follow_collision(pred)
-        self.renderer.render(st, pred)
+        self.renderer.render(st, pred, self.view_options(pred.num_plans), self.top.follow_cb.value)
         self.plans.on_frame(st, pred)
         self.inspect.on_frame(st, pred)
         self.agents.on_frame(st, pred)
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
         self.rendered = (st.frame, time.perf_counter())
         return self.last_update_ms
+
+    def view_options(self, num_plans: int) -> ViewOptions:
+        """What the panels ask the scene to show, read once per frame."""
+        k, step = self.inspect.chosen()
+        return ViewOptions(
+            shown=tuple(bool(v) for v in self.plans.shown(num_plans)),
+            inspect_plan=k,
+            inspect_step=step,
+            predictions=bool(self.agents.pred_cb.value),
+            modes=str(self.agents.pred_dd.value),
+            floor=float(self.agents.floor.value),
+        )
 
     def _play_loop(self) -> None:
         while self.alive:
@@ -1450,7 +1383,7 @@ class Renderer:
         self.origin = scene.sdv.xy[0, 0].copy()
         self._lights = look.light_geometry(scene)
         polys, cols = look.map_polylines(scene)
-        seg, owner = _polyline_segments([self.to_scene(p) for p in polys], 0.0)
+        seg, owner = polyline_segments([self.to_scene(p) for p in polys], 0.0)
         with self.s.client.atomic():  # colours first: the points then take them
             self.map_node.points = seg
             self.map_node.colors = (
@@ -1461,163 +1394,39 @@ class Renderer:
 
     # -- per frame --
 
-    def render(self, st: State, pred: FramePrediction) -> None:
-        run, idx, f = st.run, st.index(), st.frame
-        scene = st.whatif_scene if st.whatif is not None else run.scene
-        sdv = st.whatif_sdv if st.whatif is not None else run.sdv[idx]
-        ag = scene.agents
-        if st.whatif is not None:
-            a_xy, a_yaw, a_ok = ag.xy[:, f], ag.yaw[:, f], ag.valid[:, f]
-        else:
-            a_xy, a_yaw, a_ok = (
-                run.agents_xy[:, idx],
-                run.agents_yaw[:, idx],
-                run.agents_valid[:, idx],
-            )
-        size = run.scene.sdv.size[0]
-        ids = ag.ids[a_ok]
-        agent_boxes = np.c_[a_xy[a_ok], a_yaw[a_ok], ag.size[a_ok]]
-        self._agent_boxes, self._agent_ids = agent_boxes, ids
-        kinds = ag.kind[a_ok]
-        # boxes: agents, SDV, logged SDV, compare ghost
-        rgb = KIND_TABLE[kinds].copy()
-        rgb[ids == st.selected_agent] = look.ROLE_RGB["selected_agent"]
-        heights = HEIGHT_TABLE[kinds]
-        boxes = [agent_boxes]
-        cols, alphas, hs = [rgb], [np.ones(len(ids))], [heights]
-        log_xy, log_yaw = run.scene.sdv.xy[0, f], run.scene.sdv.yaw[0, f]
-        extra = [((sdv[0], sdv[1], sdv[2]), look.ROLE_RGB["sdv"], 1.0, 1.6)]
-        extra.append(((log_xy[0], log_xy[1], log_yaw), look.ROLE_RGB["log_ghost"], 0.3, 1.5))
-        if st.compare is not None and st.whatif is None:
-            c = st.compare.sdv[min(idx, len(st.compare.frames) - 1)]
-            extra.append(((c[0], c[1], c[2]), look.ROLE_RGB["compare_ghost"], 0.45, 1.55))
-        for (x, y, yaw), c, a, h in extra:
-            boxes.append(np.array([[x, y, yaw, size[0], size[1]]]))
-            cols.append(np.array([c], np.uint8))
-            alphas.append(np.array([a]))
-            hs.append(np.array([h]))
-        bx = np.concatenate(boxes)
-        hz = np.concatenate(hs)
-        pl, sdv_boxes, ag_boxes, drawn = self._looks(scene, pred, sdv)
-        n = pred.num_plans
-        shown = self.s.plans.shown(n)
-        vis = np.flatnonzero(shown)
-        t1 = pl.xy.shape[1] - 1
-        seg_idx = (vis[:, None] * t1 + np.arange(t1)[None]).reshape(-1)
-        plan_seg, plan_col = drawn["plan_seg"][seg_idx], drawn["plan_col"][seg_idx]
-        sel = pl.selected
-        # a hidden expert draws nothing, chosen or not: no line, no underlay, no marker
-        sel_idx = sel * t1 + np.arange(t1 if shown[sel] else 0)
-        sel_seg, sel_col = drawn["sel_seg"][sel_idx], drawn["sel_col"][sel_idx]
-        dots = drawn["dots"][vis].reshape(-1, 3)
-        dot_col = drawn["dot_col"][vis].reshape(-1, 3)
-        hits = [c for c in pl.collisions if shown[c.plan]]
-        # first collisions marked where the boxes meet, above the boxes, small enough to
-        # leave both in view: a ring and a dot
-        contact = self.to_scene(np.array([c.contact for c in hits]).reshape(-1, 2))
-        rings = _circle(contact, 0.6, MARK_Z)
-        # inspector: the SDV on plan k at step s, and the colliding agent's box as checked
-        # (a hidden plan gets none: its boxes would sit on nothing drawn)
-        k, s_ = self.s.inspect.chosen()
-        k = min(k, n - 1)
-        outline_boxes, outline_rgb = [sdv_boxes[k, s_]], [look.ROLE_RGB["inspect_sdv"]]
-        checked, checked_ids = ag_boxes  # (the agents' boxes as the check saw them)
-        if pred.colliding_agent[k] != -1:
-            j = int(np.flatnonzero(checked_ids == pred.colliding_agent[k])[0])
-            outline_boxes.append(checked[j, s_])
-            outline_rgb.append(look.ROLE_RGB["inspect_agent"])
-        ob = np.array(outline_boxes)[: len(outline_boxes) if shown[k] else 0].reshape(-1, 5)
-        ob[:, :2] = self.to_scene(ob[:, :2])
-        out_seg = _outline(ob, 2.2)
-        out_col = np.repeat(line_rgb(np.array(outline_rgb, np.uint8)), 4, 0)[: len(out_seg)]
-        out_col = out_col[:, None].repeat(2, 1)
-        # predictions
-        if self.s.agents.pred_cb.value:
-            pr_seg, pr_col = self._predictions(pred)
-        else:
-            pr_seg, pr_col = np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8)
-        # traffic lights, heading cues
-        bars, rows = self._lights
-        bar_rgb = line_rgb(look.light_colours(run.scene, rows, f))
-        bar_seg = (
-            _segments(self.to_scene(bars), 0.05) if len(bars) else np.zeros((0, 2, 3), np.float32)
+    def render(self, st: State, pred: FramePrediction, view: ViewOptions, follow: bool):
+        """Draw what `frame_drawables` says the frame shows; only what changed is sent."""
+        d = frame_drawables(
+            st, pred, view, self.origin, self._lights, line_rgb, self.s.shared.drawables
         )
-        cue_boxes = bx.copy()
-        cue_boxes[:, :2] = self.to_scene(cue_boxes[:, :2])
-        cues = look.heading_cue(cue_boxes)
-        cue_seg = (
-            np.concatenate([_segments(cues[:, :2], 0), _segments(cues[:, 1:], 0)], 0)
-            if len(cues)
-            else np.zeros((0, 2, 3), np.float32)
+        self._agent_boxes, self._agent_ids = d.agent_boxes, d.agent_ids
+        layers = (
+            (self.plans, d.plans),
+            (self.selected_under, d.selected_under),
+            (self.selected, d.selected),
+            (self.predictions, d.predictions),
+            (self.lights, d.lights),
+            (self.overlays, d.overlays),
         )
-        if len(cue_seg):
-            cue_seg[..., 2] = np.tile(hz + 0.02, 2)[:, None]
-        # the compare ghost's chosen plan at this frame (magenta), beside this run's
-        ghost_seg = np.zeros((0, 2, 3), np.float32)
-        if st.compare is not None and st.whatif is None and st.compare.predictions:
-            gp = st.compare.predictions[min(idx, len(st.compare.predictions) - 1)]
-            line = np.r_[st.compare.sdv[min(idx, len(st.compare.frames) - 1)][None, :2],
-                         gp.plans_xy[gp.selected]]  # fmt: skip
-            ghost_seg = _segments(self.to_scene(line)[None], 0.1)
-        ghost_col = np.broadcast_to(LINE_ROLE["compare_ghost"], (len(ghost_seg), 2, 3))
-        # labels: colliding agents, the selected agent, this frame's event agents
-        important = {c.agent_id: "collides" for c in hits}
-        if st.selected_agent >= 0:
-            important.setdefault(st.selected_agent, "selected")
-        for e in run.events:
-            if e.agent >= 0 and e.start <= f <= e.end:
-                important.setdefault(e.agent, e.kind.replace("_", " "))
         with self.s.client.atomic():
             put = self._put  # colours before points: each node takes both at once
-            ring_col = np.broadcast_to(LINE_ROLE["collision"], (len(rings), 2, 3))
-            cue_col = np.broadcast_to(CUE_LINE, (len(cue_seg), 2, 3))
-            put(
-                self.boxes, "batched_positions", np.c_[self.to_scene(bx[:, :2]), hz / 2], np.float32
-            )
-            put(self.boxes, "batched_scales", np.c_[bx[:, 3:5], hz], np.float32)
-            put(self.boxes, "batched_wxyzs", look.quat_wxyz(bx[:, 2]), np.float32)
-            put(self.boxes, "batched_colors", np.concatenate(cols), np.uint8)
-            put(self.boxes, "batched_opacities", np.concatenate(alphas), np.float32)
-            put(self.plans, "colors", plan_col, np.uint8)
-            put(self.selected, "colors", sel_col, np.uint8)
-            under = np.broadcast_to(LINE_ROLE["selected_plan"], sel_col.shape)
-            put(self.selected_under, "colors", under, np.uint8)
-            put(self.dots, "colors", dot_col, np.uint8)
-            put(
-                self.hit_points,
-                "colors",
-                np.tile(look.ROLE_RGB["collision"], (len(hits), 1)),
-                np.uint8,
-            )
-            put(self.hit_points, "points", np.c_[contact, np.full(len(hits), MARK_Z)], np.float32)
-            put(
-                self.overlays,
-                "colors",
-                np.concatenate([ring_col, out_col, cue_col, ghost_col]),
-                np.uint8,
-            )
-            put(self.predictions, "colors", pr_col, np.uint8)
-            put(
-                self.lights,
-                "colors",
-                bar_rgb[:, None].repeat(2, 1) if len(bar_seg) else np.zeros((0, 2, 3)),
-                np.uint8,
-            )
-            put(self.plans, "points", plan_seg, np.float32)
-            put(self.selected_under, "points", sel_seg, np.float32)
-            put(self.selected, "points", sel_seg, np.float32)
-            put(self.dots, "points", dots, np.float32)
-            put(
-                self.overlays,
-                "points",
-                np.concatenate([rings, out_seg, cue_seg, ghost_seg]),
-                np.float32,
-            )
-            put(self.predictions, "points", pr_seg, np.float32)
-            put(self.lights, "points", bar_seg, np.float32)
-            self._labels(self._label_items(pred, scene.dt, important, agent_boxes, ids))
-            if self.s.top.follow_cb.value:
-                self._follow(sdv, pl)
+            put(self.boxes, "batched_positions", d.box_positions, np.float32)
+            put(self.boxes, "batched_scales", d.box_scales, np.float32)
+            put(self.boxes, "batched_wxyzs", d.box_wxyzs, np.float32)
+            put(self.boxes, "batched_colors", d.box_rgb, np.uint8)
+            put(self.boxes, "batched_opacities", d.box_opacity, np.float32)
+            for node, layer in layers:
+                put(node, "colors", layer.colors, np.uint8)
+            put(self.dots, "colors", d.dot_rgb, np.uint8)
+            put(self.hit_points, "colors", d.hit_rgb, np.uint8)
+            for node, layer in layers:
+                put(node, "points", layer.points, np.float32)
+            put(self.dots, "points", d.dots, np.float32)
+            put(self.hit_points, "points", d.hits, np.float32)
+            self._labels(d.labels)
+            if follow:
+                self._camera(*d.follow)
+        return d
 
     def prepare(self, run: Run, gen: int) -> None:
         """Compute every frame's plan drawables ahead (0.5 ms a frame), as the run itself
@@ -1625,7 +1434,7 @@ class Renderer:
         for i, pred in enumerate(run.predictions):
             if gen != self.s.state.generation or not self.s.alive:
                 return
-            self._looks(run.scene, pred, run.sdv[i])
+            plan_layers(run.scene, pred, run.sdv[i], self.origin, line_rgb, self.s.shared.drawables)
 
     def _put(self, handle, attr: str, value: np.ndarray, dtype) -> None:
         """Set a node property only when it changed since the last frame (unchanged layers,
@@ -1638,81 +1447,12 @@ class Renderer:
         self._sent[key] = value
         setattr(handle, attr, value)
 
-    def _looks(self, scene: Scene, pred: FramePrediction, sdv: np.ndarray):
-        """(PlansLook, the SDV's boxes along each plan, the agents' boxes as checked, the
-        plans' segments and colours in scene coordinates) of a prediction, computed once per
-        prediction and scene origin, and shared by every tab that shows it."""
-        key = ("plans", id(pred), *self.origin.tolist())
-        hit = self.s.shared.drawables.get(key)
-        if hit is None or hit[0] is not pred:
-            pl = look.plans_look(scene, pred, sdv[:2])
-            t1 = pl.xy.shape[1] - 1
-            xy = self.to_scene(pl.xy)
-            rgb = line_rgb(_blend(pl.rgb, pl.alpha))
-            d = pl.dots.shape[1]
-            drawn = {
-                "plan_seg": _segments(xy, 0.15),
-                "plan_col": np.repeat(rgb, t1, 0)[:, None].repeat(2, 1),
-                "sel_seg": _segments(xy, 0.2),
-                "sel_col": np.repeat(line_rgb(pl.rgb), t1, 0)[:, None].repeat(2, 1),
-                "dots": np.concatenate(
-                    [self.to_scene(pl.dots), np.full((*pl.dots.shape[:2], 1), 0.3)], -1
-                ),
-                "dot_col": np.repeat(pl.rgb[:, None], d, 1),
-            }
-            hit = (pred, pl, plan_boxes(scene, pred), checked_boxes(scene, pred), drawn)
-            self.s.shared.drawables.put(key, hit)
-        return hit[1:]
-
-    def _predictions(self, pred: FramePrediction) -> tuple[np.ndarray, np.ndarray]:
-        """The agent predictions that pass the panel's filter, as segments and colours."""
-        which, floor = self.s.agents.pred_dd.value, float(self.s.agents.floor.value)
-        key = ("pred", id(pred), which, floor, *self.origin.tolist())
-        hit = self.s.shared.drawables.get(key)
-        if hit is None or hit[0] is not pred:
-            pr = look.predictions_look(pred, which, floor)
-            if len(pr.prob):
-                seg = _segments(self.to_scene(pr.xy), 0.1)
-                pcol = line_rgb(
-                    _blend(np.tile(look.ROLE_RGB["prediction"], (len(pr.prob), 1)), pr.alpha)
-                )
-                col = np.repeat(pcol, pr.xy.shape[1] - 1, 0)[:, None].repeat(2, 1)
-            else:
-                seg, col = np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8)
-            hit = (pred, seg, col)
-            self.s.shared.drawables.put(key, hit)
-        return hit[1], hit[2]
-
-    def _label_items(
-        self,
-        pred: FramePrediction,
-        dt: float,
-        important: dict,
-        boxes: np.ndarray,
-        ids: np.ndarray,
-    ) -> list[tuple[str, np.ndarray]]:
-        """(text, world xy) of the scene's labels: the chosen plan at its end (which plan, its
-        probability, its first predicted collision), then the agents in `important`."""
-        items = []
-        k = pred.selected
-        if k >= 0:
-            t = pred.plans_xy.shape[1]
-            step = int(pred.first_collision_step[k])
-            hit = f", collides at {(step + 1) * dt:.1f} s" if step < t else ", clear"
-            text = f"chosen: plan {k}, p {pred.plan_probs[k]:.2f}{hit}"
-            items.append((text, pred.plans_xy[k, -1]))
-        known = set(ids.tolist())
-        for aid, why in important.items():
-            if aid in known:
-                items.append((f"{aid} {why}", boxes[int(np.flatnonzero(ids == aid)[0]), :2]))
-        return items
-
-    def _labels(self, items: list[tuple[str, np.ndarray]]) -> None:
+    def _labels(self, labels) -> None:
+        """The frame's labels on the pool of label nodes (only changes are sent)."""
         for i, lab in enumerate(self.labels):
-            if i < len(items):
-                text, at = items[i]
-                xy = self.to_scene(at)
-                pos = (float(xy[0]), float(xy[1]), 2.5)
+            if i < len(labels):
+                xy = self.to_scene(labels[i].world_xy)
+                text, pos = labels[i].text, (float(xy[0]), float(xy[1]), LABEL_Z)
                 if self._label_state.get(i) != (text, pos):
                     lab.text, lab.position = text, pos
                     self._label_state[i] = (text, pos)
@@ -1747,13 +1487,6 @@ class Renderer:
         conn.queue_message(m.SetCameraUpDirectionMessage(up))
         conn.queue_message(m.SetCameraPositionMessage(pos))
         conn.queue_message(m.SetCameraLookAtMessage(at))
-
-    def _follow(self, sdv: np.ndarray, pl: look.PlansLook) -> None:
-        """Top-down, heading up, the SDV in the lower third, zoomed to the plans' reach."""
-        reach = float(np.linalg.norm(pl.xy[:, -1] - sdv[:2], axis=-1).max())
-        visible = 1.15 * float(np.clip(reach, 20.0, 120.0)) / 0.75  # 3/4 of it ahead
-        d = np.array([np.cos(sdv[2]), np.sin(sdv[2])])
-        self._camera(sdv[:2] + d * visible / 4, float(sdv[2]), visible)
 
     def frame_collision(self) -> None:
         """Fit the SDV and the agent of the plan the Inspect tab names (else the chosen

@@ -422,13 +422,27 @@ def along(s, page, polyline_world: np.ndarray, px: float = 6.0) -> np.ndarray:
     return np.concatenate(out)
 
 
-def colour_share(img, pts, want, tol=40.0, r=2) -> tuple[float, int]:
-    """Of the on-canvas screen points `pts`, the share with a pixel within `r` px whose
-    colour is within `tol` (RGB distance) of `want`; and how many points were on canvas."""
+def label_rects(s, page) -> list[tuple[float, float, float, float]]:
+    """Screen rectangles (x0, y0, x1, y1) the scene's labels may cover: from each visible
+    label's anchor, about 170 px of text to the right, 12 px up and down."""
+    out = []
+    for lab in s.renderer.labels:
+        if lab.visible:
+            x, y = _to_screen(s, page, np.array(lab.position[:2]))
+            out.append((x - 4, y - 12, x + 170, y + 12))
+    return out
+
+
+def colour_share(img, pts, want, tol=40.0, r=2, covered=()) -> tuple[float, int]:
+    """Of the on-canvas screen points `pts` outside the `covered` rectangles, the share with
+    a pixel within `r` px whose colour is within `tol` (RGB distance) of `want`; and how
+    many points were counted."""
     h, w = img.shape[:2]
     hits = n = 0
     for x, y in np.round(pts).astype(int):
         if not (r <= x < min(w, PANEL_X) - r and r <= y < h - r):
+            continue
+        if any(x0 <= x <= x1 and y0 <= y <= y1 for x0, y0, x1, y1 in covered):
             continue
         n += 1
         win = img[y - r : y + r + 1, x - r : x + r + 1].reshape(-1, 3)
@@ -451,8 +465,8 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
     (they once all drew white: lines created with one colour, recoloured later)."""
     from core.scene import LightState
     from spn_viz import look
+    from spn_viz.debugger.drawables import BACKGROUND
     from spn_viz.display import line_rgb, shown_rgb
-    from spn_viz.ui import BACKGROUND
 
     page, s = open_page(app, browser)
     run = s.state.run
@@ -483,7 +497,8 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
     ):
         want = shown_rgb(line_rgb(np.array(look.ROLE_RGB[role], np.uint8))).astype(int)
         assert want[hi].min() > want[lo].max() + 80, (role, want)
-        share, n = colour_share(img, along(s, page, box_outline(box)[:, :2]), want, 30)
+        pts = along(s, page, box_outline(box)[:, :2])
+        share, n = colour_share(img, pts, want, 30, covered=label_rects(s, page))
         assert n >= 8 and share >= 0.6, (role, share, n)
     # predictions: violet, blended by probability; the most probable mode of each agent
     tab(page, "Agents")
@@ -514,7 +529,9 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
         img = screenshot(page)
         rgb = np.array(pl.rgb[k], np.float64)
         want = rgb if k == p.selected else BACKGROUND + (rgb - BACKGROUND) * pl.alpha[k]
-        share, n = colour_share(img, along(s, page, pl.xy[k]), want, 45)
+        share, n = colour_share(
+            img, along(s, page, pl.xy[k]), want, 45, covered=label_rects(s, page)
+        )
         assert n >= 10 and share >= 0.6, (f"plan {k}", share, n, want)
         box.uncheck()
     page.get_by_role("button", name="all", exact=True).click()

@@ -1,0 +1,392 @@
+"""What one frame of the debugger draws: a pure function of the tab's state, the frame's
+prediction and the view options (`frame_drawables`), with no browser and no panel.
+
+Everything is in scene coordinates (world metres minus `origin`, the scene's first SDV
+position) with its height, batched per layer as the viser sink sends it. Colours are the
+ones a person should see (`spn_viz.look`'s); `line_colour` turns each line colour into what
+a sink must send for it to show so (the viser sink passes `spn_viz.display.line_rgb`; tests
+keep the identity and read the colours as seen).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.policy import checked_boxes, plan_boxes
+from core.prediction import FramePrediction
+from core.scene import AgentKind, Scene
+from spn_viz import look
+from spn_viz.cache import BoundedCache
+from spn_viz.debugger.state import State, ViewOptions
+
+BACKGROUND = np.array([20, 20, 20], np.float64)  # the canvas, as Chromium shows it
+KIND_TABLE = np.array([look.KIND_RGB[k] for k in sorted(AgentKind)], np.uint8)
+HEIGHT_TABLE = np.array([look.HEIGHT[k] for k in sorted(AgentKind)], np.float64)
+CUE_RGB = np.array([20, 20, 20], np.uint8)  # the heading chevrons on box tops
+MARK_Z = 2.2  # collision markers, above every box (the tallest is 1.6 m)
+OUTLINE_Z, PLAN_Z, SELECTED_Z, DOT_Z, PRED_Z, LIGHT_Z = 2.2, 0.15, 0.2, 0.3, 0.1, 0.05
+LABEL_Z = 2.5
+
+Colour = Callable[[np.ndarray], np.ndarray]
+
+
+def identity(rgb: np.ndarray) -> np.ndarray:
+    return np.asarray(rgb, np.uint8)
+
+
+# --- geometry ---------------------------------------------------------------------------------
+
+
+def blend(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """Opacity on a line without per-segment alpha: blend towards the background, in the
+    colours shown."""
+    a = np.asarray(alpha, np.float64)[..., None]
+    return (BACKGROUND + (rgb.astype(np.float64) - BACKGROUND) * a).astype(np.uint8)
+
+
+def segments(lines: np.ndarray, z: float) -> np.ndarray:
+    """(K, P, 2) polylines -> (K * (P - 1), 2, 3) segments at height z."""
+    lines = np.asarray(lines, np.float64)
+    if lines.ndim != 3 or lines.shape[0] == 0 or lines.shape[1] < 2:
+        return np.zeros((0, 2, 3), np.float32)
+    seg = np.stack([lines[:, :-1], lines[:, 1:]], 2).reshape(-1, 2, 2)
+    return np.concatenate([seg, np.full((len(seg), 2, 1), z)], -1).astype(np.float32)
+
+
+def polyline_segments(lines: list[np.ndarray], z: float) -> tuple[np.ndarray, np.ndarray]:
+    """Ragged polylines -> (S, 2, 3) segments and (S,) the polyline index of each."""
+    segs, owner = [], []
+    for i, p in enumerate(lines):
+        if len(p) >= 2:
+            segs.append(np.stack([p[:-1], p[1:]], 1))
+            owner.append(np.full(len(p) - 1, i))
+    if not segs:
+        return np.zeros((0, 2, 3), np.float32), np.zeros(0, np.int64)
+    s = np.concatenate(segs)
+    return (
+        np.concatenate([s, np.full((*s.shape[:2], 1), z)], -1).astype(np.float32),
+        np.concatenate(owner),
+    )
+
+
+def outline(boxes: np.ndarray, z: float) -> np.ndarray:
+    """(K, 5) boxes -> (4 K, 2, 3) their outlines as segments."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 5)
+    if not len(boxes):
+        return np.zeros((0, 2, 3), np.float32)
+    c = look.box_corners(boxes)  # (K, 4, 2)
+    return segments(np.concatenate([c, c[:, :1]], 1), z)
+
+
+def circle(xy: np.ndarray, r: float, z: float, n: int = 16) -> np.ndarray:
+    a = np.linspace(0, 2 * np.pi, n + 1)
+    ring = np.asarray(xy, np.float64)[:, None] + r * np.stack([np.cos(a), np.sin(a)], -1)[None]
+    return segments(ring, z)
+
+
+def paint(rgb: np.ndarray, per: int) -> np.ndarray:
+    """(K, 3) colours -> (K * per, 2, 3): each item's colour on its `per` segments' ends."""
+    rgb = np.asarray(rgb, np.uint8).reshape(-1, 3)
+    return np.repeat(rgb, per, 0)[:, None].repeat(2, 1)
+
+
+# --- the frame model --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Lines:
+    """One batch of line segments: (S, 2, 3) float32 ends, (S, 2, 3) uint8 colours."""
+
+    points: np.ndarray
+    colors: np.ndarray
+
+    @staticmethod
+    def empty() -> Lines:
+        return Lines(np.zeros((0, 2, 3), np.float32), np.zeros((0, 2, 3), np.uint8))
+
+    @staticmethod
+    def join(*parts: Lines) -> Lines:
+        return Lines(
+            np.concatenate([p.points for p in parts]), np.concatenate([p.colors for p in parts])
+        )
+
+
+@dataclass(frozen=True)
+class Label:
+    """A label in the scene: its text, the world point it belongs to, and the agent it
+    names (-1: the chosen plan's label, at the plan's end)."""
+
+    text: str
+    world_xy: np.ndarray
+    agent: int
+
+
+@dataclass(frozen=True)
+class Outline:
+    """A box the collision inspector outlines: `role` (`inspect_sdv` or `inspect_agent`)
+    and the world box (x, y, yaw, length, width) exactly as the check saw it."""
+
+    role: str
+    box: np.ndarray
+
+
+@dataclass(frozen=True)
+class FrameDrawables:
+    """Everything one frame draws, in scene coordinates.
+
+    box_positions (K, 3), box_scales (K, 3), box_wxyzs (K, 4), box_rgb (K, 3) uint8,
+    box_opacity (K,): the agents, then the SDV, the logged SDV and the compare ghost.
+    agent_boxes (A, 5) world and agent_ids (A,): the agents drawn (what a click picks).
+    plans, selected_under, selected, predictions, lights, overlays (collision rings, the
+    inspector's outlines, heading cues, the ghost's plan): line layers.
+    dots (D, 3) / dot_rgb (D, 3): a dot every second along each shown plan.
+    hits (C, 3) / hit_rgb (C, 3): where the shown plans' first collisions touch.
+    outlined: the inspector's boxes; collisions: the shown plans' first collisions.
+    labels: the chosen plan's and the named agents' labels.
+    follow: (centre world xy, heading, metres top to bottom) of the follow camera.
+    """
+
+    box_positions: np.ndarray
+    box_scales: np.ndarray
+    box_wxyzs: np.ndarray
+    box_rgb: np.ndarray
+    box_opacity: np.ndarray
+    agent_boxes: np.ndarray
+    agent_ids: np.ndarray
+    plans: Lines
+    selected_under: Lines
+    selected: Lines
+    predictions: Lines
+    lights: Lines
+    overlays: Lines
+    dots: np.ndarray
+    dot_rgb: np.ndarray
+    hits: np.ndarray
+    hit_rgb: np.ndarray
+    outlined: tuple[Outline, ...]
+    collisions: tuple[look.Collision, ...]
+    labels: tuple[Label, ...]
+    follow: tuple[np.ndarray, float, float]
+
+
+def plan_layers(
+    scene: Scene,
+    pred: FramePrediction,
+    sdv: np.ndarray,
+    origin: np.ndarray,
+    line_colour: Colour = identity,
+    memo: BoundedCache | None = None,
+):
+    """(PlansLook, the SDV's boxes along each plan, the agents' boxes as checked, the plans'
+    segments and colours) of one prediction: 0.5 ms, so computed once per prediction,
+    origin and colour transform (in `memo`, shared by every tab showing the prediction)."""
+    key = ("plans", id(pred), *np.asarray(origin, np.float64).tolist(), id(line_colour))
+    hit = memo.get(key) if memo is not None else None
+    if hit is None or hit[0] is not pred:
+        pl = look.plans_look(scene, pred, sdv[:2])
+        t1 = pl.xy.shape[1] - 1
+        xy = pl.xy - origin
+        d = pl.dots.shape[1]
+        drawn = {
+            "plan_seg": segments(xy, PLAN_Z),
+            "plan_col": paint(line_colour(blend(pl.rgb, pl.alpha)), t1),
+            "sel_seg": segments(xy, SELECTED_Z),
+            "sel_col": paint(line_colour(pl.rgb), t1),
+            "dots": np.concatenate([pl.dots - origin, np.full((*pl.dots.shape[:2], 1), DOT_Z)], -1),
+            "dot_col": np.repeat(pl.rgb[:, None], d, 1),
+        }
+        hit = (pred, pl, plan_boxes(scene, pred), checked_boxes(scene, pred), drawn)
+        if memo is not None:
+            memo.put(key, hit)
+    return hit[1:]
+
+
+def prediction_layer(
+    pred: FramePrediction,
+    view: ViewOptions,
+    origin: np.ndarray,
+    line_colour: Colour = identity,
+    memo: BoundedCache | None = None,
+) -> Lines:
+    """The agent predictions that pass the view's filter (violet, opacity by probability)."""
+    if not view.predictions:
+        return Lines.empty()
+    key = ("pred", id(pred), view.modes, view.floor, *origin.tolist(), id(line_colour))
+    hit = memo.get(key) if memo is not None else None
+    if hit is None or hit[0] is not pred:
+        pr = look.predictions_look(pred, view.modes, view.floor)
+        if len(pr.prob):
+            rgb = blend(np.tile(look.ROLE_RGB["prediction"], (len(pr.prob), 1)), pr.alpha)
+            lines = Lines(
+                segments(pr.xy - origin, PRED_Z), paint(line_colour(rgb), pr.xy.shape[1] - 1)
+            )
+        else:
+            lines = Lines.empty()
+        hit = (pred, lines)
+        if memo is not None:
+            memo.put(key, hit)
+    return hit[1]
+
+
+def _labels(
+    pred: FramePrediction, dt: float, important: dict, boxes: np.ndarray, ids: np.ndarray
+) -> tuple[Label, ...]:
+    """The chosen plan at its end (which plan, its probability, its first predicted
+    collision), then each agent in `important` ({id: why}) at its own box."""
+    out = []
+    k = pred.selected
+    if k >= 0:
+        t = pred.plans_xy.shape[1]
+        step = int(pred.first_collision_step[k])
+        hit = f", collides at {(step + 1) * dt:.1f} s" if step < t else ", clear"
+        text = f"chosen: plan {k}, p {pred.plan_probs[k]:.2f}{hit}"
+        out.append(Label(text, pred.plans_xy[k, -1].copy(), -1))
+    for aid, why in important.items():
+        j = np.flatnonzero(ids == aid)
+        if j.size:
+            out.append(Label(f"{aid} {why}", boxes[int(j[0]), :2].copy(), int(aid)))
+    return tuple(out)
+
+
+def follow_view(sdv: np.ndarray, plans_xy: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Top-down, heading up, the SDV in the lower third, zoomed to the plans' reach:
+    (centre world xy, heading, metres shown top to bottom)."""
+    reach = float(np.linalg.norm(plans_xy[:, -1] - sdv[:2], axis=-1).max())
+    visible = 1.15 * float(np.clip(reach, 20.0, 120.0)) / 0.75  # 3/4 of it ahead
+    d = np.array([np.cos(sdv[2]), np.sin(sdv[2])])
+    return sdv[:2] + d * visible / 4, float(sdv[2]), visible
+
+
+def frame_drawables(
+    st: State,
+    pred: FramePrediction,
+    view: ViewOptions,
+    origin: np.ndarray,
+    lights: tuple[np.ndarray, np.ndarray] | None = None,
+    line_colour: Colour = identity,
+    memo: BoundedCache | None = None,
+) -> FrameDrawables:
+    """What scene frame `st.frame` of the tab's run (or its what-if) draws under `view`.
+    `lights` is `look.light_geometry` of the run's scene (computed once per scene)."""
+    run, idx, f = st.run, st.index(), st.frame
+    origin = np.asarray(origin, np.float64)
+    whatif = st.whatif is not None
+    scene = st.whatif_scene if whatif else run.scene
+    sdv = st.whatif_sdv if whatif else run.sdv[idx]
+    ag = scene.agents
+    if whatif:
+        a_xy, a_yaw, a_ok = ag.xy[:, f], ag.yaw[:, f], ag.valid[:, f]
+    else:
+        a_xy, a_yaw, a_ok = run.agents_xy[:, idx], run.agents_yaw[:, idx], run.agents_valid[:, idx]
+    size = run.scene.sdv.size[0]
+    ids = ag.ids[a_ok]
+    agent_boxes = np.c_[a_xy[a_ok], a_yaw[a_ok], ag.size[a_ok]]
+    kinds = ag.kind[a_ok]
+    # boxes: agents, SDV, logged SDV, compare ghost
+    rgb = KIND_TABLE[kinds].copy()
+    rgb[ids == st.selected_agent] = look.ROLE_RGB["selected_agent"]
+    boxes, cols, alphas, hs = [agent_boxes], [rgb], [np.ones(len(ids))], [HEIGHT_TABLE[kinds]]
+    log_xy, log_yaw = run.scene.sdv.xy[0, f], run.scene.sdv.yaw[0, f]
+    extra = [((sdv[0], sdv[1], sdv[2]), look.ROLE_RGB["sdv"], 1.0, 1.6)]
+    extra.append(((log_xy[0], log_xy[1], log_yaw), look.ROLE_RGB["log_ghost"], 0.3, 1.5))
+    if st.compare is not None and not whatif:
+        c = st.compare.sdv[min(idx, len(st.compare.frames) - 1)]
+        extra.append(((c[0], c[1], c[2]), look.ROLE_RGB["compare_ghost"], 0.45, 1.55))
+    for (x, y, yaw), c, a, h in extra:
+        boxes.append(np.array([[x, y, yaw, size[0], size[1]]]))
+        cols.append(np.array([c], np.uint8))
+        alphas.append(np.array([a]))
+        hs.append(np.array([h]))
+    bx, hz = np.concatenate(boxes), np.concatenate(hs)
+    bx_scene = bx.copy()
+    bx_scene[:, :2] -= origin
+    # plans: a hidden expert draws nothing, chosen or not (no line, underlay, dots, marker)
+    pl, sdv_boxes, (checked, checked_ids), drawn = plan_layers(
+        scene, pred, sdv, origin, line_colour, memo
+    )
+    n = pred.num_plans
+    shown = np.array([view.shown[k] if k < len(view.shown) else True for k in range(n)])
+    vis = np.flatnonzero(shown)
+    t1 = pl.xy.shape[1] - 1
+    seg_idx = (vis[:, None] * t1 + np.arange(t1)[None]).reshape(-1)
+    sel = pl.selected
+    sel_idx = sel * t1 + np.arange(t1 if sel >= 0 and shown[sel] else 0)
+    selected = Lines(drawn["sel_seg"][sel_idx], drawn["sel_col"][sel_idx])
+    under = Lines(
+        selected.points, paint(line_colour(np.array(look.ROLE_RGB["selected_plan"])), len(sel_idx))
+    )
+    hits = tuple(c for c in pl.collisions if shown[c.plan])
+    # first collisions marked where the boxes meet, above the boxes: a ring and a dot
+    contact = np.array([c.contact for c in hits]).reshape(-1, 2) - origin
+    rings = circle(contact, 0.6, MARK_Z)
+    ring_lines = Lines(rings, paint(line_colour(np.array(look.ROLE_RGB["collision"])), len(rings)))
+    # inspector: the SDV on plan k at step s, and the colliding agent's box as checked
+    k, s_ = min(view.inspect_plan, n - 1), view.inspect_step
+    outlined: list[Outline] = []
+    if shown[k]:
+        outlined.append(Outline("inspect_sdv", sdv_boxes[k, s_].copy()))
+        if pred.colliding_agent[k] != -1:
+            j = int(np.flatnonzero(checked_ids == pred.colliding_agent[k])[0])
+            outlined.append(Outline("inspect_agent", checked[j, s_].copy()))
+    ob = np.array([o.box for o in outlined]).reshape(-1, 5)
+    ob[:, :2] -= origin
+    out_rgb = np.array([look.ROLE_RGB[o.role] for o in outlined], np.uint8).reshape(-1, 3)
+    out_lines = Lines(outline(ob, OUTLINE_Z), paint(line_colour(out_rgb), 4))
+    # traffic lights: a bar across each controlled lane's end in its light's colour
+    bars, rows = lights if lights is not None else look.light_geometry(run.scene)
+    if len(bars):
+        bar_lines = Lines(
+            segments(bars - origin, LIGHT_Z),
+            paint(line_colour(look.light_colours(run.scene, rows, f)), 1),
+        )
+    else:
+        bar_lines = Lines.empty()
+    # heading cues on each box's top
+    cues = look.heading_cue(bx_scene)
+    if len(cues):
+        cue_seg = np.concatenate([segments(cues[:, :2], 0), segments(cues[:, 1:], 0)], 0)
+        cue_seg[..., 2] = np.tile(hz + 0.02, 2)[:, None]
+    else:
+        cue_seg = np.zeros((0, 2, 3), np.float32)
+    cue_lines = Lines(cue_seg, paint(line_colour(CUE_RGB), len(cue_seg)))
+    # the compare ghost's chosen plan at this frame (magenta), beside this run's
+    ghost = Lines.empty()
+    if st.compare is not None and not whatif and st.compare.predictions:
+        gp = st.compare.predictions[min(idx, len(st.compare.predictions) - 1)]
+        line = np.r_[st.compare.sdv[min(idx, len(st.compare.frames) - 1)][None, :2],
+                     gp.plans_xy[gp.selected]]  # fmt: skip
+        seg = segments((line - origin)[None], 0.1)
+        ghost = Lines(seg, paint(line_colour(np.array(look.ROLE_RGB["compare_ghost"])), len(seg)))
+    # labels: colliding agents, the selected agent, this frame's event agents
+    important = {c.agent_id: "collides" for c in hits}
+    if st.selected_agent >= 0:
+        important.setdefault(st.selected_agent, "selected")
+    for e in run.events:
+        if e.agent >= 0 and e.start <= f <= e.end:
+            important.setdefault(e.agent, e.kind.replace("_", " "))
+    return FrameDrawables(
+        box_positions=np.c_[bx_scene[:, :2], hz / 2].astype(np.float32),
+        box_scales=np.c_[bx[:, 3:5], hz].astype(np.float32),
+        box_wxyzs=look.quat_wxyz(bx[:, 2]).astype(np.float32),
+        box_rgb=np.concatenate(cols).astype(np.uint8),
+        box_opacity=np.concatenate(alphas).astype(np.float32),
+        agent_boxes=agent_boxes,
+        agent_ids=ids,
+        plans=Lines(drawn["plan_seg"][seg_idx], drawn["plan_col"][seg_idx]),
+        selected_under=under,
+        selected=selected,
+        predictions=prediction_layer(pred, view, origin, line_colour, memo),
+        lights=bar_lines,
+        overlays=Lines.join(ring_lines, out_lines, cue_lines, ghost),
+        dots=drawn["dots"][vis].reshape(-1, 3).astype(np.float32),
+        dot_rgb=drawn["dot_col"][vis].reshape(-1, 3).astype(np.uint8),
+        hits=np.c_[contact, np.full(len(hits), MARK_Z)].astype(np.float32),
+        hit_rgb=np.tile(np.array(look.ROLE_RGB["collision"], np.uint8), (len(hits), 1)),
+        outlined=tuple(outlined),
+        collisions=hits,
+        labels=_labels(pred, scene.dt, important, agent_boxes, ids),
+        follow=follow_view(sdv, pl.xy),
+    )

@@ -1,0 +1,167 @@
+"""The debugger's frame model without a browser: what a frame draws, in which colours,
+which boxes the inspector outlines, where each label sits, and what a hidden plan leaves
+out (`spn_viz.debugger.drawables.frame_drawables` on real runs of the shipped planner)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from core.planner import Planner
+from core.policy import checked_boxes, plan_boxes
+from core.sim import simulate
+from core.sources import load_scene
+from spn_viz import look
+from spn_viz.debugger.drawables import (
+    BACKGROUND,
+    PLAN_Z,
+    blend,
+    frame_drawables,
+)
+from spn_viz.debugger.state import State, ViewOptions
+from spn_viz.display import line_rgb
+
+
+@pytest.fixture(scope="module")
+def runs():
+    planner = Planner.from_pretrained("mincostcc")
+    return {
+        uri: simulate(load_scene(uri), planner, "closed_loop") for uri in ("synth:7", "synth:0")
+    }
+
+
+def state_at(run, i, **kw) -> State:
+    return State(run=run, scene=run.scene, frame=int(run.frames[i]), **kw)
+
+
+def colliding_frame(run) -> int:
+    hits = [i for i, p in enumerate(run.predictions) if (p.first_collision_step < 45).any()]
+    assert hits
+    return hits[len(hits) // 2]
+
+
+def origin_of(run):
+    return run.scene.sdv.xy[0, 0]
+
+
+def test_each_plan_in_its_experts_colour_and_the_chosen_one_on_white(runs):
+    run = runs["synth:7"]
+    i = colliding_frame(run)
+    p = run.predictions[i]
+    d = frame_drawables(state_at(run, i), p, ViewOptions.everything(10), origin_of(run))
+    pl = look.plans_look(run.scene, p, run.sdv[i, :2])
+    t1 = pl.xy.shape[1] - 1
+    cols = d.plans.colors.reshape(10, t1, 2, 3)
+    for k in range(10):
+        assert (cols[k] == blend(pl.rgb[k : k + 1], pl.alpha[k : k + 1])[0]).all()
+    assert (d.selected.colors == pl.rgb[p.selected]).all() and len(d.selected.points) == t1
+    assert (d.selected_under.colors == 255).all()
+    assert np.allclose(d.plans.points[..., 2], PLAN_Z)
+    # a plan's segments are its polyline, in scene coordinates
+    want = pl.xy[3] - origin_of(run)
+    assert np.allclose(d.plans.points.reshape(10, t1, 2, 3)[3, :, 0, :2], want[:-1], atol=1e-4)
+    # what is sent to viser is what shows as these colours (spn_viz.display)
+    sent = frame_drawables(state_at(run, i), p, ViewOptions.everything(10), origin_of(run),
+                           line_colour=line_rgb)  # fmt: skip
+    assert (sent.plans.colors == line_rgb(d.plans.colors)).all()
+
+
+def test_the_inspector_outlines_exactly_the_boxes_the_check_used(runs):
+    run = runs["synth:7"]
+    i = colliding_frame(run)
+    p = run.predictions[i]
+    k = int(np.flatnonzero(p.first_collision_step < 45)[0])
+    step = int(p.first_collision_step[k])
+    view = dataclasses.replace(ViewOptions.everything(10), inspect_plan=k, inspect_step=step)
+    d = frame_drawables(state_at(run, i), p, view, origin_of(run))
+    boxes, ids = checked_boxes(run.scene, p)
+    j = int(np.flatnonzero(ids == p.colliding_agent[k])[0])
+    assert [o.role for o in d.outlined] == ["inspect_sdv", "inspect_agent"]
+    assert np.allclose(d.outlined[0].box, plan_boxes(run.scene, p)[k, step])
+    assert np.allclose(d.outlined[1].box, boxes[j, step])
+    # the overlay holds each box's 4 sides, cyan then red
+    for o in d.outlined:
+        corners = look.box_corners(o.box.reshape(1, 5))[0] - origin_of(run)
+        starts = d.overlays.points[:, 0, :2]
+        at = [
+            s for s in range(len(starts) - 3) if np.allclose(starts[s : s + 4], corners, atol=1e-3)
+        ]
+        assert at and (d.overlays.colors[at[0]] == look.ROLE_RGB[o.role]).all()
+    # a plan with no collision: its SDV box only
+    clear = int(np.flatnonzero(p.first_collision_step >= 45)[0])
+    d = frame_drawables(
+        state_at(run, i), p, dataclasses.replace(view, inspect_plan=clear), origin_of(run)
+    )
+    assert [o.role for o in d.outlined] == ["inspect_sdv"]
+
+
+def test_labels_sit_at_their_own_agents_and_the_chosen_plans_end(runs):
+    run = runs["synth:7"]
+    for i in range(0, len(run.frames), 7):
+        p = run.predictions[i]
+        ok = np.flatnonzero(run.agents_valid[:, i])
+        sel = int(run.scene.agents.ids[ok[len(ok) // 2]])
+        d = frame_drawables(
+            state_at(run, i, selected_agent=sel), p, ViewOptions.everything(10), origin_of(run)
+        )
+        assert d.labels[0].agent == -1 and d.labels[0].text.startswith(f"chosen: plan {p.selected}")
+        assert np.allclose(d.labels[0].world_xy, p.plans_xy[p.selected, -1])
+        named = {lab.agent: lab for lab in d.labels[1:]}
+        assert sel in named and named[sel].text == f"{sel} selected"
+        for c in d.collisions:
+            assert named[c.agent_id].text.endswith("collides") or c.agent_id == sel
+        for aid, lab in named.items():
+            a = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
+            assert np.allclose(lab.world_xy, run.agents_xy[a, i]), (i, lab.text)
+
+
+def test_a_hidden_plan_draws_nothing(runs):
+    run = runs["synth:7"]
+    i = colliding_frame(run)
+    p = run.predictions[i]
+    k = p.selected
+    hit = [c.plan for c in look.collisions(run.scene, p)]
+    hide = {k, *hit}
+    shown = tuple(j not in hide for j in range(10))
+    view = dataclasses.replace(ViewOptions.everything(10), shown=shown, inspect_plan=hit[0])
+    d = frame_drawables(state_at(run, i), p, view, origin_of(run))
+    t1 = p.plans_xy.shape[1]
+    assert len(d.selected.points) == 0 and len(d.selected_under.points) == 0
+    assert len(d.plans.points) == (10 - len(hide)) * t1
+    assert d.collisions == () and len(d.hits) == 0 and d.outlined == ()
+    assert not any(lab.text.endswith("collides") for lab in d.labels)
+
+
+def test_light_bars_in_their_lights_colours_frame_by_frame(runs):
+    run = runs["synth:0"]
+    bars, rows = look.light_geometry(run.scene)
+    for i in (0, 100, 150):
+        d = frame_drawables(
+            state_at(run, i), run.predictions[i], ViewOptions.everything(10), origin_of(run)
+        )
+        want = look.light_colours(run.scene, rows, int(run.frames[i]))
+        assert len(d.lights.points) == len(bars)
+        assert (d.lights.colors == want[:, None]).all()
+        assert np.allclose(d.lights.points[:, :, :2], bars - origin_of(run))
+
+
+def test_predictions_violet_by_probability_and_filtered(runs):
+    run = runs["synth:7"]
+    i = colliding_frame(run)
+    p = run.predictions[i]
+    view = ViewOptions.everything(10)
+    d = frame_drawables(state_at(run, i), p, view, origin_of(run))
+    pr = look.predictions_look(p, "all", view.floor)
+    rgb = BACKGROUND + (np.array(look.ROLE_RGB["prediction"]) - BACKGROUND) * pr.alpha[:, None]
+    per = pr.xy.shape[1] - 1
+    assert np.abs(d.predictions.colors.reshape(-1, per, 2, 3)[:, 0, 0] - rgb).max() <= 1
+    off = frame_drawables(
+        state_at(run, i), p, dataclasses.replace(view, predictions=False), origin_of(run)
+    )
+    assert len(off.predictions.points) == 0
+    top = frame_drawables(
+        state_at(run, i), p, dataclasses.replace(view, modes="most probable"), origin_of(run)
+    )
+    assert len(top.predictions.points) < len(d.predictions.points)
