@@ -50,6 +50,8 @@ from spn_viz.debugger.drawables import (
     plan_layers,
     polyline_segments,
 )
+from spn_viz.debugger.moments import KINDS as MOMENTS
+from spn_viz.debugger.moments import moments, step_to
 from spn_viz.debugger.state import State, ViewOptions
 from spn_viz.display import line_rgb
 
@@ -60,6 +62,7 @@ MODE_LABELS = {
     "reactive": "closed_loop_reactive",
 }
 PLAY_BUTTONS = ("start", "-1", "play/pause", "+1", "end")
+FIND_BUTTONS = ("◀ previous", "next ▶")
 REST_S = 0.4  # plots refresh once scrubbing rests this long
 PLOTLY_CONFIG = {"displayModeBar": False}
 MAX_LABELS = 12
@@ -484,12 +487,22 @@ class TopPanel(Panel):
             self.follow_cb = g.add_checkbox("Follow the SDV", True)
             self.fit_btn = g.add_button("Frame the collision", icon=viser.Icon.FOCUS_2)
             self.keys_md = g.add_markdown("keys: space play/pause, ←/→ step, Home/End")
+            # the frames that matter: each label maps to its kind once
+            self._find = {text: kind for kind, text in MOMENTS.items()}
+            self.find_dd = g.add_dropdown(
+                "Find", tuple(self._find), initial_value=MOMENTS["overrides"]
+            )
+            self.find_btns = g.add_button_group("Go to", FIND_BUTTONS)
+            self.find_md = g.add_markdown("")
+            self._moments: dict[str, np.ndarray] = {}
         s = session
         self.scene_dd.on_update(lambda _: s.spawn(s.load_scene, self.scene_dd.value))
         self.run_btn.on_click(lambda _: s.spawn(s.run_selected))
         self.policy_dd.on_update(lambda _: self._policy_fields())
         self.play_btns.on_click(lambda e: self._playback(e.target.value))
         self.fit_btn.on_click(lambda _: s.renderer.frame_collision())
+        self.find_dd.on_update(lambda _: self._show_moments())
+        self.find_btns.on_click(lambda e: self._go(e.target.value == FIND_BUTTONS[1]))
         self.follow_cb.on_update(lambda _: s.redraw())
 
     def _slider(self, lo: int, hi: int, value: int, marks):
@@ -594,6 +607,27 @@ class TopPanel(Panel):
             f"{run.mode}, `{run.policy}`: frames {lo}–{hi}, {len(run.events)} events "
             f"({seconds:.1f} s)"
         )
+        self._moments = moments(run)
+        self._show_moments()
+
+    def _show_moments(self) -> None:
+        kind = self._find[self.find_dd.value]
+        at = self._moments.get(kind, np.zeros(0, np.int64))
+        self.find_md.content = f"**{len(at)}** frames where {MOMENTS[kind]}" + (
+            f" (first {int(at[0])}, last {int(at[-1])})" if len(at) else ""
+        )
+
+    def _go(self, forward: bool) -> None:
+        """To the next (or previous) frame of the kind the Find dropdown names."""
+        s = self.s
+        at = self._moments.get(self._find[self.find_dd.value], np.zeros(0, np.int64))
+        to = step_to(at, s.state.frame, forward)
+        if to is None:
+            s.notify(f"no {'later' if forward else 'earlier'} frame where {self.find_dd.value}",
+                     color="blue")  # fmt: skip
+            return
+        s.playing = False
+        s.set_frame(to)
 
     def _playback(self, what: str) -> None:
         s = self.s

@@ -165,3 +165,18 @@ def test_predictions_violet_by_probability_and_filtered(runs):
         state_at(run, i), p, dataclasses.replace(view, modes="most probable"), origin_of(run)
     )
     assert len(top.predictions.points) < len(d.predictions.points)
+
+
+def test_the_frames_that_matter_are_found_and_stepped_to(runs):
+    from spn_viz.debugger.moments import moments, step_to
+
+    for run in runs.values():
+        m = moments(run)
+        t = run.predictions[0].plans_xy.shape[1]
+        for i, (f, p) in enumerate(zip(run.frames, run.predictions)):  # brute force, frame by frame
+            assert (f in m["overrides"]) == (p.selected != int(np.argmax(p.plan_probs)))
+            assert (f in m["collides"]) == bool((p.first_collision_step < t).any())
+            assert (f in m["changes"]) == (i > 0 and p.selected != run.predictions[i - 1].selected)
+    frames = np.array([3, 8, 20])
+    assert step_to(frames, 8, True) == 20 and step_to(frames, 8, False) == 3
+    assert step_to(frames, 20, True) is None and step_to(frames, 0, True) == 3

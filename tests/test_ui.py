@@ -720,6 +720,30 @@ def test_whatif_target_named_by_kind_and_place_selected_and_framed(app, browser)
 
 
 @needs_browser
+def test_find_steps_to_the_frames_that_matter(app, browser):
+    """Playback's Find: the count of frames where a plan is predicted to collide, and next /
+    previous step from one such frame to the next."""
+    from spn_viz.debugger.moments import KINDS, moments
+
+    page, s = open_page(app, browser)
+    want = moments(s.state.run)["collides"]
+    assert len(want) >= 2
+    page.get_by_role("combobox", name="Find").click()
+    page.get_by_role("option", name=KINDS["collides"], exact=True).click()
+    page.get_by_text(f"{len(want)} frames where {KINDS['collides']}").wait_for(timeout=10000)
+    start = s.state.frame
+    page.get_by_role("button", name="next ▶").click()
+    first = int(want[want > start][0])
+    wait_for(lambda: s.state.frame == first, what="the next frame where a plan collides")
+    page.get_by_role("button", name="next ▶").click()
+    second = int(want[want > first][0])
+    wait_for(lambda: s.state.frame == second, what="the one after")
+    page.get_by_role("button", name="◀ previous").click()
+    wait_for(lambda: s.state.frame == first, what="back to the first")
+    page.close()
+
+
+@needs_browser
 def test_a_closed_tab_lets_go_of_its_session(app, browser):
     """Open a tab, use it (scrub, a what-if drag target), close it: the server drops its
     session, its threads end, and nothing keeps it alive (a weak reference to it dies)."""
