@@ -10,6 +10,7 @@ radians, colours uint8 RGB, alpha in [0, 1].
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -167,11 +168,35 @@ class Collision:
     sdv_box: np.ndarray
     agent_box: np.ndarray
 
-    @property
+    @functools.cached_property
     def contact(self) -> np.ndarray:
         """(2,) where the two boxes meet: the centre of their overlap (the nearest points'
         midpoint if they only touch), so a marker there leaves both boxes in view."""
         return contact_point(self.sdv_box, self.agent_box)
+
+
+def contact_side(sdv_box: np.ndarray, contact: np.ndarray) -> str:
+    """Where on the SDV's box a contact point lies: "front", "rear", "left side" or
+    "right side" (by which edge it is nearest, relative to the box's half sizes)."""
+    x, y, yaw, length, width = np.asarray(sdv_box, np.float64)
+    d = np.asarray(contact, np.float64) - (x, y)
+    lon = d[0] * np.cos(yaw) + d[1] * np.sin(yaw)
+    lat = -d[0] * np.sin(yaw) + d[1] * np.cos(yaw)
+    if abs(lon) / (length / 2) >= abs(lat) / (width / 2):
+        return "front" if lon >= 0 else "rear"
+    return "left side" if lat > 0 else "right side"
+
+
+def collision_text(scene: Scene, c: Collision, dt: float) -> str:
+    """`agent 32 (vehicle) at 4.2 s, front`: what the plan's first collision hits, when,
+    and where on the SDV."""
+    from core.policy import collision_name
+
+    who = collision_name(c.agent_id)
+    j = np.flatnonzero(scene.agents.ids == c.agent_id)
+    if j.size:
+        who += f" ({AgentKind(int(scene.agents.kind[j[0]])).name.lower()})"
+    return f"{who} at {(c.step + 1) * dt:.1f} s, {contact_side(c.sdv_box, c.contact)}"
 
 
 def contact_point(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -400,8 +400,10 @@ class Session:
             pred = st.prediction()
         if pred is not None:
             self.inspect.follow_collision(pred)
-        self.renderer.render(st, pred, self.view_options(pred.num_plans), self.top.follow_cb.value)
-        self.plans.on_frame(st, pred)
+        drawn = self.renderer.render(
+            st, pred, self.view_options(pred.num_plans), self.top.follow_cb.value
+        )
+        self.plans.on_frame(st, pred, {c.plan: c for c in drawn.every_collision})
         self.inspect.on_frame(st, pred)
         self.agents.on_frame(st, pred)
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
@@ -702,8 +704,12 @@ class PlansPanel(Panel):
             for k, cb in enumerate(self.expert_cb):
                 cb.value = what == "all" or (what == "top 3" and k in top)
 
-    def on_frame(self, st: State, pred: FramePrediction) -> None:
-        why = self.why(st, pred)
+    def on_frame(self, st: State, pred: FramePrediction, hits: dict | None = None) -> None:
+        """The why text and the plans table; `hits` ({plan: look.Collision}) names each
+        plan's first collision (what, when, where on the SDV)."""
+        hits = hits or {}
+        scene = st.whatif_scene if st.whatif is not None else st.run.scene
+        why = self.why(st, pred, hits)
         if why != self.why_md.content:
             self.why_md.content = why
         n, t = pred.plans_xy.shape[:2]
@@ -712,7 +718,11 @@ class PlansPanel(Panel):
         rows = []
         for k in np.argsort(-pred.plan_probs):
             hit = steps[k] < t
-            tb = f"{int(steps[k]) + 1} ({(int(steps[k]) + 1) * st.scene.dt:.1f} s)" if hit else "—"
+            tb = (
+                look.collision_text(scene, hits[k], st.scene.dt)
+                if k in hits
+                else (f"step {int(steps[k]) + 1}" if hit else "—")
+            )
             sel = k == pred.selected
             style = "font-weight:700;background:#333" if sel else ""
             rows.append(
@@ -767,22 +777,33 @@ class PlansPanel(Panel):
         else:
             self.cost_plot.figure = fig
 
-    def why(self, st: State, pred: FramePrediction) -> str:
-        """One paragraph: the chosen plan, its probability rank and collision, and what
-        MinCostCC's α would have to be for another choice."""
+    def why(self, st: State, pred: FramePrediction, hits: dict | None = None) -> str:
+        """One paragraph: the chosen plan, its probability rank and collision (what, when,
+        where on the SDV), its winning margin in cost, and what MinCostCC's α would have to
+        be for another choice."""
+        hits = hits or {}
+        scene = st.whatif_scene if st.whatif is not None else st.run.scene
         policy = parse_policy(pred.policy or "mincost")
         k, t = pred.selected, pred.plans_xy.shape[1]
         rank = int((pred.plan_probs > pred.plan_probs[k]).sum()) + 1
         step = int(pred.first_collision_step[k])
-        hit = (
-            f"first collision at {(step + 1) * st.scene.dt:.1f} s"
-            if step < t
-            else "no predicted collision"
-        )
+        if k in hits:
+            hit = f"first collision with {look.collision_text(scene, hits[k], st.scene.dt)}"
+        elif step < t:
+            hit = f"first collision at {(step + 1) * st.scene.dt:.1f} s"
+        else:
+            hit = "no predicted collision"
         text = (
             f"**chosen: plan {k}** (`{policy}`): p={pred.plan_probs[k]:.3f}, rank {rank} of "
             f"{pred.num_plans} by probability; {hit}"
         )
+        if pred.costs is not None and pred.num_plans > 1:
+            order = np.argsort(pred.costs, kind="stable")
+            other = int(order[1] if order[0] == k else order[0])
+            text += (
+                f"; it wins by {pred.costs[other] - pred.costs[k]:.3f} in cost over plan "
+                f"**{other}**, the next cheapest"
+            )
         if isinstance(policy, MinCostCC):
             lo, hi, below, above = look.alpha_window(pred, policy.alpha)
             hi_s = "∞" if not np.isfinite(hi) else f"{hi:.3f}"

@@ -146,3 +146,19 @@ def test_a_collision_is_marked_where_the_boxes_meet():
     # apart: halfway across the gap between the nearest points (facing edges x = 2, x = 4)
     p = contact_point(np.array([0, 0, 0, 4, 2.0]), np.array([6, 0, 0, 4, 2.0]))
     assert np.isclose(p[0], 3.0) and abs(p[1]) <= 1.0
+
+
+def test_a_collision_is_named_by_what_when_and_where_on_the_sdv():
+    from spn_viz.look import Collision, collision_text, contact_side
+
+    sdv = np.array([0.0, 0.0, np.pi / 2, 4.0, 2.0])  # heading +y: front is +y, left is -x
+    assert contact_side(sdv, [0.0, 1.9]) == "front"
+    assert contact_side(sdv, [0.2, -1.9]) == "rear"
+    assert contact_side(sdv, [-0.95, 0.5]) == "left side"
+    assert contact_side(sdv, [0.95, -0.5]) == "right side"
+    sc = scene(7)
+    aid = int(sc.agents.ids[0])
+    kind = look.AgentKind(int(sc.agents.kind[0])).name.lower()
+    agent = np.array([0.0, 4.5, np.pi / 2, 4.0, 2.0])  # just ahead: the SDV's front meets it
+    c = Collision(plan=2, step=41, agent_id=aid, sdv_box=sdv, agent_box=agent + [0, -0.1, 0, 0, 0])
+    assert collision_text(sc, c, 0.1) == f"agent {aid} ({kind}) at 4.2 s, front"

@@ -615,6 +615,14 @@ def test_every_label_sits_at_its_own_agent(app, browser):
     wait_for(lambda: s.rendered[0] == int(run.frames[i]), what="the frame drawn")
     p = run.predictions[i]
     colliding = {int(a) for a in p.colliding_agent[p.first_collision_step < 45]}
+    # the Plans tab names each first collision (agent, kind, when, where on the SDV) and
+    # the chosen plan's winning margin in cost
+    tab(page, "Plans")
+    page.get_by_text("in cost over plan").wait_for(timeout=10000)
+    aid = next(int(a) for a in p.colliding_agent if a in run.scene.agents.ids)  # not a static one
+    row = page.locator("tr", has=page.get_by_text(f"agent {aid} (", exact=False)).first
+    row.wait_for(timeout=10000)
+    assert any(w in row.inner_text() for w in ("front", "rear", "left side", "right side"))
     got = _labels_at_their_agents(s)
     assert colliding <= {a for a, why in got.items() if why == "collides"}, (colliding, got)
     # click another agent in view: it is selected and labelled at its box

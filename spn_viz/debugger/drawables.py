@@ -144,7 +144,8 @@ class FrameDrawables:
     inspector's outlines, heading cues, the ghost's plan): line layers.
     dots (D, 3) / dot_rgb (D, 3): a dot every second along each shown plan.
     hits (C, 3) / hit_rgb (C, 3): where the shown plans' first collisions touch.
-    outlined: the inspector's boxes; collisions: the shown plans' first collisions.
+    outlined: the inspector's boxes; collisions: the shown plans' first collisions;
+    every_collision: every plan's, shown or not (what the plans table lists).
     labels: the chosen plan's and the named agents' labels.
     follow: (centre world xy, heading, metres top to bottom) of the follow camera.
     """
@@ -168,6 +169,7 @@ class FrameDrawables:
     hit_rgb: np.ndarray
     outlined: tuple[Outline, ...]
     collisions: tuple[look.Collision, ...]
+    every_collision: tuple[look.Collision, ...]
     labels: tuple[Label, ...]
     follow: tuple[np.ndarray, float, float]
 
@@ -387,6 +389,7 @@ def frame_drawables(
         hit_rgb=np.tile(np.array(look.ROLE_RGB["collision"], np.uint8), (len(hits), 1)),
         outlined=tuple(outlined),
         collisions=hits,
+        every_collision=pl.collisions,
         labels=_labels(pred, scene.dt, important, agent_boxes, ids),
         follow=follow_view(sdv, pl.xy),
     )
