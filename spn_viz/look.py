@@ -170,8 +170,8 @@ class Collision:
 
     @functools.cached_property
     def contact(self) -> np.ndarray:
-        """(2,) where the two boxes meet: the centre of their overlap (the nearest points'
-        midpoint if they only touch), so a marker there leaves both boxes in view."""
+        """(2,) where the two boxes meet (`contact_point`), so that a marker there leaves
+        both boxes in view."""
         return contact_point(self.sdv_box, self.agent_box)
 
 
@@ -199,17 +199,41 @@ def collision_text(scene: Scene, c: Collision, dt: float) -> str:
     return f"{who} at {(c.step + 1) * dt:.1f} s, {contact_side(c.sdv_box, c.contact)}"
 
 
-def contact_point(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(2,) the centre of the overlap of boxes `a` and `b` (x, y, yaw, length, width), or
-    the midpoint of their nearest points where they do not overlap."""
-    from shapely import Polygon, ops
+def contact_points(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K, 2) where boxes `a[k]` and `b[k]` meet ((K, 5) each: x, y, yaw, length, width):
+    the mean of the vertices of their overlap (the corners of each inside the other and
+    the crossings of their edges), which lies inside both, as the overlap is convex; the
+    midpoint of their centres where they do not overlap. Vectorised over the pairs."""
+    a, b = np.asarray(a, np.float64).reshape(-1, 5), np.asarray(b, np.float64).reshape(-1, 5)
+    ca, cb = box_corners(a), box_corners(b)  # (K, 4, 2)
 
-    pa, pb = (Polygon(box_corners(np.asarray(x, np.float64).reshape(1, 5))[0]) for x in (a, b))
-    inter = pa.intersection(pb)
-    if not inter.is_empty and inter.area > 0:
-        return np.array(inter.centroid.coords[0])
-    p, q = ops.nearest_points(pa, pb)
-    return (np.array(p.coords[0]) + np.array(q.coords[0])) / 2
+    def inside(pts, box):  # (K, P, 2) points in (K, 5) boxes
+        d = pts - box[:, None, :2]
+        c, s = np.cos(box[:, 2])[:, None], np.sin(box[:, 2])[:, None]
+        lon, lat = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c
+        eps = 1e-9
+        return (np.abs(lon) <= box[:, 3:4] / 2 + eps) & (np.abs(lat) <= box[:, 4:5] / 2 + eps)
+
+    # edges: p + t r (a's) and q + u s (b's), each of a's 4 against each of b's 4
+    p, r = ca[:, :, None], (np.roll(ca, -1, 1) - ca)[:, :, None]  # (K, 4, 1, 2)
+    q, sv = cb[:, None], (np.roll(cb, -1, 1) - cb)[:, None]  # (K, 1, 4, 2)
+    cross = r[..., 0] * sv[..., 1] - r[..., 1] * sv[..., 0]  # (K, 4, 4)
+    qp = q - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (qp[..., 0] * sv[..., 1] - qp[..., 1] * sv[..., 0]) / cross
+        u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / cross
+    ok = (np.abs(cross) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    xs = np.where(ok[..., None], p + t[..., None] * r, 0.0).reshape(len(a), -1, 2)
+    pts = np.concatenate([ca, cb, xs], 1)  # (K, 24, 2)
+    use = np.concatenate([inside(ca, b), inside(cb, a), ok.reshape(len(a), -1)], 1)
+    n = use.sum(1)
+    mean = (pts * use[..., None]).sum(1) / np.maximum(n, 1)[:, None]
+    return np.where((n > 0)[:, None], mean, (a[:, :2] + b[:, :2]) / 2)
+
+
+def contact_point(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(2,) where boxes `a` and `b` meet (`contact_points` of one pair)."""
+    return contact_points(a, b)[0]
 
 
 def collisions(scene: Scene, pred: FramePrediction) -> tuple[Collision, ...]:

@@ -126,26 +126,33 @@ def test_ghost_offset_is_in_the_sdvs_frame():
 
 
 def test_a_collision_is_marked_where_the_boxes_meet():
-    from spn_viz.look import contact_point
+    """The marker lies inside the overlap of the two boxes (shapely the oracle), for random
+    rotated pairs, computed for all pairs at once; apart, midway between the centres."""
+    from shapely import Point, Polygon
 
-    # axis-aligned boxes overlapping in x in [1, 2], y in [-1, 1]: the overlap's centre
-    a = np.array([0.0, 0.0, 0.0, 4.0, 2.0])  # x in [-2, 2]
-    b = np.array([3.0, 0.5, 0.0, 4.0, 3.0])  # x in [1, 5], y in [-1, 2]
-    assert np.allclose(contact_point(a, b), [1.5, 0.0])
-    # rotated boxes overlapping: the point lies inside both (and off both centres)
+    from spn_viz.look import contact_point, contact_points
+
     rng = np.random.default_rng(0)
-    for _ in range(50):
-        a = np.r_[rng.normal(0, 1, 2), rng.uniform(-np.pi, np.pi), rng.uniform(2, 5, 2)]
-        b = np.r_[a[:2] + rng.normal(0, 1.0, 2), rng.uniform(-np.pi, np.pi), rng.uniform(2, 5, 2)]
-        p = contact_point(a, b)
-        from shapely import Point, Polygon
-
-        pa, pb = (Polygon(look.box_corners(x.reshape(1, 5))[0]) for x in (a, b))
-        if pa.intersection(pb).area > 1e-6:
-            assert pa.buffer(1e-9).contains(Point(p)) and pb.buffer(1e-9).contains(Point(p))
-    # apart: halfway across the gap between the nearest points (facing edges x = 2, x = 4)
-    p = contact_point(np.array([0, 0, 0, 4, 2.0]), np.array([6, 0, 0, 4, 2.0]))
-    assert np.isclose(p[0], 3.0) and abs(p[1]) <= 1.0
+    a = np.c_[
+        rng.normal(0, 1, (300, 2)), rng.uniform(-np.pi, np.pi, 300), rng.uniform(2, 5, (300, 2))
+    ]
+    b = np.c_[a[:, :2] + rng.normal(0, 1.2, (300, 2)), rng.uniform(-np.pi, np.pi, 300),
+              rng.uniform(0.5, 5, (300, 2))]  # fmt: skip
+    got = contact_points(a, b)
+    overlapping = 0
+    for k in range(300):
+        pa, pb = (Polygon(look.box_corners(x.reshape(1, 5))[0]) for x in (a[k], b[k]))
+        inter = pa.intersection(pb)
+        if inter.area > 1e-9:
+            overlapping += 1
+            assert inter.buffer(1e-7).contains(Point(got[k])), k
+            assert np.allclose(contact_point(a[k], b[k]), got[k])
+        elif not pa.intersects(pb):
+            assert np.allclose(got[k], (a[k, :2] + b[k, :2]) / 2)
+    assert overlapping > 150
+    # axis-aligned: inside the overlap x in [1, 2], y in [-1, 1]
+    got = contact_point(np.array([0, 0, 0, 4, 2.0]), np.array([3, 0.5, 0, 4, 3.0]))
+    assert 1 < got[0] < 2 and -1 < got[1] < 1
 
 
 def test_a_collision_is_named_by_what_when_and_where_on_the_sdv():
