@@ -223,6 +223,7 @@ def contact_points(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         t = (qp[..., 0] * sv[..., 1] - qp[..., 1] * sv[..., 0]) / cross
         u = (qp[..., 0] * r[..., 1] - qp[..., 1] * r[..., 0]) / cross
     ok = (np.abs(cross) > 1e-12) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    t = np.where(ok, t, 0.0)  # parallel edges' t is not a number: never used
     xs = np.where(ok[..., None], p + t[..., None] * r, 0.0).reshape(len(a), -1, 2)
     pts = np.concatenate([ca, cb, xs], 1)  # (K, 24, 2)
     use = np.concatenate([inside(ca, b), inside(cb, a), ok.reshape(len(a), -1)], 1)
