@@ -48,7 +48,12 @@ def start_server(port: int) -> subprocess.Popen:
 def shows_run(page, scene_id: str | None = None) -> bool:
     """The tab shows a run: the run line ("frames lo–hi, n events") is on the page, and
     (given) the scene line names `scene_id`."""
-    text = page.inner_text("body")
+    from playwright.sync_api import Error as PlaywrightError
+
+    try:  # a tab too busy drawing to answer in time has not shown it yet
+        text = page.inner_text("body", timeout=5000)
+    except PlaywrightError:
+        return False
     return "events (" in text and (scene_id is None or scene_id in text)
 
 

@@ -44,6 +44,7 @@ from core.sources import load_scene
 from core.summary import summarize
 from spn_viz import look
 from spn_viz.cache import MB, BoundedCache, few_heaps, nbytes, release_memory
+from spn_viz.debugger.agent_card import agent_card
 from spn_viz.debugger.drawables import (
     LABEL_Z,
     frame_drawables,
@@ -960,6 +961,7 @@ class AgentsPanel(Panel):
         self._syncing = False
         self.whatif_reset = g.add_button("Reset what-if", icon=viser.Icon.REFRESH)
         self.whatif_md = g.add_markdown("click an agent in the scene to select it")
+        self.card_md = g.add_markdown("")  # the selected agent's card
         self._diverge = None
         for h in (self.pred_cb, self.pred_dd, self.floor):
             h.on_update(lambda _: session.redraw())
@@ -971,7 +973,18 @@ class AgentsPanel(Panel):
         self.whatif_reset.on_click(lambda _: self.reset())
 
     def on_frame(self, st: State, pred: FramePrediction) -> None:
-        """Where the ghost is at this frame, seen from the SDV, and the plan it took."""
+        """The selected agent's card; where the ghost is at this frame, seen from the SDV,
+        and the plan it took."""
+        i = st.index()
+        aid = st.selected_agent
+        a = np.flatnonzero(st.run.scene.agents.ids == aid) if aid >= 0 else []
+        card = (
+            agent_card(st.run, i, aid, pred).markdown()
+            if len(a) and st.run.agents_valid[a[0], i]
+            else ""
+        )
+        if self.card_md.content != card:
+            self.card_md.content = card
         ghost = st.compare
         if ghost is None or st.whatif is not None:
             text = ""

@@ -180,3 +180,36 @@ def test_the_frames_that_matter_are_found_and_stepped_to(runs):
     frames = np.array([3, 8, 20])
     assert step_to(frames, 8, True) == 20 and step_to(frames, 8, False) == 3
     assert step_to(frames, 20, True) is None and step_to(frames, 0, True) == 3
+
+
+def test_an_agents_card_agrees_with_its_track_and_the_prediction(runs):
+    from shapely import Polygon
+
+    from spn_viz.debugger.agent_card import agent_card
+
+    run = runs["synth:7"]
+    i = colliding_frame(run)
+    p = run.predictions[i]
+    aid = int(p.agent_ids[0])
+    a = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
+    c = agent_card(run, i, aid, p)
+    dt = run.scene.dt
+    v = np.linalg.norm(run.agents_xy[a, i] - run.agents_xy[a, i - 1]) / dt
+    v0 = np.linalg.norm(run.agents_xy[a, i - 1] - run.agents_xy[a, i - 2]) / dt
+    assert np.isclose(c.speed_mps, v) and np.isclose(c.accel_mps2, (v - v0) / dt)
+    assert c.kind == look.AgentKind(int(run.scene.agents.kind[a])).name.lower()
+    assert np.allclose(sorted(c.mode_probs, reverse=True), c.mode_probs)
+    assert np.isclose(sum(c.mode_probs), 1.0, atol=1e-6)
+
+    def poly(xy, yaw, size):
+        return Polygon(look.box_corners(np.r_[xy, yaw, size].reshape(1, 5))[0])
+
+    gap = poly(run.agents_xy[a, i], run.agents_yaw[a, i], run.scene.agents.size[a]).distance(
+        poly(run.sdv[i, :2], run.sdv[i, 2], run.scene.sdv.size[0])
+    )
+    assert np.isclose(c.gap_m, gap)
+    assert (c.ttc_s is None) == (c.closing_mps is None or c.closing_mps <= 1e-6)
+    if c.ttc_s is not None:
+        assert np.isclose(c.ttc_s, c.gap_m / c.closing_mps)
+    text = c.markdown()
+    assert f"agent {aid}" in text and "predicted modes p:" in text and "gap to the SDV" in text

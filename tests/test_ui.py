@@ -637,6 +637,10 @@ def test_every_label_sits_at_its_own_agent(app, browser):
     page.mouse.click(float(sx[j]), float(sy[j]))
     wait_for(lambda: s.state.selected_agent == int(ids[j]), what="the clicked agent selected")
     wait_for(lambda: _labels_at_their_agents(s).get(int(ids[j])) == "selected", what="its label")
+    tab(page, "Agents")  # its card: who it is, how it moves, its modes, its gap to the SDV
+    kind = AgentKind(int(run.scene.agents.kind[ok][j])).name.lower()
+    page.get_by_text(f"agent {int(ids[j])} · {kind}").wait_for(timeout=10000)
+    page.get_by_text("gap to the SDV").wait_for(timeout=10000)
     # three frames on (the slider's keys): every label still at its own agent
     page.get_by_role("slider").first.focus()
     for _ in range(3):
