@@ -405,6 +405,7 @@ class Session:
             st, pred, self.view_options(pred.num_plans), self.top.follow_cb.value
         )
         self.plans.on_frame(st, pred, {c.plan: c for c in drawn.every_collision})
+        self.top.show_time(st)
         self.inspect.on_frame(st, pred)
         self.agents.on_frame(st, pred)
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
@@ -485,6 +486,7 @@ class TopPanel(Panel):
         self.playback = g.add_folder("Playback")
         self.frame_slider = self._slider(0, 1, 0, None)
         with self.playback:
+            self.time_md = g.add_markdown("")  # the frame and its time, under the slider
             self.play_btns = g.add_button_group("Play", PLAY_BUTTONS)
             self.speed_dd = g.add_dropdown("Speed", tuple(SPEEDS), initial_value="1x")
             self.follow_cb = g.add_checkbox("Follow the SDV", True)
@@ -525,6 +527,18 @@ class TopPanel(Panel):
         self.alpha_num.visible = self.policy_dd.value.startswith("MinCostCC")
         self.margin_num.visible = self.alpha_num.visible
         self.expert_num.visible = self.policy_dd.value == "fixed expert"
+
+    def show_time(self, st: State) -> None:
+        """The shown frame and its scene time, beside the run's span."""
+        run = st.run
+        dt = run.scene.dt
+        lo, hi = int(run.frames[0]), int(run.frames[-1])
+        text = (
+            f"frame **{st.frame}** · **{st.frame * dt:.1f} s** (run: frames {lo}–{hi}, "
+            f"{lo * dt:.1f}–{hi * dt:.1f} s)"
+        )
+        if self.time_md.content != text:
+            self.time_md.content = text
 
     def _slid(self) -> None:
         self.s.slid_at = time.perf_counter()
@@ -1277,6 +1291,18 @@ class EventsPanel(Panel):
         self.s.redraw(int(e.start))
 
 
+def frame_axis(run: Run, ticks: int = 6) -> dict:
+    """A plotly x axis over scene frames whose ticks give each frame's time too."""
+    lo, hi, dt = int(run.frames[0]), int(run.frames[-1]), run.scene.dt
+    step = max(1, int(np.ceil((hi - lo) / ticks / 10.0)) * 10)
+    vals = list(range((lo + step - 1) // step * step, hi + 1, step))
+    return {
+        "title": "scene frame (time)",
+        "tickvals": vals,
+        "ticktext": [f"{v}<br>{v * dt:.1f} s" for v in vals],
+    }
+
+
 class PlotsPanel(Panel):
     """Plan probability per expert and SDV speed against the log, over the run (plotly)."""
 
@@ -1297,7 +1323,7 @@ class PlotsPanel(Panel):
             paper_bgcolor="rgba(0,0,0,0)",
             plot_bgcolor="rgba(0,0,0,0)",
             font={"color": "#ddd", "size": 10},
-            xaxis={"title": "scene frame"},
+            xaxis=frame_axis(run),
             legend={"orientation": "h", "y": -0.25},
         )
         fp = go.Figure()

@@ -196,9 +196,19 @@ def test_plots_show_data(app, browser):
     traces = plot.locator(".scatterlayer .trace")
     wait_for(lambda: traces.count() == 10, what="a trace per expert")
     assert page.locator(".js-plotly-plot", has_text="SDV speed").count() == 1
-    ticks = plot.locator(".xtick text").all_text_contents()
-    ticks = [t.replace("−", "-").replace(",", "").strip() for t in ticks if t.strip()]
-    assert ticks and all(t.lstrip("-").isdigit() for t in ticks), ticks  # frames, not dates
+    # each tick: the scene frame, and under it its time (frames, not dates)
+    dt = s.state.run.scene.dt
+    ticks = plot.locator(".xtick text")
+    assert ticks.count() >= 3
+    for t in ticks.all():
+        lines = [x.strip() for x in t.locator("tspan").all_text_contents() if x.strip()]
+        assert len(lines) == 2 and lines[0].isdigit(), lines
+        assert lines[1] == f"{int(lines[0]) * dt:.1f} s", lines
+    # the time under the frame slider follows the frame
+    f = s.state.frame
+    page.get_by_text(f"frame {f} · {f * dt:.1f} s").wait_for(timeout=10000)
+    page.get_by_role("button", name="+1", exact=True).click()
+    page.get_by_text(f"frame {f + 1} · {(f + 1) * dt:.1f} s").wait_for(timeout=10000)
     page.close()
 
 
