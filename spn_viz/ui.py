@@ -16,11 +16,13 @@ plots, which resend their data, are refreshed only when scrubbing rests.
 from __future__ import annotations
 
 import dataclasses
+import re
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import parse_qs, urlencode
 
 import numpy as np
 import viser
@@ -90,6 +92,35 @@ if (!window.__spnKeys) { window.__spnKeys = true;
     if (map[e.key]) { e.preventDefault(); click(map[e.key]); }
   });
 }">"""
+# The page's URL and the Link field carry the view (scene, mode, policy, frame, agent,
+# plan): once the field exists, a URL query is typed into it (the server restores that
+# view); after that the URL follows the field, which the server keeps current.
+LINK_JS = """<img src="data:," style="display:none" onerror="
+if (!window.__spnLink) { window.__spnLink = true;
+  const want = location.search.slice(1);
+  const scene = (q) => new URLSearchParams(q).get('scene');
+  let tries = 0, typedAt = 0, shown = null;
+  const field = () => { const l = [...document.querySelectorAll('label')]
+      .find(l => l.textContent.trim() === 'Link');
+    return l ? l.closest('div').parentElement.querySelector('input') : null; };
+  setInterval(() => {
+    const el = field();
+    if (!el || !el.value) return;
+    const pending = want && tries < 4 && scene(el.value) !== scene(want);
+    if (pending) {
+      if (Date.now() - typedAt > 2500) { tries += 1; typedAt = Date.now();
+        Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set.call(el, want);
+        el.dispatchEvent(new Event('input', {bubbles: true})); }
+      return; }
+    if (el.value !== shown && document.activeElement !== el) {
+      shown = el.value; history.replaceState(null, '', '?' + el.value); }
+  }, 300);
+}">"""
+
+
+def _plain(text: str, limit: int = 160) -> str:
+    """Text from a user's link, safe to show anywhere: letters, digits and a few marks."""
+    return re.sub(r"[^\w:.\-/ '=,]", "?", text)[:limit]
 
 
 def unit_box() -> tuple[np.ndarray, np.ndarray]:
@@ -217,9 +248,11 @@ class Session:
         gui = client.gui
         gui.configure_theme(control_width="large", dark_mode=True)
         gui.add_html(KEYS_JS)
+        gui.add_html(LINK_JS)
         self.top = TopPanel(self)
         self._start_frame = shared.start.frame
         self._start_agent = -1
+        self._start_uri: str | None = None  # the scene the start frame is for (None: the first)
         if shared.start.policy is not None:
             self.top.set_policy(shared.start.policy)
         tabs = gui.add_tab_group()
@@ -313,7 +346,9 @@ class Session:
             self.state.run = run
             self.state.whatif = self.state.whatif_scene = self.state.whatif_sdv = None
             lo, hi = int(run.frames[0]), int(run.frames[-1])
-            if first and self._start_frame is not None:  # opened at a given frame, once
+            if (
+                first and self._start_frame is not None and self._start_uri in (None, uri)
+            ):  # opened at a given frame of this scene, once
                 self.state.frame, self._start_frame = int(np.clip(self._start_frame, lo, hi)), None
                 self.state.selected_agent, self._start_agent = self._start_agent, -1
             else:
@@ -331,10 +366,43 @@ class Session:
         self.top.mode_dd.value = next(k for k, v in MODE_LABELS.items() if v == mode)
         self.top.set_policy(policy)
         self._start_frame, self._start_agent = int(frame), int(agent)
+        self._start_uri = self.shared.scenes[label]
         if self.top.scene_dd.value != label:
             self.top.scene_dd.value = label  # its callback loads the scene (and the run)
         else:
             self.spawn(self.load_scene, label)
+
+    def view_link(self, st: State) -> str:
+        """The view `st` as a URL query (what the Link field and the page's URL carry)."""
+        q = {"scene": st.uri, "mode": st.run.mode, "policy": st.run.policy, "frame": st.frame}
+        if st.selected_agent >= 0:
+            q["agent"] = st.selected_agent
+        q["plan"] = self.inspect.chosen()[0]
+        return urlencode(q)
+
+    def open_link(self, query: str) -> None:
+        """Open the view a link names: one of this server's scenes (never another file),
+        a mode, a policy, a frame, the selected agent and the inspected plan. A link that
+        names anything else is refused with one line."""
+        try:
+            q = parse_qs(query, strict_parsing=True, max_num_fields=8)
+            q = {k: v[-1] for k, v in q.items()}
+            label = next((lb for lb, u in self.shared.scenes.items() if u == q.get("scene")), None)
+            if label is None:
+                raise ValueError(f"scene {q.get('scene')!r} is not one of this server's scenes")
+            mode = q.get("mode", "closed_loop")
+            if mode not in MODE_LABELS.values():
+                raise ValueError(f"unknown mode {mode!r}")
+            policy = str(parse_policy(q.get("policy", "mincostcc")))
+            frame, agent = int(q.get("frame", 0)), int(q.get("agent", -1))
+            plan = int(q.get("plan", 0))
+            if not 0 <= plan < self.shared.num_plans:
+                raise ValueError(f"plan {plan} is not one of 0..{self.shared.num_plans - 1}")
+        except Exception as e:
+            self.notify(f"link not opened: {_plain(str(e))}")
+            return
+        self.inspect.plan_dd.value = str(plan)
+        self.open_at(label, mode, policy, frame, agent)
 
     # -- frames --
 
@@ -406,6 +474,9 @@ class Session:
         )
         self.plans.on_frame(st, pred, {c.plan: c for c in drawn.every_collision})
         self.top.show_time(st)
+        link = self.view_link(st)
+        if self.top.link.value != link:
+            self.top.link.value = link
         self.inspect.on_frame(st, pred)
         self.agents.on_frame(st, pred)
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
@@ -483,6 +554,12 @@ class TopPanel(Panel):
             self.run_btn = g.add_button("Run", icon=viser.Icon.PLAYER_PLAY)
             self.progress = g.add_progress_bar(0.0, visible=False)
             self.run_md = g.add_markdown("")
+            self.link = g.add_text(
+                "Link",
+                "",
+                hint="this view as the page's URL query: open the page with it, or reload, to "
+                "come back here",
+            )
         self.playback = g.add_folder("Playback")
         self.frame_slider = self._slider(0, 1, 0, None)
         with self.playback:
@@ -502,6 +579,9 @@ class TopPanel(Panel):
             self._moments: dict[str, np.ndarray] = {}
         s = session
         self.scene_dd.on_update(lambda _: s.spawn(s.load_scene, self.scene_dd.value))
+        self.link.on_update(
+            lambda e: e.client is not None and s.spawn(s.open_link, self.link.value)
+        )
         self.run_btn.on_click(lambda _: s.spawn(s.run_selected))
         self.policy_dd.on_update(lambda _: self._policy_fields())
         self.play_btns.on_click(lambda e: self._playback(e.target.value))

@@ -766,6 +766,58 @@ def test_find_steps_to_the_frames_that_matter(app, browser):
 
 
 @needs_browser
+def test_a_link_opens_the_view_it_names_and_a_reload_keeps_it(app, browser):
+    """The page's URL follows the view (scene, mode, policy, frame, agent, inspected plan);
+    opening the debugger with such a URL, or reloading it, restores the view; a link naming
+    a file that is not one of the server's scenes is refused with one line."""
+    from urllib.parse import parse_qs, urlparse
+
+    port = app.server.get_port()
+
+    def session_of(page, before):
+        wait_for(lambda: set(app.sessions) - before, what="a session")
+        (cid,) = set(app.sessions) - before
+        return app.sessions[cid]
+
+    run = app.shared.run("synth:1", "closed_loop", "mincost")
+    agent = int(run.scene.agents.ids[run.agents_valid[:, 47 - int(run.frames[0])]][0])
+    query = f"scene=synth%3A1&mode=closed_loop&policy=mincost&frame=47&agent={agent}&plan=4"
+    before = set(app.sessions)
+    page = browser.new_page(viewport=VIEW)
+    page.goto(f"http://127.0.0.1:{port}/?{query}")
+    s = session_of(page, before)
+
+    def restored(s):
+        st = s.state
+        return (st.uri == "synth:1" and st.run is not None and st.run.policy == "mincost"
+                and st.frame == 47 and st.selected_agent == agent and s.inspect.chosen()[0] == 4)  # fmt: skip
+
+    wait_for(lambda: restored(s), 90, "the view the link names")
+    # the URL follows the view: one frame on
+    page.get_by_role("button", name="+1", exact=True).click()
+    wait_for(lambda: s.state.frame == 48, what="one frame on")
+
+    def url_frame():
+        return parse_qs(urlparse(page.evaluate("() => location.href")).query).get("frame")
+
+    wait_for(lambda: url_frame() == ["48"], 20, f"the URL ({s.top.link.value})")
+    before = set(app.sessions)
+    page.reload()
+    s = session_of(page, before)
+    wait_for(lambda: s.state.uri == "synth:1" and s.state.frame == 48 and s.state.run.policy == "mincost",
+             90, f"the same view after a reload ({page.evaluate('() => location.href')})")  # fmt: skip
+    page.close()
+    # a link to anything but the server's own scenes opens nothing
+    before = set(app.sessions)
+    page = browser.new_page(viewport=VIEW)
+    page.goto(f"http://127.0.0.1:{port}/?scene=%2Fetc%2Fpasswd&frame=3")
+    s = session_of(page, before)
+    page.get_by_text("link not opened").wait_for(timeout=30000)
+    assert s.state.uri == "synth:7"  # the first scene, as without a link
+    page.close()
+
+
+@needs_browser
 def test_a_closed_tab_lets_go_of_its_session(app, browser):
     """Open a tab, use it (scrub, a what-if drag target), close it: the server drops its
     session, its threads end, and nothing keeps it alive (a weak reference to it dies)."""
