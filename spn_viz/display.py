@@ -89,6 +89,15 @@ def line_rgb(rgb: np.ndarray) -> np.ndarray:
     rgb = np.asarray(rgb, np.uint8)
     if rgb.size == 0:
         return rgb.copy()
+    if rgb.size <= 48:  # a few colours (roles, lights): look each up, no sort
+        out = np.empty_like(rgb)
+        flat, dst = rgb.reshape(-1, 3), out.reshape(-1, 3)
+        for i, (r, g, b) in enumerate(flat.tolist()):
+            k = (r << 16) | (g << 8) | b
+            if k not in _LUT:
+                _LUT[k] = _inverse(np.array([[r, g, b]], np.uint8))[0]
+            dst[i] = _LUT[k]
+        return out
     flat = rgb.reshape(-1, 3).astype(np.int64)
     keys = (flat[:, 0] << 16) | (flat[:, 1] << 8) | flat[:, 2]
     uniq, inv = np.unique(keys, return_inverse=True)

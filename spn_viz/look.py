@@ -254,6 +254,12 @@ def collisions(scene: Scene, pred: FramePrediction) -> tuple[Collision, ...]:
         s = int(steps[k])
         j = int(np.flatnonzero(ids == agents[k])[0])
         out.append(Collision(int(k), s, int(agents[k]), sdv[k, s].copy(), boxes[j, s].copy()))
+    # every contact point at once (vectorised), stored where `Collision.contact` caches it
+    contacts = contact_points(
+        np.array([c.sdv_box for c in out]), np.array([c.agent_box for c in out])
+    )
+    for c, xy in zip(out, contacts):
+        c.__dict__["contact"] = xy
     return tuple(out)
 
 

@@ -453,6 +453,10 @@ class Session:
         if key == self._rested:
             return  # nothing the charts show has changed since they were last sent
         self._rested = key
+        self.top.show_time(st)
+        link = self.view_link(st)  # the Link field and the page's URL, once scrubbing rests
+        if self.top.link.value != link:
+            self.top.link.value = link
         self.plots.on_rest(st)
         self.plans.on_rest(st, pred)
         self.inspect.on_rest(st, pred)
@@ -473,10 +477,6 @@ class Session:
             st, pred, self.view_options(pred.num_plans), self.top.follow_cb.value
         )
         self.plans.on_frame(st, pred, {c.plan: c for c in drawn.every_collision})
-        self.top.show_time(st)
-        link = self.view_link(st)
-        if self.top.link.value != link:
-            self.top.link.value = link
         self.inspect.on_frame(st, pred)
         self.agents.on_frame(st, pred)
         self.last_update_ms = (time.perf_counter() - t0) * 1e3

@@ -43,7 +43,9 @@ def identity(rgb: np.ndarray) -> np.ndarray:
 def blend(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     """Opacity on a line without per-segment alpha: blend towards the background, in the
     colours shown."""
-    a = np.asarray(alpha, np.float64)[..., None]
+    # in 1/64 steps: no eye tells them apart, and a sink's colour transform then meets a
+    # few dozen colours per base colour, not a new one every frame
+    a = np.round(np.asarray(alpha, np.float64) * 64.0)[..., None] / 64.0
     return (BACKGROUND + (rgb.astype(np.float64) - BACKGROUND) * a).astype(np.uint8)
 
 
