@@ -156,7 +156,9 @@ def test_predictions_violet_by_probability_and_filtered(runs):
     pr = look.predictions_look(p, "all", view.floor)
     rgb = BACKGROUND + (np.array(look.ROLE_RGB["prediction"]) - BACKGROUND) * pr.alpha[:, None]
     per = pr.xy.shape[1] - 1
-    assert np.abs(d.predictions.colors.reshape(-1, per, 2, 3)[:, 0, 0] - rgb).max() <= 2  # 1/64 steps
+    assert (
+        np.abs(d.predictions.colors.reshape(-1, per, 2, 3)[:, 0, 0] - rgb).max() <= 2
+    )  # 1/64 steps
     off = frame_drawables(
         state_at(run, i), p, dataclasses.replace(view, predictions=False), origin_of(run)
     )
