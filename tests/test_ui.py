@@ -369,19 +369,18 @@ def test_inspector_step_follows_the_collision_until_the_user_moves_it(app, brows
     wait_for(lambda: s.state.frame == int(run.frames[i + 1]), what="one frame on")
     wait_for(lambda: int(s.inspect.step.value) == first(i + 1), what="the step follows")
     assert "follows the first collision" in s.inspect.md.content
-    # the user moves the step (the slider, by keyboard): it holds as the frame moves
-    # (a key press can land while an update at rest re-renders the panel and is lost: the
-    # user presses again, as a person would; each press that lands moves the step by one)
+    # the user moves the step (the slider, by keyboard) once the page shows it at the
+    # collision (the server's value is set before its message reaches the page; a key
+    # press on the page's older value would move from there): it holds as the frame moves
     step = page.locator('[role="slider"][aria-valuemax="45"]').first
-    for _ in range(3):
-        step.focus()
-        page.keyboard.press("ArrowLeft")
-        try:
-            wait_for(lambda: not s.inspect.follow, 5, "moved")
-            break
-        except AssertionError:
-            continue
-    assert not s.inspect.follow and int(s.inspect.step.value) < first(i + 1)
+    wait_for(
+        lambda: step.get_attribute("aria-valuenow") == str(first(i + 1)),
+        what="the page shows the step",
+    )
+    step.focus()
+    page.keyboard.press("ArrowLeft")
+    wait_for(lambda: not s.inspect.follow, what="the step moved by the user")
+    wait_for(lambda: int(s.inspect.step.value) == first(i + 1) - 1, what="one step back")
     time.sleep(0.5)
     held = int(s.inspect.step.value)
     page.get_by_role("button", name="-1", exact=True).click()
