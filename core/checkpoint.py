@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
 from core import limits
 from core.errors import CheckpointError
@@ -87,65 +87,60 @@ def load_optimizer_state(
         raise CheckpointError(f"{path}: optimizer state does not fit this model ({e})") from None
 
 
-def _sniff(path: Path) -> None:
-    """Refuse anything that is not a safetensors file, naming pickles for what they are."""
-    if path.is_dir():
-        raise CheckpointError(f"{path}: is a directory, not a .safetensors checkpoint")
-    size = path.stat().st_size
-    with open(path, "rb") as f:
+MAX_HEADER_BYTES = 100 * 2**20
+"""Size of a safetensors header (the JSON that lists the tensors and holds the metadata)."""
+
+
+def _read(path: Path, weights: bool) -> tuple[bytes, dict]:
+    """A checkpoint's bytes (its header only, without `weights`) and its spn_viz metadata,
+    read by the one way to open a user's file; anything that is not a safetensors file of
+    spn-viz is refused, a pickle named for what it is."""
+    from core.fileio import open_input, parse_json
+
+    with open_input(path, limits.MAX_CHECKPOINT_BYTES, "a .safetensors checkpoint",
+                    CheckpointError) as f:  # fmt: skip
+        size = os.fstat(f.fileno()).st_size
         head = f.read(9)
-    if len(head) == 9:
-        (n,) = struct.unpack("<Q", head[:8])
-        if 0 < n <= size - 8 and head[8:9] == b"{":
-            return
-    if (head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05")) or head[
-        :4
-    ] == b"PK\x03\x04":
-        raise CheckpointError(
-            f"{path}: is a pickle / torch.save file; spn-viz loads safetensors only"
-        )
-    raise CheckpointError(f"{path}: not a safetensors file (bad header)")
+        n = struct.unpack("<Q", head[:8])[0] if len(head) == 9 else 0
+        if not (0 < n <= min(size - 8, MAX_HEADER_BYTES) and head[8:9] == b"{"):
+            if (head[:1] == b"\x80" and head[1:2] in (b"\x02", b"\x03", b"\x04", b"\x05")) or (
+                head[:4] == b"PK\x03\x04"
+            ):
+                raise CheckpointError(
+                    f"{path}: is a pickle / torch.save file; spn-viz loads safetensors only"
+                )
+            raise CheckpointError(f"{path}: not a safetensors file (bad header)")
+        header = head[8:] + f.read(n - 1)
+        data = head[:8] + header + f.read(size - 8 - n) if weights else b""
+    h = parse_json(header, str(path), "a safetensors header", CheckpointError)
+    md = h.get("__metadata__") if isinstance(h, dict) else None
+    if not isinstance(md, dict) or not isinstance(md.get("spn_viz"), str):
+        raise CheckpointError(f"{path}: no spn_viz metadata (not an spn-viz checkpoint)")
+    meta = parse_json(md["spn_viz"], str(path), "spn_viz metadata", CheckpointError)
+    if not isinstance(meta, dict):
+        raise CheckpointError(f"{path}: spn_viz metadata is not an object")
+    for k in ("config", "optimizer"):
+        if k in meta and not isinstance(meta[k], dict):
+            raise CheckpointError(f"{path}: spn_viz metadata: {k} is not an object")
+    return data, meta
 
 
 def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict]:
     """(tensors, metadata) of a checkpoint, validated but not yet put into a model."""
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"{path}: no such checkpoint")
-    _sniff(path)
-    try:
-        tensors = load_file(str(path))
-        from safetensors import safe_open
+    from safetensors.torch import load
 
-        with safe_open(str(path), "pt") as f:
-            meta_s = (f.metadata() or {}).get("spn_viz")
+    path = Path(path)
+    data, meta = _read(path, weights=True)
+    try:
+        tensors = load(data)
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"{path}: corrupt safetensors file ({e})") from e
-    if meta_s is None:
-        raise CheckpointError(f"{path}: no spn_viz metadata (not an spn-viz checkpoint)")
-    try:
-        meta = json.loads(meta_s)
-    except json.JSONDecodeError as e:
-        raise CheckpointError(f"{path}: unreadable spn_viz metadata ({e})") from e
     return tensors, meta
 
 
 def read_metadata(path: str | os.PathLike) -> dict:
     """A checkpoint's spn_viz metadata, without loading its weights."""
-    from safetensors import safe_open
-
-    path = Path(path)
-    if not path.exists():
-        raise CheckpointError(f"{path}: no such checkpoint")
-    _sniff(path)
-    try:
-        with safe_open(str(path), "pt") as f:
-            meta = json.loads((f.metadata() or {}).get("spn_viz", "{}"))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise CheckpointError(f"{path}: unreadable spn_viz metadata ({e})") from None
-    if not isinstance(meta, dict):
-        raise CheckpointError(f"{path}: unreadable spn_viz metadata (not an object)")
-    return meta
+    return _read(Path(path), weights=False)[1]
 
 
 def read_config(path: str | os.PathLike) -> ModelConfig:
@@ -215,12 +210,14 @@ def provenance(path: str | os.PathLike | None) -> dict[str, str]:
     shipped one), the SHA-256 of the file, its model config and what it was trained on."""
     import hashlib
 
+    from core.fileio import open_input
+
     p = PRETRAINED if path in (None, "pretrained") else Path(path)
     h = hashlib.sha256()
-    with open(p, "rb") as f:
+    meta = read_metadata(p)
+    with open_input(p, limits.MAX_CHECKPOINT_BYTES, "a checkpoint", CheckpointError) as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
-    meta = read_metadata(p)
     return {
         "checkpoint": "pretrained" if path in (None, "pretrained") else str(path),
         "sha256": h.hexdigest(),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -283,27 +284,23 @@ def event_severity(ev: dict) -> float:
 
 
 def read_eval(path) -> dict:
-    """An eval JSON written by `spn-viz eval --json`; a foreign or older file is a
-    `SpnVizError` naming it (one line)."""
-    import json
-    from pathlib import Path
-
+    """An eval JSON written by `spn-viz eval --json`, read by the one way to open a user's
+    file and checked field by field (`core.schema.check_eval`); a foreign, older or broken
+    file is a `SpnVizError` naming it and the field (one line)."""
+    from core import limits
     from core.errors import SpnVizError
+    from core.fileio import read_input_json
+    from core.schema import check_eval
 
-    try:
-        report = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as e:
-        raise SpnVizError(f"{path}: not a readable eval JSON ({e})") from None
+    report = read_input_json(path, limits.MAX_JSON_BYTES, "an eval JSON")
     if not isinstance(report, dict) or report.get("format") != FORMAT:
         raise SpnVizError(f"{path}: not an spn-viz eval JSON (no format {FORMAT!r})")
     if report.get("version") != VERSION:
         raise SpnVizError(
-            f"{path}: eval JSON version {report.get('version')!r}; this spn-viz reads version "
-            f"{VERSION} (rerun spn-viz eval)"
+            f"{path}: eval JSON version {str(report.get('version'))[:20]}; this spn-viz reads "
+            f"version {VERSION} (rerun spn-viz eval)"
         )
-    if not isinstance(report.get("policies"), dict):
-        raise SpnVizError(f"{path}: eval JSON without policies")
-    return report
+    return check_eval(report, str(path))
 
 
 def format_table(report: dict, rows: dict | None = None, label: str = "policy") -> str:
@@ -339,6 +336,9 @@ def format_families(report: dict) -> str:
     return "\n".join(out).rstrip()
 
 
+_RATIO = re.compile(r"[0-9]+(\.[0-9]*)?|\.[0-9]+")
+
+
 def parse_gate(spec: str) -> list[tuple[str, float]]:
     """`estimated_contacts>1.1,passiveness>1.2` -> [(metric, the ratio to the baseline that
     fails)]; `SpnVizError` on an unknown metric or a ratio that is not a number > 0."""
@@ -352,12 +352,12 @@ def parse_gate(spec: str) -> list[tuple[str, float]]:
             raise SpnVizError(
                 f"--fail-on {part!r}: want METRIC>RATIO with METRIC one of {', '.join(EVENT_METRICS)}"
             )
-        try:
-            ratio = float(num)
-        except ValueError:
-            ratio = float("nan")
+        num = num.strip()
+        ratio = float(num) if _RATIO.fullmatch(num) else float("nan")
         if not (np.isfinite(ratio) and ratio > 0):
-            raise SpnVizError(f"--fail-on {part!r}: RATIO must be a number > 0")
+            raise SpnVizError(
+                f"--fail-on {part!r}: RATIO must be a number > 0 in ASCII digits (e.g. 1.5)"
+            )
         out.append((metric, ratio))
     if not out:
         raise SpnVizError(f"--fail-on {spec!r}: names no metric")
@@ -369,11 +369,15 @@ def compare(report: dict, baseline: dict, gate: list[tuple[str, float]]) -> tupl
     rate, ratio, limit, failed) and the one-line reasons of the failures. A baseline rate of
     0 counts as one event over its miles (the least it could have measured), so a metric
     that was never seen fails only beyond that."""
+    from core.errors import SpnVizError
+
     rows, fails = [], []
     for name, e in report["policies"].items():
         b = baseline["policies"].get(name)
         if b is None:
             continue
+        if not b["miles"] > 0:
+            raise SpnVizError(f"the baseline's {name} drove no miles: nothing to compare with")
         for metric, limit in gate:
             new, old = e[metric]["per_1k_miles"], b[metric]["per_1k_miles"]
             floor = old if old > 0 else 1000.0 / max(b["miles"], 1e-9)
@@ -385,6 +389,11 @@ def compare(report: dict, baseline: dict, gate: list[tuple[str, float]]) -> tupl
                     f"regression: {name} {metric.replace('_', ' ')} {new:.0f} /1k mi vs "
                     f"{old:.0f} in the baseline ({ratio:.2f}x > {limit:g}x)"
                 )
+    if not rows:
+        raise SpnVizError(
+            "the baseline shares no policy with this evaluation (baseline: "
+            f"{', '.join(baseline['policies']) or 'none'}): the gate would pass on nothing"
+        )
     return rows, fails
 
 

@@ -1,4 +1,8 @@
-"""Atomic file writes and safe output paths.
+"""Reading a user's files, atomic file writes and safe output paths.
+
+`open_input` is the one way spn-viz opens a file a user hands it: a regular file once links
+are resolved (never a FIFO, a device or a directory, so no open blocks and no read is
+endless), at most a given size, read with that bound.
 
 `atomic_path` writes to a temporary name beside the target, then renames it into place, so
 an interrupted write never leaves a half file under the target name; temporary files that a
@@ -9,12 +13,15 @@ builds a path inside an output folder from a name that may come from untrusted d
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
+import stat
 import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 from core.errors import SpnVizError
 
@@ -32,6 +39,88 @@ class OutputError(SpnVizError):
 
 def _why(e: OSError) -> str:
     return e.strerror or type(e).__name__
+
+
+def _kind(mode: int) -> str:
+    if stat.S_ISFIFO(mode):
+        return "a FIFO"
+    if stat.S_ISCHR(mode):
+        return "a character device"
+    if stat.S_ISBLK(mode):
+        return "a block device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
+@contextlib.contextmanager
+def open_input(
+    path: str | os.PathLike, max_bytes: int, what: str = "a file", error=SpnVizError
+) -> Iterator[BinaryIO]:
+    """Open a user's file for reading in binary: `error` (one line, naming the file) unless it
+    is a regular file (links resolved) of at most `max_bytes`. The open never blocks: a FIFO
+    is opened without waiting for a writer and refused."""
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise error(f"{path}: no such file") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a directory, not {what}") from None
+    except OSError as e:
+        raise error(f"{path}: cannot read ({_why(e)})") from None
+    try:
+        st = os.fstat(fd)
+        if stat.S_ISDIR(st.st_mode):
+            raise error(f"{path}: is a directory, not {what}")
+        if not stat.S_ISREG(st.st_mode):
+            raise error(f"{path}: is {_kind(st.st_mode)}, not {what}")
+        if st.st_size > max_bytes:
+            raise error(
+                f"{path}: {st.st_size} bytes, more than the limit of {max_bytes} for {what}"
+            )
+        os.set_blocking(fd, True)
+        f = os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+    with f:
+        yield f
+
+
+def read_input(
+    path: str | os.PathLike, max_bytes: int, what: str = "a file", error=SpnVizError
+) -> bytes:
+    """The bytes of a user's file, opened by `open_input` and read with its bound (a file
+    that grows past it while read is refused too)."""
+    with open_input(path, max_bytes, what, error) as f:
+        try:
+            data = f.read(max_bytes + 1)
+        except OSError as e:
+            raise error(f"{path}: cannot read ({_why(e)})") from None
+    if len(data) > max_bytes:
+        raise error(f"{path}: more than the limit of {max_bytes} bytes for {what}")
+    return data
+
+
+def read_input_json(
+    path: str | os.PathLike, max_bytes: int, what: str = "a JSON file", error=SpnVizError
+):
+    """A user's JSON file, read by `read_input`: `error` (one line) for bytes that are not
+    UTF-8 JSON, and for nesting too deep to parse."""
+    data = read_input(path, max_bytes, what, error)
+    return parse_json(data, f"{path}", what, error)
+
+
+def parse_json(data: bytes | str, name: str, what: str = "JSON", error=SpnVizError):
+    """JSON from bytes or text a user handed in: `error` naming `name` for what is not JSON,
+    nesting too deep to parse included."""
+    try:
+        return json.loads(data)
+    except RecursionError:
+        raise error(f"{name}: {what} nested too deep to read") from None
+    except (ValueError, TypeError) as e:
+        raise error(f"{name}: not {what} ({' '.join(str(e).split())[:200]})") from None
 
 
 def sweep_stale(folder: Path, older_than_s: float = STALE_TMP_S) -> list[Path]:

@@ -35,14 +35,28 @@ ID_PATTERN = r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}"
 MAX_SCENE_LOG_DECOMPRESSED = 64 * 2**20
 """Bytes an MCAP scene log may decompress to, all chunks together (a 25 s scene with 80
 agents is about 2 MB; this bound keeps the parsed JSON well under 1 GB)."""
+MAX_SCENE_LOG_BYTES = 256 * 2**20
+"""Size of an MCAP scene log file."""
 MAX_PICKLE_BYTES = 256 * 2**20
 """Size of a ScenarioNet pickle file."""
 MAX_PICKLE_ELEMENTS = 10_000_000
 """Elements reachable in an unpickled object (container items and array elements, a shared
 object counted each time it is reached): bounds "billion laughs" pickles."""
+MAX_PICKLE_DEPTH = 100
+"""How deeply containers may nest in a pickle (a ScenarioNet scenario nests about 5)."""
 MAX_REAL_FILE_BYTES = 256 * 2**20
 """Size of one file of a real log (parquet, feather, JSON map) and of one whole zarr array
 (a scene's sample, not a whole data set: split those with l5kit first)."""
+MAX_JSON_BYTES = 256 * 2**20
+"""Size of a JSON file spn-viz reads: an eval JSON (100 scenes x 3 policies is about 1 MB),
+a study result, a training record."""
+MAX_CHECKPOINT_BYTES = 4 * 2**30
+"""Size of a checkpoint (MAX_PARAMETERS float32 weights with their Adam state)."""
+MAX_REAL_ROWS = 5_000_000
+"""Rows of one table of a real log (an AV2 scenario has about 5,000; a sensor log's
+annotations about 50,000)."""
+MAX_REAL_DECODED_BYTES = 1 * 2**30
+"""Bytes one table of a real log decodes to (checked from its metadata before decoding)."""
 MAX_LANE_POINTS = 5_000
 """Points of one lane centreline derived from its boundaries (1 m apart: 5 km)."""
 

@@ -26,7 +26,6 @@ Definitions (thresholds are the module constants):
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -311,29 +310,15 @@ def evaluate_run(run: Run) -> RunMetrics:
     return RunMetrics(miles(run), events, values, event_poses=poses)
 
 
-def _poisson_cdf(k: int, lam: float) -> float:
-    if lam <= 0:
-        return 1.0
-    terms = [math.exp(i * math.log(lam) - lam - math.lgamma(i + 1)) for i in range(k + 1)]
-    return min(1.0, sum(terms))
-
-
 def poisson_ci(k: int, conf: float = 0.95) -> tuple[float, float]:
-    """Exact (Garwood) confidence interval for a Poisson count k."""
+    """Exact (Garwood) confidence interval for a Poisson count k: the quantiles of the gamma
+    distributions of k and k + 1 events (constant time for any k)."""
+    from scipy.special import gammaincinv
+
     alpha = 1 - conf
-
-    def solve(target, k_, upper):
-        lo, hi = 0.0, max(10.0, 10.0 * (k + 1))
-        for _ in range(200):
-            mid = (lo + hi) / 2
-            if (_poisson_cdf(k_, mid) > target) == upper:
-                lo = mid
-            else:
-                hi = mid
-        return (lo + hi) / 2
-
-    low = 0.0 if k == 0 else solve(1 - alpha / 2, k - 1, True)
-    high = solve(alpha / 2, k, True)
+    k = int(k)
+    low = 0.0 if k == 0 else float(gammaincinv(k, alpha / 2))
+    high = float(gammaincinv(k + 1, 1 - alpha / 2))
     return low, high
 
 

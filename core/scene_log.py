@@ -233,17 +233,11 @@ def read_scene(path: str | os.PathLike) -> Scene:
 
     Every chunk and the data section are CRC-checked, decompression is bounded by
     `limits.MAX_SCENE_LOG_DECOMPRESSED`, and the messages must describe each frame once."""
+    from core.fileio import open_input
+
     path = Path(path)
     name = str(path)
-    if not path.exists():
-        raise SceneError(f"{name}: no such file")
-    if path.is_dir():
-        raise SceneError(f"{name}: is a directory, not an MCAP scene log")
-    try:
-        f = open(path, "rb")
-    except OSError as e:
-        raise SceneError(f"{name}: cannot read ({e.strerror})") from None
-    with f:
+    with open_input(path, limits.MAX_SCENE_LOG_BYTES, "an MCAP scene log", SceneError) as f:
         if f.read(8) != b"\x89MCAP0\r\n":
             raise SceneError(f"{name}: not an MCAP file (bad magic bytes)")
         f.seek(0)

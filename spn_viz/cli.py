@@ -543,6 +543,9 @@ def _num_plans(checkpoint: str | None) -> int:
     return read_config(PRETRAINED if checkpoint is None else checkpoint).num_plans
 
 
+DEFAULT_GATE = "estimated_contacts>1.1"
+
+
 @app.command("eval")
 def eval_cmd(
     scenes: Annotated[str, typer.Option("--scenes", help="synth:A..B, or comma-separated URIs")],
@@ -586,13 +589,13 @@ def eval_cmd(
         typer.Option("--baseline", help="an earlier eval JSON to compare with (--fail-on)"),
     ] = None,
     fail_on: Annotated[
-        str,
+        str | None,
         typer.Option(
             "--fail-on",
             help="with --baseline: METRIC>RATIO,... fails (exit 3) when a policy's rate is "
-            "more than RATIO x the baseline's",
+            f"more than RATIO x the baseline's (default {DEFAULT_GATE})",
         ),
-    ] = "estimated_contacts>1.1",
+    ] = None,
 ) -> None:
     """Closed-loop evaluation: the paper's Table 1 and the Fig. 3a expert profile; the JSON
     keeps every scene's result and events."""
@@ -639,10 +642,24 @@ def eval_cmd(
         if out is not None:
             check_writable(out)
     gate = base = None
+    if fail_on is not None and baseline is None:
+        raise SpnVizError("--fail-on: only with --baseline (the rates it compares with)")
     if baseline is not None:
         from core.evaluation import parse_gate, read_eval
 
+        fail_on = DEFAULT_GATE if fail_on is None else fail_on
         base, gate = read_eval(baseline), parse_gate(fail_on)
+        multi_ck = len(cks) > 1
+        will = {n if n == LOG or not multi_ck else f"{lb}/{n}" for n in names for lb in labels}
+        gated = sorted(will & set(base["policies"]))
+        if not gated:
+            raise SpnVizError(
+                f"--baseline {baseline}: shares no policy with this evaluation (it has "
+                f"{', '.join(base['policies']) or 'none'}): the gate would pass on nothing"
+            )
+        for n in gated:
+            if not base["policies"][n]["miles"] > 0:
+                raise SpnVizError(f"--baseline {baseline}: its {n} drove no miles")
     uris = _scene_uris(scenes)
     for u in uris[:1]:
         check_runnable(load_scene(u))  # fail early on a bad scene
@@ -983,6 +1000,14 @@ def serve_cmd(
         from core.evaluation import read_eval
 
         triage = triage_events(read_eval(eval_json))
+        from core.policy import PolicyError, parse_policy
+
+        n_plans = _num_plans(None if checkpoint in (None, "pretrained") else checkpoint)
+        for p in sorted({e["policy"] for e in triage}):
+            try:  # an event's policy must be one this server's model can run
+                parse_policy(p, n_plans)
+            except PolicyError as e:
+                raise SpnVizError(f"--eval {eval_json}: an event's {e}") from None
         if not triage:
             raise SpnVizError(f"--eval {eval_json}: the evaluation has no events to triage")
         if not scene and scenes_dir is None:  # open on the worst event's scene

@@ -11,6 +11,7 @@ radians, colours uint8 RGB, alpha in [0, 1].
 from __future__ import annotations
 
 import functools
+import re
 from dataclasses import dataclass
 
 import numpy as np
@@ -463,3 +464,21 @@ def ghost_offset(sdv: np.ndarray, ghost: np.ndarray) -> tuple[float, float, floa
     d = np.asarray(ghost[:2], float) - np.asarray(sdv[:2], float)
     c, s = np.cos(sdv[2]), np.sin(sdv[2])
     return float(c * d[0] + s * d[1]), float(-s * d[0] + c * d[1]), float(ghost[3] - sdv[3])
+
+
+_MD_SPECIAL = re.compile(r"([\\`*_{}\[\]()#+\-.!|~>])")
+
+
+def md_text(x) -> str:
+    """`x` (a URI, a file name, a scene label: anything a user or a file chose) as inert text
+    in viser's markdown, which renders raw HTML: no tag, entity or markdown syntax survives,
+    and it reads as it was written."""
+    s = " ".join(str(x).split())
+    s = s.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+    return _MD_SPECIAL.sub(r"\\\1", s)
+
+
+def md_code(x) -> str:
+    """`x` as an inline code span in viser's markdown (a span's content is never parsed as
+    HTML; a backtick in `x`, which would close it, becomes a quote)."""
+    return "`" + " ".join(str(x).replace("`", "'").split()) + "`"

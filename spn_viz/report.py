@@ -24,7 +24,13 @@ _DARK = "plotly_dark"
 
 
 def _label(metric: str) -> str:
-    return metric.replace("_", " ")
+    return _e(metric.replace("_", " "))
+
+
+def _e(x) -> str:
+    """Text from the eval JSON (a file people pass around) made inert in HTML and in
+    plotly's labels: every string interpolated into the report goes through here."""
+    return html.escape(str(x), quote=True)
 
 
 def table1_figure(report: dict):
@@ -40,12 +46,12 @@ def table1_figure(report: dict):
         for i, m in enumerate(metrics):
             r = e[m]
             fig.add_bar(
-                x=[name], y=[r["per_1k_miles"]], name=name, legendgroup=name,
+                x=[_e(name)], y=[r["per_1k_miles"]], name=_e(name), legendgroup=_e(name),
                 showlegend=i == 0, marker_color=palette[j],
                 error_y={"type": "data", "symmetric": False,
                          "array": [r["ci95"][1] - r["per_1k_miles"]],
                          "arrayminus": [r["per_1k_miles"] - r["ci95"][0]]},
-                hovertemplate=f"{name}<br>{_label(m)}: %{{y:.0f}} /1k mi (n={r['count']})"
+                hovertemplate=f"{_e(name)}<br>{_label(m)}: %{{y:.0f}} /1k mi (n={int(r['count'])})"
                 f"<br>95 %: {r['ci95'][0]:.0f}–{r['ci95'][1]:.0f}<extra></extra>",
                 row=1, col=i + 1,
             )  # fmt: skip
@@ -87,18 +93,18 @@ def families_figure(report: dict):
 
     names = [n for n in report["policies"] if not n.startswith("fixed:")]
     metrics = list(EVENT_METRICS)
-    fig = make_subplots(1, len(names), subplot_titles=names, shared_yaxes=True)
+    fig = make_subplots(1, len(names), subplot_titles=[_e(n) for n in names], shared_yaxes=True)
     for i, name in enumerate(names):
         fams = report["policies"][name].get("families", {})
         fl = list(fams)
         z = [[fams[f][m]["per_1k_miles"] for m in metrics] for f in fl]
         text = [
-            [f"{fams[f][m]['per_1k_miles']:.0f} (n={fams[f][m]['count']})" for m in metrics]
+            [f"{fams[f][m]['per_1k_miles']:.0f} (n={int(fams[f][m]['count'])})" for m in metrics]
             for f in fl
         ]
         fig.add_trace(
             go.Heatmap(
-                z=z, x=[_label(m) for m in metrics], y=fl, text=text, texttemplate="%{text}",
+                z=z, x=[_label(m) for m in metrics], y=[_e(f) for f in fl], text=text, texttemplate="%{text}",
                 colorscale=[[0.0, "#1d2029"], [1.0, "#ff3b3b"]], showscale=i == 0,
                 hoverinfo="text",
             ),
@@ -211,12 +217,12 @@ def _table1_html(report: dict) -> str:
     for name, e in report["policies"].items():
         cells = "".join(
             f"<td>{e[m]['per_1k_miles']:.0f} <small>({e[m]['ci95'][0]:.0f}–{e[m]['ci95'][1]:.0f}) "
-            f"n={e[m]['count']}</small></td>"
+            f"n={int(e[m]['count'])}</small></td>"
             for m in metrics
         )
         prog = e.get("progress")
         rows.append(
-            f"<tr><td>{html.escape(name)}</td><td>{e['miles']:.1f}</td>"
+            f"<tr><td>{_e(name)}</td><td>{e['miles']:.1f}</td>"
             f"<td>{'' if prog is None else f'{prog:.2f}'}</td>{cells}</tr>"
         )
     return (
@@ -231,14 +237,14 @@ def _baseline_html(report: dict) -> str:
     if not b:
         return ""
     rows = "".join(
-        f"<tr class='{'fail' if r['failed'] else ''}'><td>{html.escape(r['policy'])}</td>"
+        f"<tr class='{'fail' if r['failed'] is True else ''}'><td>{_e(r['policy'])}</td>"
         f"<td>{_label(r['metric'])}</td><td>{r['rate']:.0f}</td><td>{r['baseline']:.0f}</td>"
-        f"<td>{r['ratio']:.2f}×</td><td>{r['limit']:g}×</td><td>{'FAIL' if r['failed'] else 'ok'}</td></tr>"
+        f"<td>{r['ratio']:.2f}×</td><td>{r['limit']:g}×</td><td>{'FAIL' if r['failed'] is True else 'ok'}</td></tr>"
         for r in b["rows"]
     )
     return (
-        f"<h2>Against the baseline</h2><p>{html.escape(b['file'])}, gate "
-        f"<code>{html.escape(b['fail_on'])}</code></p><table><tr><th>policy</th><th>metric</th>"
+        f"<h2>Against the baseline</h2><p>{_e(b['file'])}, gate "
+        f"<code>{_e(b['fail_on'])}</code></p><table><tr><th>policy</th><th>metric</th>"
         f"<th>rate /1k mi</th><th>baseline</th><th>ratio</th><th>limit</th><th></th></tr>{rows}</table>"
     )
 
@@ -269,9 +275,9 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
 
     miles = report.get("miles", 0.0)
     parts.append(
-        f"<h1>{html.escape(title)}</h1><p class='muted'>scenes <code>"
-        f"{html.escape(str(report.get('scenes', '')))}</code>, mode {html.escape(str(report.get('mode', '')))}, "
-        f"checkpoint {html.escape(', '.join(f'{k}: {v}' for k, v in (report.get('checkpoints') or {'': report.get('checkpoint', 'pretrained')}).items()))}, up to {miles:.1f} miles a "
+        f"<h1>{_e(title)}</h1><p class='muted'>scenes <code>"
+        f"{_e(report.get('scenes', ''))}</code>, mode {_e(report.get('mode', ''))}, "
+        f"checkpoint {_e(', '.join(f'{k}: {v}' for k, v in (report.get('checkpoints') or {'': report.get('checkpoint', 'pretrained')}).items()))}, up to {miles:.1f} miles a "
         "policy; events per 1,000 miles with exact (Garwood) 95 % intervals and raw counts; one event "
         "per metric per scene at most.</p>"
     )
@@ -291,12 +297,12 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
     )
     cards = []
     for ev in worst:
-        agent = "" if ev["agent"] < 0 else str(ev["agent"])
+        agent = "" if int(ev["agent"]) < 0 else str(int(ev["agent"]))
         cards.append(
             f"<div class='card'>{fig_html(event_picture(ev))}<b>{_label(ev['metric'])}</b> · "
-            f"{html.escape(ev['policy'])}<br>{html.escape(ev['scene'])}<br>"
-            f"frames {ev['start']}–{ev['end']}{', agent ' + agent if agent else ''}, value "
-            f"{ev['value']:.2f}<br><code>{html.escape(debugger_command(ev, report.get('checkpoint'), report.get('checkpoints')))}"
+            f"{_e(ev['policy'])}<br>{_e(ev['scene'])}<br>"
+            f"frames {int(ev['start'])}–{int(ev['end'])}{', agent ' + agent if agent else ''}, value "
+            f"{ev['value']:.2f}<br><code>{_e(debugger_command(ev, report.get('checkpoint'), report.get('checkpoints')))}"
             "</code></div>"
         )
     parts.append(
@@ -304,7 +310,7 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
     )
     body = "\n".join(parts)
     return (
-        f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+        f"<!doctype html><html><head><meta charset='utf-8'><title>{_e(title)}</title>"
         f"<style>{CSS}</style></head><body>{body}</body></html>\n"
     )
 

@@ -665,7 +665,7 @@ class TopPanel(Panel):
         )
 
     def loading(self, label: str) -> None:
-        self.scene_md.content = f"loading **{label}** …"
+        self.scene_md.content = f"loading **{look.md_text(label)}** …"
         self.run_md.content = ""
         self.s.playing = False
 
@@ -674,12 +674,12 @@ class TopPanel(Panel):
         kinds = ", ".join(f"{k} {v}" for k, v in info["agent_kinds"].items() if v)
         empty = " **(no map in this scene)**" if scene.map.num_polylines == 0 else ""
         self.scene_md.content = (
-            f"`{scene.id}` ({scene.source}): {info['duration_s']:.1f} s, "
+            f"{look.md_code(scene.id)} ({look.md_text(scene.source)}): {info['duration_s']:.1f} s, "
             f"{info['num_agents']} agents ({kinds}){empty}"
         )
 
     def computing(self, mode: str, policy: str) -> None:
-        self.run_md.content = f"running {mode}, `{policy}` …"
+        self.run_md.content = f"running {look.md_text(mode)}, {look.md_code(policy)} …"
 
     def progress_tick(self, scene: Scene, gen: int):
         total, done = scene.num_frames, [0]
@@ -701,7 +701,8 @@ class TopPanel(Panel):
         )
         self.frame_slider = self._slider(lo, hi, self.s.state.frame, marks)
         self.run_md.content = (
-            f"{run.mode}, `{run.policy}`: frames {lo}–{hi}, {len(run.events)} events "
+            f"{look.md_text(run.mode)}, {look.md_code(run.policy)}: frames {lo}–{hi}, "
+            f"{len(run.events)} events "
             f"({seconds:.1f} s)"
         )
         self._moments = moments(run)
@@ -1160,7 +1161,7 @@ class AgentsPanel(Panel):
         checkpoint, _, name = choice.rpartition(": ")  # "LABEL: MinCost": another checkpoint's
         policy = "mincost" if name == "MinCost" else s.top.mincostcc()
         mode = run.mode if run.mode != "open_loop" else "closed_loop"
-        self.compare_md.content = f"running `{choice}` ..."
+        self.compare_md.content = f"running {look.md_code(choice)} ..."
         other = s.shared.run(uri, mode, policy, checkpoint=checkpoint or None)
         if checkpoint:
             policy = f"{checkpoint}/{policy}"
@@ -1174,13 +1175,15 @@ class AgentsPanel(Panel):
         if apart.size:
             self._diverge = int(run.frames[apart[0]])
             self.compare_md.content = (
-                f"magenta ghost: `{policy}`; diverges at frame {self._diverge}"
+                f"magenta ghost: {look.md_code(policy)}; diverges at frame {self._diverge}"
             )
             self.diverge_btn.label = f"Jump to frame {self._diverge}"
             self.diverge_btn.visible = True
         else:
             self._diverge = None
-            self.compare_md.content = f"magenta ghost: `{policy}`; never more than 0.5 m apart"
+            self.compare_md.content = (
+                f"magenta ghost: {look.md_code(policy)}; never more than 0.5 m apart"
+            )
             self.diverge_btn.visible = False
         s.redraw()
 
@@ -1333,12 +1336,16 @@ class TriagePanel(Panel):
         e = self.shown[k]
         s = self.s
         label = next((lb for lb, u in s.shared.scenes.items() if u == e["uri"]), e["uri"])
-        who = f", agent **{e['agent']}**" if e["agent"] >= 0 else ""
+        who = f", agent **{int(e['agent'])}**" if e["agent"] >= 0 else ""
         self.detail_md.content = (
-            f"**{e['metric'].replace('_', ' ')}** under `{e['policy']}` in {e['scene']} "
-            f"({e['family']}): frames {e['start']}–{e['end']}{who}, value {e['value']:.2f}"
+            f"**{look.md_text(e['metric'].replace('_', ' '))}** under {look.md_code(e['policy'])} "
+            f"in {look.md_text(e['scene'])} ({look.md_text(e['family'])}): frames "
+            f"{int(e['start'])}–{int(e['end'])}{who}, value {float(e['value']):.2f}"
         )
-        s.open_at(label, e["mode"], e["policy"], e["start"], e["agent"])
+        try:
+            s.open_at(label, e["mode"], e["policy"], e["start"], e["agent"])
+        except (KeyError, ValueError, StopIteration) as err:  # checked at load; never fatal
+            s.notify(f"event not opened: {_plain(str(err))}")
 
 
 class EventsPanel(Panel):
@@ -1460,7 +1467,7 @@ class ExportPanel(Panel):
         self.mcap_btn.on_click(lambda _: session.spawn(self.export_scene))
 
     def _send(self, path: Path) -> Path:
-        self.md.content = f"wrote `{path}` on the server; your browser downloads it"
+        self.md.content = f"wrote {look.md_code(path)} on the server; your browser downloads it"
         self.s.client.send_file_download(path.name, path.read_bytes(), save_immediately=True)
         return path
 

@@ -8,14 +8,14 @@ per object type (length, width in metres).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from core import limits
 from core.errors import SceneError
-from core.geometry import wrap_angle
+from core.fileio import read_input, read_input_json
+from core.geometry import arc_length, wrap_angle
 from core.real.common import RawTrack, assemble, build_map, centreline, grid_over, reading
 from core.scene import AgentKind, PolylineKind, Scene
 
@@ -86,22 +86,107 @@ def _pts(seq) -> np.ndarray:
 def read_map(path: Path):
     """MapData from a log_map_archive JSON: lane centrelines (from the boundaries), their
     boundaries, crosswalks (from edge1 / edge2) and drivable-area rings as road edges."""
-    _bounded(path)
-    try:
-        m = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
-        raise SceneError(f"{path}: unreadable map JSON ({e})") from None
+    m = read_input_json(path, limits.MAX_REAL_FILE_BYTES, "an Argoverse 2 map JSON", SceneError)
     with reading(path, "Argoverse 2 map"):
         return _map(m, path)
 
 
-def _bounded(path: Path) -> None:
+def _table(path: Path, kind: str) -> dict:
+    """A parquet or feather file as {column: list}, read by the one way to open a user's
+    file; what it decodes to is bounded before it is decoded (rows and uncompressed bytes,
+    from the file's own metadata), so a small compressed file cannot expand without end."""
+    import pyarrow as pa
+
+    data = read_input(path, limits.MAX_REAL_FILE_BYTES, f"a {kind} file", SceneError)
     try:
-        size = path.stat().st_size
-    except OSError as e:
-        raise SceneError(f"{path}: cannot read ({e.strerror})") from None
-    if size > limits.MAX_REAL_FILE_BYTES:
-        raise SceneError(f"{path}: {size} bytes, more than the limit {limits.MAX_REAL_FILE_BYTES}")
+        if kind == "parquet":
+            import pyarrow.parquet as pq
+
+            f = pq.ParquetFile(pa.BufferReader(data))
+            md = f.metadata
+            rows = md.num_rows
+            size = sum(md.row_group(i).total_byte_size for i in range(md.num_row_groups))
+            _decoded(path, rows, size)
+            t = f.read()
+        else:
+            rows, size = feather_extent(data)
+            _decoded(path, rows, size)
+            import pyarrow.feather as pf
+
+            t = pf.read_table(pa.BufferReader(data))
+    except SceneError:
+        raise
+    except Exception as e:  # pyarrow raises many types for a bad file
+        raise SceneError(f"{path}: unreadable {kind} ({' '.join(str(e).split())[:200]})") from None
+    return t.to_pydict()
+
+
+def feather_extent(data: bytes) -> tuple[int, int]:
+    """(rows, bytes once decoded) of a feather (Arrow IPC file) from its messages' metadata,
+    without decompressing anything: each record batch's length and, for each of its
+    buffers, the uncompressed length a compressed buffer starts with (Arrow's format)."""
+    import struct
+
+    import pyarrow as pa
+    import pyarrow.ipc as ipc
+
+    if data[:6] != b"ARROW1":
+        raise ValueError("not an Arrow IPC file (feather v2)")
+    u16 = lambda b, o: struct.unpack_from("<H", b, o)[0]  # noqa: E731
+    u32 = lambda b, o: struct.unpack_from("<I", b, o)[0]  # noqa: E731
+    i64 = lambda b, o: struct.unpack_from("<q", b, o)[0]  # noqa: E731
+
+    def field(b, t, i):  # the position of field i of the flatbuffer table at t, or None
+        vt = t - struct.unpack_from("<i", b, t)[0]
+        return (
+            t + u16(b, vt + 4 + 2 * i)
+            if 4 + 2 * i < u16(b, vt) and u16(b, vt + 4 + 2 * i)
+            else None
+        )
+
+    def table(b, pos):
+        return pos + u32(b, pos)
+
+    rows = size = 0
+    reader = ipc.MessageReader.open_stream(pa.BufferReader(data[8:]))
+    while True:
+        try:
+            m = reader.read_next_message()
+        except StopIteration:
+            break
+        if m.type not in ("record batch", "dictionary"):
+            continue
+        b, body = m.metadata.to_pybytes(), m.body
+        msg = u32(b, 0)
+        rb = table(b, field(b, msg, 2))
+        if m.type == "dictionary":
+            rb = table(b, field(b, rb, 1))
+        else:
+            at = field(b, rb, 0)
+            rows += i64(b, at) if at is not None else 0
+        at = field(b, rb, 2)
+        compressed = field(b, rb, 3) is not None
+        if at is None:
+            continue
+        v = table(b, at)
+        for k in range(u32(b, v)):
+            off, length = i64(b, v + 4 + 16 * k), i64(b, v + 12 + 16 * k)
+            if length <= 0:
+                continue
+            if compressed:
+                raw = struct.unpack_from("<q", body.slice(off, 8).to_pybytes())[0]
+                size += length - 8 if raw < 0 else raw
+            else:
+                size += length
+    return rows, size
+
+
+def _decoded(path: Path, rows: int, size: int) -> None:
+    if rows > limits.MAX_REAL_ROWS or size > limits.MAX_REAL_DECODED_BYTES:
+        raise SceneError(
+            f"{path}: {rows} rows, {size} bytes decoded, beyond the limits of "
+            f"{limits.MAX_REAL_ROWS} rows and {limits.MAX_REAL_DECODED_BYTES} bytes"
+        )
 
 
 def _map(m, path: Path):
@@ -111,10 +196,18 @@ def _map(m, path: Path):
         if not isinstance(m.get(key, {}), dict):
             raise SceneError(f"{path}: {key} is not a JSON object")
     polys, succ = [], []
+    points = 0  # what the map will hold, counted before each lane is resampled
     for lane in m.get("lane_segments", {}).values():
         lid = int(lane["id"])
         left, right = _pts(lane["left_lane_boundary"]), _pts(lane["right_lane_boundary"])
-        polys.append((PolylineKind.LANE_CENTER, lid, centreline(left, right)))
+        length = max(arc_length(left)[-1], arc_length(right)[-1]) if len(left) and len(right) else 0
+        num = max(2, min(limits.MAX_LANE_POINTS, int(np.ceil(length / 1.0)) + 1))
+        points += num + len(left) + len(right)
+        if points > limits.MAX_MAP_POINTS:
+            raise SceneError(
+                f"{path}: the lanes resample to more than {limits.MAX_MAP_POINTS} map points"
+            )
+        polys.append((PolylineKind.LANE_CENTER, lid, centreline(left, right, num)))
         polys.append((PolylineKind.LANE_BOUNDARY, -1, left))
         polys.append((PolylineKind.LANE_BOUNDARY, -1, right))
         succ += [
@@ -130,17 +223,12 @@ def _map(m, path: Path):
 
 
 def load_forecasting(d: Path) -> Scene:
-    import pyarrow.parquet as pq
 
     files = sorted(d.glob("scenario_*.parquet"))
     maps = sorted(d.glob("log_map_archive_*.json"))
     if not files:
         raise SceneError(f"{d}: no scenario_*.parquet (not an Argoverse 2 scenario directory)")
-    _bounded(files[0])
-    try:
-        t = pq.read_table(files[0]).to_pydict()
-    except Exception as e:  # pyarrow raises many types for a bad file
-        raise SceneError(f"{files[0]}: unreadable parquet ({e})") from None
+    t = _table(files[0], "parquet")
     with reading(files[0], "Argoverse 2 scenario"):
         return _forecasting(t, files[0], maps)
 
@@ -193,15 +281,9 @@ def _quat_yaw(qw, qx, qy, qz) -> np.ndarray:
 
 
 def load_sensor(d: Path) -> Scene:
-    import pyarrow.feather as pf
 
-    for name in ("annotations.feather", "city_SE3_egovehicle.feather"):
-        _bounded(d / name)
-    try:
-        ann = pf.read_table(d / "annotations.feather").to_pydict()
-        pose = pf.read_table(d / "city_SE3_egovehicle.feather").to_pydict()
-    except Exception as e:
-        raise SceneError(f"{d}: unreadable feather files ({e})") from None
+    ann = _table(d / "annotations.feather", "feather")
+    pose = _table(d / "city_SE3_egovehicle.feather", "feather")
     need_ann = {
         "timestamp_ns",
         "track_uuid",

@@ -10,7 +10,6 @@ zero, so speeds come from positions. The sample ships no map: the scene's map is
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,8 @@ def _dtype(spec) -> np.dtype:
 
 
 MAX_CHUNK_BYTES = limits.MAX_REAL_FILE_BYTES // 4
+MAX_ZARRAY_BYTES = 2**20
+"""Size of a zarr array's .zarray header (a few hundred bytes in L5Kit)."""
 
 
 def read_array(path: Path) -> np.ndarray:
@@ -40,14 +41,14 @@ def read_array(path: Path) -> np.ndarray:
     than the chunks hold is refused, not read short."""
     import numcodecs
 
+    from core.fileio import read_input, read_input_json
+
+    meta = read_input_json(path / ".zarray", MAX_ZARRAY_BYTES, "a zarr v2 header", SceneError)
     try:
-        meta = json.loads((path / ".zarray").read_text())
         if meta.get("zarr_format") != 2:
             raise SceneError(f"{path}: expected a zarr v2 array")
         shape, chunks = meta["shape"], meta["chunks"]
         dtype = _dtype(meta["dtype"])
-    except (OSError, json.JSONDecodeError) as e:
-        raise SceneError(f"{path}: not a zarr v2 array ({e})") from None
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as e:
         raise SceneError(f"{path}/.zarray: malformed ({type(e).__name__}: {e})") from None
     if not (
@@ -76,12 +77,9 @@ def read_array(path: Path) -> np.ndarray:
     parts = []
     for k in range(-(-n // chunk)):
         f = path / str(k)
-        if not f.is_file():
+        if not (f.exists() or f.is_symlink()) or f.is_dir():
             raise SceneError(f"{f}: missing chunk" + (" (a directory)" if f.is_dir() else ""))
-        try:
-            raw = f.read_bytes()
-        except OSError as e:
-            raise SceneError(f"{f}: cannot read ({e.strerror})") from None
+        raw = read_input(f, MAX_CHUNK_BYTES + 64, "a zarr chunk", SceneError)
         if codec is not None:
             if len(raw) < 16 or int.from_bytes(raw[4:8], "little") != want:
                 raise SceneError(f"{f}: corrupt chunk (its header does not say {want} bytes)")

@@ -30,9 +30,22 @@ except ImportError:  # pragma: no cover
     from numpy.core import multiarray as _multiarray
 
 
+class _Subtype:
+    """What `numpy.ndarray` unpickles to: a name `_reconstruct` accepts as the array type,
+    never a callable (called directly, `ndarray(shape)` would allocate before any check)."""
+
+    def __repr__(self) -> str:
+        return "numpy.ndarray"
+
+
+_NDARRAY = _Subtype()
+
+
 def _reconstruct(subtype, shape, dtype):
     """numpy's array reconstructor, refusing a shape that would allocate beyond the limit."""
-    if subtype is not np.ndarray:
+    if subtype is _NDARRAY:
+        subtype = np.ndarray
+    else:
         raise pickle.UnpicklingError(f"refusing to reconstruct {subtype!r}")
     dims = (shape,) if isinstance(shape, int) else tuple(shape)
     if not all(isinstance(d, int) and d >= 0 for d in dims):
@@ -63,12 +76,47 @@ def _latin1(obj, encoding="utf-8", errors="strict"):
     return obj.encode("latin-1", errors="strict")
 
 
+def _of_scalars(typ):
+    """`typ` (int, float, complex, str) called on scalars only: `str` of a shared list
+    would expand it like a billion laughs, `int` of a long string would take quadratic
+    time."""
+
+    def make(*args):
+        if len(args) > 2 or not all(
+            isinstance(a, (int, float, complex, bool))
+            or (isinstance(a, (str, bytes)) and len(a) <= 4096)
+            for a in args
+        ):
+            raise pickle.UnpicklingError(f"refusing {typ.__name__}() of a non-scalar")
+        return typ(*args)
+
+    return make
+
+
+def _of_containers(typ):
+    """`typ` (list, tuple, set, ...) called on at most one container of at most the element
+    limit (what a pickle may hold), never on a string (set(str) of a huge string)."""
+
+    def make(*args):
+        if len(args) > 1 or (args and not isinstance(args[0], (list, tuple, set, frozenset, dict))):
+            raise pickle.UnpicklingError(f"refusing {typ.__name__}() of {type(args[0]).__name__}")
+        return typ(*args)
+
+    return make
+
+
 _FACTORIES = (list, dict, set, tuple, int, float, str)
+_CALLS = {t: (_of_containers if t in (list, dict, set, tuple, frozenset) else _of_scalars)(t)
+          for t in (*_FACTORIES, frozenset, complex)}  # fmt: skip
+_TYPE_OF = {w: t for t, w in _CALLS.items()}
 
 
 def _defaultdict(factory=None, *args):
+    factory = _TYPE_OF.get(factory, factory)
     if factory is not None and factory not in _FACTORIES:
         raise pickle.UnpicklingError(f"refusing a defaultdict whose factory is {factory!r}")
+    if len(args) > 1 or (args and not isinstance(args[0], (dict, list, tuple))):
+        raise pickle.UnpicklingError("refusing a defaultdict of anything but its items")
     return collections.defaultdict(factory, *args)
 
 
@@ -79,18 +127,18 @@ _ALLOWED = {
     ("numpy._core.multiarray", "scalar"): _multiarray.scalar,
     ("numpy.core.numeric", "_frombuffer"): _frombuffer,
     ("numpy._core.numeric", "_frombuffer"): _frombuffer,
-    ("numpy", "ndarray"): np.ndarray,
+    ("numpy", "ndarray"): _NDARRAY,
     ("numpy", "dtype"): np.dtype,
-    ("builtins", "set"): set,
-    ("builtins", "frozenset"): frozenset,
-    ("builtins", "complex"): complex,
-    ("builtins", "list"): list,
-    ("builtins", "dict"): dict,
-    ("builtins", "tuple"): tuple,
-    ("builtins", "int"): int,
-    ("builtins", "float"): float,
-    ("builtins", "str"): str,
-    ("collections", "OrderedDict"): collections.OrderedDict,
+    ("builtins", "set"): _CALLS[set],
+    ("builtins", "frozenset"): _CALLS[frozenset],
+    ("builtins", "complex"): _CALLS[complex],
+    ("builtins", "list"): _CALLS[list],
+    ("builtins", "dict"): _CALLS[dict],
+    ("builtins", "tuple"): _CALLS[tuple],
+    ("builtins", "int"): _CALLS[int],
+    ("builtins", "float"): _CALLS[float],
+    ("builtins", "str"): _CALLS[str],
+    ("collections", "OrderedDict"): _of_containers(collections.OrderedDict),
     ("collections", "defaultdict"): _defaultdict,
     ("_codecs", "encode"): _latin1,
 }
@@ -137,41 +185,116 @@ def count_elements(obj: object, limit: int) -> int:
     Each distinct object is visited once; the count saturates at `limit + 1`, which is also
     the answer for a reference cycle."""
     memo: dict[int, int] = {}
-    busy: set[int] = set()
+    busy: dict[int, list] = {}  # objects being counted, with their child containers
     stack: list[tuple[object, bool]] = [(obj, False)]
     while stack:
         x, done = stack.pop()
         i = id(x)
         if done:
-            total = _own(x) + sum(memo[id(c)] for c in _children(x))
-            memo[i] = min(total, limit + 1)
-            busy.discard(i)
+            total = _own(x) + sum(memo[id(c)] for c in busy.pop(i))
+            if total > limit:
+                return limit + 1  # the whole is at least this part
+            memo[i] = total
             continue
         if i in memo:
             continue
         if i in busy:
             return limit + 1  # a cycle: it expands without end
-        busy.add(i)
+        if _own(x) > limit:
+            return limit + 1  # one array or container already past it: no need to walk it
+        kids = _children(x)
+        busy[i] = kids
         stack.append((x, True))
-        stack.extend((c, False) for c in _children(x) if id(c) not in memo)
+        stack.extend((c, False) for c in kids if id(c) not in memo)
     return memo[id(obj)]
+
+
+_BUILD_FROM_MARK = {"TUPLE", "LIST", "DICT", "FROZENSET"}
+_ADD_FROM_MARK = {"APPENDS", "SETITEMS", "ADDITEMS"}
+_EMPTY = {"EMPTY_TUPLE", "EMPTY_LIST", "EMPTY_DICT", "EMPTY_SET"}
+
+
+def nesting_depth(data: bytes, limit: int) -> int:
+    """How deeply the containers a pickle builds nest, found from its opcodes before
+    anything is built (`limit + 1` as soon as it is passed). Hashing a tuple nested 10^6
+    deep, as a dict key or a set item, recurses in C and crashes the process; this is
+    checked first. Tuples and frozensets (the containers that are hashed) get their exact
+    depth; a list or dict that grows after it was put in another container may be counted
+    shallower there, which no hash can reach (they are unhashable)."""
+    import pickletools
+
+    stack: list[int] = []
+    marks: list[int] = []
+    memo: dict = {}
+    deepest = 0
+    for op, arg, _ in pickletools.genops(data):
+        name = op.name
+        if name == "MARK":
+            marks.append(len(stack))
+            continue
+        if name in _BUILD_FROM_MARK or name in _ADD_FROM_MARK:
+            m = marks.pop()
+            d = 1 + max(stack[m:], default=0)
+            del stack[m:]
+            if name in _BUILD_FROM_MARK:
+                stack.append(d)
+            else:
+                stack[-1] = max(stack[-1], d)
+        elif name in ("TUPLE1", "TUPLE2", "TUPLE3"):
+            k = int(name[-1])
+            d = 1 + max(stack[-k:])
+            del stack[-k:]
+            stack.append(d)
+        elif name in _EMPTY:
+            stack.append(1)
+        elif name in ("APPEND", "SETITEM"):
+            k = 1 if name == "APPEND" else 2
+            d = 1 + max(stack[-k:])
+            del stack[-k:]
+            stack[-1] = max(stack[-1], d)
+        elif name in ("PUT", "BINPUT", "LONG_BINPUT"):
+            memo[arg] = stack[-1]
+        elif name == "MEMOIZE":
+            memo[len(memo)] = stack[-1]
+        elif name in ("GET", "BINGET", "LONG_BINGET"):
+            stack.append(memo.get(arg, 0))
+        elif name in ("REDUCE", "NEWOBJ", "BUILD"):
+            d = stack.pop()  # the arguments (or state) are what the result nests
+            stack[-1] = max(stack[-1], d)
+        elif name == "POP_MARK":
+            del stack[marks.pop() :]
+        elif name == "STOP":
+            break
+        else:  # every other opcode: its stack effect, scalars pushed at depth 0
+            before = op.stack_before
+            if pickletools.markobject in before:
+                del stack[marks.pop() :]
+            else:
+                n = len(before)
+                if n:
+                    del stack[-n:]
+            stack.extend([0] * len(op.stack_after))
+        if stack and stack[-1] > deepest:
+            deepest = stack[-1]
+            if deepest > limit:
+                return limit + 1
+    return deepest
 
 
 def load_pickle(path) -> object:
     """Unpickle `path` allowing numpy arrays and builtin containers only (SceneError otherwise)."""
+    from core.fileio import read_input
+
+    data = read_input(path, limits.MAX_PICKLE_BYTES, "a pickle", SceneError)
     try:
-        with open(path, "rb") as f:
-            size = f.seek(0, io.SEEK_END)
-            if size > limits.MAX_PICKLE_BYTES:
-                raise SceneError(
-                    f"{path}: {size} bytes, more than the limit of {limits.MAX_PICKLE_BYTES}"
-                )
-            f.seek(0)
-            data = f.read()
-    except IsADirectoryError:
-        raise SceneError(f"{path}: is a directory, not a pickle") from None
-    except OSError as e:
-        raise SceneError(f"{path}: cannot read ({e.strerror})") from None
+        depth = nesting_depth(data, limits.MAX_PICKLE_DEPTH)
+    except Exception as e:  # opcodes pickletools cannot follow: not a pickle spn-viz reads
+        raise SceneError(f"{path}: corrupt pickle ({type(e).__name__}: {e})") from None
+    if depth > limits.MAX_PICKLE_DEPTH:
+        raise SceneError(
+            f"{path}: containers nested more than {limits.MAX_PICKLE_DEPTH} deep (a "
+            "ScenarioNet scenario nests a few levels)"
+        )
     try:
         obj = RestrictedUnpickler(io.BytesIO(data)).load()
     except pickle.UnpicklingError as e:

@@ -1,0 +1,227 @@
+"""The eval JSON's schema, checked at the edge: every field a reader uses, its type and its
+range, before any work is done with the file. A file that breaks it is a `SpnVizError`
+naming the file and the field (one line), so nothing downstream meets a missing key, a
+string where a number goes, a NaN rate or markup where a name goes.
+
+Names are held to their grammars (a policy is a policy a planner accepts, a metric one of
+`EVENT_METRICS`, a scene id `limits.ID_PATTERN`, a family a lower-case word); free text
+(URIs, file names, error lines) is bounded in length and escaped by every front end.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+
+from core import limits
+from core.errors import SpnVizError
+from core.metrics import EVENT_METRICS
+
+MAX_TEXT = 4_096
+"""Characters of a free-text field (a URI, a file, an error line)."""
+MAX_POLICIES = 1_000
+MAX_FAMILIES = 1_000
+MAX_EVENTS_PER_SCENE = 100_000
+MAX_NUMBER = 1e15
+"""|x| of any number in the file (miles, rates, frames: far above any real value)."""
+
+_ID = re.compile(limits.ID_PATTERN)
+_FAMILY = re.compile(r"[a-z0-9][a-z0-9_]{0,63}")
+_LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+MODES = ("open_loop", "closed_loop", "closed_loop_reactive")
+
+
+class Check:
+    """Reads one file's JSON, naming the file and the field path in each refusal."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def fail(self, where: str, why: str):
+        raise SpnVizError(f"{self.name}: {where}: {why}")
+
+    def obj(self, x, where: str, max_len: int = 10**6) -> dict:
+        if not isinstance(x, dict):
+            self.fail(where, f"must be an object, not {_kind(x)}")
+        if len(x) > max_len:
+            self.fail(where, f"{len(x)} entries, more than {max_len}")
+        return x
+
+    def items(self, x, where: str, max_len: int) -> list:
+        if not isinstance(x, list):
+            self.fail(where, f"must be a list, not {_kind(x)}")
+        if len(x) > max_len:
+            self.fail(where, f"{len(x)} items, more than {max_len}")
+        return x
+
+    def key(self, d: dict, k: str, where: str):
+        if k not in d:
+            self.fail(f"{where}.{k}" if where else k, "missing")
+        return d[k]
+
+    def number(self, x, where: str, lo: float = -MAX_NUMBER, hi: float = MAX_NUMBER) -> float:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            self.fail(where, f"must be a number, not {_kind(x)}")
+        if isinstance(x, int) and not -MAX_NUMBER <= x <= MAX_NUMBER:
+            self.fail(where, f"must be a number in [{lo:g}, {hi:g}]")
+        if not (math.isfinite(x) and lo <= x <= hi):
+            self.fail(where, f"must be a finite number in [{lo:g}, {hi:g}], got {x!r}")
+        return float(x)
+
+    def maybe_number(self, x, where: str, lo=-MAX_NUMBER, hi=MAX_NUMBER) -> float | None:
+        return None if x is None else self.number(x, where, lo, hi)
+
+    def integer(self, x, where: str, lo: int = -(10**15), hi: int = 10**15) -> int:
+        if isinstance(x, bool) or not isinstance(x, int):
+            self.fail(where, f"must be an integer, not {_kind(x)}")
+        if not lo <= x <= hi:
+            self.fail(where, f"must be an integer in [{lo}, {hi}]")
+        return x
+
+    def text(self, x, where: str, pattern: re.Pattern | None = None, what: str = "") -> str:
+        if not isinstance(x, str):
+            self.fail(where, f"must be a string, not {_kind(x)}")
+        if len(x) > MAX_TEXT:
+            self.fail(where, f"a string of {len(x)} characters, more than {MAX_TEXT}")
+        if pattern is not None and not pattern.fullmatch(x):
+            self.fail(where, f"{_short(x)} is not {what}")
+        if pattern is None and any(ord(c) < 32 and c not in "\t" for c in x):
+            self.fail(where, "holds control characters")
+        return x
+
+    def policy(self, x, where: str) -> str:
+        """A policy name of an eval: `log`, a planner policy, or `LABEL/POLICY`."""
+        from core.policy import PolicyError, parse_policy
+
+        name = self.text(x, where)
+        if name == "log":
+            return name
+        label, sep, pol = name.rpartition("/")
+        if sep and not _LABEL.fullmatch(label):
+            self.fail(where, f"{_short(name)}: {_short(label)} is not a checkpoint label")
+        try:
+            parse_policy(pol, limits.MAX_MODEL_OUTPUTS)
+        except PolicyError as e:
+            self.fail(where, str(e))
+        return name
+
+
+def _kind(x) -> str:
+    return {dict: "an object", list: "a list", str: "a string", bool: "a boolean"}.get(
+        type(x), "null" if x is None else type(x).__name__
+    )
+
+
+def _short(s: str, n: int = 60) -> str:
+    return repr(s if len(s) <= n else s[:n] + "…")
+
+
+def _rate(c: Check, r, where: str) -> None:
+    c.obj(r, where)
+    c.integer(c.key(r, "count", where), f"{where}.count", 0, 10**12)
+    c.number(c.key(r, "per_1k_miles", where), f"{where}.per_1k_miles", 0)
+    ci = c.items(c.key(r, "ci95", where), f"{where}.ci95", 2)
+    if len(ci) != 2:
+        c.fail(f"{where}.ci95", "must be two numbers")
+    lo, hi = (c.number(v, f"{where}.ci95[{i}]", 0) for i, v in enumerate(ci))
+    if lo > hi:
+        c.fail(f"{where}.ci95", "its low end is above its high end")
+
+
+def _totals(c: Check, e, where: str) -> None:
+    c.obj(e, where)
+    c.number(c.key(e, "miles", where), f"{where}.miles", 0)
+    if "runs" in e:
+        c.integer(e["runs"], f"{where}.runs", 0, limits.MAX_EVAL_SCENES)
+    for m in EVENT_METRICS:
+        _rate(c, c.key(e, m, where), f"{where}.{m}")
+    for k in ("sdv_min_ade_3s", "agent_min_ade_3s", "progress"):
+        c.maybe_number(e.get(k), f"{where}.{k}")
+
+
+def _event(c: Check, ev, where: str) -> None:
+    c.obj(ev, where)
+    metric = c.text(c.key(ev, "metric", where), f"{where}.metric")
+    if metric not in EVENT_METRICS:
+        c.fail(f"{where}.metric", f"{_short(metric)} is not one of {', '.join(EVENT_METRICS)}")
+    start = c.integer(c.key(ev, "start", where), f"{where}.start", 0, limits.MAX_FRAMES)
+    end = c.integer(c.key(ev, "end", where), f"{where}.end", 0, limits.MAX_FRAMES)
+    if end < start:
+        c.fail(f"{where}.end", f"{end} is before its start {start}")
+    c.integer(c.key(ev, "agent", where), f"{where}.agent", -1, 2**63 - 1)
+    c.number(c.key(ev, "value", where), f"{where}.value")
+    if ev.get("severity") not in (None, "error", "warning", "info"):
+        c.fail(f"{where}.severity", "must be one of error, warning, info")
+    pose = ev.get("sdv_pose")
+    if pose is not None:
+        c.items(pose, f"{where}.sdv_pose", 3)
+        if len(pose) != 3:
+            c.fail(f"{where}.sdv_pose", "must be [x, y, yaw]")
+        for i, v in enumerate(pose):
+            c.number(v, f"{where}.sdv_pose[{i}]", -limits.MAX_COORD_M, limits.MAX_COORD_M)
+
+
+def _scene(c: Check, sc, where: str) -> None:
+    c.obj(sc, where)
+    c.text(c.key(sc, "uri", where), f"{where}.uri")
+    c.text(c.key(sc, "scene", where), f"{where}.scene", _ID, "a scene id")
+    c.text(c.key(sc, "family", where), f"{where}.family", _FAMILY, "a scene family")
+    mode = c.text(c.key(sc, "mode", where), f"{where}.mode")
+    if mode not in MODES:
+        c.fail(f"{where}.mode", f"{_short(mode)} is not one of {', '.join(MODES)}")
+    c.number(c.key(sc, "miles", where), f"{where}.miles", 0)
+    c.maybe_number(sc.get("progress"), f"{where}.progress")
+    evs = c.items(c.key(sc, "events", where), f"{where}.events", MAX_EVENTS_PER_SCENE)
+    for i, ev in enumerate(evs):
+        _event(c, ev, f"{where}.events[{i}]")
+
+
+def check_eval(report, name: str) -> dict:
+    """`report` (an eval JSON's content) if it keeps the schema `core.evaluation.aggregate`
+    and `spn-viz eval` write; else `SpnVizError` naming `name` and the field."""
+    c = Check(name)
+    c.obj(report, "the file")
+    c.number(report.get("miles", 0.0), "miles", 0)
+    pols = c.obj(c.key(report, "policies", ""), "policies", MAX_POLICIES)
+    for pname, e in pols.items():
+        where = f"policies[{_short(pname)}]"
+        c.policy(pname, f"policies key {_short(pname)}")
+        _totals(c, e, where)
+        fams = c.obj(e.get("families", {}), f"{where}.families", MAX_FAMILIES)
+        for f, t in fams.items():
+            c.text(f, f"{where}.families key", _FAMILY, "a scene family")
+            _totals(c, t, f"{where}.families[{f!r}]")
+        scenes = c.items(e.get("scenes", []), f"{where}.scenes", limits.MAX_EVAL_SCENES)
+        for i, sc in enumerate(scenes):
+            _scene(c, sc, f"{where}.scenes[{i}]")
+    for i, f in enumerate(c.items(report.get("failed", []), "failed", limits.MAX_EVAL_SCENES)):
+        c.obj(f, f"failed[{i}]")
+        for k in ("uri", "policy", "mode", "error"):
+            c.text(c.key(f, k, f"failed[{i}]"), f"failed[{i}].{k}")
+    for k in ("scenes", "mode"):
+        if report.get(k) is not None:
+            c.text(report[k], k)
+    if report.get("checkpoint") is not None:
+        c.text(report["checkpoint"], "checkpoint")
+    cks = c.obj(report.get("checkpoints") or {}, "checkpoints", MAX_POLICIES)
+    for label, path in cks.items():
+        c.text(label, "checkpoints key", _LABEL, "a checkpoint label")
+        c.text(path, f"checkpoints[{label!r}]")
+    b = report.get("baseline")
+    if b is not None:
+        c.obj(b, "baseline")
+        c.text(c.key(b, "file", "baseline"), "baseline.file")
+        c.text(c.key(b, "fail_on", "baseline"), "baseline.fail_on")
+        rows = c.items(c.key(b, "rows", "baseline"), "baseline.rows", MAX_POLICIES * 8)
+        for i, r in enumerate(rows):
+            w = f"baseline.rows[{i}]"
+            c.obj(r, w)
+            c.policy(c.key(r, "policy", w), f"{w}.policy")
+            metric = c.text(c.key(r, "metric", w), f"{w}.metric")
+            if metric not in EVENT_METRICS:
+                c.fail(f"{w}.metric", f"{_short(metric)} is not one of {', '.join(EVENT_METRICS)}")
+            for k in ("rate", "baseline", "ratio", "limit"):
+                c.number(c.key(r, k, w), f"{w}.{k}", 0)
+            if not isinstance(c.key(r, "failed", w), bool):
+                c.fail(f"{w}.failed", "must be true or false")
+    return report
