@@ -30,7 +30,9 @@ os.umask(_UMASK)
 
 STALE_TMP_S = 3600.0
 """A temporary file of ours older than this (seconds) is a leftover of a killed write."""
-_TMP = re.compile(r"^\..+\.[A-Za-z0-9_]{8}\.tmp$")
+TMP_MARK = "spn-viz-"
+"""What names our temporary files: `.NAME.spn-viz-XXXXXXXX.tmp`."""
+_TMP = re.compile(r"^\..+\.spn-viz-[A-Za-z0-9_]{8}\.tmp$")
 
 
 class OutputError(SpnVizError):
@@ -124,7 +126,9 @@ def parse_json(data: bytes | str, name: str, what: str = "JSON", error=SpnVizErr
 
 
 def sweep_stale(folder: Path, older_than_s: float = STALE_TMP_S) -> list[Path]:
-    """Remove `.NAME.XXXXXXXX.tmp` files in `folder` older than `older_than_s`; return them."""
+    """Remove the temporary files this program left in `folder` (named
+    `.NAME.spn-viz-XXXXXXXX.tmp`, owned by this user, plain files, older than
+    `older_than_s`); return them. Nothing else is touched, whatever its name."""
     gone = []
     now = time.time()
     try:
@@ -135,7 +139,12 @@ def sweep_stale(folder: Path, older_than_s: float = STALE_TMP_S) -> list[Path]:
         if not _TMP.match(e.name):
             continue
         try:
-            if e.is_file(follow_symlinks=False) and now - e.stat().st_mtime > older_than_s:
+            st = e.stat(follow_symlinks=False)
+            if (
+                stat.S_ISREG(st.st_mode)
+                and st.st_uid == os.getuid()
+                and now - st.st_mtime > older_than_s
+            ):
                 os.unlink(e.path)
                 gone.append(Path(e.path))
         except OSError:
@@ -170,6 +179,14 @@ def check_writable(path: str | os.PathLike, probe: bool = True) -> Path:
     path = Path(path)
     if path.is_dir():
         raise OutputError(f"{path}: is a directory; give a file name")
+    try:
+        st = os.stat(path)
+    except OSError:
+        st = None  # a new path (or a dangling link, replaced by the file)
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise OutputError(
+            f"{path}: is {_kind(st.st_mode)}; spn-viz writes regular files or new paths only"
+        )
     folder = _existing_ancestor(path)
     if probe:
         _probe(folder, path)
@@ -189,7 +206,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         sweep_stale(path.parent)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{path.name}.{TMP_MARK}", suffix=".tmp", dir=path.parent
+        )
     except OSError as e:
         raise OutputError(f"{path}: cannot write ({_why(e)})") from None
     os.close(fd)

@@ -74,6 +74,11 @@ MAX_PARAMETERS = 200_000_000
 # --- commands -------------------------------------------------------------------------------
 MAX_EVAL_SCENES = 1_000_000
 """Scenes in one `spn-viz eval`."""
+MAX_TRAIN_SCENES = 20_000
+"""Scenes in one `spn-viz train --scenes` / `--dagger-scenes` or a study's ranges (samples
+are built in memory: about 1 MB a scene)."""
+MAX_GENERATE_SCENES = 100_000
+"""Scene logs one `spn-viz scenes generate` writes (about 100 KB each)."""
 MAX_JOBS = 64
 """Worker processes of one `spn-viz eval --jobs`."""
 

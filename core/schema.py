@@ -128,7 +128,7 @@ def _rate(c: Check, r, where: str) -> None:
         c.fail(f"{where}.ci95", "its low end is above its high end")
 
 
-def _totals(c: Check, e, where: str) -> None:
+def check_totals(c: Check, e, where: str) -> None:
     c.obj(e, where)
     c.number(c.key(e, "miles", where), f"{where}.miles", 0)
     if "runs" in e:
@@ -186,11 +186,11 @@ def check_eval(report, name: str) -> dict:
     for pname, e in pols.items():
         where = f"policies[{_short(pname)}]"
         c.policy(pname, f"policies key {_short(pname)}")
-        _totals(c, e, where)
+        check_totals(c, e, where)
         fams = c.obj(e.get("families", {}), f"{where}.families", MAX_FAMILIES)
         for f, t in fams.items():
             c.text(f, f"{where}.families key", _FAMILY, "a scene family")
-            _totals(c, t, f"{where}.families[{f!r}]")
+            check_totals(c, t, f"{where}.families[{f!r}]")
         scenes = c.items(e.get("scenes", []), f"{where}.scenes", limits.MAX_EVAL_SCENES)
         for i, sc in enumerate(scenes):
             _scene(c, sc, f"{where}.scenes[{i}]")

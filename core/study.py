@@ -12,7 +12,6 @@ trained once) and a study can span more than one sitting.
 from __future__ import annotations
 
 import json
-import math
 import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -140,13 +139,40 @@ def _trained_epochs(checkpoint: Path, cfg) -> int:
     return int(meta.get("epoch", 0))
 
 
-def _read_result(path: Path, key: dict) -> dict | None:
-    """A result written for exactly this run and recipe, else None (recomputed)."""
-    try:
-        res = json.loads(path.read_text())
-    except (OSError, ValueError):
+OPEN_LOOP_KEYS = (
+    "sdv_min_ade_3s",
+    "sdv_top_ade_3s",
+    "sdv_cv_ade_3s",
+    "agent_min_ade_3s",
+    "agent_cv_ade_3s",
+    "plan_p_max",
+)
+
+
+def _read_result(path: Path, key: dict, entries: tuple[str, ...] = (), open_loop=False):
+    """A result written for exactly this run and recipe, else None (recomputed). One whose
+    figures are broken (edited by hand, tampered) is a `SpnVizError` naming the file and
+    the field: it is never used, and never silently replaced. `entries`: the closed-loop
+    totals it must hold; `open_loop`: it must hold the open-loop figures."""
+    from core import limits
+    from core.fileio import read_input_json
+    from core.schema import Check, check_totals
+
+    if not (path.exists() or path.is_symlink()):
         return None
-    return res if isinstance(res, dict) and res.get("key") == key else None
+    res = read_input_json(path, limits.MAX_JSON_BYTES, "a study result")
+    if not isinstance(res, dict) or not isinstance(res.get("key"), dict):
+        raise SpnVizError(
+            f"{path}: not a study result of spn-viz (never overwritten); give another --out"
+        )
+    if res["key"] != key:
+        return None  # another recipe's or run's: recomputed
+    c = Check(f"{path} (delete it to recompute)")
+    for e in entries:
+        check_totals(c, c.key(res, e, ""), e)
+    for k in OPEN_LOOP_KEYS if open_loop else ():
+        c.number(c.key(res, k, ""), k)
+    return res
 
 
 def _write_json(path: Path, obj: dict) -> None:
@@ -209,10 +235,10 @@ def run_study(
     variants = STUDIES[name]
     recipe_json = json.loads(json.dumps(asdict(recipe)))
     log_key = {"log": True, "eval_scenes": recipe_json["eval_scenes"]}
-    log_res = _read_result(out / "log.json", log_key)
+    log_res = _read_result(out / "log.json", log_key, ("log",))
     if log_res is None:
         _write_json(out / "log.json", {"key": log_key, **_closed_loop(None, ["log"], recipe, jobs)})
-        log_res = _read_result(out / "log.json", log_key)
+        log_res = _read_result(out / "log.json", log_key, ("log",))
     for v in variants:  # a folder of another recipe is refused before anything runs
         for seed in range(seeds):
             _trained_epochs(
@@ -242,13 +268,13 @@ def run_study(
                 "train": json.loads(json.dumps(asdict(cfg))),
                 "recipe": recipe_json,
             }
-            opened = _read_result(run / "open_loop.json", key)
+            opened = _read_result(run / "open_loop.json", key, open_loop=True)
             if opened is None:
                 if open_samples is None:
                     open_samples = build_samples(range(*recipe.open_loop_scenes), cfg, None)
                 opened = {"key": key, **_open_loop(ck, open_samples)}
                 _write_json(run / "open_loop.json", opened)
-            closed = _read_result(run / "closed_loop.json", key)
+            closed = _read_result(run / "closed_loop.json", key, tuple(recipe.policies))
             if closed is None:
                 log(f"{v.key} seed {seed}: closed loop on {len(range(*recipe.eval_scenes))} scenes")
                 closed = {"key": key, **_closed_loop(str(ck), recipe.policies, recipe, jobs)}
@@ -302,14 +328,7 @@ def summarise(name, recipe, variants, rows, log_entry, seeds) -> dict:
             prog = [p["progress"] for p in per if p.get("progress") is not None]
             e["progress"] = float(np.mean(prog)) if prog else None
             entry["closed_loop"][pol] = e
-        for k in (
-            "sdv_min_ade_3s",
-            "sdv_top_ade_3s",
-            "sdv_cv_ade_3s",
-            "agent_min_ade_3s",
-            "agent_cv_ade_3s",
-            "plan_p_max",
-        ):
+        for k in OPEN_LOOP_KEYS:
             vals = [r["open_loop"][k] for r in mine]
             entry["open_loop"][k] = {
                 "mean": float(np.mean(vals)),
@@ -332,17 +351,11 @@ def rate_p_value(c1: int, m1: float, c2: int, m2: float) -> float:
     """Two-sided p-value that two Poisson rates, c1 events in m1 miles and c2 in m2, are
     equal: the exact conditional test (given c1 + c2 events, c1 is binomial with p =
     m1 / (m1 + m2)); 1.0 without events."""
+    from scipy.stats import binomtest
+
     n = c1 + c2
     if n == 0 or m1 <= 0 or m2 <= 0:
         return 1.0
-    p = m1 / (m1 + m2)
-
-    def logpmf(k: int) -> float:
-        return (
-            math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
-            + k * math.log(p) + (n - k) * math.log1p(-p)
-        )  # fmt: skip
-
-    obs = logpmf(c1)
-    total = sum(math.exp(lp) for lp in map(logpmf, range(n + 1)) if lp <= obs + 1e-9)
-    return min(1.0, total)
+    # scipy's exact test sums the outcomes no more likely than the one seen, as the
+    # definition does, without a term per outcome (any count takes constant time)
+    return float(min(1.0, binomtest(int(c1), int(n), m1 / (m1 + m2)).pvalue))

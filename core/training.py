@@ -19,6 +19,7 @@ from core.checkpoint import (
     save_checkpoint,
     write_side_json,
 )
+from core.errors import SpnVizError
 from core.features import (
     FeatureConfig,
     Features,
@@ -420,10 +421,99 @@ def dagger_samples(
     return out
 
 
+MAX_STATES_BYTES = 2 * 2**30
+"""Size of a DAgger states file, and what its arrays may decode to (a round on 500 scenes
+writes about 1 MB)."""
+_STATES = {"seed": "i", "frame": "i", "sdv": "f", "speeds": "f"}
+
+
+RUN_FILES = ("last.safetensors", "last.json", "dagger_states.npz")
+"""What a training run writes in its folder."""
+
+
+def check_run_folder(out: str | os.PathLike) -> Path:
+    """`out` as a training run's folder: new, or holding under `RUN_FILES`' names only what
+    a training run wrote there (an spn-viz checkpoint, its record, DAgger states); someone
+    else's `last.json` is a `SpnVizError`, never overwritten."""
+    from core.checkpoint import read_metadata
+
+    out = Path(out)
+    here = {n: (out / n).exists() or (out / n).is_symlink() for n in RUN_FILES}
+    why = ""
+    if here["last.safetensors"]:
+        try:
+            read_metadata(out / "last.safetensors")
+        except SpnVizError as e:
+            why = f"its last.safetensors is not a training run's ({e})"
+    elif here["last.json"]:
+        why = "it holds a last.json without the last.safetensors a training run writes with it"
+    if not why and here["dagger_states.npz"]:
+        try:
+            read_states(out / "dagger_states.npz")
+        except SpnVizError as e:
+            why = f"its dagger_states.npz is not a training run's ({e})"
+    if why:
+        raise SpnVizError(f"{out}: not a training run's folder: {why}; give another --out")
+    return out
+
+
 def read_states(path: str | os.PathLike) -> dict:
-    """A DAgger states file written by `rollout_states` (no pickles)."""
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in ("seed", "frame", "sdv", "speeds")}
+    """A DAgger states file written by `rollout_states` (no pickles), read by the one way
+    to open a user's file; each array's header is checked (kind, shape, declared size)
+    before the array is read, and the arrays must describe the same states."""
+    import zipfile
+
+    from core.fileio import open_input
+
+    fmt = np.lib.format
+    out = {}
+    with open_input(path, MAX_STATES_BYTES, "a DAgger states file", SpnVizError) as f:
+        try:
+            with zipfile.ZipFile(f) as zf:
+                infos = {i.filename: i for i in zf.infolist()}
+                missing = [k for k in _STATES if f"{k}.npy" not in infos]
+                if missing:
+                    raise SpnVizError(f"{path}: not a DAgger states file (no {', '.join(missing)})")
+                if sum(infos[f"{k}.npy"].file_size for k in _STATES) > MAX_STATES_BYTES:
+                    raise SpnVizError(f"{path}: its arrays decode to more than {MAX_STATES_BYTES}")
+                for k, kind in _STATES.items():
+                    with zf.open(f"{k}.npy") as m:
+                        version = fmt.read_magic(m)
+                        read = (
+                            fmt.read_array_header_1_0
+                            if version == (1, 0)
+                            else fmt.read_array_header_2_0
+                        )
+                        shape, _, dtype = read(m)
+                    if dtype.kind != kind or dtype.hasobject:
+                        raise SpnVizError(
+                            f"{path}: {k} is {dtype}, not {'integer' if kind == 'i' else 'float'}"
+                        )
+                    if (
+                        int(np.prod(shape, dtype=object)) * dtype.itemsize
+                        > infos[f"{k}.npy"].file_size
+                    ):
+                        raise SpnVizError(f"{path}: {k}'s shape {shape} is larger than its data")
+                    with zf.open(f"{k}.npy") as m:
+                        out[k] = fmt.read_array(m, allow_pickle=False)
+        except SpnVizError:
+            raise
+        except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+            raise SpnVizError(f"{path}: not a readable DAgger states file ({e})") from None
+    n = len(out["seed"])
+    if (
+        out["frame"].shape != (n,)
+        or out["sdv"].shape != (n, 5)
+        or out["speeds"].ndim != 2
+        or len(out["speeds"]) != n
+    ):
+        raise SpnVizError(
+            f"{path}: arrays of {n} states do not agree (frame {out['frame'].shape}, sdv "
+            f"{out['sdv'].shape}, speeds {out['speeds'].shape})"
+        )
+    if not (np.isfinite(out["sdv"]).all() and np.isfinite(out["speeds"]).all()):
+        raise SpnVizError(f"{path}: NaN or inf in the states")
+    return out
 
 
 @torch.no_grad()
@@ -524,6 +614,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
         f"cuda:{rank % torch.cuda.device_count()}" if torch.cuda.is_available() else "cpu"
     )
     out = Path(out_dir)
+    check_run_folder(out)
     torch.manual_seed(cfg.seed)
     model = SafePathNet(get_config(cfg.config)).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -544,8 +635,10 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
         start_epoch, history = meta["epoch"], meta.get("history", [])
         side = last.with_suffix(".json")
         try:
-            lagging = json.loads(side.read_text()).get("epoch") != start_epoch
-        except (OSError, ValueError, AttributeError):
+            from core.fileio import read_input_json
+
+            lagging = read_input_json(side, 2**20, "a training record").get("epoch") != start_epoch
+        except (SpnVizError, AttributeError):
             lagging = True
         if lagging:  # a kill between the two renames: the weights' metadata is the truth
             write_side_json(last, meta)

@@ -9,6 +9,7 @@ import html
 import json
 import multiprocessing as mp
 import os
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -129,8 +130,8 @@ def index_html(index: dict) -> str:
             )
             continue
         evs = "<br>".join(
-            f"{html.escape(e['metric'].replace('_', ' '))} frames {e['start']}–{e['end']}"
-            + (f", agent {e['agent']}" if e["agent"] >= 0 else "")
+            f"{html.escape(e['metric'].replace('_', ' '))} frames {int(e['start'])}–{int(e['end'])}"
+            + (f", agent {int(e['agent'])}" if e["agent"] >= 0 else "")
             for e in r["events"]
         )
         prog = r["metrics"].get("progress")
@@ -138,7 +139,7 @@ def index_html(index: dict) -> str:
             f"<tr><td>{html.escape(r['scene_id'])}</td><td>{html.escape(r['policy'])}</td>"
             f"<td><a href='{html.escape(r['file'])}'>{html.escape(r['file'])}</a><br>"
             f"<code>rerun {html.escape(r['file'])}</code></td>"
-            f"<td>{r['frames'][0]}–{r['frames'][1]}</td>"
+            f"<td>{int(r['frames'][0])}–{int(r['frames'][1])}</td>"
             f"<td>{'' if prog is None else f'{prog:.2f}'}</td><td>{evs or '—'}</td></tr>"
         )
     failed = sum(1 for r in index["recordings"] if r.get("error"))
@@ -156,13 +157,75 @@ def index_html(index: dict) -> str:
 
 
 def write_index(entries: list[dict], out_dir: str | Path) -> tuple[Path, Path]:
-    """DIR/index.json and DIR/index.html, written atomically."""
+    """DIR/index.json and DIR/index.html, written atomically under a lock on the folder's
+    index: the recordings an earlier or concurrent `record` into the same folder listed are
+    kept (those whose file is still there and that this run did not redo), so two runs at
+    once both end up listed."""
+    import fcntl
+
     from core.fileio import atomic_path
 
     out_dir = Path(out_dir)
-    index = {"format": INDEX_FORMAT, "version": INDEX_VERSION, "recordings": entries}
-    with atomic_path(out_dir / "index.json") as tmp:
-        tmp.write_text(json.dumps(index, indent=1) + "\n")
-    with atomic_path(out_dir / "index.html") as tmp:
-        tmp.write_text(index_html(index), encoding="utf-8")
+    with open(out_dir / ".index.lock", "a+b") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        mine = {_key(e) for e in entries}
+        kept = [
+            e for e in _earlier(out_dir / "index.json")
+            if _key(e) not in mine and e.get("file") and (out_dir / e["file"]).is_file()
+        ]  # fmt: skip
+        index = {"format": INDEX_FORMAT, "version": INDEX_VERSION, "recordings": kept + entries}
+        with atomic_path(out_dir / "index.json") as tmp:
+            tmp.write_text(json.dumps(index, indent=1) + "\n")
+        with atomic_path(out_dir / "index.html") as tmp:
+            tmp.write_text(index_html(index), encoding="utf-8")
     return out_dir / "index.json", out_dir / "index.html"
+
+
+_RRD = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,200}\.rrd")
+
+
+def _key(e: dict) -> tuple:
+    return (e.get("file") or "", e.get("scene"), e.get("policy"), e.get("mode"))
+
+
+def _earlier(path: Path) -> list[dict]:
+    """The entries of an index this program wrote, checked as `index_html` reads them; a
+    missing file has none, and a file that is not such an index is refused (it is not
+    overwritten)."""
+    from core.errors import SpnVizError
+    from core.fileio import read_input_json
+    from core.schema import Check
+
+    if not (path.exists() or path.is_symlink()):
+        return []
+    idx = read_input_json(path, 256 * 2**20, "a recordings index")
+    if not isinstance(idx, dict) or idx.get("format") != INDEX_FORMAT:
+        raise SpnVizError(f"{path}: not an spn-viz recordings index; give another --out-dir")
+    if idx.get("version") != INDEX_VERSION:
+        return []  # an older layout of ours: written anew
+    c = Check(str(path))
+    out = []
+    for i, e in enumerate(c.items(c.key(idx, "recordings", ""), "recordings", 10**6)):
+        w = f"recordings[{i}]"
+        c.obj(e, w)
+        for k in ("scene", "policy", "mode"):
+            c.text(c.key(e, k, w), f"{w}.{k}")
+        if e.get("error") is not None:
+            c.text(e["error"], f"{w}.error")
+            continue  # a failed scene of an earlier run: not kept
+        c.text(c.key(e, "scene_id", w), f"{w}.scene_id")
+        c.text(c.key(e, "file", w), f"{w}.file", _RRD, "a recording in the folder")
+        fr = c.items(c.key(e, "frames", w), f"{w}.frames", 2)
+        if len(fr) != 2:
+            c.fail(f"{w}.frames", "must be [first, last]")
+        for j, v in enumerate(fr):
+            c.integer(v, f"{w}.frames[{j}]", 0, 10**7)
+        c.obj(c.key(e, "metrics", w), f"{w}.metrics")
+        c.maybe_number(e["metrics"].get("progress"), f"{w}.metrics.progress")
+        for j, ev in enumerate(c.items(c.key(e, "events", w), f"{w}.events", 10**5)):
+            c.obj(ev, f"{w}.events[{j}]")
+            c.text(c.key(ev, "metric", f"{w}.events[{j}]"), f"{w}.events[{j}].metric")
+            for k in ("start", "end", "agent"):
+                c.integer(c.key(ev, k, f"{w}.events[{j}]"), f"{w}.events[{j}].{k}", -1, 2**63 - 1)
+        out.append(e)
+    return out

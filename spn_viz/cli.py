@@ -83,9 +83,13 @@ def check_host(host: str) -> str:
 app.add_typer(scenes_app, name="scenes")
 
 
-def parse_seeds(spec: str) -> range:
-    """`A..B` -> range(A, B) (B excluded); a single `A` -> range(A, A + 1)."""
+def parse_seeds(spec: str, limit: int | None = None, what: str = "scenes") -> range:
+    """`A..B` -> range(A, B) (B excluded); a single `A` -> range(A, A + 1); more than
+    `limit` seeds is refused (default `limits.MAX_EVAL_SCENES`)."""
+    from core import limits
     from core.sources import parse_seed
+
+    limit = limits.MAX_EVAL_SCENES if limit is None else limit
 
     a, sep, b = spec.partition("..")
     try:
@@ -95,6 +99,8 @@ def parse_seeds(spec: str) -> range:
         raise SceneError(f"{spec}: seeds must read A..B (ASCII digits, B excluded) or A") from None
     if hi <= lo:
         raise SceneError(f"{spec}: need 0 <= A < B")
+    if hi - lo > limit:
+        raise SceneError(f"{spec}: {hi - lo} {what}, more than {limit}")
     return range(lo, hi)
 
 
@@ -148,12 +154,17 @@ def scenes_generate(
 
     if family is not None and family not in FAMILIES:
         raise SceneError(f"--family {family}: unknown family (known: {', '.join(FAMILIES)})")
-    todo = parse_seeds(seeds)
+    from core.limits import MAX_GENERATE_SCENES
+
+    try:
+        todo = parse_seeds(seeds, MAX_GENERATE_SCENES)
+    except SceneError as e:
+        raise SceneError(f"--seeds {e}") from None
     output_dir(out)
     for seed in tqdm(todo, desc="scenes", unit="scene"):
         scene = generate(seed, family)
         write_scene(scene, output_file(out, scene.id, ".mcap"))
-    print(f"wrote {len(parse_seeds(seeds))} scenes to {out}")
+    print(f"wrote {len(todo)} scenes to {out}")
 
 
 @scenes_app.command("families")
@@ -165,12 +176,18 @@ def scenes_families() -> None:
         print(f"{i}  {name:<25} {text}")
 
 
-def parse_synth_range(spec: str) -> tuple[int, int]:
-    """`synth:A..B` -> (A, B)."""
+def parse_synth_range(spec: str, limit: int | None = None) -> tuple[int, int]:
+    """`synth:A..B` -> (A, B); at most `limit` scenes (default: training's,
+    `limits.MAX_TRAIN_SCENES`)."""
+    from core.limits import MAX_TRAIN_SCENES
+
     scheme, _, rest = spec.partition(":")
     if scheme != "synth":
         raise SceneError(f"{spec}: training scenes must read synth:A..B")
-    r = parse_seeds(rest)
+    try:
+        r = parse_seeds(rest, MAX_TRAIN_SCENES if limit is None else limit)
+    except SceneError as e:
+        raise SceneError(f"{spec}: {str(e).partition(': ')[2]}") from None
     return r.start, r.stop
 
 
@@ -299,6 +316,9 @@ def train_cmd(
     if dagger_retime and dagger is None:
         raise SpnVizError("--dagger-retime labels DAgger states: it needs --dagger CHECKPOINT")
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
+    from core.training import check_run_folder
+
+    check_run_folder(out)
     output_dir(out)
     try:
         get_config(config)
@@ -510,7 +530,7 @@ def _scene_uris(spec: str) -> list[str]:
     from core.limits import MAX_EVAL_SCENES
 
     if spec.startswith("synth:") and ".." in spec:
-        lo, hi = parse_synth_range(spec)
+        lo, hi = parse_synth_range(spec, MAX_EVAL_SCENES)
         if hi - lo > MAX_EVAL_SCENES:
             raise SpnVizError(f"--scenes {spec}: {hi - lo} scenes, more than {MAX_EVAL_SCENES}")
         return [f"synth:{i}" for i in range(lo, hi)]
@@ -1018,7 +1038,9 @@ def serve_cmd(
     if scenes_dir is not None and not scenes_dir.is_dir():
         raise SpnVizError(f"--scenes-dir {scenes_dir}: not a directory")
     scenes = scenes_from(list(scene or []), scenes_dir)
-    loaded = [load_scene(uri) for uri in scenes.values()]  # every scene must load first
+    # the scenes named on the command line must load first; a folder's load when chosen
+    # (serving starts at once however many logs it holds; a bad one says so in the page)
+    loaded = [load_scene(uri) for uri in (scene or [next(iter(scenes.values()))])]
     if frame is not None and not 0 <= frame < loaded[0].num_frames:
         raise SpnVizError(
             f"--frame {frame}: {loaded[0].id} has frames 0..{loaded[0].num_frames - 1}"

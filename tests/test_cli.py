@@ -82,7 +82,7 @@ def test_families_lists_eight(capsys):
         (["scenes", "inspect", "synth:x"], "error: synth:x: the seed must be ASCII digits"),
         (
             ["scenes", "generate", "--seeds", "5..2", "--out", "/tmp/x"],
-            "error: 5..2: need 0 <= A < B",
+            "error: --seeds 5..2: need 0 <= A < B",
         ),
         (
             ["scenes", "generate", "--seeds", "1..2", "--family", "nope", "--out", "/tmp/x"],

@@ -236,16 +236,17 @@ def test_resuming_from_weights_without_optimizer_state_says_so(tmp_path):
 
 
 def test_stale_temporary_files_are_swept_on_the_next_write(tmp_path):
-    stale = tmp_path / ".s.mcap.ab12cd34.tmp"
-    fresh = tmp_path / ".s.mcap.ef56gh78.tmp"
+    stale = tmp_path / ".s.mcap.spn-viz-ab12cd34.tmp"
+    fresh = tmp_path / ".s.mcap.spn-viz-ef56gh78.tmp"
     other = tmp_path / ".notes.tmp"
-    for p in (stale, fresh, other):
+    theirs = tmp_path / ".budget.2023_Q4x.tmp"  # a user's file of the old pattern
+    for p in (stale, fresh, other, theirs):
         p.write_bytes(b"half a file")
     old = time.time() - STALE_TMP_S - 60
-    os.utime(stale, (old, old))
-    os.utime(other, (old, old))
+    for p in (stale, other, theirs):
+        os.utime(p, (old, old))
     write_scene(H.small_scene(), tmp_path / "s.mcap")
-    assert not stale.exists() and fresh.exists() and other.exists()
+    assert not stale.exists() and fresh.exists() and other.exists() and theirs.exists()
 
 
 @needs_data
