@@ -97,6 +97,8 @@ def _read(path: Path, weights: bool) -> tuple[bytes, dict]:
     spn-viz is refused, a pickle named for what it is."""
     from core.fileio import open_input, parse_json
 
+    if not (path.exists() or path.is_symlink()):
+        raise CheckpointError(f"{path}: no such checkpoint")
     with open_input(path, limits.MAX_CHECKPOINT_BYTES, "a .safetensors checkpoint",
                     CheckpointError) as f:  # fmt: skip
         size = os.fstat(f.fileno()).st_size
@@ -119,10 +121,43 @@ def _read(path: Path, weights: bool) -> tuple[bytes, dict]:
     meta = parse_json(md["spn_viz"], str(path), "spn_viz metadata", CheckpointError)
     if not isinstance(meta, dict):
         raise CheckpointError(f"{path}: spn_viz metadata is not an object")
-    for k in ("config", "optimizer"):
-        if k in meta and not isinstance(meta[k], dict):
-            raise CheckpointError(f"{path}: spn_viz metadata: {k} is not an object")
+    _check_meta(meta, path)
     return data, meta
+
+
+def _check_meta(meta: dict, path: Path) -> None:
+    """The metadata's fields that spn-viz reads, each of its type (`CheckpointError` naming
+    the field); free text is bounded and holds no control characters (it reaches terminals
+    and recordings)."""
+    from core.errors import SpnVizError
+
+    try:
+        _fields(meta, path)
+    except CheckpointError:
+        raise
+    except SpnVizError as e:
+        raise CheckpointError(str(e)) from None
+
+
+def _fields(meta: dict, path: Path) -> None:
+    from core.schema import Check
+
+    c = Check(f"{path}: spn_viz metadata")
+    for k in ("config", "optimizer", "train", "features"):
+        if k in meta:
+            c.obj(meta[k], k, 1_000)
+    if "optimizer" in meta:
+        c.items(
+            c.key(meta["optimizer"], "param_groups", "optimizer"), "optimizer.param_groups", 1_000
+        )
+    if "epoch" in meta:
+        c.integer(meta["epoch"], "epoch", 0, 10**6)
+    if "history" in meta:
+        for i, h in enumerate(c.items(meta["history"], "history", 10**5)):
+            c.obj(h, f"history[{i}]", 1_000)
+    for k in ("trained_on", "val_on"):
+        if k in meta:
+            c.text(meta[k], k)
 
 
 def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], dict]:

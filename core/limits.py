@@ -42,6 +42,9 @@ MAX_PICKLE_BYTES = 256 * 2**20
 MAX_PICKLE_ELEMENTS = 10_000_000
 """Elements reachable in an unpickled object (container items and array elements, a shared
 object counted each time it is reached): bounds "billion laughs" pickles."""
+MAX_PICKLE_OPS = 2_000_000
+"""Opcodes in a pickle, read before it is unpickled (a 2 MB nuScenes scenario has 58,000;
+arrays are one opcode each)."""
 MAX_PICKLE_DEPTH = 100
 """How deeply containers may nest in a pickle (a ScenarioNet scenario nests about 5)."""
 MAX_REAL_FILE_BYTES = 256 * 2**20

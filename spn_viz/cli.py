@@ -499,8 +499,8 @@ def model_info(
     if as_json:
         print(json.dumps(info))
     else:
-        for k, v in info.items():
-            print(f"{k:<11} {v}")
+        for k, v in info.items():  # the file's text, without control characters
+            print(f"{k:<11} {''.join(c if c.isprintable() else '?' for c in str(v))}")
 
 
 @model_app.command("export")

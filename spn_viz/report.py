@@ -296,10 +296,16 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
         "(yellow).</p>"
     )
     cards = []
+    from core.errors import SpnVizError
+
     for ev in worst:
+        try:
+            picture = fig_html(event_picture(ev))
+        except SpnVizError as e:  # the scene is not on this machine (a colleague's eval)
+            picture = f"<p class='muted'>no picture: {_e(' '.join(str(e).split())[:300])}</p>"
         agent = "" if int(ev["agent"]) < 0 else str(int(ev["agent"]))
         cards.append(
-            f"<div class='card'>{fig_html(event_picture(ev))}<b>{_label(ev['metric'])}</b> · "
+            f"<div class='card'>{picture}<b>{_label(ev['metric'])}</b> · "
             f"{_e(ev['policy'])}<br>{_e(ev['scene'])}<br>"
             f"frames {int(ev['start'])}–{int(ev['end'])}{', agent ' + agent if agent else ''}, value "
             f"{ev['value']:.2f}<br><code>{_e(debugger_command(ev, report.get('checkpoint'), report.get('checkpoints')))}"

@@ -37,6 +37,12 @@ class _Subtype:
     def __repr__(self) -> str:
         return "numpy.ndarray"
 
+    def __call__(self, *args, **kwargs):
+        raise pickle.UnpicklingError(
+            "refusing to call numpy.ndarray (arrays come from numpy's reconstructors, whose "
+            "size is checked)"
+        )
+
 
 _NDARRAY = _Subtype()
 
@@ -227,7 +233,12 @@ def nesting_depth(data: bytes, limit: int) -> int:
     marks: list[int] = []
     memo: dict = {}
     deepest = 0
-    for op, arg, _ in pickletools.genops(data):
+    for n_ops, (op, arg, _) in enumerate(pickletools.genops(data)):
+        if n_ops >= limits.MAX_PICKLE_OPS:
+            raise pickle.UnpicklingError(
+                f"more than {limits.MAX_PICKLE_OPS} opcodes (a ScenarioNet scenario has tens "
+                "of thousands)"
+            )
         name = op.name
         if name == "MARK":
             marks.append(len(stack))
@@ -288,6 +299,8 @@ def load_pickle(path) -> object:
     data = read_input(path, limits.MAX_PICKLE_BYTES, "a pickle", SceneError)
     try:
         depth = nesting_depth(data, limits.MAX_PICKLE_DEPTH)
+    except pickle.UnpicklingError as e:
+        raise SceneError(f"{path}: refused pickle ({e})") from None
     except Exception as e:  # opcodes pickletools cannot follow: not a pickle spn-viz reads
         raise SceneError(f"{path}: corrupt pickle ({type(e).__name__}: {e})") from None
     if depth > limits.MAX_PICKLE_DEPTH:
