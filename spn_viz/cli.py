@@ -316,6 +316,8 @@ def train_cmd(
     if dagger_retime and dagger is None:
         raise SpnVizError("--dagger-retime labels DAgger states: it needs --dagger CHECKPOINT")
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
+    seeds_r, val_r = parse_synth_range(scenes), parse_synth_range(val_scenes)
+    dagger_r = parse_synth_range(dagger_scenes)
     from core.training import check_run_folder
 
     check_run_folder(out)
@@ -337,7 +339,7 @@ def train_cmd(
 
         ck = _checkpoint_arg(dagger) or str(PRETRAINED)
         policy = str(parse_policy(dagger_policy, _num_plans(ck)))
-        states = _dagger_states(ck, parse_synth_range(dagger_scenes), policy, out, fresh)
+        states = _dagger_states(ck, dagger_r, policy, out, fresh)
     perturb = (
         None
         if no_perturb
@@ -351,8 +353,8 @@ def train_cmd(
     )
     cfg = TrainConfig(
         init=init,
-        seeds=parse_synth_range(scenes),
-        val_seeds=parse_synth_range(val_scenes),
+        seeds=seeds_r,
+        val_seeds=val_r,
         config=config,
         epochs=epochs,
         batch_size=batch_size,
