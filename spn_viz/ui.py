@@ -1298,6 +1298,17 @@ class TriagePanel(Panel):
             f"@ {e['start']}{who}"
         )
 
+    @staticmethod
+    def detail(e: dict) -> str:
+        """The event as the Triage tab's markdown (every string from the file escaped)."""
+        who = f", agent **{int(e['agent'])}**" if e["agent"] >= 0 else ""
+        return (
+            f"**{look.md_text(e['metric'].replace('_', ' '))}** under {look.md_code(e['policy'])} "
+            f"in {look.md_text(e['scene'])} ({look.md_text(e['family'])}): frames "
+            f"{int(e['start'])}–{int(e['end'])}{who}, value {float(e['value']):.2f}; "
+            f"{look.md_text(scene_label(e['uri']))}"
+        )
+
     def refilter(self) -> None:
         want = {"metric": self.metric_dd.value, "policy": self.policy_dd.value,
                 "family": self.family_dd.value}  # fmt: skip
@@ -1336,12 +1347,7 @@ class TriagePanel(Panel):
         e = self.shown[k]
         s = self.s
         label = next((lb for lb, u in s.shared.scenes.items() if u == e["uri"]), e["uri"])
-        who = f", agent **{int(e['agent'])}**" if e["agent"] >= 0 else ""
-        self.detail_md.content = (
-            f"**{look.md_text(e['metric'].replace('_', ' '))}** under {look.md_code(e['policy'])} "
-            f"in {look.md_text(e['scene'])} ({look.md_text(e['family'])}): frames "
-            f"{int(e['start'])}–{int(e['end'])}{who}, value {float(e['value']):.2f}"
-        )
+        self.detail_md.content = self.detail(e)
         try:
             s.open_at(label, e["mode"], e["policy"], e["start"], e["agent"])
         except (KeyError, ValueError, StopIteration) as err:  # checked at load; never fatal

@@ -1,7 +1,11 @@
 """Fuzzing the readers of users' files: 600 seeded mutations of a scene .mcap (byte flips,
 overwrites, truncations, insertions, deletions, duplicated and swapped chunks; zstd and
-uncompressed) and 250 of a ScenarioNet pickle, run in a child process (tests/fuzz_run.py)
-so its peak memory is measured alone. Every case must load a scene equal to the original
+uncompressed), 250 of a ScenarioNet pickle, 200 of an eval JSON (into the report, the
+Triage tab's text and the gate) and 60 of a checkpoint's metadata (into `model info` and a
+recording's provenance), run in a child process (tests/fuzz_run.py) so its peak memory is
+measured alone. Every string from an eval JSON or metadata that reaches a sink must be
+text there (no markup of the file's in the report's HTML or the Triage markdown, no control
+characters on the terminal); a refused file is one line. Every case must load a scene equal to the original
 when the bytes it depends on are intact, else load a scene that passes validate() (pickles:
 a flipped float is still a float) or raise SceneError; none may take 10 s, and the child
 must stay under 1 GB."""
@@ -16,7 +20,7 @@ import pytest
 
 from tests.conftest import SHARED_DATA
 
-N_MCAP, N_PICKLE, SEED = 600, 250, 20261214
+N_MCAP, N_PICKLE, N_EVAL, N_META, SEED = 600, 250, 200, 60, 20261214
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -25,7 +29,17 @@ def report(tmp_path_factory):
     out = tmp_path_factory.mktemp("fuzz") / "report.json"
     n_pickle = N_PICKLE if SHARED_DATA.is_dir() else 0
     r = subprocess.run(
-        [sys.executable, "-m", "tests.fuzz_run", str(out), str(SEED), str(N_MCAP), str(n_pickle)],
+        [
+            sys.executable,
+            "-m",
+            "tests.fuzz_run",
+            str(out),
+            str(SEED),
+            str(N_MCAP),
+            str(n_pickle),
+            str(N_EVAL),
+            str(N_META),
+        ],  # fmt: skip
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -58,6 +72,22 @@ def test_pickle_mutations_load_valid_scenes_or_fail_cleanly(report):
     assert len(pk) == N_PICKLE
     assert {c["outcome"] for c in pk} <= {"equal", "valid", "error"}
     assert sum(c["outcome"] == "error" for c in pk) > 0
+
+
+@pytest.mark.parametrize("kind", ["eval", "meta"])
+def test_json_mutations_are_refused_in_one_line_or_reach_sinks_as_text(report, kind):
+    """Each mutated eval JSON / checkpoint metadata is refused in one line or read, and then
+    every sink it reaches holds its strings as text (a sink check failing is a crash)."""
+    cs = [c for c in report["cases"] if c["input"] == kind]
+    assert len(cs) == (N_EVAL if kind == "eval" else N_META)
+    assert {c["outcome"] for c in cs} <= {"valid", "error"}, [
+        c for c in cs if c["outcome"] not in ("valid", "error")
+    ][:5]
+    assert (
+        sum(c["outcome"] == "valid" for c in cs) > 0
+        and sum(c["outcome"] == "error" for c in cs) > 0
+    )
+    assert {"value", "delete", "deep", "key markup"} <= {c["kind"] for c in cs}
 
 
 def test_the_fuzz_stays_under_one_gigabyte(report):
