@@ -190,7 +190,14 @@ def run_jobs_ray(
             ignore_reinit_error=True,
         )
     try:
-        blob = ray.put(Path(checkpoint or PRETRAINED).read_bytes())
+        from core import limits
+        from core.errors import CheckpointError
+        from core.fileio import read_input
+
+        path = Path(checkpoint or PRETRAINED)
+        blob = ray.put(
+            read_input(path, limits.MAX_CHECKPOINT_BYTES, "a checkpoint", CheckpointError)
+        )
         n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         worker = ray.remote(num_cpus=1)(_EvalWorker)
         actors = [worker.remote(blob) for _ in range(n)]
