@@ -83,3 +83,32 @@ def unicycle_controls(state0, states, dt: float):
     safe = xp.where(xp.abs(denom) > 1e-9, denom, xp.ones_like(denom))
     curv = xp.where(xp.abs(denom) > 1e-9, (th[..., 1:] - th[..., :-1]) / safe, xp.zeros_like(denom))
     return jerk, curv
+
+
+def track_velocity(
+    xy: np.ndarray, valid: np.ndarray, dt: float, fallback: np.ndarray | None = None
+) -> np.ndarray:
+    """Velocities (..., F, 2) m/s of tracks `xy` (..., F, 2) m observed where `valid`
+    (..., F), by finite differences over each track's own observed frames only: central
+    where both neighbours are observed, one-sided at a track's first and last observed
+    frame (an agent appearing or vanishing), `fallback` (..., F, 2) (0 if None) where
+    neither is (a one-frame track); 0 where not observed. Positions of unobserved frames
+    (stored as 0, 0) never enter a difference."""
+    xy = np.asarray(xy, np.float64)
+    valid = np.asarray(valid, bool)
+    step = np.zeros_like(xy)  # step[..., i] = (xy[i] - xy[i-1]) / dt where both are observed
+    both = np.zeros_like(valid)
+    if xy.shape[-2] > 1:
+        both[..., 1:] = valid[..., 1:] & valid[..., :-1]
+        step[..., 1:, :] = (xy[..., 1:, :] - xy[..., :-1, :]) / dt
+    back, ahead = both, np.zeros_like(both)
+    ahead[..., :-1] = both[..., 1:]
+    nxt = np.zeros_like(step)
+    nxt[..., :-1, :] = step[..., 1:, :]
+    rest = np.zeros_like(xy) if fallback is None else np.asarray(fallback, np.float64)
+    vel = np.where(
+        (back & ahead)[..., None],
+        (step + nxt) / 2,
+        np.where(back[..., None], step, np.where(ahead[..., None], nxt, rest)),
+    )
+    return np.where(valid[..., None], vel, 0.0)

@@ -95,6 +95,17 @@ def _local(run: Run) -> tuple[np.ndarray, np.ndarray]:
     return c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
 
 
+def agent_velocity(run: Run) -> np.ndarray:
+    """(A, F, 2) m/s the agents' velocities in the run, from their own observed frames only
+    (`core.kinematics.track_velocity`): an agent's first and last observed frames get a
+    one-sided difference, a one-frame track its logged velocity; never a difference with
+    the (0, 0) stored where it is not observed."""
+    from core.kinematics import track_velocity
+
+    logged = run.scene.agents.velocity[:, run.frames]
+    return track_velocity(run.agents_xy, run.agents_valid, run.scene.dt, logged)
+
+
 REAR_QUARTER = 0.25  # of the SDV's length from its rear: where a contact from behind lands
 
 
@@ -114,9 +125,7 @@ def _from_behind(run: Run, a: int, i: int, sdv_box: np.ndarray, agent_box: np.nd
     length = run.scene.sdv.size[0, 0]
     if lx > -length / 2 + REAR_QUARTER * length:
         return False
-    xy = run.agents_xy[a]
-    j0, j1 = max(i - 1, 0), min(i + 1, len(run.frames) - 1)
-    vel = (xy[j1] - xy[j0]) / max((j1 - j0) * run.scene.dt, 1e-9)
+    vel = agent_velocity(run)[a, i]
     v_long = vel[0] * np.cos(h) + vel[1] * np.sin(h)
     return bool(v_long > run.sdv[i, 3])
 
@@ -158,9 +167,7 @@ def _lead(run: Run):
     L, W = run.scene.sdv.size[0]
     in_path = run.agents_valid & (lx > L / 2) & (np.abs(ly) < (W + ag.size[:, 1:2]) / 2 + 0.2)
     gap = np.where(in_path, lx - L / 2 - ag.size[:, 0:1] / 2, np.inf)  # (A, F)
-    vel = (
-        np.gradient(run.agents_xy, run.scene.dt, axis=1) if f > 1 else np.zeros_like(run.agents_xy)
-    )
+    vel = agent_velocity(run)
     v_long = vel[..., 0] * np.cos(run.sdv[:, 2]) + vel[..., 1] * np.sin(run.sdv[:, 2])  # (A, F)
     lead = np.argmin(gap, 0) if a else np.zeros(f, int)
     g = gap[lead, np.arange(f)] if a else np.full(f, np.inf)

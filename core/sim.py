@@ -243,7 +243,9 @@ class Run:
         ag = self.scene.agents
         a_vel = ag.velocity[:, f]
         if self.mode == "closed_loop_reactive" and len(f) > 1:  # as simulated, not as logged
-            a_vel = np.gradient(self.agents_xy, self.scene.dt, axis=1)
+            from core.kinematics import track_velocity
+
+            a_vel = track_velocity(self.agents_xy, self.agents_valid, self.scene.dt, a_vel)
         return self.scene.replace(
             sdv=replace(
                 sdv,

@@ -102,3 +102,184 @@ def test_progress_is_not_capped_at_the_log():
     xy += beyond[:, None] * ahead[None]
     fast = dataclasses.replace(run, sdv=np.concatenate([xy, run.sdv[:, 2:]], -1))
     assert evaluate_run(fast).values["progress"] == pytest.approx(1.5, rel=0.02)
+
+
+# --- track boundaries: agents appearing, vanishing, one-frame tracks ------------------------
+
+
+def _boundary_run(sdv_x, sdv_v, agent_x, valid, agent_vx=None):
+    """A log run of synth:0 restaged on a straight road along +x: the SDV at `sdv_x` (F,)
+    with speed `sdv_v` (F,), one agent on the SDV's line at `agent_x` (F,) observed where
+    `valid` (F,) (stored as (0, 0) elsewhere, as scenes store it), its logged velocity
+    `agent_vx` (F,) (default: from its positions), every other agent gone."""
+    import dataclasses
+
+    import numpy as np
+
+    run = log_run(scene(0))
+    f = len(run.frames)
+    sdv = np.zeros((f, 5))
+    sdv[:, 0], sdv[:, 3] = sdv_x, sdv_v
+    sdv[1:, 4] = np.diff(sdv[:, 3]) / run.scene.dt
+    a = run.agents_xy.shape[0]
+    xy, ok = np.zeros((a, f, 2)), np.zeros((a, f), bool)
+    xy[0, :, 0] = np.where(valid, agent_x, 0.0)
+    ok[0] = valid
+    vx = np.gradient(agent_x, run.scene.dt) if agent_vx is None else agent_vx
+    ag = run.scene.agents
+    vel = np.zeros_like(ag.velocity)
+    vel[0, run.frames, 0] = np.where(valid, vx, 0.0)
+    size = ag.size.copy()
+    size[0] = [4.5, 1.9]
+    sc = run.scene.replace(agents=dataclasses.replace(ag, velocity=vel, size=size))
+    return dataclasses.replace(
+        run, scene=sc, sdv=sdv, agents_xy=xy, agents_yaw=np.zeros((a, f)), agents_valid=ok
+    )
+
+
+@pytest.mark.parametrize("gap_m", [12.0, 60.0, 178.0])
+@pytest.mark.parametrize("edge", ["vanishes", "appears"])
+def test_close_calls_ignore_where_a_track_starts_or_ends(gap_m, edge):
+    """An agent ahead in the SDV's lane at its speed, near or far, whose track ends (or
+    begins) mid-run: no close call at its last (first) observed frame (before: np.gradient
+    over the (0, 0) stored where it is not observed gave closing speeds of thousands of m/s,
+    a time to collision of 0.01 s)."""
+    import numpy as np
+
+    from core.metrics import close_calls
+
+    t = np.arange(len(log_run(scene(0)).frames)) * 0.1
+    f = len(t)
+    sdv_x, agent_x = 10.0 * t, 10.0 * t + gap_m + 4.5
+    valid = np.arange(f) < f // 2 if edge == "vanishes" else np.arange(f) >= f // 2
+    run = _boundary_run(sdv_x, np.full(f, 10.0), agent_x, valid)
+    assert not close_calls(run).events
+
+
+def test_a_close_call_at_a_tracks_last_frame_that_is_real_counts():
+    """A stopped agent 8 m ahead of the SDV at 10 m/s (time to collision 0.8 s) at the last
+    frame it is observed: counted there, with its true time to collision."""
+    import numpy as np
+
+    from core.metrics import close_calls
+
+    t = np.arange(len(log_run(scene(0)).frames)) * 0.1
+    f = len(t)
+    k = f // 2
+    sdv_x = np.concatenate([10.0 * t[:k], np.full(f - k, 10.0 * t[k - 1])])
+    v = np.concatenate([np.full(k, 10.0), np.zeros(f - k)])
+    valid = np.arange(f) == k - 1  # a one-frame track, seen only then
+    half = log_run(scene(0)).scene.sdv.size[0, 0] / 2
+    stop = sdv_x[k - 1] + half + 4.5 / 2 + 8.0  # 8 m from bumper to bumper at frame k-1
+    run = _boundary_run(sdv_x, v, np.full(f, stop), valid, agent_vx=np.zeros(f))
+    (e,) = close_calls(run).events
+    assert e.start == int(run.frames[k - 1]) and e.value == pytest.approx(0.8, abs=0.01)
+
+
+def test_contact_from_behind_at_an_agents_first_frame():
+    """An agent that appears overlapping the stopped SDV's rear and drives on into it (far
+    from the origin, where a difference with (0, 0) points the wrong way): from behind, not
+    counted; the SDV driving into an agent that appears ahead of it: counted."""
+    import numpy as np
+
+    from core.metrics import estimated_contacts
+
+    t = np.arange(len(log_run(scene(0)).frames)) * 0.1
+    f = len(t)
+    k = f // 2
+    valid = np.arange(f) >= k
+    sdv_x = np.full(f, -5000.0)
+    half = log_run(scene(0)).scene.sdv.size[0, 0] / 2
+    behind = -5000.0 - half - 2.25 + 0.3 + 5.0 * (t - t[k])  # overlaps the SDV's rear at k
+    run = _boundary_run(sdv_x, np.zeros(f), behind, valid)
+    assert not estimated_contacts(run).events
+    ahead = np.full(f, -5000.0)
+    moving = -5000.0 - 20.0 + 5.0 * (t - t[k])  # 20 m behind it when it appears
+    run = _boundary_run(moving, np.full(f, 5.0), ahead, valid, agent_vx=np.zeros(f))
+    (e,) = estimated_contacts(run).events
+    assert e.start >= int(run.frames[k])
+
+
+def test_log_replay_with_tracks_starting_ending_and_of_one_frame_has_no_events():
+    """Log replay is every metric's floor: with agents appearing and vanishing near and far
+    around the SDV and one-frame tracks, it has no event of any metric (before: close calls
+    at the frames where tracks end)."""
+    import dataclasses
+
+    import numpy as np
+
+    for seed in (0, 3, 5):
+        run = log_run(scene(seed))
+        ok = run.agents_valid.copy()
+        f = ok.shape[1]
+        rng = np.random.default_rng(seed)
+        for a in range(ok.shape[0]):
+            lo, hi = sorted(rng.integers(0, f, 2))
+            ok[a, :lo] = ok[a, hi + 1 :] = False  # appears at lo, vanishes after hi
+            if a % 4 == 0:
+                ok[a] = False
+                ok[a, rng.integers(0, f)] = run.agents_valid[a].any()  # one frame only
+        xy = np.where(ok[..., None], run.agents_xy, 0.0)
+        cut = dataclasses.replace(run, agents_xy=xy, agents_valid=ok)
+        events = evaluate_run(cut).events
+        assert not [e for e in events if e.kind == "estimated_contacts"], seed
+        for e in (e for e in events if e.kind == "close_calls"):
+            assert _really_close(cut, e), (seed, e)  # by the logged velocity, not the cut
+
+
+def _really_close(run, e) -> bool:
+    """Whether close call `e` holds by the agent's logged velocity at the event's frame."""
+    import numpy as np
+
+    from core.metrics import HEADWAY_MIN_SPEED, HEADWAY_S, TTC_S
+
+    i = int(np.flatnonzero(run.frames == e.start)[0])
+    a = int(np.flatnonzero(run.scene.agents.ids == e.agent)[0])
+    h = run.sdv[i, 2]
+    d = run.agents_xy[a, i] - run.sdv[i, :2]
+    lx = d[0] * np.cos(h) + d[1] * np.sin(h)
+    gap = lx - run.scene.sdv.size[0, 0] / 2 - run.scene.agents.size[a, 0] / 2
+    vel = run.scene.agents.velocity[a, run.frames[i]]
+    closing = run.sdv[i, 3] - (vel[0] * np.cos(h) + vel[1] * np.sin(h))
+    ttc = max(gap, 0) / closing if closing > 0 else np.inf
+    thw = max(gap, 0) / run.sdv[i, 3] if run.sdv[i, 3] > HEADWAY_MIN_SPEED else np.inf
+    return bool(ttc < TTC_S + 1e-6 or thw < HEADWAY_S + 1e-6)
+
+
+def test_brakes_and_speed_gaps_at_the_end_of_the_sdvs_log():
+    """The SDV braking at 5 m/s^2 over the run's last frames: one brake event ending at the
+    last frame; at 3 m/s^2 none. Log replay up to the log's last frame: no passiveness or
+    aggressiveness there."""
+    import numpy as np
+
+    from core.metrics import discomfort_brakes
+
+    run = log_run(scene(0))
+    f = len(run.frames)
+    t = np.arange(f) * 0.1
+    for decel, events in ((5.0, 1), (3.0, 0)):
+        v = np.maximum(10.0 - decel * np.clip(t - t[-10], 0, None), 0)
+        x = np.cumsum(v) * 0.1
+        r = _boundary_run(x, v, np.zeros(f), np.zeros(f, bool))
+        got = discomfort_brakes(r).events
+        assert len(got) == events
+        if events:
+            assert got[0].end == int(r.frames[-1])
+    assert run.frames[-1] == run.scene.num_frames - 1
+    assert not [e for e in evaluate_run(run).events if e.kind in ("passiveness", "aggressiveness")]
+
+
+def test_track_velocity_against_differences_by_hand():
+    """`track_velocity` agrees with differences worked by hand on a track with a gap, a
+    first and a last frame and a one-frame stretch."""
+    import numpy as np
+
+    from core.kinematics import track_velocity
+
+    x = np.array([0, 1, 3, 6, 0, 0, 20, 0, 30, 32], float)
+    ok = np.array([1, 1, 1, 1, 0, 0, 1, 0, 1, 1], bool)
+    xy = np.stack([x, np.zeros_like(x)], -1)
+    fb = np.stack([np.full(10, 9.0), np.zeros(10)], -1)
+    v = track_velocity(xy, ok, 0.5, fb)[:, 0]
+    want = [2.0, 3.0, 5.0, 6.0, 0.0, 0.0, 9.0, 0.0, 4.0, 4.0]
+    assert v.tolist() == pytest.approx(want)

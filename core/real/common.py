@@ -12,6 +12,7 @@ import numpy as np
 from core import limits
 from core.errors import SceneError
 from core.geometry import arc_length, resample, wrap_angle
+from core.kinematics import track_velocity
 from core.scene import AgentKind, MapData, Scene, Tracks, TrafficLights, safe_name
 
 DT = 0.1
@@ -160,7 +161,6 @@ def to_grid(
     """xy (T, 2), yaw (T,), velocity (T, 2), valid (T,) on `grid` (seconds)."""
     order = np.argsort(tr.t)
     t, xy, yaw = tr.t[order], tr.xy[order], fix_yaw(tr.yaw[order])
-    n = len(grid)
     tol = DT / 4  # logs are not exactly at 10 Hz: accept a quarter step at either end
     valid = (grid >= t[0] - tol) & (grid <= t[-1] + tol)
     if len(t) > 1:  # no interpolation across gaps
@@ -176,7 +176,7 @@ def to_grid(
         v = tr.velocity[order]
         vel = np.stack([np.interp(grid, t, v[:, 0]), np.interp(grid, t, v[:, 1])], -1)
     else:  # velocities are often missing or zero: derive them from positions
-        vel = np.gradient(out_xy, DT, axis=0) if n > 1 else np.zeros((n, 2))
+        vel = track_velocity(out_xy, valid, DT)  # over the observed frames only
     vel = smooth_velocity(vel, valid)
     valid_f = valid[:, None]
     return (
