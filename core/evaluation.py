@@ -120,6 +120,49 @@ def run_jobs(
     return ok, [(j, m) for j, m in out if isinstance(m, str)]
 
 
+def _open_loop_job(job: Job):
+    """One scene's open-loop samples (`core.openloop.scene_samples`), or its one-line reason."""
+    from core.errors import SpnVizError
+    from core.openloop import scene_samples
+    from core.sources import load_scene
+
+    try:
+        scene = load_scene(job.uri)
+        return job, scene_samples(scene, _planner("mincost"), family_of(scene))
+    except (SpnVizError, OSError, ValueError) as e:
+        return job, " ".join(str(e).split())
+
+
+def open_loop(
+    uris: Sequence[str],
+    checkpoint: str | None = None,
+    processes: int = 1,
+    progress: Callable[[], None] | None = None,
+) -> tuple[dict, list[tuple[Job, str]]]:
+    """The open-loop section of the eval JSON over `uris` (`core.openloop.summarize`): the
+    checkpoint's predictions at the log's own states every 0.5 s. Returns (section,
+    failures)."""
+    from core.openloop import summarize
+
+    jobs = [Job(u, "open_loop", "open_loop") for u in uris]
+    out = []
+    if processes <= 1:
+        _init(checkpoint)
+        for j in jobs:
+            out.append(_open_loop_job(j))
+            if progress:
+                progress()
+    else:
+        ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
+        with ctx.Pool(processes, initializer=_init, initargs=(checkpoint,)) as pool:
+            for res in pool.imap_unordered(_open_loop_job, jobs, chunksize=1):
+                out.append(res)
+                if progress:
+                    progress()
+    ok = sorted((s for _, s in out if not isinstance(s, str)), key=lambda s: s.scene)
+    return summarize(ok), [(j, s) for j, s in out if isinstance(s, str)]
+
+
 def _totals(ms: Sequence[RunMetrics]) -> dict:
     mi = sum(m.miles for m in ms)
     entry = {"miles": mi, "runs": len(ms)}
@@ -128,6 +171,9 @@ def _totals(ms: Sequence[RunMetrics]) -> dict:
     for key in ("sdv_min_ade_3s", "agent_min_ade_3s", "progress"):
         vals = [m.values[key] for m in ms if m.values.get(key) is not None]
         entry[key] = float(np.mean(vals)) if vals else None
+    chosen = [m.chosen for m in ms if m.chosen]
+    if chosen and len({len(c) for c in chosen}) == 1:  # frames each expert was chosen
+        entry["chosen"] = np.sum(chosen, 0).astype(int).tolist()
     return entry
 
 
@@ -141,6 +187,7 @@ def scene_result(job: Job, m: RunMetrics) -> dict:
         "mode": job.mode,
         "miles": m.miles,
         "progress": m.values.get("progress"),
+        **({"chosen": list(m.chosen)} if m.chosen else {}),
         "events": [
             {
                 "metric": e.kind,
@@ -402,6 +449,28 @@ def compare(report: dict, baseline: dict, gate: list[tuple[str, float]]) -> tupl
             f"{', '.join(baseline['policies']) or 'none'}): the gate would pass on nothing"
         )
     return rows, fails
+
+
+def format_open_loop(report: dict) -> str:
+    """The open-loop section per checkpoint: displacement errors, and the calibration of the
+    plan and agent-mode probabilities."""
+
+    def f(x, spec=".2f"):
+        return "—" if x is None else format(x, spec)
+
+    lines = [
+        f"{'open loop':<14} {'states':>6} {'minADE 3s':>9} {'minFDE 4.5s':>11} {'top ADE 3s':>10} "
+        f"{'plan ECE':>8} {'Brier':>6} {'NLL':>5} {'agent minADE':>12} {'agent ECE':>9}"
+    ]
+    for label, sec in (report.get("open_loop") or {}).items():
+        sd, ag = sec["sdv"], sec["agents"]
+        lines.append(
+            f"{label:<14} {sec['states']:>6} {f(sd['min_ade_3s']):>9} {f(sd['min_fde_4_5s']):>11} "
+            f"{f(sd['top_ade_3s']):>10} {f(sd['calibration']['ece'], '.3f'):>8} "
+            f"{f(sd['calibration']['brier']):>6} {f(sd['calibration']['nll']):>5} "
+            f"{f(ag['min_ade_3s']):>12} {f(ag['calibration']['ece'], '.3f'):>9}"
+        )
+    return "\n".join(lines)
 
 
 def format_expert_profile(report: dict) -> str:

@@ -307,6 +307,8 @@ class RunMetrics:
     family: str = ""  # its family (synthetic) or source
     # per event, the SDV's (x, y, yaw) at the event's first frame, as simulated
     event_poses: tuple[tuple[float, float, float], ...] = ()
+    # frames each expert was chosen (a planner's run; empty for log replay)
+    chosen: tuple[int, ...] = ()
 
 
 def evaluate_run(run: Run) -> RunMetrics:
@@ -314,7 +316,11 @@ def evaluate_run(run: Run) -> RunMetrics:
     values = {k: fn(run).value for k, fn in VALUE_METRICS.items()}
     idx = {int(f): i for i, f in enumerate(run.frames)}
     poses = tuple(tuple(float(v) for v in run.sdv[idx[e.start], :3]) for e in events)
-    return RunMetrics(miles(run), events, values, event_poses=poses)
+    chosen = ()
+    if run.predictions and run.predictions[0].decision is not None:
+        n = run.predictions[0].num_plans
+        chosen = tuple(np.bincount(run.selected, minlength=n).tolist())
+    return RunMetrics(miles(run), events, values, event_poses=poses, chosen=chosen)
 
 
 def poisson_ci(k: int, conf: float = 0.95) -> tuple[float, float]:

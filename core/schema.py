@@ -137,6 +137,59 @@ def check_totals(c: Check, e, where: str) -> None:
         _rate(c, c.key(e, m, where), f"{where}.{m}")
     for k in ("sdv_min_ade_3s", "agent_min_ade_3s", "progress"):
         c.maybe_number(e.get(k), f"{where}.{k}")
+    if "chosen" in e:
+        _counts(c, e["chosen"], f"{where}.chosen")
+
+
+def _counts(c: Check, x, where: str) -> list:
+    """Frames per expert: a list of at most MAX_MODEL_OUTPUTS integer counts."""
+    for i, v in enumerate(c.items(x, where, limits.MAX_MODEL_OUTPUTS)):
+        c.integer(v, f"{where}[{i}]", 0, 10**12)
+    return x
+
+
+def _shares(c: Check, x, where: str) -> None:
+    for i, v in enumerate(c.items(x, where, limits.MAX_MODEL_OUTPUTS)):
+        c.number(v, f"{where}[{i}]", 0, 1 + 1e-9)
+
+
+def _calibration(c: Check, x, where: str) -> None:
+    c.obj(x, where)
+    for i, b in enumerate(c.items(c.key(x, "bins", where), f"{where}.bins", 1_000)):
+        w = f"{where}.bins[{i}]"
+        c.obj(b, w)
+        for k in ("low", "high", "p_mean", "hit_rate"):
+            c.number(c.key(b, k, w), f"{w}.{k}", 0, 1 + 1e-9)
+        c.integer(c.key(b, "count", w), f"{w}.count", 0, 10**12)
+    for k in ("ece", "brier", "nll"):
+        c.maybe_number(x.get(k), f"{where}.{k}", 0)
+    c.integer(x.get("samples", 0), f"{where}.samples", 0, 10**12)
+
+
+def _open_loop_section(c: Check, sec, where: str, families: bool = True) -> None:
+    c.obj(sec, where)
+    c.integer(c.key(sec, "scenes", where), f"{where}.scenes", 0, limits.MAX_EVAL_SCENES)
+    c.integer(c.key(sec, "states", where), f"{where}.states", 0, 10**12)
+    sd = c.obj(c.key(sec, "sdv", where), f"{where}.sdv")
+    for k in ("min_ade_3s", "min_fde_3s", "min_ade_4_5s", "min_fde_4_5s", "top_ade_3s",
+              "top_fde_3s", "top_ade_4_5s", "top_fde_4_5s"):  # fmt: skip
+        c.maybe_number(sd.get(k), f"{where}.sdv.{k}", 0)
+    _calibration(c, c.key(sd, "calibration", f"{where}.sdv"), f"{where}.sdv.calibration")
+    for k in ("closest_share", "top_share", "mean_p"):
+        _shares(c, c.key(sd, k, f"{where}.sdv"), f"{where}.sdv.{k}")
+    sp = c.obj(c.key(sd, "spread_3s", f"{where}.sdv"), f"{where}.sdv.spread_3s")
+    for k in ("pairwise_endpoint_m", "lateral_m", "speed_mps"):
+        c.maybe_number(sp.get(k), f"{where}.sdv.spread_3s.{k}", 0)
+    ag = c.obj(c.key(sec, "agents", where), f"{where}.agents")
+    c.integer(ag.get("agent_states", 0), f"{where}.agents.agent_states", 0, 10**12)
+    for k in ("min_ade_3s", "min_fde_3s", "top_ade_3s"):
+        c.maybe_number(ag.get(k), f"{where}.agents.{k}", 0)
+    _calibration(c, c.key(ag, "calibration", f"{where}.agents"), f"{where}.agents.calibration")
+    if families:
+        fams = c.obj(sec.get("families", {}), f"{where}.families", MAX_FAMILIES)
+        for f, v in fams.items():
+            c.text(f, f"{where}.families key", _FAMILY, "a scene family")
+            _open_loop_section(c, v, f"{where}.families[{f!r}]", families=False)
 
 
 def _event(c: Check, ev, where: str) -> None:
@@ -171,6 +224,8 @@ def _scene(c: Check, sc, where: str) -> None:
         c.fail(f"{where}.mode", f"{_short(mode)} is not one of {', '.join(MODES)}")
     c.number(c.key(sc, "miles", where), f"{where}.miles", 0)
     c.maybe_number(sc.get("progress"), f"{where}.progress")
+    if "chosen" in sc:
+        _counts(c, sc["chosen"], f"{where}.chosen")
     evs = c.items(c.key(sc, "events", where), f"{where}.events", MAX_EVENTS_PER_SCENE)
     for i, ev in enumerate(evs):
         _event(c, ev, f"{where}.events[{i}]")
@@ -207,6 +262,10 @@ def check_eval(report, name: str) -> dict:
     for label, path in cks.items():
         c.text(label, "checkpoints key", _LABEL, "a checkpoint label")
         c.text(path, f"checkpoints[{label!r}]")
+    ol = c.obj(report.get("open_loop") or {}, "open_loop", MAX_POLICIES)
+    for label, sec in ol.items():
+        c.text(label, "open_loop key", _LABEL, "a checkpoint label")
+        _open_loop_section(c, sec, f"open_loop[{label!r}]")
     b = report.get("baseline")
     if b is not None:
         c.obj(b, "baseline")

@@ -602,6 +602,14 @@ def eval_cmd(
     per_family: Annotated[
         bool, typer.Option("--per-family", help="also print the rates per scene family")
     ] = False,
+    with_open_loop: Annotated[
+        bool,
+        typer.Option(
+            "--open-loop",
+            help="also evaluate the predictions at the log's own states every 0.5 s: errors, "
+            "calibration of the plan and agent-mode probabilities, expert use, plan spread",
+        ),
+    ] = False,
     report_out: Annotated[
         Path | None,
         typer.Option("--report", help="write a self-contained HTML report here"),
@@ -716,6 +724,18 @@ def eval_cmd(
             results += res
             failures += fail
     report = aggregate(results, failures)
+    if with_open_loop:
+        from core.evaluation import format_open_loop, open_loop
+
+        report["open_loop"] = {}
+        with tqdm(total=len(uris) * len(cks), desc="open loop", unit="scene") as bar:
+            for ck, label in zip(cks, labels, strict=True):
+                section, fail = open_loop(uris, ck, processes=jobs, progress=bar.update)
+                report["open_loop"][label] = section
+                report["failed"] += [
+                    {"uri": j.uri, "policy": f"{label}/open_loop", "mode": "open_loop", "error": w}
+                    for j, w in fail
+                ]
     report["mode"] = mode
     report["scenes"] = scenes
     report["checkpoint"] = given[0] if not multi else None
@@ -730,6 +750,9 @@ def eval_cmd(
     if prof:
         print()
         print(prof)
+    if with_open_loop:
+        print()
+        print(format_open_loop(report))
     fails = []
     if base is not None:
         from core.evaluation import compare

@@ -114,6 +114,140 @@ def families_figure(report: dict):
     return fig
 
 
+def calibration_figure(report: dict):
+    """Reliability diagrams (open loop): each bin's mean predicted probability against how
+    often its plans (agent modes) were the closest to the log, per checkpoint; the diagonal
+    is perfect calibration. None without an open-loop section."""
+    from plotly.subplots import make_subplots
+
+    ol = report.get("open_loop") or {}
+    if not ol:
+        return None
+    fig = make_subplots(
+        1, 2, subplot_titles=["plans (closest over 4.5 s)", "agent modes (closest over 3 s)"]
+    )
+    palette = [look.hex_rgb(c) for c in look.expert_rgb(max(len(ol), 1))]
+    for j, (label, sec) in enumerate(ol.items()):
+        for i, part in enumerate(("sdv", "agents")):
+            cal = sec[part]["calibration"]
+            bins = cal["bins"]
+            fig.add_scatter(
+                x=[b["p_mean"] for b in bins], y=[b["hit_rate"] for b in bins],
+                mode="lines+markers", name=_e(label), legendgroup=_e(label), showlegend=i == 0,
+                marker={"size": [6 + 10 * min(1.0, b["count"] / max(cal["samples"], 1)) for b in bins],
+                        "color": palette[j]},
+                hovertext=[f"p {b['low']:.1f}–{b['high']:.1f}: {int(b['count'])} forecasts" for b in bins],
+                row=1, col=i + 1,
+            )  # fmt: skip
+    for i in (1, 2):
+        fig.add_scatter(x=[0, 1], y=[0, 1], mode="lines", line={"color": "#666", "dash": "dot"},
+                        showlegend=False, hoverinfo="skip", row=1, col=i)  # fmt: skip
+        fig.update_xaxes(title_text="predicted probability", range=[0, 1], row=1, col=i)
+        fig.update_yaxes(title_text="how often the closest", range=[0, 1], row=1, col=i)
+    fig.update_layout(template=_DARK, height=380, margin={"t": 50})
+    return fig
+
+
+def _open_loop_html(report: dict) -> str:
+    ol = report.get("open_loop") or {}
+    if not ol:
+        return ""
+
+    def f(x, spec=".2f"):
+        return "—" if x is None else format(x, spec)
+
+    head = ("<tr><th>checkpoint</th><th>family</th><th>states</th><th>minADE 3 s</th>"
+            "<th>minFDE 3 s</th><th>minADE 4.5 s</th><th>minFDE 4.5 s</th><th>top ADE 3 s</th>"
+            "<th>top FDE 4.5 s</th><th>plan ECE</th><th>Brier</th><th>NLL</th>"
+            "<th>agent minADE 3 s</th><th>agent ECE</th><th>agent NLL</th></tr>")  # fmt: skip
+    rows = []
+    for label, sec in ol.items():
+        for fam, x in [("all", sec), *sec.get("families", {}).items()]:
+            sd, ag = x["sdv"], x["agents"]
+            rows.append(
+                f"<tr><td>{_e(label)}</td><td>{_e(fam)}</td><td>{int(x['states'])}</td>"
+                + "".join(f"<td>{f(sd[k])}</td>" for k in ("min_ade_3s", "min_fde_3s", "min_ade_4_5s",
+                                                           "min_fde_4_5s", "top_ade_3s", "top_fde_4_5s"))
+                + f"<td>{f(sd['calibration']['ece'], '.3f')}</td><td>{f(sd['calibration']['brier'])}</td>"
+                f"<td>{f(sd['calibration']['nll'])}</td><td>{f(ag['min_ade_3s'])}</td>"
+                f"<td>{f(ag['calibration']['ece'], '.3f')}</td><td>{f(ag['calibration']['nll'])}</td></tr>"
+            )  # fmt: skip
+    return f"<table>{head}{''.join(rows)}</table>"
+
+
+def usage_figure(report: dict):
+    """How the experts are used: the share of frames each is chosen under each planner
+    policy (closed loop) and, open loop, the share of states it is the closest plan to the
+    log and the most probable one."""
+    import plotly.graph_objects as go
+
+    series = []
+    for name, e in report["policies"].items():
+        if e.get("chosen") and sum(e["chosen"]) > 0:
+            c = np.asarray(e["chosen"], float)
+            series.append((f"chosen: {name}", c / c.sum(), None))
+    for label, sec in (report.get("open_loop") or {}).items():
+        series.append(
+            (f"closest to the log: {label}", np.asarray(sec["sdv"]["closest_share"]), "/")
+        )
+        series.append((f"most probable: {label}", np.asarray(sec["sdv"]["top_share"]), "."))
+    if not series:
+        return None
+    n = max(len(v) for _, v, _ in series)
+    fig = go.Figure()
+    palette = [look.hex_rgb(c) for c in look.expert_rgb(max(len(series), 1))]
+    for j, (name, v, pattern) in enumerate(series):
+        fig.add_bar(x=[str(k) for k in range(len(v))], y=v, name=_e(name),
+                    marker={"color": palette[j], **({"pattern": {"shape": pattern}} if pattern else {})})  # fmt: skip
+    fig.update_layout(template=_DARK, height=360, barmode="group", margin={"t": 30},
+                      xaxis_title="expert", yaxis_title="share", xaxis={"range": [-0.5, n - 0.5]})  # fmt: skip
+    return fig
+
+
+def _usage_html(report: dict) -> str:
+    """Experts never used (chosen under no policy, never the closest plan), and how
+    different the plans are at 3 s, overall and per family."""
+    chosen = [np.asarray(e["chosen"]) for e in report["policies"].values() if e.get("chosen")]
+    ol = report.get("open_loop") or {}
+    closest = [np.asarray(sec["sdv"]["closest_share"]) for sec in ol.values()]
+    parts = []
+    if chosen:
+        n = max(len(c) for c in chosen)
+        used = np.zeros(n)
+        for c in chosen:
+            used[: len(c)] += c
+        for c in closest:
+            used[: len(c)] += c
+        never = [k for k in range(n) if used[k] == 0]
+        rare = [
+            k
+            for k in range(n)
+            if 0 < used[k] and chosen and sum(c[k] for c in chosen if k < len(c)) == 0
+        ]
+        parts.append(
+            f"<p><b>Never used</b> (chosen under no policy and never the closest plan): "
+            f"{', '.join(f'expert {k}' for k in never) or 'none'}"
+            + (f"; <b>never chosen</b> though sometimes the closest: {', '.join(map(str, rare))}" if rare else "")
+            + "</p>"
+        )  # fmt: skip
+    if ol:
+        rows = []
+        for label, sec in ol.items():
+            for fam, x in [("all", sec), *sec.get("families", {}).items()]:
+                sp = x["sdv"]["spread_3s"]
+                cell = lambda v: "—" if v is None else f"{v:.2f}"  # noqa: E731
+                rows.append(f"<tr><td>{_e(label)}</td><td>{_e(fam)}</td><td>{cell(sp['pairwise_endpoint_m'])}</td>"
+                            f"<td>{cell(sp['lateral_m'])}</td><td>{cell(sp['speed_mps'])}</td></tr>")  # fmt: skip
+        parts.append(
+            "<p class='muted'>How different the plans are at 3 s (open loop): the mean distance "
+            "between two plans' ends, the spread of the ends across the lane (std) and of the "
+            "speeds (std).</p><table><tr><th>checkpoint</th><th>family</th><th>pairwise end "
+            "distance (m)</th><th>lateral spread (m)</th><th>speed spread (m/s)</th></tr>"
+            + "".join(rows) + "</table>"
+        )  # fmt: skip
+    return "".join(parts)
+
+
 def worst_events(report: dict, per_metric: int = WORST_PER_METRIC) -> list[dict]:
     """The worst events per metric over the planner policies (log replay left out), most
     severe first: each with its policy and scene."""
@@ -286,6 +420,19 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
     if ex is not None:
         parts.append("<h2>Fixed experts (Fig. 3a)</h2>" + fig_html(ex))
     parts.append("<h2>Rates per family</h2>" + fig_html(families_figure(report)))
+    cal = calibration_figure(report)
+    if cal is not None:
+        parts.append(
+            "<h2>How good the probabilities are (open loop)</h2><p class='muted'>At the log's "
+            "own states every 0.5 s: each plan's probability as a forecast that it is the plan "
+            "closest to the log over 4.5 s (the agents' modes: over 3 s). ECE: the mean gap "
+            "between a bin's predicted probability and how often it came true, weighted by its "
+            "forecasts; Brier: the mean over states of Σ (p − outcome)²; NLL: the mean −ln p of "
+            "the closest.</p>" + _open_loop_html(report) + fig_html(cal)
+        )
+    use = usage_figure(report)
+    if use is not None:
+        parts.append("<h2>How the experts are used</h2>" + _usage_html(report) + fig_html(use))
     parts.append(_baseline_html(report))
     worst = worst_events(report)
     parts.append(

@@ -1397,12 +1397,13 @@ def frame_axis(run: Run, ticks: int = 6) -> dict:
 
 
 class PlotsPanel(Panel):
-    """Plan probability per expert and SDV speed against the log, over the run (plotly)."""
+    """Plan probability per expert and SDV speed against the log, over the run, and how the
+    run used the experts (plotly)."""
 
     def __init__(self, session: Session, container=None):
         super().__init__(session, container)
-        self.prob = self.speed = None
-        self._figs = None
+        self.prob = self.speed = self.usage = None
+        self._figs = self._usage = None
 
     def on_run(self, run: Run, seconds: float) -> None:
         import plotly.graph_objects as go
@@ -1437,7 +1438,43 @@ class PlotsPanel(Panel):
         )  # fmt: skip
         fs.update_layout(title={"text": "SDV speed (m/s)", "font": {"size": 12}}, **layout)
         self._figs = (fp, fs)
+        self._usage = self.usage_figure(run, layout)
         self._show(int(run.frames[0]))
+
+    @staticmethod
+    def usage_figure(run: Run, layout: dict):
+        """How this run used the experts: frames each was chosen and most probable, and (open
+        loop, where the SDV is the log's) closest to the log's next 4.5 s; an expert never
+        chosen is named in the title."""
+        import plotly.graph_objects as go
+
+        from core.openloop import STEPS_4_5S
+
+        n = run.predictions[0].num_plans
+        rgb = [look.hex_rgb(c) for c in look.expert_rgb(n)]
+        names = [str(k) for k in range(n)]
+        chosen = np.bincount(run.selected[run.selected >= 0], minlength=n)
+        top = np.bincount([int(np.argmax(p.plan_probs)) for p in run.predictions], minlength=n)
+        fig = go.Figure()
+        fig.add_bar(x=names, y=chosen, name="chosen", marker_color=rgb)
+        fig.add_bar(x=names, y=top, name="most probable", marker_color=rgb, opacity=0.45)
+        if run.mode == "open_loop":
+            log = run.scene.sdv.xy[0]
+            near = [
+                int(np.argmin(np.linalg.norm(p.plans_xy - log[p.frame + 1 : p.frame + 1 + STEPS_4_5S], axis=-1).mean(-1)))
+                for p in run.predictions
+                if p.frame + STEPS_4_5S < run.scene.num_frames
+            ]  # fmt: skip
+            fig.add_bar(x=names, y=np.bincount(near, minlength=n), name="closest to the log",
+                        marker={"color": rgb, "pattern": {"shape": "/"}})  # fmt: skip
+        never = [k for k in range(n) if chosen[k] == 0]
+        title = "frames per expert" + (
+            f" (never chosen: {', '.join(map(str, never))})" if never else ""
+        )
+        lay = {k: v for k, v in layout.items() if k != "xaxis"}
+        fig.update_layout(title={"text": title, "font": {"size": 12}}, barmode="group",
+                          xaxis={"title": "expert"}, **lay)  # fmt: skip
+        return fig
 
     def _show(self, frame: int) -> None:
         for fig in self._figs:
@@ -1451,8 +1488,11 @@ class PlotsPanel(Panel):
             with self.container:
                 self.prob = self.gui.add_plotly(self._figs[0], aspect=1.3, config=PLOTLY_CONFIG)
                 self.speed = self.gui.add_plotly(self._figs[1], aspect=1.3, config=PLOTLY_CONFIG)
+                self.usage = self.gui.add_plotly(self._usage, aspect=1.3, config=PLOTLY_CONFIG)
         else:
             self.prob.figure, self.speed.figure = self._figs
+            if self.usage.figure is not self._usage:
+                self.usage.figure = self._usage
 
     def on_rest(self, st: State) -> None:
         if self._figs is not None:
