@@ -451,6 +451,45 @@ def compare(report: dict, baseline: dict, gate: list[tuple[str, float]]) -> tupl
     return rows, fails
 
 
+SWEEP_PROGRESS = 0.9
+"""The progress (a fraction of the log's) a sweep's best α must keep: the behaviour bar."""
+
+
+def sweeps(report: dict) -> list[dict]:
+    """The α sweeps in an eval: MinCostCC policies sharing a check (margin, obstacles) at 3
+    or more α, each {"check", "alphas", "policies", "best"}, α ascending; "best" is the
+    policy with the fewest estimated contacts per mile among those whose progress is at
+    least SWEEP_PROGRESS (ties: the larger progress), or None."""
+    from core.policy import MinCostCC, parse_policy
+
+    groups: dict[tuple, list[tuple[float, str]]] = {}
+    for name in report["policies"]:
+        if name == LOG or "/" in name:
+            continue
+        pol = parse_policy(name)
+        if isinstance(pol, MinCostCC):
+            groups.setdefault((pol.margin, pol.obstacles), []).append((pol.alpha, name))
+    out = []
+    for (margin, obstacles), members in sorted(groups.items()):
+        members = sorted(dict(sorted(members, reverse=True)).items())  # one policy per α
+        if len(members) < 3:
+            continue
+        ok = [
+            (report["policies"][n]["estimated_contacts"]["per_1k_miles"],
+             -(report["policies"][n]["progress"] or 0.0), n)
+            for _, n in members
+            if (report["policies"][n]["progress"] or 0.0) >= SWEEP_PROGRESS
+        ]  # fmt: skip
+        out.append({
+            "check": f"{'agents and static obstacles' if obstacles else 'agents only'}, "
+                     f"{margin:g} m margin",
+            "alphas": [a for a, _ in members],
+            "policies": [n for _, n in members],
+            "best": min(ok)[2] if ok else None,
+        })  # fmt: skip
+    return out
+
+
 def format_open_loop(report: dict) -> str:
     """The open-loop section per checkpoint: displacement errors, and the calibration of the
     plan and agent-mode probabilities."""

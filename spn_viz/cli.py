@@ -602,6 +602,20 @@ def eval_cmd(
     per_family: Annotated[
         bool, typer.Option("--per-family", help="also print the rates per scene family")
     ] = False,
+    sweep: Annotated[
+        str | None,
+        typer.Option(
+            "--sweep",
+            help="also MinCostCC at each ALPHA of this list (0,0.01,0.05,...): the report "
+            "draws every rate against α and names the best α at progress >= 0.9",
+        ),
+    ] = None,
+    sweep_margin: Annotated[
+        str | None,
+        typer.Option(
+            "--sweep-margin", help="the check margin (m) of the --sweep policies (default 0.1)"
+        ),
+    ] = None,
     with_open_loop: Annotated[
         bool,
         typer.Option(
@@ -651,6 +665,27 @@ def eval_cmd(
     if not 1 <= jobs <= MAX_JOBS:
         raise SpnVizError(f"--jobs {jobs}: must be in 1..{MAX_JOBS}")
     names = [p.strip() for p in policies.split(",") if p.strip()]
+    if sweep is not None:  # MinCostCC at each α, with the default check
+        from core.policy import DEFAULT_MARGIN
+
+        alphas = [a.strip() for a in sweep.split(",") if a.strip()]
+        if len(alphas) < 2:
+            raise SpnVizError(f"--sweep {sweep!r}: give two or more ALPHA values, comma separated")
+        margin = f"{DEFAULT_MARGIN:g}" if sweep_margin is None else sweep_margin
+        have = set()
+        for n in names:  # a policy given twice by two names runs once
+            try:
+                have.add(parse_policy(n) if n != LOG else n)
+            except ValueError:
+                pass  # refused below with its line
+        for a in alphas:
+            n = f"mincostcc:{a}:{margin}"
+            try:
+                known = parse_policy(n) in have
+            except ValueError as e:
+                raise SpnVizError(f"--sweep: {e}") from None
+            if not known:
+                names.append(n)
     if not names:
         raise SpnVizError(f"--policies {policies!r}: names no policy")
     given = list(checkpoint or ["pretrained"])

@@ -148,6 +148,69 @@ def calibration_figure(report: dict):
     return fig
 
 
+def sweep_figure(report: dict, sweep: dict):
+    """One α sweep: each rate against α with its 95 % interval, progress against α, and
+    contacts against progress (a trade-off curve, α beside each point); the shipped default
+    marked."""
+    from plotly.subplots import make_subplots
+
+    from core.policy import DEFAULT_ALPHA
+
+    metrics = list(EVENT_METRICS)
+    titles = [_label(m) for m in metrics] + ["progress", "contacts against progress"]
+    fig = make_subplots(1, len(titles), subplot_titles=titles, horizontal_spacing=0.04)
+    es = [report["policies"][n] for n in sweep["policies"]]
+    alphas = sweep["alphas"]
+    color = look.hex_rgb(look.ROLE_RGB["sdv"])
+    for i, m in enumerate(metrics):
+        y = [e[m]["per_1k_miles"] for e in es]
+        fig.add_scatter(
+            x=alphas, y=y, mode="lines+markers", line={"color": "#8ab4ff"}, showlegend=False,
+            error_y={"type": "data", "symmetric": False,
+                     "array": [e[m]["ci95"][1] - e[m]["per_1k_miles"] for e in es],
+                     "arrayminus": [e[m]["per_1k_miles"] - e[m]["ci95"][0] for e in es]},
+            hovertemplate="α %{x}: %{y:.0f} /1k mi<extra></extra>", row=1, col=i + 1,
+        )  # fmt: skip
+        fig.update_xaxes(title_text="α", row=1, col=i + 1)
+    prog = [e["progress"] or 0.0 for e in es]
+    fig.add_scatter(x=alphas, y=prog, mode="lines+markers", line={"color": "#8ab4ff"},
+                    showlegend=False, row=1, col=len(metrics) + 1)  # fmt: skip
+    fig.update_xaxes(title_text="α", row=1, col=len(metrics) + 1)
+    contacts = [e["estimated_contacts"]["per_1k_miles"] for e in es]
+    fig.add_scatter(x=prog, y=contacts, mode="lines+markers+text", text=[f"{a:g}" for a in alphas],
+                    textposition="top center", line={"color": "#8ab4ff"}, showlegend=False,
+                    row=1, col=len(metrics) + 2)  # fmt: skip
+    fig.update_xaxes(title_text="progress", row=1, col=len(metrics) + 2)
+    for i in range(len(titles)):  # the shipped default
+        if i < len(metrics) + 1 and DEFAULT_ALPHA in alphas:
+            fig.add_vline(x=DEFAULT_ALPHA, line={"color": color, "dash": "dot", "width": 1},
+                          row=1, col=i + 1)  # fmt: skip
+    fig.update_yaxes(title_text="events per 1,000 miles", row=1, col=1)
+    fig.update_layout(template=_DARK, height=340, margin={"t": 50, "b": 40})
+    return fig
+
+
+def _sweep_html(report: dict, sweep: dict) -> str:
+    from core.evaluation import SWEEP_PROGRESS
+    from core.policy import DEFAULT_ALPHA
+
+    best = sweep["best"]
+    e = report["policies"][best] if best else None
+    said = (
+        f"at progress ≥ {SWEEP_PROGRESS:g}, the fewest estimated contacts are with "
+        f"<code>{_e(best)}</code>: {e['estimated_contacts']['per_1k_miles']:.0f} /1k mi "
+        f"({e['estimated_contacts']['ci95'][0]:.0f}–{e['estimated_contacts']['ci95'][1]:.0f}), "
+        f"progress {e['progress']:.2f}"
+        if best
+        else f"no α keeps progress ≥ {SWEEP_PROGRESS:g}"
+    )
+    return (
+        f"<p>MinCostCC, {_e(sweep['check'])}, α = {', '.join(f'{a:g}' for a in sweep['alphas'])} "
+        f"(dotted: the shipped α = {DEFAULT_ALPHA:g}): {said}. Intervals are 95 % (Garwood); "
+        "neighbouring α whose intervals overlap are not told apart by these scenes.</p>"
+    )
+
+
 def _open_loop_html(report: dict) -> str:
     ol = report.get("open_loop") or {}
     if not ol:
@@ -430,6 +493,11 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
             "forecasts; Brier: the mean over states of Σ (p − outcome)²; NLL: the mean −ln p of "
             "the closest.</p>" + _open_loop_html(report) + fig_html(cal)
         )
+    from core.evaluation import sweeps
+
+    for sw in sweeps(report):
+        parts.append("<h2>Trade-offs of the selector: an α sweep</h2>" + _sweep_html(report, sw)
+                     + fig_html(sweep_figure(report, sw)))  # fmt: skip
     use = usage_figure(report)
     if use is not None:
         parts.append("<h2>How the experts are used</h2>" + _usage_html(report) + fig_html(use))
