@@ -197,8 +197,14 @@ def scene_result(job: Job, m: RunMetrics) -> dict:
                 "severity": e.severity,
                 "value": e.value,
                 "sdv_pose": list(pose) if pose else None,
+                **ctx,
             }
-            for e, pose in zip(m.events, m.event_poses or [()] * len(m.events), strict=True)
+            for e, pose, ctx in zip(
+                m.events,
+                m.event_poses or [()] * len(m.events),
+                m.event_context or [{}] * len(m.events),
+                strict=True,
+            )
         ],
     }
 
@@ -449,6 +455,89 @@ def compare(report: dict, baseline: dict, gate: list[tuple[str, float]]) -> tupl
             f"{', '.join(baseline['policies']) or 'none'}): the gate would pass on nothing"
         )
     return rows, fails
+
+
+STATUSES = ("newly failing", "fixed", "still failing", "unchanged")
+SPEED_BANDS = (5.0, 10.0, 15.0)
+"""Edges (m/s) of the SDV speed bands failures are grouped by."""
+
+
+def speed_band(v: float) -> str:
+    lo = [b for b in SPEED_BANDS if b <= v]
+    hi = [b for b in SPEED_BANDS if b > v]
+    if not lo:
+        return f"< {hi[0]:g} m/s"
+    if not hi:
+        return f">= {lo[-1]:g} m/s"
+    return f"{lo[-1]:g}-{hi[0]:g} m/s"
+
+
+def _first(sc: dict, metric: str) -> dict | None:
+    return next((e for e in sc["events"] if e["metric"] == metric), None)
+
+
+def scene_diff(new: dict, old: dict, pairs: Sequence[tuple[str, str]] | None = None) -> dict:
+    """What changed scene by scene between two evaluations (or two checkpoints' policies of
+    one): for each pair (policy in `new`, policy in `old`; default every planner policy in
+    both) and each scene run in both, each metric is `newly failing` (an event now, none
+    before), `fixed`, `still failing` or `unchanged` (no event in either). Returns {"rows":
+    every scene-metric but the unchanged, most severe first within each status, "summary":
+    per policy and metric the count of each status and the rates before and after}."""
+    if pairs is None:
+        pairs = [(n, n) for n in new["policies"] if n != LOG and n in old["policies"]]
+    rows, summary = [], []
+    order = {s: i for i, s in enumerate(STATUSES)}
+    for pn, po in pairs:
+        a_sc = {(sc["uri"], sc["mode"]): sc for sc in new["policies"][pn].get("scenes", [])}
+        b_sc = {(sc["uri"], sc["mode"]): sc for sc in old["policies"][po].get("scenes", [])}
+        both = sorted(a_sc.keys() & b_sc.keys())
+        for metric in EVENT_METRICS:
+            counts = dict.fromkeys(STATUSES, 0)
+            for key in both:
+                ea, eb = _first(a_sc[key], metric), _first(b_sc[key], metric)
+                status = STATUSES[0 if ea and not eb else 1 if eb and not ea else 2 if ea else 3]
+                counts[status] += 1
+                if status == "unchanged":
+                    continue
+                sc = a_sc[key]
+                rows.append({
+                    "policy": pn, "baseline_policy": po, "uri": sc["uri"], "scene": sc["scene"],
+                    "family": sc["family"], "mode": sc["mode"], "metric": metric,
+                    "status": status, "event": ea, "baseline_event": eb,
+                })  # fmt: skip
+            summary.append({
+                "policy": pn, "baseline_policy": po, "metric": metric, "scenes": len(both),
+                **{k.replace(" ", "_"): v for k, v in counts.items()},
+                "rate": new["policies"][pn][metric]["per_1k_miles"],
+                "baseline_rate": old["policies"][po][metric]["per_1k_miles"],
+            })  # fmt: skip
+    rows.sort(
+        key=lambda r: (order[r["status"]], -event_severity(r["event"] or r["baseline_event"]))
+    )
+    return {"rows": rows, "summary": summary}
+
+
+def failure_groups(report: dict) -> list[dict]:
+    """The planner policies' events grouped by a signature (family, metric, agent kind,
+    where the agent was, SDV speed band), groups by count, each with its worst event."""
+    groups: dict[tuple, list[dict]] = {}
+    for name, e in report["policies"].items():
+        if name == LOG:
+            continue
+        for sc in e.get("scenes", []):
+            for ev in sc["events"]:
+                sig = (sc["family"], ev["metric"], ev.get("agent_kind", "none"),
+                       ev.get("where", "none"), speed_band(ev.get("sdv_speed", 0.0)))  # fmt: skip
+                groups.setdefault(sig, []).append(
+                    dict(ev, policy=name, uri=sc["uri"], scene=sc["scene"], mode=sc["mode"])
+                )
+    out = []
+    for (fam, metric, kind, where, band), evs in groups.items():
+        worst = max(evs, key=event_severity)
+        out.append({"family": fam, "metric": metric, "agent_kind": kind, "where": where,
+                    "speed_band": band, "count": len(evs), "worst": worst})  # fmt: skip
+    out.sort(key=lambda g: (-g["count"], -event_severity(g["worst"])))
+    return out
 
 
 SWEEP_PROGRESS = 0.9

@@ -309,6 +309,27 @@ class RunMetrics:
     event_poses: tuple[tuple[float, float, float], ...] = ()
     # frames each expert was chosen (a planner's run; empty for log replay)
     chosen: tuple[int, ...] = ()
+    # per event, where it happened (`event_context`): the agent's kind, where it was
+    # relative to the SDV, the SDV's speed
+    event_context: tuple[dict, ...] = ()
+
+
+def event_context(run: Run, e: Event) -> dict:
+    """Where an event happened, for grouping failures: the agent's kind (`none` without an
+    agent), where its centre was relative to the SDV at the event's first frame (`ahead` of
+    the SDV's front, `behind` its rear, else `side`; `none`) and the SDV's speed (m/s)."""
+    i = int(np.flatnonzero(run.frames == e.start)[0])
+    out = {"agent_kind": "none", "where": "none", "sdv_speed": float(run.sdv[i, 3])}
+    hit = np.flatnonzero(run.scene.agents.ids == e.agent) if e.agent >= 0 else []
+    if len(hit):
+        a = int(hit[0])
+        out["agent_kind"] = AgentKind(int(run.scene.agents.kind[a])).name.lower()
+        h = run.sdv[i, 2]
+        d = run.agents_xy[a, i] - run.sdv[i, :2]
+        lx = d[0] * np.cos(h) + d[1] * np.sin(h)
+        half = run.scene.sdv.size[0, 0] / 2
+        out["where"] = "ahead" if lx > half else "behind" if lx < -half else "side"
+    return out
 
 
 def evaluate_run(run: Run) -> RunMetrics:
@@ -320,7 +341,10 @@ def evaluate_run(run: Run) -> RunMetrics:
     if run.predictions and run.predictions[0].decision is not None:
         n = run.predictions[0].num_plans
         chosen = tuple(np.bincount(run.selected, minlength=n).tolist())
-    return RunMetrics(miles(run), events, values, event_poses=poses, chosen=chosen)
+    context = tuple(event_context(run, e) for e in events)
+    return RunMetrics(
+        miles(run), events, values, event_poses=poses, chosen=chosen, event_context=context
+    )
 
 
 def poisson_ci(k: int, conf: float = 0.95) -> tuple[float, float]:

@@ -29,6 +29,8 @@ _ID = re.compile(limits.ID_PATTERN)
 _FAMILY = re.compile(r"[a-z0-9][a-z0-9_]{0,63}")
 _LABEL = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 MODES = ("open_loop", "closed_loop", "closed_loop_reactive")
+AGENT_KINDS = ("none", "unknown", "vehicle", "pedestrian", "cyclist", "static")
+WHERE = ("none", "ahead", "side", "behind")
 
 
 class Check:
@@ -205,6 +207,12 @@ def _event(c: Check, ev, where: str) -> None:
     c.number(c.key(ev, "value", where), f"{where}.value")
     if ev.get("severity") not in (None, "error", "warning", "info"):
         c.fail(f"{where}.severity", "must be one of error, warning, info")
+    if "agent_kind" in ev and ev["agent_kind"] not in AGENT_KINDS:
+        c.fail(f"{where}.agent_kind", f"must be one of {', '.join(AGENT_KINDS)}")
+    if "where" in ev and ev["where"] not in WHERE:
+        c.fail(f"{where}.where", f"must be one of {', '.join(WHERE)}")
+    if "sdv_speed" in ev:
+        c.number(ev["sdv_speed"], f"{where}.sdv_speed", 0, limits.MAX_SPEED_MS)
     pose = ev.get("sdv_pose")
     if pose is not None:
         c.items(pose, f"{where}.sdv_pose", 3)
@@ -229,6 +237,50 @@ def _scene(c: Check, sc, where: str) -> None:
     evs = c.items(c.key(sc, "events", where), f"{where}.events", MAX_EVENTS_PER_SCENE)
     for i, ev in enumerate(evs):
         _event(c, ev, f"{where}.events[{i}]")
+
+
+STATUSES = ("newly failing", "fixed", "still failing", "unchanged")
+
+
+def _diff(c: Check, d, where: str = "diff") -> None:
+    c.obj(d, where)
+    c.text(c.key(d, "against", where), f"{where}.against")
+    if d.get("old_checkpoint") is not None:
+        c.text(d["old_checkpoint"], f"{where}.old_checkpoint")
+    for i, r in enumerate(
+        c.items(c.key(d, "rows", where), f"{where}.rows", limits.MAX_EVAL_SCENES * 8)
+    ):
+        w = f"{where}.rows[{i}]"
+        c.obj(r, w)
+        for k in ("policy", "baseline_policy"):
+            c.policy(c.key(r, k, w), f"{w}.{k}")
+        c.text(c.key(r, "uri", w), f"{w}.uri")
+        c.text(c.key(r, "scene", w), f"{w}.scene", _ID, "a scene id")
+        c.text(c.key(r, "family", w), f"{w}.family", _FAMILY, "a scene family")
+        if c.key(r, "mode", w) not in MODES:
+            c.fail(f"{w}.mode", f"must be one of {', '.join(MODES)}")
+        if c.key(r, "metric", w) not in EVENT_METRICS:
+            c.fail(f"{w}.metric", f"must be one of {', '.join(EVENT_METRICS)}")
+        if c.key(r, "status", w) not in STATUSES:
+            c.fail(f"{w}.status", f"must be one of {', '.join(STATUSES)}")
+        for k in ("event", "baseline_event"):
+            if c.key(r, k, w) is not None:
+                _event(c, r[k], f"{w}.{k}")
+        if r["event"] is None and r["baseline_event"] is None:
+            c.fail(w, "a change without an event on either side")
+    for i, r in enumerate(
+        c.items(c.key(d, "summary", where), f"{where}.summary", MAX_POLICIES * 8)
+    ):
+        w = f"{where}.summary[{i}]"
+        c.obj(r, w)
+        for k in ("policy", "baseline_policy"):
+            c.policy(c.key(r, k, w), f"{w}.{k}")
+        if c.key(r, "metric", w) not in EVENT_METRICS:
+            c.fail(f"{w}.metric", f"must be one of {', '.join(EVENT_METRICS)}")
+        for k in ("scenes", "newly_failing", "fixed", "still_failing", "unchanged"):
+            c.integer(c.key(r, k, w), f"{w}.{k}", 0, limits.MAX_EVAL_SCENES)
+        for k in ("rate", "baseline_rate"):
+            c.number(c.key(r, k, w), f"{w}.{k}", 0)
 
 
 def check_eval(report, name: str) -> dict:
@@ -266,6 +318,9 @@ def check_eval(report, name: str) -> dict:
     for label, sec in ol.items():
         c.text(label, "open_loop key", _LABEL, "a checkpoint label")
         _open_loop_section(c, sec, f"open_loop[{label!r}]")
+    d = report.get("diff")
+    if d is not None:
+        _diff(c, d)
     b = report.get("baseline")
     if b is not None:
         c.obj(b, "baseline")

@@ -771,6 +771,13 @@ def eval_cmd(
                     {"uri": j.uri, "policy": f"{label}/open_loop", "mode": "open_loop", "error": w}
                     for j, w in fail
                 ]
+    if multi:  # the last checkpoint against the first, scene by scene
+        from core.evaluation import scene_diff
+
+        pairs = [(f"{labels[-1]}/{p}", f"{labels[0]}/{p}") for p in names if p != LOG]
+        pairs = [(a, b) for a, b in pairs if a in report["policies"] and b in report["policies"]]
+        report["diff"] = {"against": labels[0], "old_checkpoint": given[0],
+                          **scene_diff(report, report, pairs)}  # fmt: skip
     report["mode"] = mode
     report["scenes"] = scenes
     report["checkpoint"] = given[0] if not multi else None
@@ -788,6 +795,15 @@ def eval_cmd(
     if with_open_loop:
         print()
         print(format_open_loop(report))
+    if "diff" in report:
+        print()
+        print(f"scene by scene, against {report['diff']['against']}:")
+        for r in report["diff"]["summary"]:
+            if r["newly_failing"] or r["fixed"]:
+                print(
+                    f"  {r['policy']:<24} {r['metric']:<20} {r['newly_failing']} newly failing, "
+                    f"{r['fixed']} fixed, {r['still_failing']} still failing of {r['scenes']}"
+                )
     fails = []
     if base is not None:
         from core.evaluation import compare
@@ -801,6 +817,10 @@ def eval_cmd(
                 for r in rows
             ],
         }
+        from core.evaluation import scene_diff
+
+        report["diff"] = {"against": str(baseline), "old_checkpoint": base.get("checkpoint"),
+                          **scene_diff(report, base)}  # fmt: skip
         print()
         print(f"against {baseline}:")
         for name, metric, new, old, ratio, limit, failed in rows:

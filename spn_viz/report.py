@@ -211,6 +211,85 @@ def _sweep_html(report: dict, sweep: dict) -> str:
     )
 
 
+DIFF_ROWS = 60
+GROUPS = 15
+
+
+def diff_command(row: dict, report: dict) -> str:
+    """The command that opens a changed scene in the debugger at its event, under the new
+    checkpoint with the old one as the Compare ghost (the same checkpoint: no ghost)."""
+    ev = row["event"] or row["baseline_event"]
+    policy = row["policy"]
+    new_ck = report.get("checkpoint") or "pretrained"
+    if "/" in policy:
+        label, policy = policy.split("/", 1)
+        new_ck = (report.get("checkpoints") or {}).get(label, new_ck)
+    old_ck = report["diff"].get("old_checkpoint") or "pretrained"
+    cmd = ["spn-viz", "serve", "--scene", row["uri"], "--frame", str(int(ev["start"])),
+           "--policy", policy]  # fmt: skip
+    if new_ck != "pretrained":
+        cmd += ["--checkpoint", new_ck]
+    if old_ck != new_ck:
+        cmd += ["--ghost-checkpoint", old_ck]
+    return shlex.join(cmd)
+
+
+def _diff_html(report: dict) -> str:
+    d = report.get("diff")
+    if not d:
+        return ""
+    summ = "".join(
+        f"<tr><td>{_e(r['policy'])}</td><td>{_label(r['metric'])}</td><td>{int(r['scenes'])}</td>"
+        f"<td class='bad'>{int(r['newly_failing'])}</td><td class='good'>{int(r['fixed'])}</td>"
+        f"<td>{int(r['still_failing'])}</td><td>{r['baseline_rate']:.0f} → {r['rate']:.0f} "
+        f"({r['rate'] - r['baseline_rate']:+.0f})</td></tr>"
+        for r in d["summary"]
+    )
+    rows = []
+    for r in d["rows"][:DIFF_ROWS]:
+        ev, old = r["event"], r["baseline_event"]
+        val = lambda e: "—" if e is None else f"{e['value']:.2f} @ {int(e['start'])}"  # noqa: E731
+        rows.append(
+            f"<tr class='{'fail' if r['status'] == 'newly failing' else ''}'><td>{_e(r['status'])}</td>"
+            f"<td>{_e(r['policy'])}</td><td>{_label(r['metric'])}</td><td>{_e(r['scene'])}</td>"
+            f"<td>{val(old)}</td><td>{val(ev)}</td><td><code>{_e(diff_command(r, report))}</code></td></tr>"
+        )  # fmt: skip
+    more = len(d["rows"]) - DIFF_ROWS
+    return (
+        f"<h2>What changed, scene by scene</h2><p class='muted'>Against {_e(d['against'])}: each "
+        "scene and metric newly failing (an event now, none before), fixed, still failing or "
+        "unchanged; the commands open the scene at its event under the new checkpoint with the "
+        "old one as the Compare ghost.</p><table><tr><th>policy</th><th>metric</th><th>scenes"
+        "</th><th>newly failing</th><th>fixed</th><th>still failing</th><th>rate /1k mi, before "
+        f"→ after</th></tr>{summ}</table><table><tr><th>status</th><th>policy</th><th>metric</th>"
+        "<th>scene</th><th>before (value @ frame)</th><th>after</th><th>open both</th></tr>"
+        + "".join(rows) + "</table>"
+        + (f"<p class='muted'>and {more} more in the JSON's diff.rows</p>" if more > 0 else "")
+    )  # fmt: skip
+
+
+def _groups_html(report: dict) -> str:
+    from core.evaluation import failure_groups
+
+    gs = failure_groups(report)[:GROUPS]
+    if not gs:
+        return ""
+    rows = "".join(
+        f"<tr><td>{int(g['count'])}</td><td>{_e(g['family'])}</td><td>{_label(g['metric'])}</td>"
+        f"<td>{_e(g['agent_kind'])}</td><td>{_e(g['where'])}</td><td>{_e(g['speed_band'])}</td>"
+        f"<td>{_e(g['worst']['scene'])} @ {int(g['worst']['start'])}<br><code>"
+        f"{_e(debugger_command(g['worst'], report.get('checkpoint'), report.get('checkpoints')))}</code></td></tr>"
+        for g in gs
+    )  # fmt: skip
+    return (
+        "<h2>Failures grouped</h2><p class='muted'>The planner policies' events by signature: "
+        "family, metric, the agent's kind, where it was (its centre ahead of the SDV's front, "
+        "behind its rear, else at its side) and the SDV's speed; largest groups first, each with "
+        "its worst event.</p><table><tr><th>events</th><th>family</th><th>metric</th><th>agent"
+        "</th><th>where</th><th>SDV speed</th><th>worst</th></tr>" + rows + "</table>"
+    )
+
+
 def _open_loop_html(report: dict) -> str:
     ol = report.get("open_loop") or {}
     if not ol:
@@ -454,6 +533,7 @@ td, th { border-bottom: 1px solid #2c2f38; padding: 4px 10px; text-align: left; 
 th { color: #9aa0aa; font-weight: 600; } small { color: #9aa0aa; }
 code { background: #1d2029; padding: 1px 4px; border-radius: 3px; font-size: 12px; }
 tr.fail td { color: #ff6b6b; } .muted { color: #9aa0aa; }
+td.bad { color: #ff6b6b; } td.good { color: #6bdc8b; }
 .cards { display: flex; flex-wrap: wrap; gap: 14px; }
 .card { width: 268px; background: #181b22; border: 1px solid #2c2f38; border-radius: 6px;
         padding: 6px; font-size: 12.5px; } .card code { word-break: break-all; }
@@ -502,6 +582,8 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
     if use is not None:
         parts.append("<h2>How the experts are used</h2>" + _usage_html(report) + fig_html(use))
     parts.append(_baseline_html(report))
+    parts.append(_diff_html(report))
+    parts.append(_groups_html(report))
     worst = worst_events(report)
     parts.append(
         "<h2>Worst scenes per metric</h2><p class='muted'>Most severe first (contacts: longest; "

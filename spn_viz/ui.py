@@ -1243,14 +1243,20 @@ def triage_events(report: dict) -> list[dict]:
 
     out = []
     order = {m: i for i, m in enumerate(EVENT_METRICS)}
+    status = {
+        (r["policy"], r["uri"], r["metric"]): r["status"]
+        for r in (report.get("diff") or {}).get("rows", [])
+        if r["event"] is not None
+    }  # against a baseline: newly failing or still failing
     for name, e in report["policies"].items():
         if name == LOG or "/" in name:  # a checkpoint comparison's: not this server's model
             continue
         for sc in e.get("scenes", []):
             for ev in sc["events"]:
+                st = status.get((name, sc["uri"], ev["metric"]))
                 out.append(
                     dict(ev, policy=name, uri=sc["uri"], scene=sc["scene"],
-                         family=sc["family"], mode=sc["mode"])
+                         family=sc["family"], mode=sc["mode"], **({"status": st} if st else {}))
                 )  # fmt: skip
     out.sort(key=lambda ev: (order.get(ev["metric"], 99), -event_severity(ev)))
     return out
@@ -1278,14 +1284,20 @@ class TriagePanel(Panel):
         self.metric_dd = g.add_dropdown("Metric", opts("metric"), initial_value=ALL)
         self.policy_dd = g.add_dropdown("Policy", opts("policy"), initial_value=ALL)
         self.family_dd = g.add_dropdown("Family", opts("family"), initial_value=ALL)
+        # against a baseline (eval --baseline): newly failing or still failing
+        statuses = sorted({e["status"] for e in ev if "status" in e})
+        self.status_dd = (
+            g.add_dropdown("Status", (ALL, *statuses), initial_value=ALL) if statuses else None
+        )
         self.count_md = g.add_markdown("")
         self.event_dd = g.add_dropdown("Event", ("—",), initial_value="—")
         self.walk = g.add_button_group("Walk", ("◀ previous", "open", "next ▶"))
         self.detail_md = g.add_markdown("")
         self.shown: list[dict] = []
         self._labels: list[str] = []
-        for dd in (self.metric_dd, self.policy_dd, self.family_dd):
-            dd.on_update(lambda _: self.refilter())
+        for dd in (self.metric_dd, self.policy_dd, self.family_dd, self.status_dd):
+            if dd is not None:
+                dd.on_update(lambda _: self.refilter())
         self.event_dd.on_update(lambda _: self.open_selected())
         self.walk.on_click(lambda e: self.step(e.target.value))
         self.refilter()
@@ -1307,12 +1319,16 @@ class TriagePanel(Panel):
             f"in {look.md_text(e['scene'])} ({look.md_text(e['family'])}): frames "
             f"{int(e['start'])}–{int(e['end'])}{who}, value {float(e['value']):.2f}; "
             f"{look.md_text(scene_label(e['uri']))}"
+            + (f"; **{look.md_text(e['status'])}** against the baseline" if "status" in e else "")
         )
 
     def refilter(self) -> None:
         want = {"metric": self.metric_dd.value, "policy": self.policy_dd.value,
-                "family": self.family_dd.value}  # fmt: skip
-        self.shown = [e for e in self.events if all(v == ALL or e[k] == v for k, v in want.items())]
+                "family": self.family_dd.value,
+                "status": ALL if self.status_dd is None else self.status_dd.value}  # fmt: skip
+        self.shown = [
+            e for e in self.events if all(v == ALL or e.get(k) == v for k, v in want.items())
+        ]
         self._labels = [self.label(k, e) for k, e in enumerate(self.shown[: self.LIMIT])]
         n = len(self.shown)
         self.count_md.content = f"**{n}** events, most severe first" + (

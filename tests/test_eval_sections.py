@@ -97,3 +97,104 @@ def test_the_report_shows_calibration_and_expert_use(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps(bad))
     with pytest.raises(Exception, match=r"open_loop\['pretrained'\]\.sdv\.calibration\.ece"):
         read_eval(tmp_path / "bad.json")
+
+
+def _scene(uri, events, family="cut_in"):
+    return {"uri": uri, "scene": uri.replace(":", "-"), "family": family, "mode": "closed_loop",
+            "miles": 1.0, "progress": 1.0, "events": events}  # fmt: skip
+
+
+def _ev(metric, start=20, value=1.0, agent=-1, **ctx):
+    return {"metric": metric, "start": start, "end": start + 2, "agent": agent,
+            "severity": "warning", "value": value, "sdv_pose": None, **ctx}  # fmt: skip
+
+
+def test_scene_diff_classifies_every_scene_and_metric_against_a_brute_force():
+    """Random events on both sides: each scene-metric's status agrees with the definition,
+    the counts add up to the scenes, and unchanged ones are counted, not listed."""
+    import itertools
+
+    import numpy as np
+
+    from core.evaluation import STATUSES, scene_diff
+
+    rng = np.random.default_rng(0)
+    uris = [f"synth:{k}" for k in range(30)]
+    sides = []
+    for _ in range(2):
+        scenes = [_scene(u, [_ev(m, value=float(rng.uniform(0.1, 3))) for m in EVENT_METRICS
+                             if rng.random() < 0.3]) for u in uris]  # fmt: skip
+        e = _entry(0, 1.0)
+        e["scenes"] = scenes
+        sides.append(_report({"mincostcc": e}))
+    new, old = sides
+    d = scene_diff(new, old)
+    got = {(r["uri"], r["metric"]): r["status"] for r in d["rows"]}
+    for (i, u), m in itertools.product(enumerate(uris), EVENT_METRICS):
+        a = any(e["metric"] == m for e in new["policies"]["mincostcc"]["scenes"][i]["events"])
+        b = any(e["metric"] == m for e in old["policies"]["mincostcc"]["scenes"][i]["events"])
+        want = (
+            "newly failing"
+            if a and not b
+            else "fixed"
+            if b and not a
+            else "still failing"
+            if a
+            else None
+        )
+        assert got.get((u, m)) == want
+    for r in d["summary"]:
+        assert sum(r[s.replace(" ", "_")] for s in STATUSES) == r["scenes"] == 30
+    ranks = [STATUSES.index(r["status"]) for r in d["rows"]]
+    assert ranks == sorted(ranks)  # newly failing first
+
+
+def test_failures_group_by_signature_and_name_their_worst():
+    from core.evaluation import failure_groups
+
+    e = _entry(0, 1.0)
+    e["scenes"] = [
+        _scene("synth:1", [_ev("close_calls", value=0.9, agent=3, agent_kind="vehicle", where="ahead", sdv_speed=8.0)]),
+        _scene("synth:2", [_ev("close_calls", value=0.2, agent=4, agent_kind="vehicle", where="ahead", sdv_speed=9.0)]),
+        _scene("synth:3", [_ev("close_calls", value=0.5, agent=5, agent_kind="pedestrian", where="side", sdv_speed=3.0)]),
+    ]  # fmt: skip
+    g = failure_groups(_report({"mincostcc": e}))
+    assert [x["count"] for x in g] == [2, 1]
+    assert (g[0]["agent_kind"], g[0]["where"], g[0]["speed_band"]) == (
+        "vehicle",
+        "ahead",
+        "5-10 m/s",
+    )
+    assert g[0]["worst"]["uri"] == "synth:2"  # the smallest time to collision
+    assert g[1]["speed_band"] == "< 5 m/s"
+
+
+def test_eval_against_a_baseline_writes_the_diff_and_the_report_shows_it(tmp_path):
+    """`eval --baseline OLD.json`: the JSON has every scene's status per metric, the report
+    a table of them with the commands that open both checkpoints there, and the groups."""
+    from spn_viz.cli import main
+    from spn_viz.report import render
+    from spn_viz.ui import triage_events
+
+    old = tmp_path / "old.json"
+    assert (
+        main(["eval", "--scenes", "synth:300000,synth:300006", "--policies", "mincost", "--json", str(old)])
+        == 0
+    )
+    rep = read_eval(old)
+    # the baseline with every event taken away: what the new run has is newly failing
+    for sc in rep["policies"]["mincost"]["scenes"]:
+        sc["events"] = []
+    (tmp_path / "clean.json").write_text(json.dumps(rep))
+    new = tmp_path / "new.json"
+    args = ["eval", "--scenes", "synth:300000,synth:300006", "--policies", "mincost", "--baseline",
+            str(tmp_path / "clean.json"), "--fail-on", "estimated_contacts>1000", "--json", str(new)]  # fmt: skip
+    assert main(args) == 0
+    got = read_eval(new)
+    rows = got["diff"]["rows"]
+    n_events = sum(len(sc["events"]) for sc in got["policies"]["mincost"]["scenes"])
+    assert len(rows) == n_events > 0 and {r["status"] for r in rows} == {"newly failing"}
+    page = render(got)
+    assert "What changed, scene by scene" in page and "Failures grouped" in page
+    assert "--frame" in page
+    assert {e.get("status") for e in triage_events(got)} == {"newly failing"}
