@@ -1473,7 +1473,8 @@ class PlotsPanel(Panel):
         top = np.bincount([int(np.argmax(p.plan_probs)) for p in run.predictions], minlength=n)
         fig = go.Figure()
         fig.add_bar(x=names, y=chosen, name="chosen", marker_color=rgb)
-        fig.add_bar(x=names, y=top, name="most probable", marker_color=rgb, opacity=0.45)
+        fig.add_bar(x=names, y=top, name="most probable", opacity=0.55,
+                    marker={"color": rgb, "pattern": {"shape": "."}})  # fmt: skip
         if run.mode == "open_loop":
             log = run.scene.sdv.xy[0]
             near = [

@@ -178,7 +178,17 @@ def test_eval_against_a_baseline_writes_the_diff_and_the_report_shows_it(tmp_pat
 
     old = tmp_path / "old.json"
     assert (
-        main(["eval", "--scenes", "synth:300000,synth:300006", "--policies", "mincost", "--json", str(old)])
+        main(
+            [
+                "eval",
+                "--scenes",
+                "synth:300000,synth:300006",
+                "--policies",
+                "mincost",
+                "--json",
+                str(old),
+            ]
+        )
         == 0
     )
     rep = read_eval(old)
