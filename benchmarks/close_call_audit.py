@@ -55,7 +55,7 @@ def audit(seeds: range) -> dict:
                 evs = metrics.close_calls(run).events
             for e in evs:
                 a = int(np.flatnonzero(run.scene.agents.ids == e.agent)[0])
-                seen = run.frames[run.agents_valid[a]]
+                seen = np.flatnonzero(run.scene.agents.valid[a])  # its whole track
                 edge = e.start in (int(seen.min()), int(seen.max()))
                 d = np.linalg.norm(
                     run.agents_xy[a, run.frames == e.start][0] - run.sdv[run.frames == e.start][0, :2]
