@@ -93,6 +93,26 @@ def _try_job(job: Job) -> tuple[Job, RunMetrics | str]:
         return job, " ".join(str(e).split())
 
 
+def _map(fn, jobs: Sequence[Job], checkpoint, processes: int, progress) -> list:
+    """`fn` over `jobs` in this process or a pool of `processes`, each process loading the
+    checkpoint once; results as they finish."""
+    out = []
+    if processes <= 1:
+        _init(checkpoint)
+        for j in jobs:
+            out.append(fn(j))
+            if progress:
+                progress()
+        return out
+    ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
+    with ctx.Pool(processes, initializer=_init, initargs=(checkpoint,)) as pool:
+        for res in pool.imap_unordered(fn, jobs, chunksize=1):
+            out.append(res)
+            if progress:
+                progress()
+    return out
+
+
 def run_jobs(
     jobs: Sequence[Job],
     checkpoint: str | None = None,
@@ -102,20 +122,7 @@ def run_jobs(
     """The jobs in this process or a pool of `processes` (the checkpoint loaded once per
     process). Returns (results, failures): a scene that fails is reported with why, the
     others are kept."""
-    out = []
-    if processes <= 1:
-        _init(checkpoint)
-        for j in jobs:
-            out.append(_try_job(j))
-            if progress:
-                progress()
-    else:
-        ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
-        with ctx.Pool(processes, initializer=_init, initargs=(checkpoint,)) as pool:
-            for res in pool.imap_unordered(_try_job, jobs, chunksize=1):
-                out.append(res)
-                if progress:
-                    progress()
+    out = _map(_try_job, jobs, checkpoint, processes, progress)
     ok = [(j, m) for j, m in out if not isinstance(m, str)]
     return ok, [(j, m) for j, m in out if isinstance(m, str)]
 
@@ -145,20 +152,7 @@ def open_loop(
     from core.openloop import summarize
 
     jobs = [Job(u, "open_loop", "open_loop") for u in uris]
-    out = []
-    if processes <= 1:
-        _init(checkpoint)
-        for j in jobs:
-            out.append(_open_loop_job(j))
-            if progress:
-                progress()
-    else:
-        ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
-        with ctx.Pool(processes, initializer=_init, initargs=(checkpoint,)) as pool:
-            for res in pool.imap_unordered(_open_loop_job, jobs, chunksize=1):
-                out.append(res)
-                if progress:
-                    progress()
+    out = _map(_open_loop_job, jobs, checkpoint, processes, progress)
     ok = sorted((s for _, s in out if not isinstance(s, str)), key=lambda s: s.scene)
     return summarize(ok), [(j, s) for j, s in out if isinstance(s, str)]
 
