@@ -539,21 +539,22 @@ SWEEP_PROGRESS = 0.9
 
 
 def sweeps(report: dict) -> list[dict]:
-    """The α sweeps in an eval: MinCostCC policies sharing a check (margin, obstacles) at 3
-    or more α, each {"check", "alphas", "policies", "best"}, α ascending; "best" is the
+    """The α sweeps in an eval: MinCostCC policies of one checkpoint sharing a check (margin,
+    obstacles) at 3 or more α, each {"check", "alphas", "policies", "best"}, α ascending; "best" is the
     policy with the fewest estimated contacts per mile among those whose progress is at
     least SWEEP_PROGRESS (ties: the larger progress), or None."""
     from core.policy import MinCostCC, parse_policy
 
     groups: dict[tuple, list[tuple[float, str]]] = {}
     for name in report["policies"]:
-        if name == LOG or "/" in name:
+        if name == LOG:
             continue
-        pol = parse_policy(name)
+        label, _, pname = name.rpartition("/")  # a checkpoint's, in a comparison
+        pol = parse_policy(pname)
         if isinstance(pol, MinCostCC):
-            groups.setdefault((pol.margin, pol.obstacles), []).append((pol.alpha, name))
+            groups.setdefault((label, pol.margin, pol.obstacles), []).append((pol.alpha, name))
     out = []
-    for (margin, obstacles), members in sorted(groups.items()):
+    for (label, margin, obstacles), members in sorted(groups.items()):
         members = sorted(dict(sorted(members, reverse=True)).items())  # one policy per α
         if len(members) < 3:
             continue
@@ -564,7 +565,8 @@ def sweeps(report: dict) -> list[dict]:
             if (report["policies"][n]["progress"] or 0.0) >= SWEEP_PROGRESS
         ]  # fmt: skip
         out.append({
-            "check": f"{'agents and static obstacles' if obstacles else 'agents only'}, "
+            "check": f"{label + ': ' if label else ''}"
+                     f"{'agents and static obstacles' if obstacles else 'agents only'}, "
                      f"{margin:g} m margin",
             "alphas": [a for a, _ in members],
             "policies": [n for _, n in members],

@@ -317,32 +317,55 @@ def _open_loop_html(report: dict) -> str:
     return f"<table>{head}{''.join(rows)}</table>"
 
 
-def usage_figure(report: dict):
-    """How the experts are used: the share of frames each is chosen under each planner
-    policy (closed loop) and, open loop, the share of states it is the closest plan to the
-    log and the most probable one."""
-    import plotly.graph_objects as go
+USAGE_POLICIES = ("mincost", "mincostcc:0.05:0.1", "mincostcc:0.05:0")
+"""The policies whose expert use is drawn (a sweep's other α would crowd the bars)."""
 
-    series = []
+
+def usage_figure(report: dict):
+    """How the experts are used, a row per checkpoint: the share of frames each is chosen
+    under MinCost and MinCostCC (closed loop) and, open loop, the share of states it is the
+    closest plan to the log and the most probable one."""
+    from plotly.subplots import make_subplots
+
+    from core.policy import parse_policy
+
+    rows: dict[str, list] = {}
     for name, e in report["policies"].items():
-        if e.get("chosen") and sum(e["chosen"]) > 0:
-            c = np.asarray(e["chosen"], float)
-            series.append((f"chosen: {name}", c / c.sum(), None))
+        if name == LOG or not e.get("chosen") or sum(e["chosen"]) == 0:
+            continue
+        label, _, pname = name.rpartition("/")
+        if str(parse_policy(pname)) not in USAGE_POLICIES:
+            continue
+        c = np.asarray(e["chosen"], float)
+        rows.setdefault(label, []).append((f"chosen: {pname}", c / c.sum(), None))
     for label, sec in (report.get("open_loop") or {}).items():
-        series.append(
-            (f"closest to the log: {label}", np.asarray(sec["sdv"]["closest_share"]), "/")
+        key = (
+            label
+            if label in rows or len(report.get("open_loop") or {}) > 1
+            else next(iter(rows), "")
         )
-        series.append((f"most probable: {label}", np.asarray(sec["sdv"]["top_share"]), "."))
-    if not series:
+        rows.setdefault(key, [])
+        rows[key].append(("closest to the log", np.asarray(sec["sdv"]["closest_share"]), "/"))
+        rows[key].append(("most probable", np.asarray(sec["sdv"]["top_share"]), "."))
+    rows = {k: v for k, v in rows.items() if v}
+    if not rows:
         return None
-    n = max(len(v) for _, v, _ in series)
-    fig = go.Figure()
-    palette = [look.hex_rgb(c) for c in look.expert_rgb(max(len(series), 1))]
-    for j, (name, v, pattern) in enumerate(series):
-        fig.add_bar(x=[str(k) for k in range(len(v))], y=v, name=_e(name),
-                    marker={"color": palette[j], **({"pattern": {"shape": pattern}} if pattern else {})})  # fmt: skip
-    fig.update_layout(template=_DARK, height=360, barmode="group", margin={"t": 30},
-                      xaxis_title="expert", yaxis_title="share", xaxis={"range": [-0.5, n - 0.5]})  # fmt: skip
+    fig = make_subplots(len(rows), 1, subplot_titles=[_e(k) or "" for k in rows],
+                        shared_xaxes=True, vertical_spacing=0.12)  # fmt: skip
+    names = sorted({n for v in rows.values() for n, _, _ in v})
+    palette = dict(zip(names, (look.hex_rgb(c) for c in look.expert_rgb(len(names))), strict=True))
+    n = 0
+    for i, series in enumerate(rows.values()):
+        for name, v, pattern in series:
+            n = max(n, len(v))
+            fig.add_bar(x=[str(k) for k in range(len(v))], y=v, name=_e(name), legendgroup=_e(name),
+                        showlegend=i == 0 or name not in {s for s, _, _ in list(rows.values())[0]},
+                        marker={"color": palette[name], **({"pattern": {"shape": pattern}} if pattern else {})},
+                        row=i + 1, col=1)  # fmt: skip
+        fig.update_yaxes(title_text="share", row=i + 1, col=1)
+    fig.update_xaxes(title_text="expert", row=len(rows), col=1)
+    fig.update_layout(template=_DARK, height=120 + 260 * len(rows), barmode="group",
+                      margin={"t": 40})  # fmt: skip
     return fig
 
 
