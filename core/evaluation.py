@@ -21,10 +21,11 @@ VERSION = 2  # 1: totals only (before per-scene results)
 
 
 def family_of(scene) -> str:
-    """A scene's family: the synthetic family from its id, else its source (`av2`, ...)."""
-    if scene.source == "synth":
-        return scene.id.split("-", 2)[-1]
-    return scene.source
+    """A scene's family: the synthetic family from its id, else its source (`av2`, ...), as
+    a lower-case word (a scene log names its own source: whatever it says becomes one)."""
+    fam = scene.id.split("-", 2)[-1] if scene.source == "synth" else scene.source
+    fam = re.sub(r"[^a-z0-9_]+", "_", str(fam).lower()).strip("_")[:64]
+    return fam or "unknown"
 
 
 def log_run(scene, start: int | None = None, end: int | None = None) -> Run:

@@ -737,3 +737,18 @@ def test_serve_eval_refuses_an_event_its_model_cannot_run(base_eval, tmp_path, c
     rep["policies"]["fixed:40"] = rep["policies"].pop("mincostcc")
     p = write_json(tmp_path / "e.json", rep)
     refused(["serve", "--eval", str(p), "--port", "8892"], "there is no 40", tmp_path, capsys)
+
+
+def test_an_eval_of_a_scene_log_naming_any_source_reads_back(tmp_path):
+    """A scene log whose source is free text (markup, capitals, spaces): the eval JSON's
+    family is a word the reader accepts, so the file `spn-viz eval` wrote is read back."""
+    from core.scene_log import write_scene
+    from tests.hostile import small_scene
+
+    s = small_scene().replace(source="My <b>Source</b> v2", id="odd-scene")
+    log = write_scene(s, tmp_path / "odd.mcap")
+    res, fail = run_jobs([Job(str(log), "log", "closed_loop")])
+    assert not fail
+    p = write_json(tmp_path / "e.json", aggregate(res, fail))
+    (sc,) = read_eval(p)["policies"]["log"]["scenes"]
+    assert sc["family"] == "my_b_source_b_v2"
