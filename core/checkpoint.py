@@ -170,7 +170,7 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[dict[str, torch.Tensor], d
         tensors = load(data)
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"{path}: corrupt safetensors file ({e})") from e
-    return tensors, meta
+    return dict(sorted(tensors.items())), meta  # by name, as safetensors' load_file gives
 
 
 def read_metadata(path: str | os.PathLike) -> dict:

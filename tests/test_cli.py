@@ -164,8 +164,11 @@ def test_eval_json_layout(tmp_path, capsys):
         for sc in entry["scenes"]:
             assert sc["family"] in entry["families"] and sc["scene"].startswith("synth-")
             for ev in sc["events"]:
-                keys = {"metric", "start", "end", "agent", "severity", "value", "sdv_pose"}
+                keys = {"metric", "start", "end", "agent", "severity", "value", "sdv_pose",
+                        "agent_kind", "where", "sdv_speed"}  # fmt: skip
                 assert set(ev) == keys and len(ev["sdv_pose"]) == 3
+                assert (ev["agent_kind"] == "none") == (ev["agent"] < 0)
+                assert ev["where"] in ("none", "ahead", "side", "behind") and ev["sdv_speed"] >= 0
                 assert 10 <= ev["start"] <= ev["end"]  # scene frames
     assert rep["policies"]["log"]["estimated_contacts"]["count"] == 0
     from core.evaluation import read_eval
