@@ -426,25 +426,30 @@ def compare(report: dict, baseline: dict, gate: list[tuple[str, float]]) -> tupl
     that was never seen fails only beyond that."""
     from core.errors import SpnVizError
 
-    rows, fails = [], []
+    rows, fails, shared = [], [], []
     for name, e in report["policies"].items():
         b = baseline["policies"].get(name)
         if b is None:
             continue
         if not b["miles"] > 0:
             raise SpnVizError(f"the baseline's {name} drove no miles: nothing to compare with")
+        shared.append(name)
+        if not e["miles"] > 0:  # no rate to compare: a regression, never a silent pass
+            fails.append(f"regression: {name} drove no miles in this evaluation (the baseline: "
+                         f"{b['miles']:.1f})")  # fmt: skip
+            continue
         for metric, limit in gate:
             new, old = e[metric]["per_1k_miles"], b[metric]["per_1k_miles"]
             floor = old if old > 0 else 1000.0 / max(b["miles"], 1e-9)
             ratio = new / floor
-            failed = ratio > limit
+            failed = not ratio <= limit  # a NaN never passes
             rows.append((name, metric, new, old, ratio, limit, failed))
             if failed:
                 fails.append(
                     f"regression: {name} {metric.replace('_', ' ')} {new:.0f} /1k mi vs "
                     f"{old:.0f} in the baseline ({ratio:.2f}x > {limit:g}x)"
                 )
-    if not rows:
+    if not shared:
         raise SpnVizError(
             "the baseline shares no policy with this evaluation (baseline: "
             f"{', '.join(baseline['policies']) or 'none'}): the gate would pass on nothing"

@@ -118,13 +118,24 @@ def _short(s: str, n: int = 60) -> str:
     return repr(s if len(s) <= n else s[:n] + "…")
 
 
-def _rate(c: Check, r, where: str) -> None:
+def _rate(c: Check, r, where: str, no_miles: bool = False) -> None:
+    """A rate: a count and its rate per 1,000 miles with the 95 % interval; over no miles
+    (`no_miles`: a run that never moved) the rate and interval are NaN, as `rate` writes
+    them, and nothing else."""
     c.obj(r, where)
     c.integer(c.key(r, "count", where), f"{where}.count", 0, 10**12)
-    c.number(c.key(r, "per_1k_miles", where), f"{where}.per_1k_miles", 0)
     ci = c.items(c.key(r, "ci95", where), f"{where}.ci95", 2)
     if len(ci) != 2:
         c.fail(f"{where}.ci95", "must be two numbers")
+    if no_miles:
+        for k, v in (("per_1k_miles", r["per_1k_miles"] if "per_1k_miles" in r else None),
+                     ("ci95[0]", ci[0]), ("ci95[1]", ci[1])):  # fmt: skip
+            if not (isinstance(v, float) and math.isnan(v)) and not (
+                isinstance(v, (int, float)) and not isinstance(v, bool) and v == 0
+            ):
+                c.fail(f"{where}.{k}", "over no miles, a rate is NaN (or 0)")
+        return
+    c.number(c.key(r, "per_1k_miles", where), f"{where}.per_1k_miles", 0)
     lo, hi = (c.number(v, f"{where}.ci95[{i}]", 0) for i, v in enumerate(ci))
     if lo > hi:
         c.fail(f"{where}.ci95", "its low end is above its high end")
@@ -132,11 +143,11 @@ def _rate(c: Check, r, where: str) -> None:
 
 def check_totals(c: Check, e, where: str) -> None:
     c.obj(e, where)
-    c.number(c.key(e, "miles", where), f"{where}.miles", 0)
+    miles = c.number(c.key(e, "miles", where), f"{where}.miles", 0)
     if "runs" in e:
         c.integer(e["runs"], f"{where}.runs", 0, limits.MAX_EVAL_SCENES)
     for m in EVENT_METRICS:
-        _rate(c, c.key(e, m, where), f"{where}.{m}")
+        _rate(c, c.key(e, m, where), f"{where}.{m}", no_miles=miles == 0)
     for k in ("sdv_min_ade_3s", "agent_min_ade_3s", "progress"):
         c.maybe_number(e.get(k), f"{where}.{k}")
     if "chosen" in e:

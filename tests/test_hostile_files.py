@@ -595,7 +595,7 @@ def test_two_records_into_one_folder_are_both_listed(tmp_path):
          "per_1k_miles: must be a finite"),
         (lambda b: b["policies"]["mincostcc"]["passiveness"]["ci95"].__setitem__(0, float("nan")),
          r"ci95\[0\]"),
-        (lambda b: b["policies"]["mincostcc"].__setitem__("miles", 0.0), "drove no miles"),
+        (lambda b: b["policies"]["mincostcc"].__setitem__("miles", 0.0), "drove no miles|over no miles"),
         (lambda b: b.__setitem__("policies", {"fixed:3": b["policies"]["log"]}), "shares no policy"),
     ],
 )  # fmt: skip
@@ -752,3 +752,47 @@ def test_an_eval_of_a_scene_log_naming_any_source_reads_back(tmp_path):
     p = write_json(tmp_path / "e.json", aggregate(res, fail))
     (sc,) = read_eval(p)["policies"]["log"]["scenes"]
     assert sc["family"] == "my_b_source_b_v2"
+
+
+def test_an_eval_whose_sdv_never_moves_reads_back(tmp_path):
+    """Log replay of a scene whose SDV stands still: no miles, so its rates are NaN as
+    `rate` writes them; the file is read back and the report renders it."""
+    import dataclasses
+
+    from core.scene_log import write_scene
+    from spn_viz.report import render
+    from tests.hostile import small_scene
+
+    s = small_scene()
+    sdv = dataclasses.replace(
+        s.sdv, xy=np.broadcast_to(s.sdv.xy[:, :1], s.sdv.xy.shape).copy(),
+        velocity=np.zeros_like(s.sdv.velocity),
+    )  # fmt: skip
+    log = write_scene(s.replace(sdv=sdv), tmp_path / "still.mcap")
+    res, fail = run_jobs([Job(str(log), "log", "closed_loop")])
+    p = tmp_path / "e.json"
+    p.write_text(json.dumps(aggregate(res, fail)))
+    rep = read_eval(p)
+    assert rep["policies"]["log"]["miles"] == 0
+    assert "log" in render(rep)
+
+
+def test_the_gate_fails_a_policy_that_drove_no_miles(base_eval):
+    """An evaluation whose policy never moved has no rates (NaN): the gate says so as a
+    regression, never a pass on NaN."""
+    from core.evaluation import compare, parse_gate
+
+    new = copy.deepcopy(base_eval)
+    e = new["policies"]["mincostcc"]
+    e["miles"] = 0.0
+    for m in (
+        "estimated_contacts",
+        "close_calls",
+        "discomfort_brakes",
+        "passiveness",
+        "aggressiveness",
+    ):
+        e[m] = {"count": 0, "per_1k_miles": float("nan"), "ci95": [float("nan")] * 2}
+    rows, fails = compare(new, base_eval, parse_gate("estimated_contacts>1.5"))
+    assert any("mincostcc drove no miles" in f for f in fails)
+    assert all(r[0] != "mincostcc" for r in rows)
