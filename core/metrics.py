@@ -109,10 +109,13 @@ def agent_velocity(run: Run) -> np.ndarray:
 REAR_QUARTER = 0.25  # of the SDV's length from its rear: where a contact from behind lands
 
 
-def _from_behind(run: Run, a: int, i: int, sdv_box: np.ndarray, agent_box: np.ndarray) -> bool:
+def _from_behind(
+    run: Run, a: int, i: int, sdv_box: np.ndarray, agent_box: np.ndarray, vel: np.ndarray
+) -> bool:
     """Whether agent a's contact at run frame index i comes from behind: the centre of the
     boxes' overlap lies in the SDV's rear quarter and the agent moves faster than the SDV
-    along the SDV's heading (it runs into the SDV, not the SDV into it)."""
+    along the SDV's heading (it runs into the SDV, not the SDV into it); `vel` (A, F, 2)
+    the agents' velocities (`agent_velocity`)."""
     from shapely.geometry import Polygon
 
     from core.collision import box_corners
@@ -125,8 +128,7 @@ def _from_behind(run: Run, a: int, i: int, sdv_box: np.ndarray, agent_box: np.nd
     length = run.scene.sdv.size[0, 0]
     if lx > -length / 2 + REAR_QUARTER * length:
         return False
-    vel = agent_velocity(run)[a, i]
-    v_long = vel[0] * np.cos(h) + vel[1] * np.sin(h)
+    v_long = vel[a, i, 0] * np.cos(h) + vel[a, i, 1] * np.sin(h)
     return bool(v_long > run.sdv[i, 3])
 
 
@@ -142,9 +144,11 @@ def estimated_contacts(run: Run) -> MetricResult:
     grown = np.broadcast_to(sdv[None], (a, f, 5)).copy()
     grown[..., 3:] += 2 * margin[:, None, None]
     hit = boxes_overlap(grown, boxes) & run.agents_valid  # (A, F)
-    for k in np.flatnonzero(hit.any(1)):  # struck from behind: not the planner's
+    struck = np.flatnonzero(hit.any(1))
+    vel = agent_velocity(run) if len(struck) else None  # once, for every agent struck
+    for k in struck:  # struck from behind: not the planner's
         i = int(np.argmax(hit[k]))
-        if _from_behind(run, int(k), i, grown[k, i], boxes[k, i]):
+        if _from_behind(run, int(k), i, grown[k, i], boxes[k, i], vel):
             hit[k] = False
     obs = run.scene.map.obstacles
     hit_obs = np.zeros(f, bool)

@@ -200,9 +200,3 @@ def _section(samples: Sequence[SceneSamples]) -> dict:
             "calibration": calibration(a_probs, a_closest),
         },
     }
-
-
-def chosen_counts(selected: np.ndarray, num_plans: int) -> list[int]:
-    """How many frames of a closed-loop run each expert was chosen (`Run.selected`)."""
-    sel = np.asarray(selected, np.int64)
-    return np.bincount(sel[sel >= 0], minlength=num_plans).tolist()
