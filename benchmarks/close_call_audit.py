@@ -58,7 +58,8 @@ def audit(seeds: range) -> dict:
                 seen = np.flatnonzero(run.scene.agents.valid[a])  # its whole track
                 edge = e.start in (int(seen.min()), int(seen.max()))
                 d = np.linalg.norm(
-                    run.agents_xy[a, run.frames == e.start][0] - run.sdv[run.frames == e.start][0, :2]
+                    run.agents_xy[a, run.frames == e.start][0]
+                    - run.sdv[run.frames == e.start][0, :2]
                 )
                 out[which].append(
                     {"seed": seed, "frame": e.start, "agent": e.agent, "edge": edge,

@@ -84,7 +84,8 @@ def lateral_spread(checkpoint: str, scenes: int = 10) -> float:
     return float(np.mean(spreads)) if spreads else float("nan")
 
 
-def closed_loop(checkpoint: str, jobs: int) -> dict:
+def closed_loop(checkpoint: str, jobs: int):
+    """The report, per policy the runs below half the log's progress, and the seconds taken."""
     uris = [f"synth:{s}" for s in range(*CLOSED_SEEDS)]
     # MinCostCC as shipped (static obstacles, a 0.1 m margin), without the margin, and the
     # paper's exact agents-only check
@@ -97,11 +98,11 @@ def closed_loop(checkpoint: str, jobs: int) -> dict:
     res, failed = run_jobs(job_list, checkpoint, processes=jobs)
     assert not failed, failed
     report = aggregate(res)
-    for name, entry in report["policies"].items():
-        prog = [m.values["progress"] for j, m in res if j.policy == name]
-        entry["below_half_log_progress"] = int(sum(p < 0.5 for p in prog))
-    report["time_s"] = time.perf_counter() - t0
-    return report
+    below = {
+        name: int(sum(m.values["progress"] < 0.5 for j, m in res if j.policy == name))
+        for name in report.policies
+    }
+    return report, below, time.perf_counter() - t0
 
 
 def real(checkpoint: str) -> dict:
@@ -168,26 +169,25 @@ def main() -> None:
         f"  lateral spread of the plans at 3 s behind a parked truck: {ol['parked_truck_lateral_spread_3s_m']:.2f} m"
     )
     if not args.skip_closed:
-        cl = out["closed_loop"] = closed_loop(args.checkpoint, args.jobs)
-        p = cl["policies"]
+        cl, below, secs = closed_loop(args.checkpoint, args.jobs)
+        out["closed_loop"] = {**cl.to_json(), "below_half_log_progress": below, "time_s": secs}
+        p = cl.policies
         cc, mc, lg = p["mincostcc"], p["mincost"], p["log"]
 
         def r(e, k):
-            return e[k]["per_1k_miles"]
+            return e.rate(k).per_1k_miles
 
-        print(f"closed loop on synth:{CLOSED_SEEDS[0]}..{CLOSED_SEEDS[1]} ({cl['time_s']:.0f} s):")
+        print(f"closed loop on synth:{CLOSED_SEEDS[0]}..{CLOSED_SEEDS[1]} ({secs:.0f} s):")
         for name, e in p.items():
             if name.startswith("fixed:"):
                 continue
             print(
-                f"  {name:<18} progress {e['progress']:.3f}  contacts {r(e, 'estimated_contacts'):6.0f}"
+                f"  {name:<18} progress {e.progress:.3f}  contacts {r(e, 'estimated_contacts'):6.0f}"
                 f"  close calls {r(e, 'close_calls'):6.0f}  discomfort {r(e, 'discomfort_brakes'):5.0f}"
                 f"  passive {r(e, 'passiveness'):6.0f}  aggressive {r(e, 'aggressiveness'):6.0f}"
-                f"  below half progress {e['below_half_log_progress']}"
+                f"  below half progress {below[name]}"
             )
-        print(
-            f"  MinCostCC progress {cc['progress']:.3f} (bar >= 0.9): {_bar(cc['progress'] >= 0.9)}"
-        )
+        print(f"  MinCostCC progress {cc.progress:.3f} (bar >= 0.9): {_bar(cc.progress >= 0.9)}")
         print(
             f"  passiveness {r(cc, 'passiveness'):.0f} (bar <= 2100): {_bar(r(cc, 'passiveness') <= 2100)}"
         )
@@ -203,7 +203,7 @@ def main() -> None:
         for k in range(10):
             e = p[f"fixed:{k}"]
             print(
-                f"    {k}  {r(e, 'aggressiveness'):6.0f}  {r(e, 'passiveness'):6.0f}  {e['progress']:.2f}"
+                f"    {k}  {r(e, 'aggressiveness'):6.0f}  {r(e, 'passiveness'):6.0f}  {e.progress:.2f}"
             )
     if SHARED.is_dir():
         rl = out["real"] = real(args.checkpoint)

@@ -1,5 +1,10 @@
-"""Closed-loop evaluation over many scenes and policies: the paper's Table 1 and Fig. 3a,
-with every scene's result and events kept (the way from a rate to the failure)."""
+"""Closed-loop evaluation over many scenes, policies and checkpoints: the paper's Table 1 and
+Fig. 3a, with every scene's result and events kept (the way from a rate to the failure),
+and the open-loop section; the result is a `core.results.Report`.
+
+`closed_loop(EvalSpec(...))`, then `add_open_loop` and `against_baseline`, is `spn-viz
+eval`; `run_jobs` / `run_jobs_ray` and `aggregate` are its parts (the studies and the
+benchmarks use them alone)."""
 
 from __future__ import annotations
 
@@ -12,12 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from core.metrics import EVENT_METRICS, RunMetrics, evaluate_run, rate
+from core.metrics import RunMetrics, evaluate_run
+from core.openloop import OpenLoopSection
+from core.results import LOG, Event, Failure, PolicyResult, Report, SceneResult
 from core.sim import Run, simulate
-
-LOG = "log"
-FORMAT = "spn-viz-eval"
-VERSION = 2  # 1: totals only (before per-scene results)
 
 
 def family_of(scene) -> str:
@@ -146,10 +149,9 @@ def open_loop(
     checkpoint: str | None = None,
     processes: int = 1,
     progress: Callable[[], None] | None = None,
-) -> tuple[dict, list[tuple[Job, str]]]:
-    """The open-loop section of the eval JSON over `uris` (`core.openloop.summarize`): the
-    checkpoint's predictions at the log's own states every 0.5 s. Returns (section,
-    failures)."""
+) -> tuple[OpenLoopSection, list[tuple[Job, str]]]:
+    """The open-loop section over `uris` (`core.openloop.summarize`): the checkpoint's
+    predictions at the log's own states every 0.5 s. Returns (section, failures)."""
     from core.openloop import summarize
 
     jobs = [Job(u, "open_loop", "open_loop") for u in uris]
@@ -158,50 +160,15 @@ def open_loop(
     return summarize(ok), [(j, s) for j, s in out if isinstance(s, str)]
 
 
-def _totals(ms: Sequence[RunMetrics]) -> dict:
-    mi = sum(m.miles for m in ms)
-    entry = {"miles": mi, "runs": len(ms)}
-    for kind in EVENT_METRICS:
-        entry[kind] = rate(sum(1 for m in ms for e in m.events if e.kind == kind), mi)
-    for key in ("sdv_min_ade_3s", "agent_min_ade_3s", "progress"):
-        vals = [m.values[key] for m in ms if m.values.get(key) is not None]
-        entry[key] = float(np.mean(vals)) if vals else None
-    chosen = [m.chosen for m in ms if m.chosen]
-    if chosen and len({len(c) for c in chosen}) == 1:  # frames each expert was chosen
-        entry["chosen"] = np.sum(chosen, 0).astype(int).tolist()
-    return entry
-
-
-def scene_result(job: Job, m: RunMetrics) -> dict:
-    """One run's entry in the eval JSON: where it is, how far it got, and its events (scene
-    frames, the numbering the debugger uses)."""
-    return {
-        "uri": job.uri,
-        "scene": m.scene,
-        "family": m.family,
-        "mode": job.mode,
-        "miles": m.miles,
-        "progress": m.values.get("progress"),
-        **({"chosen": list(m.chosen)} if m.chosen else {}),
-        "events": [
-            {
-                "metric": e.kind,
-                "start": e.start,
-                "end": e.end,
-                "agent": e.agent,
-                "severity": e.severity,
-                "value": e.value,
-                "sdv_pose": list(pose) if pose else None,
-                **ctx,
-            }
-            for e, pose, ctx in zip(
-                m.events,
-                m.event_poses or [()] * len(m.events),
-                m.event_context or [{}] * len(m.events),
-                strict=True,
-            )
-        ],
-    }
+def scene_result(job: Job, m: RunMetrics) -> SceneResult:
+    """One run's result: where it is, how far it got, and its events (scene frames, the
+    numbering the debugger uses)."""
+    poses = m.event_poses or (None,) * len(m.events)
+    ctx = m.event_context or ({},) * len(m.events)
+    return SceneResult(
+        job.uri, m.scene, m.family, job.mode, m.miles, m.values.get("progress"), tuple(m.chosen),
+        tuple(Event.of(e, p, c) for e, p, c in zip(m.events, poses, ctx, strict=True)),
+    )  # fmt: skip
 
 
 def run_jobs_ray(
@@ -302,319 +269,127 @@ class _EvalWorker:
 
 def aggregate(
     results: Sequence[tuple[Job, RunMetrics]], failures: Sequence[tuple[Job, str]] = ()
-) -> dict:
-    """The eval JSON: per policy, rates with 95 % CIs and the ADE values, the same per scene
-    family, and every scene's result with its events; the jobs that failed, with why."""
+) -> Report:
+    """Per policy, rates with 95 % CIs and the ADE values, the same per scene family, and
+    every scene's result with its events; the jobs that failed, with why."""
     policies: dict[str, list[tuple[Job, RunMetrics]]] = {}
     for job, m in results:
         policies.setdefault(job.policy, []).append((job, m))
-    out = {"format": FORMAT, "version": VERSION, "miles": 0.0, "policies": {}}
-    for name, jm in policies.items():
-        jm = sorted(jm, key=lambda x: x[0].uri)
-        ms = [m for _, m in jm]
-        entry = _totals(ms)
-        fams: dict[str, list[RunMetrics]] = {}
-        for m in ms:
-            fams.setdefault(m.family, []).append(m)
-        entry["families"] = {f: _totals(v) for f, v in sorted(fams.items())}
-        entry["scenes"] = [scene_result(j, m) for j, m in jm]
-        out["policies"][name] = entry
-    out["miles"] = max((e["miles"] for e in out["policies"].values()), default=0.0)
-    out["failed"] = [
-        {"uri": j.uri, "policy": j.policy, "mode": j.mode, "error": why} for j, why in failures
-    ]
-    return out
-
-
-def event_severity(ev: dict) -> float:
-    """How bad an event (of the eval JSON) is, larger worse, comparable within a metric:
-    contacts by how many frames they last, close calls by the smallest time to collision or
-    headway, brakes by the deceleration, passiveness / aggressiveness by the speed gap."""
-    metric, v = ev["metric"], float(ev["value"])
-    if metric == "estimated_contacts":
-        return float(ev["end"] - ev["start"] + 1)
-    if metric == "aggressiveness":
-        return v
-    return -v  # close calls (s), discomfort brakes (m/s^2, < 0), passiveness (m/s, < 0)
-
-
-def read_eval(path) -> dict:
-    """An eval JSON written by `spn-viz eval --json`, read by the one way to open a user's
-    file and checked field by field (`core.schema.check_eval`); a foreign, older or broken
-    file is a `SpnVizError` naming it and the field (one line)."""
-    from core import limits
-    from core.errors import SpnVizError
-    from core.fileio import read_input_json
-    from core.schema import check_eval
-
-    report = read_input_json(path, limits.MAX_JSON_BYTES, "an eval JSON")
-    if not isinstance(report, dict) or report.get("format") != FORMAT:
-        raise SpnVizError(f"{path}: not an spn-viz eval JSON (no format {FORMAT!r})")
-    if report.get("version") != VERSION:
-        raise SpnVizError(
-            f"{path}: eval JSON version {str(report.get('version'))[:20]}; this spn-viz reads "
-            f"version {VERSION} (rerun spn-viz eval)"
+    out = {
+        name: PolicyResult.of_runs(
+            [(scene_result(j, m), m) for j, m in sorted(jm, key=lambda x: x[0].uri)]
         )
-    return check_eval(report, str(path))
-
-
-def format_table(report: dict, rows: dict | None = None, label: str = "policy") -> str:
-    """Table 1 layout: a row per policy (or per entry of `rows`), events per 1k miles with
-    the 95 % CI and the raw count."""
-    cols = list(EVENT_METRICS)
-    rows = report["policies"] if rows is None else rows
-    width = max([12] + [len(k) for k in rows])
-    head = f"{label:<{width}} {'miles':>7}  " + "  ".join(
-        f"{c.replace('_', ' '):>30}" for c in cols
+        for name, jm in policies.items()
+    }
+    return Report(
+        policies=out,
+        miles=max((e.miles for e in out.values()), default=0.0),
+        failed=tuple(Failure(j.uri, j.policy, j.mode, why) for j, why in failures),
     )
-    lines = [head, "-" * len(head)]
-    for name, e in rows.items():
-        cells = []
-        for c in cols:
-            r = e[c]
-            cells.append(
-                f"{r['per_1k_miles']:7.0f} ({r['ci95'][0]:5.0f}, {r['ci95'][1]:5.0f}) n={r['count']:<3d}".rjust(
-                    30
-                )
-            )
-        lines.append(f"{name:<{width}} {e['miles']:7.1f}  " + "  ".join(cells))
-    return "\n".join(lines)
 
 
-def format_families(report: dict) -> str:
-    """The rates per scene family, a table per policy."""
-    out = []
-    for name, e in report["policies"].items():
-        out.append(f"{name}:")
-        out.append(format_table(report, e["families"], label="family"))
-        out.append("")
-    return "\n".join(out).rstrip()
+@dataclass(frozen=True)
+class EvalSpec:
+    """One `spn-viz eval`: `policies` (names; `log` once) on `uris` in `mode` for each
+    checkpoint, `checkpoints` as (label, as given, path or None for the shipped one); with
+    several, a policy is named `LABEL/POLICY` and the last is diffed against the first.
+    `open_loop`: also the open-loop section per checkpoint. `executor`: processes (a pool
+    of `processes`) or ray (at `address`)."""
+
+    uris: tuple[str, ...]
+    policies: tuple[str, ...]
+    checkpoints: tuple[tuple[str, str, str | None], ...] = (("pretrained", "pretrained", None),)
+    mode: str = "closed_loop"
+    scenes: str = ""
+    processes: int = 1
+    executor: str = "processes"
+    address: str | None = None
+    open_loop: bool = False
+
+    @property
+    def runs(self) -> int:
+        """The closed-loop runs it will make (log replay once)."""
+        planners = len([n for n in self.policies if n != LOG])
+        return len(self.uris) * (planners * len(self.checkpoints) + (LOG in self.policies))
+
+    def policy_names(self) -> list[str]:
+        """The report's policy names."""
+        if len(self.checkpoints) == 1:
+            return list(self.policies)
+        return [n if n == LOG else f"{lb}/{n}" for n in self.policies
+                for lb, _, _ in self.checkpoints]  # fmt: skip
 
 
-_RATIO = re.compile(r"[0-9]+(\.[0-9]*)?|\.[0-9]+")
+def closed_loop(spec: EvalSpec, progress: Callable[[], None] | None = None) -> Report:
+    """Every policy of `spec` on every scene, per checkpoint, as one report (without the
+    open-loop section: `add_open_loop`)."""
+    from dataclasses import replace
+
+    multi = len(spec.checkpoints) > 1
+    results, failures = [], []
+    for i, (label, _, ck) in enumerate(spec.checkpoints):
+        # log replay does not depend on the checkpoint: once
+        todo = [
+            Job(u, p, spec.mode) for p in spec.policies if p != LOG or i == 0 for u in spec.uris
+        ]
+        if spec.executor == "ray":
+            res, fail = run_jobs_ray(todo, ck, spec.address, progress=progress)
+        else:
+            res, fail = run_jobs(todo, ck, processes=spec.processes, progress=progress)
+        if multi:  # policies named by checkpoint: "new/mincostcc"
+
+            def named(j: Job, label: str = label) -> Job:
+                return j if j.policy == LOG else replace(j, policy=f"{label}/{j.policy}")
+
+            res = [(named(j), m) for j, m in res]
+            fail = [(named(j), w) for j, w in fail]
+        results += res
+        failures += fail
+    report = aggregate(results, failures)
+    report = replace(
+        report, mode=spec.mode, scenes=spec.scenes,
+        checkpoint=spec.checkpoints[0][1] if not multi else None,
+        checkpoints={lb: given for lb, given, _ in spec.checkpoints},
+    )  # fmt: skip
+    if multi:  # the last checkpoint against the first, scene by scene
+        from core.analysis import scene_diff
+
+        first, last = spec.checkpoints[0][0], spec.checkpoints[-1][0]
+        pairs = [(f"{last}/{p}", f"{first}/{p}") for p in spec.policies if p != LOG]
+        pairs = [(a, b) for a, b in pairs if a in report.policies and b in report.policies]
+        diff = scene_diff(report, report, first, spec.checkpoints[0][1], pairs)
+        report = replace(report, diff=diff)
+    return report
 
 
-def parse_gate(spec: str) -> list[tuple[str, float]]:
-    """`estimated_contacts>1.1,passiveness>1.2` -> [(metric, the ratio to the baseline that
-    fails)]; `SpnVizError` on an unknown metric or a ratio that is not a number > 0."""
-    from core.errors import SpnVizError
+def add_open_loop(
+    report: Report, spec: EvalSpec, progress: Callable[[], None] | None = None
+) -> Report:
+    """`report` with the open-loop section of each of `spec`'s checkpoints (the scenes that
+    failed among its failures, as `LABEL/open_loop`)."""
+    from dataclasses import replace
 
-    out = []
-    for part in (p.strip() for p in spec.split(",") if p.strip()):
-        metric, sep, num = part.partition(">")
-        metric = metric.strip()
-        if not sep or metric not in EVENT_METRICS:
-            raise SpnVizError(
-                f"--fail-on {part!r}: want METRIC>RATIO with METRIC one of {', '.join(EVENT_METRICS)}"
-            )
-        num = num.strip()
-        ratio = float(num) if _RATIO.fullmatch(num) else float("nan")
-        if not (np.isfinite(ratio) and ratio > 0):
-            raise SpnVizError(
-                f"--fail-on {part!r}: RATIO must be a number > 0 in ASCII digits (e.g. 1.5)"
-            )
-        out.append((metric, ratio))
-    if not out:
-        raise SpnVizError(f"--fail-on {spec!r}: names no metric")
-    return out
+    sections, failed = {}, list(report.failed)
+    for label, _, ck in spec.checkpoints:
+        sections[label], fail = open_loop(spec.uris, ck, processes=spec.processes,
+                                          progress=progress)  # fmt: skip
+        failed += [Failure(j.uri, f"{label}/open_loop", "open_loop", w) for j, w in fail]
+    return replace(report, open_loop=sections, failed=tuple(failed))
 
 
-def compare(report: dict, baseline: dict, gate: list[tuple[str, float]]) -> tuple[list, list]:
-    """Each gated metric of each policy in both reports: rows (policy, metric, rate, baseline
-    rate, ratio, limit, failed) and the one-line reasons of the failures. A baseline rate of
-    0 counts as one event over its miles (the least it could have measured), so a metric
-    that was never seen fails only beyond that."""
-    from core.errors import SpnVizError
+def against_baseline(
+    report: Report, base: Report, file: str, fail_on: str
+) -> tuple[Report, list[str]]:
+    """`report` gated against `base` (`core.analysis.compare` with the `--fail-on` spec) and
+    diffed with it scene by scene; and the one-line reasons of the gate's failures."""
+    from dataclasses import replace
 
-    rows, fails, shared = [], [], []
-    for name, e in report["policies"].items():
-        b = baseline["policies"].get(name)
-        if b is None:
-            continue
-        if not b["miles"] > 0:
-            raise SpnVizError(f"the baseline's {name} drove no miles: nothing to compare with")
-        shared.append(name)
-        if not e["miles"] > 0:  # no rate to compare: a regression, never a silent pass
-            fails.append(f"regression: {name} drove no miles in this evaluation (the baseline: "
-                         f"{b['miles']:.1f})")  # fmt: skip
-            continue
-        for metric, limit in gate:
-            new, old = e[metric]["per_1k_miles"], b[metric]["per_1k_miles"]
-            floor = old if old > 0 else 1000.0 / max(b["miles"], 1e-9)
-            ratio = new / floor
-            failed = not ratio <= limit  # a NaN never passes
-            rows.append((name, metric, new, old, ratio, limit, failed))
-            if failed:
-                fails.append(
-                    f"regression: {name} {metric.replace('_', ' ')} {new:.0f} /1k mi vs "
-                    f"{old:.0f} in the baseline ({ratio:.2f}x > {limit:g}x)"
-                )
-    if not shared:
-        raise SpnVizError(
-            "the baseline shares no policy with this evaluation (baseline: "
-            f"{', '.join(baseline['policies']) or 'none'}): the gate would pass on nothing"
-        )
-    return rows, fails
+    from core.analysis import compare, parse_gate, scene_diff
+    from core.results import Gate
 
-
-STATUSES = ("newly failing", "fixed", "still failing", "unchanged")
-SPEED_BANDS = (5.0, 10.0, 15.0)
-"""Edges (m/s) of the SDV speed bands failures are grouped by."""
-
-
-def speed_band(v: float) -> str:
-    lo = [b for b in SPEED_BANDS if b <= v]
-    hi = [b for b in SPEED_BANDS if b > v]
-    if not lo:
-        return f"< {hi[0]:g} m/s"
-    if not hi:
-        return f">= {lo[-1]:g} m/s"
-    return f"{lo[-1]:g}-{hi[0]:g} m/s"
-
-
-def _first(sc: dict, metric: str) -> dict | None:
-    return next((e for e in sc["events"] if e["metric"] == metric), None)
-
-
-def scene_diff(new: dict, old: dict, pairs: Sequence[tuple[str, str]] | None = None) -> dict:
-    """What changed scene by scene between two evaluations (or two checkpoints' policies of
-    one): for each pair (policy in `new`, policy in `old`; default every planner policy in
-    both) and each scene run in both, each metric is `newly failing` (an event now, none
-    before), `fixed`, `still failing` or `unchanged` (no event in either). Returns {"rows":
-    every scene-metric but the unchanged, most severe first within each status, "summary":
-    per policy and metric the count of each status and the rates before and after}."""
-    if pairs is None:
-        pairs = [(n, n) for n in new["policies"] if n != LOG and n in old["policies"]]
-    rows, summary = [], []
-    order = {s: i for i, s in enumerate(STATUSES)}
-    for pn, po in pairs:
-        a_sc = {(sc["uri"], sc["mode"]): sc for sc in new["policies"][pn].get("scenes", [])}
-        b_sc = {(sc["uri"], sc["mode"]): sc for sc in old["policies"][po].get("scenes", [])}
-        both = sorted(a_sc.keys() & b_sc.keys())
-        for metric in EVENT_METRICS:
-            counts = dict.fromkeys(STATUSES, 0)
-            for key in both:
-                ea, eb = _first(a_sc[key], metric), _first(b_sc[key], metric)
-                status = STATUSES[0 if ea and not eb else 1 if eb and not ea else 2 if ea else 3]
-                counts[status] += 1
-                if status == "unchanged":
-                    continue
-                sc = a_sc[key]
-                rows.append({
-                    "policy": pn, "baseline_policy": po, "uri": sc["uri"], "scene": sc["scene"],
-                    "family": sc["family"], "mode": sc["mode"], "metric": metric,
-                    "status": status, "event": ea, "baseline_event": eb,
-                })  # fmt: skip
-            summary.append({
-                "policy": pn, "baseline_policy": po, "metric": metric, "scenes": len(both),
-                **{k.replace(" ", "_"): v for k, v in counts.items()},
-                "rate": new["policies"][pn][metric]["per_1k_miles"],
-                "baseline_rate": old["policies"][po][metric]["per_1k_miles"],
-            })  # fmt: skip
-    rows.sort(
-        key=lambda r: (order[r["status"]], -event_severity(r["event"] or r["baseline_event"]))
-    )
-    return {"rows": rows, "summary": summary}
-
-
-def failure_groups(report: dict) -> list[dict]:
-    """The planner policies' events grouped by a signature (family, metric, agent kind,
-    where the agent was, SDV speed band), groups by count, each with its worst event."""
-    groups: dict[tuple, list[dict]] = {}
-    for name, e in report["policies"].items():
-        if name == LOG:
-            continue
-        for sc in e.get("scenes", []):
-            for ev in sc["events"]:
-                sig = (sc["family"], ev["metric"], ev.get("agent_kind", "none"),
-                       ev.get("where", "none"), speed_band(ev.get("sdv_speed", 0.0)))  # fmt: skip
-                groups.setdefault(sig, []).append(
-                    dict(ev, policy=name, uri=sc["uri"], scene=sc["scene"], mode=sc["mode"])
-                )
-    out = []
-    for (fam, metric, kind, where, band), evs in groups.items():
-        worst = max(evs, key=event_severity)
-        out.append({"family": fam, "metric": metric, "agent_kind": kind, "where": where,
-                    "speed_band": band, "count": len(evs), "worst": worst})  # fmt: skip
-    out.sort(key=lambda g: (-g["count"], -event_severity(g["worst"])))
-    return out
-
-
-SWEEP_PROGRESS = 0.9
-"""The progress (a fraction of the log's) a sweep's best α must keep: the behaviour bar."""
-
-
-def sweeps(report: dict) -> list[dict]:
-    """The α sweeps in an eval: MinCostCC policies of one checkpoint sharing a check (margin,
-    obstacles) at 3 or more α, each {"check", "alphas", "policies", "best"}, α ascending; "best" is the
-    policy with the fewest estimated contacts per mile among those whose progress is at
-    least SWEEP_PROGRESS (ties: the larger progress), or None."""
-    from core.policy import MinCostCC, parse_policy
-
-    groups: dict[tuple, list[tuple[float, str]]] = {}
-    for name in report["policies"]:
-        if name == LOG:
-            continue
-        label, _, pname = name.rpartition("/")  # a checkpoint's, in a comparison
-        pol = parse_policy(pname)
-        if isinstance(pol, MinCostCC):
-            groups.setdefault((label, pol.margin, pol.obstacles), []).append((pol.alpha, name))
-    out = []
-    for (label, margin, obstacles), members in sorted(groups.items()):
-        members = sorted(dict(sorted(members, reverse=True)).items())  # one policy per α
-        if len(members) < 3:
-            continue
-        ok = [
-            (report["policies"][n]["estimated_contacts"]["per_1k_miles"],
-             -(report["policies"][n]["progress"] or 0.0), n)
-            for _, n in members
-            if (report["policies"][n]["progress"] or 0.0) >= SWEEP_PROGRESS
-        ]  # fmt: skip
-        out.append({
-            "check": f"{label + ': ' if label else ''}"
-                     f"{'agents and static obstacles' if obstacles else 'agents only'}, "
-                     f"{margin:g} m margin",
-            "alphas": [a for a, _ in members],
-            "policies": [n for _, n in members],
-            "best": min(ok)[2] if ok else None,
-        })  # fmt: skip
-    return out
-
-
-def format_open_loop(report: dict) -> str:
-    """The open-loop section per checkpoint: displacement errors, and the calibration of the
-    plan and agent-mode probabilities."""
-
-    def f(x, spec=".2f"):
-        return "—" if x is None else format(x, spec)
-
-    lines = [
-        f"{'open loop':<14} {'states':>6} {'minADE 3s':>9} {'minFDE 4.5s':>11} {'top ADE 3s':>10} "
-        f"{'plan ECE':>8} {'Brier':>6} {'NLL':>5} {'agent minADE':>12} {'agent ECE':>9}"
-    ]
-    for label, sec in (report.get("open_loop") or {}).items():
-        sd, ag = sec["sdv"], sec["agents"]
-        lines.append(
-            f"{label:<14} {sec['states']:>6} {f(sd['min_ade_3s']):>9} {f(sd['min_fde_4_5s']):>11} "
-            f"{f(sd['top_ade_3s']):>10} {f(sd['calibration']['ece'], '.3f'):>8} "
-            f"{f(sd['calibration']['brier']):>6} {f(sd['calibration']['nll']):>5} "
-            f"{f(ag['min_ade_3s']):>12} {f(ag['calibration']['ece'], '.3f'):>9}"
-        )
-    return "\n".join(lines)
-
-
-def format_expert_profile(report: dict) -> str:
-    """Fig. 3a: aggressiveness and passiveness per fixed expert."""
-    rows = [(k, v) for k, v in report["policies"].items() if k.startswith("fixed:")]
-    if not rows:
-        return ""
-    rows.sort(key=lambda kv: int(kv[0].split(":")[1]))
-    lines = [
-        f"{'expert':<10} {'aggressiveness /1k mi':>22} {'passiveness /1k mi':>20} {'progress':>9}"
-    ]
-    for k, v in rows:
-        lines.append(
-            f"{k:<10} {v['aggressiveness']['per_1k_miles']:22.0f} "
-            f"{v['passiveness']['per_1k_miles']:20.0f} {v['progress'] or 0:9.2f}"
-        )
-    return "\n".join(lines)
+    rows, fails = compare(report, base, parse_gate(fail_on))
+    return replace(
+        report,
+        baseline=Gate(file, fail_on, rows),
+        diff=scene_diff(report, base, file, base.checkpoint),
+    ), fails

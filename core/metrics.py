@@ -361,10 +361,3 @@ def poisson_ci(k: int, conf: float = 0.95) -> tuple[float, float]:
     low = 0.0 if k == 0 else float(gammaincinv(k, alpha / 2))
     high = float(gammaincinv(k + 1, 1 - alpha / 2))
     return low, high
-
-
-def rate(count: int, miles_driven: float) -> dict:
-    """{"count", "per_1k_miles", "ci95"} for `count` events over `miles_driven`."""
-    lo, hi = poisson_ci(count)
-    scale = 1000.0 / miles_driven if miles_driven > 0 else float("nan")
-    return {"count": count, "per_1k_miles": count * scale, "ci95": [lo * scale, hi * scale]}

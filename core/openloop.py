@@ -11,13 +11,13 @@ mean of -ln p of the closest plan. The same for the agents' modes (closest over 
 agents observed over the whole 3 s.
 
 Pure functions over arrays: `scene_samples` gathers one scene's (one planner call per scene,
-batched), `summarize` turns samples into the JSON section, `calibration` is the measure.
+batched), `summarize` turns samples into the typed section (`OpenLoopSection`), `calibration` is the measure.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -112,14 +112,96 @@ def plan_spread(ends: np.ndarray, speeds: np.ndarray, yaw: float) -> np.ndarray:
     return np.array([pair, lateral.std(), speeds.std()])
 
 
-def calibration(probs: np.ndarray, outcome: np.ndarray, bins: int = BINS) -> dict:
+@dataclass(frozen=True)
+class CalibrationBin:
+    """One bin of a reliability diagram: p in [low, high), its forecasts' mean p, how often
+    they were the outcome, how many forecasts."""
+
+    low: float
+    high: float
+    p_mean: float
+    hit_rate: float
+    count: int
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """How well probabilities forecast an outcome: the reliability diagram (only non-empty
+    bins), the expected calibration error, the Brier score and the negative log-likelihood
+    of the outcome (None without samples), over `samples` forecasts of N options each."""
+
+    bins: tuple[CalibrationBin, ...] = ()
+    ece: float | None = None
+    brier: float | None = None
+    nll: float | None = None
+    samples: int = 0
+
+
+@dataclass(frozen=True)
+class Spread:
+    """How different the plans are at 3 s, means over states: pairwise endpoint distance
+    (m), lateral spread of the endpoints in the SDV's frame (std, m), speed spread (std,
+    m/s); None without states."""
+
+    pairwise_endpoint_m: float | None = None
+    lateral_m: float | None = None
+    speed_mps: float | None = None
+
+
+@dataclass(frozen=True)
+class SdvOpenLoop:
+    """The SDV's plans at the log's states: displacement errors (m) of the closest plan
+    (min) and the most probable one (top) at 3 s and 4.5 s, the calibration of the plan
+    probabilities, and per expert (N,): the share of states it was the closest plan, the
+    most probable one, and its mean probability."""
+
+    min_ade_3s: float | None
+    min_fde_3s: float | None
+    min_ade_4_5s: float | None
+    min_fde_4_5s: float | None
+    top_ade_3s: float | None
+    top_fde_3s: float | None
+    top_ade_4_5s: float | None
+    top_fde_4_5s: float | None
+    calibration: Calibration
+    closest_share: tuple[float, ...]
+    top_share: tuple[float, ...]
+    mean_p: tuple[float, ...]
+    spread_3s: Spread
+
+
+@dataclass(frozen=True)
+class AgentsOpenLoop:
+    """The agents' predicted modes at the log's states, over `agent_states` agents observed
+    for the whole 3 s: displacement errors (m) at 3 s and the modes' calibration."""
+
+    agent_states: int
+    min_ade_3s: float | None
+    min_fde_3s: float | None
+    top_ade_3s: float | None
+    calibration: Calibration
+
+
+@dataclass(frozen=True)
+class OpenLoopSection:
+    """One checkpoint's open-loop evaluation over `scenes` scenes and `states` log states:
+    the SDV's plans, the agents' modes, and the same per scene family."""
+
+    scenes: int
+    states: int
+    sdv: SdvOpenLoop
+    agents: AgentsOpenLoop
+    families: dict[str, OpenLoopSection] = field(default_factory=dict)
+
+
+def calibration(probs: np.ndarray, outcome: np.ndarray, bins: int = BINS) -> Calibration:
     """How well `probs` (S, N) forecast which of N options is the outcome (S,) int: the
     reliability diagram (per bin of p: its forecasts' mean p, how often they were the
     outcome, how many), the expected calibration error, the Brier score and the negative
     log-likelihood of the outcome."""
     s, n = probs.shape
     if s == 0:
-        return {"bins": [], "ece": None, "brier": None, "nll": None, "samples": 0}
+        return Calibration()
     hit = np.zeros((s, n))
     hit[np.arange(s), outcome] = 1.0
     p, h = probs.ravel(), hit.ravel()
@@ -131,11 +213,10 @@ def calibration(probs: np.ndarray, outcome: np.ndarray, bins: int = BINS) -> dic
         if c:
             conf, acc = float(p[sel].mean()), float(h[sel].mean())
             ece += c / len(p) * abs(acc - conf)
-            rows.append({"low": k / bins, "high": (k + 1) / bins, "p_mean": conf,
-                         "hit_rate": acc, "count": c})  # fmt: skip
+            rows.append(CalibrationBin(k / bins, (k + 1) / bins, conf, acc, c))
     brier = float(((probs - hit) ** 2).sum(1).mean())
     nll = float(-np.log(np.maximum(probs[np.arange(s), outcome], EPS)).mean())
-    return {"bins": rows, "ece": float(ece), "brier": brier, "nll": nll, "samples": int(s)}
+    return Calibration(tuple(rows), float(ece), brier, nll, int(s))
 
 
 def _mean(x) -> float | None:
@@ -143,20 +224,18 @@ def _mean(x) -> float | None:
     return float(x.mean()) if x.size else None
 
 
-def summarize(samples: Sequence[SceneSamples]) -> dict:
-    """The open-loop section of the eval JSON for `samples`: the displacement errors, the
+def summarize(samples: Sequence[SceneSamples]) -> OpenLoopSection:
+    """The open-loop section of an evaluation for `samples`: the displacement errors, the
     calibration of the plan and agent-mode probabilities, how often each expert is the
     closest plan and the most probable one, and how different the plans are; overall and
     per family."""
-    out = _section(samples)
     fams: dict[str, list[SceneSamples]] = {}
     for s in samples:
         fams.setdefault(s.family, []).append(s)
-    out["families"] = {f: _section(v) for f, v in sorted(fams.items())}
-    return out
+    return replace(_section(samples), families={f: _section(v) for f, v in sorted(fams.items())})
 
 
-def _section(samples: Sequence[SceneSamples]) -> dict:
+def _section(samples: Sequence[SceneSamples]) -> OpenLoopSection:
     n = samples[0].plan_probs.shape[1] if samples else 0
     ade = np.concatenate([s.plan_ade for s in samples]) if samples else np.zeros((0, n, 2))
     fde = np.concatenate([s.plan_fde for s in samples]) if samples else np.zeros((0, n, 2))
@@ -170,33 +249,29 @@ def _section(samples: Sequence[SceneSamples]) -> dict:
     closest = ade[:, :, 1].argmin(1) if len(ade) else np.zeros(0, int)
     a_st = np.arange(len(a_probs))
     a_closest = a_ade.argmin(1) if len(a_ade) else np.zeros(0, int)
-    return {
-        "scenes": len(samples),
-        "states": int(len(probs)),
-        "sdv": {
-            "min_ade_3s": _mean(ade[:, :, 0].min(1)) if len(ade) else None,
-            "min_fde_3s": _mean(fde[:, :, 0].min(1)) if len(fde) else None,
-            "min_ade_4_5s": _mean(ade[:, :, 1].min(1)) if len(ade) else None,
-            "min_fde_4_5s": _mean(fde[:, :, 1].min(1)) if len(fde) else None,
-            "top_ade_3s": _mean(ade[st, top, 0]),
-            "top_fde_3s": _mean(fde[st, top, 0]),
-            "top_ade_4_5s": _mean(ade[st, top, 1]),
-            "top_fde_4_5s": _mean(fde[st, top, 1]),
-            "calibration": calibration(probs, closest),
-            "closest_share": (np.bincount(closest, minlength=n) / max(len(st), 1)).tolist(),
-            "top_share": (np.bincount(top, minlength=n) / max(len(st), 1)).tolist(),
-            "mean_p": probs.mean(0).tolist() if len(probs) else [0.0] * n,
-            "spread_3s": {
-                "pairwise_endpoint_m": _mean(spread[:, 0]),
-                "lateral_m": _mean(spread[:, 1]),
-                "speed_mps": _mean(spread[:, 2]),
-            },
-        },
-        "agents": {
-            "agent_states": int(len(a_probs)),
-            "min_ade_3s": _mean(a_ade.min(1)) if len(a_ade) else None,
-            "min_fde_3s": _mean(a_fde.min(1)) if len(a_fde) else None,
-            "top_ade_3s": _mean(a_ade[a_st, a_probs.argmax(1)]) if len(a_ade) else None,
-            "calibration": calibration(a_probs, a_closest),
-        },
-    }
+    return OpenLoopSection(
+        scenes=len(samples),
+        states=int(len(probs)),
+        sdv=SdvOpenLoop(
+            min_ade_3s=_mean(ade[:, :, 0].min(1)) if len(ade) else None,
+            min_fde_3s=_mean(fde[:, :, 0].min(1)) if len(fde) else None,
+            min_ade_4_5s=_mean(ade[:, :, 1].min(1)) if len(ade) else None,
+            min_fde_4_5s=_mean(fde[:, :, 1].min(1)) if len(fde) else None,
+            top_ade_3s=_mean(ade[st, top, 0]),
+            top_fde_3s=_mean(fde[st, top, 0]),
+            top_ade_4_5s=_mean(ade[st, top, 1]),
+            top_fde_4_5s=_mean(fde[st, top, 1]),
+            calibration=calibration(probs, closest),
+            closest_share=tuple((np.bincount(closest, minlength=n) / max(len(st), 1)).tolist()),
+            top_share=tuple((np.bincount(top, minlength=n) / max(len(st), 1)).tolist()),
+            mean_p=tuple(probs.mean(0).tolist() if len(probs) else [0.0] * n),
+            spread_3s=Spread(_mean(spread[:, 0]), _mean(spread[:, 1]), _mean(spread[:, 2])),
+        ),
+        agents=AgentsOpenLoop(
+            agent_states=int(len(a_probs)),
+            min_ade_3s=_mean(a_ade.min(1)) if len(a_ade) else None,
+            min_fde_3s=_mean(a_fde.min(1)) if len(a_fde) else None,
+            top_ade_3s=_mean(a_ade[a_st, a_probs.argmax(1)]) if len(a_ade) else None,
+            calibration=calibration(a_probs, a_closest),
+        ),
+    )

@@ -16,6 +16,7 @@ import re
 from core import limits
 from core.errors import SpnVizError
 from core.metrics import EVENT_METRICS
+from core.results import STATUSES
 
 MAX_TEXT = 4_096
 """Characters of a free-text field (a URI, a file, an error line)."""
@@ -216,7 +217,7 @@ def _event(c: Check, ev, where: str) -> None:
         c.fail(f"{where}.end", f"{end} is before its start {start}")
     c.integer(c.key(ev, "agent", where), f"{where}.agent", -1, 2**63 - 1)
     c.number(c.key(ev, "value", where), f"{where}.value")
-    if ev.get("severity") not in (None, "error", "warning", "info"):
+    if ev.get("severity", "warning") not in ("error", "warning", "info"):
         c.fail(f"{where}.severity", "must be one of error, warning, info")
     if "agent_kind" in ev and ev["agent_kind"] not in AGENT_KINDS:
         c.fail(f"{where}.agent_kind", f"must be one of {', '.join(AGENT_KINDS)}")
@@ -248,9 +249,6 @@ def _scene(c: Check, sc, where: str) -> None:
     evs = c.items(c.key(sc, "events", where), f"{where}.events", MAX_EVENTS_PER_SCENE)
     for i, ev in enumerate(evs):
         _event(c, ev, f"{where}.events[{i}]")
-
-
-STATUSES = ("newly failing", "fixed", "still failing", "unchanged")
 
 
 def _diff(c: Check, d, where: str = "diff") -> None:
@@ -295,8 +293,8 @@ def _diff(c: Check, d, where: str = "diff") -> None:
 
 
 def check_eval(report, name: str) -> dict:
-    """`report` (an eval JSON's content) if it keeps the schema `core.evaluation.aggregate`
-    and `spn-viz eval` write; else `SpnVizError` naming `name` and the field."""
+    """`report` (an eval JSON's content) if it keeps the schema `core.results.Report`
+    writes; else `SpnVizError` naming `name` and the field."""
     c = Check(name)
     c.obj(report, "the file")
     c.number(report.get("miles", 0.0), "miles", 0)

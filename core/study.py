@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from core.errors import SpnVizError
+from core.results import Rate, Totals
 
 STUDY_FORMAT = "spn-viz-study"
 
@@ -187,7 +188,7 @@ def _write_json(path: Path, obj: dict) -> None:
 STUDY_POLICY = {"mincost": "mincost", "mincostcc": "mincostcc:0.05:0"}
 
 
-def _closed_loop(checkpoint: str | None, policies, recipe: Recipe, jobs: int) -> dict:
+def _closed_loop(checkpoint: str | None, policies, recipe: Recipe, jobs: int) -> dict[str, Totals]:
     from core.evaluation import Job, aggregate, run_jobs
 
     uris = [f"synth:{s}" for s in range(*recipe.eval_scenes)]
@@ -199,11 +200,8 @@ def _closed_loop(checkpoint: str | None, policies, recipe: Recipe, jobs: int) ->
     if failures:
         j, why = failures[0]
         raise SpnVizError(f"study: {j.policy} on {j.uri} failed: {why}")
-    report = aggregate(results, failures)
-    for entry in report["policies"].values():  # the study keeps totals, not every event
-        entry.pop("scenes", None)
-        entry.pop("families", None)
-    return {named[run]: entry for run, entry in report["policies"].items()}
+    report = aggregate(results, failures)  # the study keeps totals, not every scene
+    return {named[run]: p.totals() for run, p in report.policies.items()}
 
 
 def _open_loop(checkpoint: Path, samples) -> dict:
@@ -237,7 +235,8 @@ def run_study(
     log_key = {"log": True, "eval_scenes": recipe_json["eval_scenes"]}
     log_res = _read_result(out / "log.json", log_key, ("log",))
     if log_res is None:
-        _write_json(out / "log.json", {"key": log_key, **_closed_loop(None, ["log"], recipe, jobs)})
+        log_t = _closed_loop(None, ["log"], recipe, jobs)
+        _write_json(out / "log.json", {"key": log_key, **{k: asdict(t) for k, t in log_t.items()}})
         log_res = _read_result(out / "log.json", log_key, ("log",))
     for v in variants:  # a folder of another recipe is refused before anything runs
         for seed in range(seeds):
@@ -277,8 +276,10 @@ def run_study(
             closed = _read_result(run / "closed_loop.json", key, tuple(recipe.policies))
             if closed is None:
                 log(f"{v.key} seed {seed}: closed loop on {len(range(*recipe.eval_scenes))} scenes")
-                closed = {"key": key, **_closed_loop(str(ck), recipe.policies, recipe, jobs)}
+                closed_t = _closed_loop(str(ck), recipe.policies, recipe, jobs)
+                closed = {"key": key, **{k: asdict(t) for k, t in closed_t.items()}}
                 _write_json(run / "closed_loop.json", closed)
+                closed = _read_result(run / "closed_loop.json", key, tuple(recipe.policies))
             rows.append(
                 {
                     "variant": v.key,
@@ -293,12 +294,9 @@ def run_study(
     return summarise(name, recipe, variants, rows, log_res["log"], seeds)
 
 
-def _pooled(entries: list[dict], metric: str) -> dict:
+def _pooled(entries: list[Totals], metric: str) -> Rate:
     """A rate over several seeds' runs: their events over their miles, with the 95 % CI."""
-    from core.metrics import rate
-
-    count = sum(e[metric]["count"] for e in entries)
-    return rate(count, sum(e["miles"] for e in entries))
+    return Rate.of(sum(e.rate(metric).count for e in entries), sum(e.miles for e in entries))
 
 
 def summarise(name, recipe, variants, rows, log_entry, seeds) -> dict:
@@ -319,13 +317,15 @@ def summarise(name, recipe, variants, rows, log_entry, seeds) -> dict:
             "open_loop": {},
         }
         for pol in recipe.policies:
-            per = [r["closed_loop"][pol] for r in mine]
-            e = {"miles": sum(p["miles"] for p in per)}
+            per = [Totals.from_json(r["closed_loop"][pol], f"{r['run']} {pol}") for r in mine]
+            e = {"miles": sum(p.miles for p in per)}
             for metric in EVENT_METRICS:
-                e[metric] = _pooled(per, metric)
-                vals = [p[metric]["per_1k_miles"] for p in per]
-                e[metric]["seed_std"] = float(np.std(vals, ddof=1)) if len(vals) > 1 else None
-            prog = [p["progress"] for p in per if p.get("progress") is not None]
+                vals = [p.rate(metric).per_1k_miles for p in per]
+                e[metric] = {
+                    **asdict(_pooled(per, metric)),
+                    "seed_std": float(np.std(vals, ddof=1)) if len(vals) > 1 else None,
+                }
+            prog = [p.progress for p in per if p.progress is not None]
             e["progress"] = float(np.mean(prog)) if prog else None
             entry["closed_loop"][pol] = e
         for k in OPEN_LOOP_KEYS:

@@ -11,14 +11,15 @@ import multiprocessing as mp
 import os
 import re
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 # worker processes load the checkpoint once, as the evaluation's do
 from core.evaluation import _PLANNER, _init, _planner
 
 INDEX_FORMAT = "spn-viz-recordings"
-INDEX_VERSION = 1
+INDEX_VERSION = 2
+"""1: events of their own keys; 2: events as the eval JSON writes them (`core.results.Event`)."""
 
 
 @dataclass(frozen=True)
@@ -42,7 +43,7 @@ def _provenance() -> dict[str, str]:
 def record_one(job: RecordJob) -> dict:
     """Simulate and record one scene; its index entry (with `error` set if it failed)."""
     from core.errors import SpnVizError
-    from core.evaluation import family_of
+    from core.evaluation import Job, family_of, scene_result
     from core.fileio import output_file
     from core.metrics import evaluate_run
     from core.sim import check_runnable, simulate
@@ -72,16 +73,7 @@ def record_one(job: RecordJob) -> dict:
             file=path.name,
             bytes=path.stat().st_size,
             frames=[int(run.frames[0]), int(run.frames[-1])],
-            events=[
-                {
-                    "metric": e.kind,
-                    "start": e.start,
-                    "end": e.end,
-                    "agent": e.agent,
-                    "value": e.value,
-                }
-                for e in m.events
-            ],
+            events=[asdict(e) for e in scene_result(Job(job.uri, job.policy, job.mode), m).events],
             metrics={"miles": m.miles, **{k: v for k, v in m.values.items()}},
             error=None,
         )

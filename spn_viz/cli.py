@@ -645,18 +645,18 @@ def eval_cmd(
     keeps every scene's result and events."""
     from tqdm import tqdm
 
-    from core.evaluation import (
-        LOG,
-        Job,
-        aggregate,
+    from core.evaluation import EvalSpec, add_open_loop, against_baseline, closed_loop
+    from core.policy import parse_policy
+    from core.results import LOG
+    from core.sim import MODES
+    from spn_viz.tables import (
+        format_diff_summary,
         format_expert_profile,
         format_families,
+        format_gate,
+        format_open_loop,
         format_table,
-        run_jobs,
     )
-    from core.fileio import atomic_path
-    from core.policy import parse_policy
-    from core.sim import MODES
 
     if mode not in MODES:
         raise SpnVizError(f"--mode {mode}: unknown mode (known: {', '.join(MODES)})")
@@ -706,131 +706,59 @@ def eval_cmd(
     for out in (json_out, report_out):
         if out is not None:
             check_writable(out)
-    gate = base = None
-    if fail_on is not None and baseline is None:
-        raise SpnVizError("--fail-on: only with --baseline (the rates it compares with)")
-    if baseline is not None:
-        from core.evaluation import parse_gate, read_eval
-
-        fail_on = DEFAULT_GATE if fail_on is None else fail_on
-        base, gate = read_eval(baseline), parse_gate(fail_on)
-        multi_ck = len(cks) > 1
-        will = {n if n == LOG or not multi_ck else f"{lb}/{n}" for n in names for lb in labels}
-        gated = sorted(will & set(base["policies"]))
-        if not gated:
-            raise SpnVizError(
-                f"--baseline {baseline}: shares no policy with this evaluation (it has "
-                f"{', '.join(base['policies']) or 'none'}): the gate would pass on nothing"
-            )
-        for n in gated:
-            if not base["policies"][n]["miles"] > 0:
-                raise SpnVizError(f"--baseline {baseline}: its {n} drove no miles")
-    uris = _scene_uris(scenes)
-    for u in uris[:1]:
-        check_runnable(load_scene(u))  # fail early on a bad scene
     if executor not in ("processes", "ray"):
         raise SpnVizError(f"--executor {executor}: unknown (known: processes, ray)")
     if address is not None and executor != "ray":
         raise SpnVizError("--address: only with --executor ray")
-    from dataclasses import replace
+    uris = _scene_uris(scenes)
+    spec = EvalSpec(
+        tuple(uris), tuple(names), tuple(zip(labels, given, cks, strict=True)), mode, scenes,
+        jobs, executor, address, with_open_loop,
+    )  # fmt: skip
+    base = None
+    if fail_on is not None and baseline is None:
+        raise SpnVizError("--fail-on: only with --baseline (the rates it compares with)")
+    if baseline is not None:
+        from core.analysis import parse_gate
+        from core.results import Report
 
-    multi = len(cks) > 1
-    results, failures = [], []
-    total = len(uris) * (len([n for n in names if n != LOG]) * len(cks) + (LOG in names))
-    with tqdm(total=total, desc="runs", unit="run") as bar:
-        for i, (ck, label) in enumerate(zip(cks, labels, strict=True)):
-            # log replay does not depend on the checkpoint: once
-            todo = [Job(u, p, mode) for p in names if p != LOG or i == 0 for u in uris]
-            if executor == "ray":
-                from core.evaluation import run_jobs_ray
-
-                res, fail = run_jobs_ray(todo, ck, address, progress=bar.update)
-            else:
-                res, fail = run_jobs(todo, ck, processes=jobs, progress=bar.update)
-            if multi:  # policies named by checkpoint: "new/mincostcc"
-                res = [
-                    (j if j.policy == LOG else replace(j, policy=f"{label}/{j.policy}"), m)
-                    for j, m in res
-                ]
-                fail = [
-                    (j if j.policy == LOG else replace(j, policy=f"{label}/{j.policy}"), w)
-                    for j, w in fail
-                ]
-            results += res
-            failures += fail
-    report = aggregate(results, failures)
+        fail_on = DEFAULT_GATE if fail_on is None else fail_on
+        base = Report.read(baseline)
+        parse_gate(fail_on)
+        gated = sorted(set(spec.policy_names()) & set(base.policies))
+        if not gated:
+            raise SpnVizError(
+                f"--baseline {baseline}: shares no policy with this evaluation (it has "
+                f"{', '.join(base.policies) or 'none'}): the gate would pass on nothing"
+            )
+        for n in gated:
+            if not base.policies[n].miles > 0:
+                raise SpnVizError(f"--baseline {baseline}: its {n} drove no miles")
+    for u in uris[:1]:
+        check_runnable(load_scene(u))  # fail early on a bad scene
+    with tqdm(total=spec.runs, desc="runs", unit="run") as bar:
+        report = closed_loop(spec, progress=bar.update)
     if with_open_loop:
-        from core.evaluation import format_open_loop, open_loop
-
-        report["open_loop"] = {}
         with tqdm(total=len(uris) * len(cks), desc="open loop", unit="scene") as bar:
-            for ck, label in zip(cks, labels, strict=True):
-                section, fail = open_loop(uris, ck, processes=jobs, progress=bar.update)
-                report["open_loop"][label] = section
-                report["failed"] += [
-                    {"uri": j.uri, "policy": f"{label}/open_loop", "mode": "open_loop", "error": w}
-                    for j, w in fail
-                ]
-    if multi:  # the last checkpoint against the first, scene by scene
-        from core.evaluation import scene_diff
-
-        pairs = [(f"{labels[-1]}/{p}", f"{labels[0]}/{p}") for p in names if p != LOG]
-        pairs = [(a, b) for a, b in pairs if a in report["policies"] and b in report["policies"]]
-        report["diff"] = {"against": labels[0], "old_checkpoint": given[0],
-                          **scene_diff(report, report, pairs)}  # fmt: skip
-    report["mode"] = mode
-    report["scenes"] = scenes
-    report["checkpoint"] = given[0] if not multi else None
-    report["checkpoints"] = dict(zip(labels, given, strict=True))
-    print(format_table(report))
-    for f in report["failed"]:
-        print(f"failed: {f['policy']} {f['uri']}: {f['error']}")
-    if per_family:
-        print()
-        print(format_families(report))
-    prof = format_expert_profile(report)
-    if prof:
-        print()
-        print(prof)
-    if with_open_loop:
-        print()
-        print(format_open_loop(report))
-    if "diff" in report:
-        print()
-        print(f"scene by scene, against {report['diff']['against']}:")
-        for r in report["diff"]["summary"]:
-            if r["newly_failing"] or r["fixed"]:
-                print(
-                    f"  {r['policy']:<24} {r['metric']:<20} {r['newly_failing']} newly failing, "
-                    f"{r['fixed']} fixed, {r['still_failing']} still failing of {r['scenes']}"
-                )
+            report = add_open_loop(report, spec, progress=bar.update)
     fails = []
     if base is not None:
-        from core.evaluation import compare
-
-        rows, fails = compare(report, base, gate)
-        report["baseline"] = {
-            "file": str(baseline),
-            "fail_on": fail_on,
-            "rows": [
-                dict(zip(("policy", "metric", "rate", "baseline", "ratio", "limit", "failed"), r))
-                for r in rows
-            ],
-        }
-        from core.evaluation import scene_diff
-
-        report["diff"] = {"against": str(baseline), "old_checkpoint": base.get("checkpoint"),
-                          **scene_diff(report, base)}  # fmt: skip
-        print()
-        print(f"against {baseline}:")
-        for name, metric, new, old, ratio, limit, failed in rows:
-            print(
-                f"  {name:<14} {metric:<20} {new:7.0f} vs {old:7.0f}  {ratio:5.2f}x "
-                f"(limit {limit:g}x) {'FAIL' if failed else 'ok'}"
-            )
+        report, fails = against_baseline(report, base, str(baseline), fail_on)
+    print(format_table(report))
+    for f in report.failed:
+        print(f"failed: {f.policy} {f.uri}: {f.error}")
+    for text, asked in (
+        (format_families(report), per_family),
+        (format_expert_profile(report), True),
+        (format_open_loop(report), with_open_loop),
+        (format_diff_summary(report), True),
+        (format_gate(report), True),
+    ):
+        if asked and text:
+            print()
+            print(text)
     if json_out is not None:
-        with atomic_path(json_out) as tmp:
-            tmp.write_text(json.dumps(report, indent=2) + "\n")
+        report.write(json_out)
         print(f"wrote {json_out}")
     if report_out is not None:
         from spn_viz.report import write_report
@@ -840,8 +768,8 @@ def eval_cmd(
         for line in fails:
             typer.echo(line, err=True)
         raise typer.Exit(3)
-    if report["failed"]:
-        typer.echo(f"error: {len(report['failed'])} of {total} runs failed", err=True)
+    if report.failed:
+        typer.echo(f"error: {len(report.failed)} of {spec.runs} runs failed", err=True)
         raise typer.Exit(4)
 
 
@@ -853,12 +781,12 @@ def report_cmd(
     ),
 ) -> None:
     """A self-contained HTML report of an evaluation (opens offline)."""
-    from core.evaluation import read_eval
     from core.fileio import check_writable
+    from core.results import Report
     from spn_viz.report import write_report
 
     check_writable(out)
-    rep = read_eval(eval_json)
+    rep = Report.read(eval_json)
     print(f"wrote {write_report(rep, out, f'spn-viz evaluation: {eval_json.name}')}")
 
 
@@ -1097,13 +1025,13 @@ def serve_cmd(
 
     triage = None
     if eval_json is not None:
-        from core.evaluation import read_eval
+        from core.results import Report
 
-        triage = triage_events(read_eval(eval_json))
+        triage = triage_events(Report.read(eval_json))
         from core.policy import PolicyError, parse_policy
 
         n_plans = _num_plans(None if checkpoint in (None, "pretrained") else checkpoint)
-        for p in sorted({e["policy"] for e in triage}):
+        for p in sorted({e.policy for e in triage}):
             try:  # an event's policy must be one this server's model can run
                 parse_policy(p, n_plans)
             except PolicyError as e:
@@ -1111,7 +1039,7 @@ def serve_cmd(
         if not triage:
             raise SpnVizError(f"--eval {eval_json}: the evaluation has no events to triage")
         if not scene and scenes_dir is None:  # open on the worst event's scene
-            scene = [triage[0]["uri"]]
+            scene = [triage[0].uri]
 
     check_port(port, "--port")
     check_host(host)

@@ -3,7 +3,7 @@ offline): Table 1 with the 95 % intervals, the fixed experts' Fig. 3a, the rates
 the comparison with a baseline, and the worst scenes per metric, each with a small top-down
 picture at its event frame and the command that opens it there in the debugger.
 
-It reads the eval JSON (`core.evaluation.aggregate`) and the scenes it names; nothing else.
+It reads a `core.results.Report` and the scenes it names; nothing else.
 """
 
 from __future__ import annotations
@@ -11,12 +11,16 @@ from __future__ import annotations
 import html
 import shlex
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from core.evaluation import LOG, event_severity
 from core.metrics import EVENT_METRICS
+from core.results import LOG, DiffRow, Located, Report
 from spn_viz import look
+
+if TYPE_CHECKING:
+    from core.analysis import Sweep
 
 WORST_PER_METRIC = 5
 PICTURE_RADIUS_M = 35.0
@@ -33,26 +37,26 @@ def _e(x) -> str:
     return html.escape(str(x), quote=True)
 
 
-def table1_figure(report: dict):
+def table1_figure(report: Report):
     """Table 1 as bars per metric, a bar per policy with its 95 % interval."""
     from plotly.subplots import make_subplots
 
     metrics = list(EVENT_METRICS)
-    names = [n for n in report["policies"] if not n.startswith("fixed:")]
+    names = [n for n in report.policies if not n.startswith("fixed:")]
     fig = make_subplots(1, len(metrics), subplot_titles=[_label(m) for m in metrics])
     palette = [look.hex_rgb(c) for c in look.expert_rgb(max(len(names), 1))]
     for j, name in enumerate(names):
-        e = report["policies"][name]
+        e = report.policies[name]
         for i, m in enumerate(metrics):
-            r = e[m]
+            r = e.rate(m)
             fig.add_bar(
-                x=[_e(name)], y=[r["per_1k_miles"]], name=_e(name), legendgroup=_e(name),
+                x=[_e(name)], y=[r.per_1k_miles], name=_e(name), legendgroup=_e(name),
                 showlegend=i == 0, marker_color=palette[j],
                 error_y={"type": "data", "symmetric": False,
-                         "array": [r["ci95"][1] - r["per_1k_miles"]],
-                         "arrayminus": [r["per_1k_miles"] - r["ci95"][0]]},
-                hovertemplate=f"{_e(name)}<br>{_label(m)}: %{{y:.0f}} /1k mi (n={int(r['count'])})"
-                f"<br>95 %: {r['ci95'][0]:.0f}–{r['ci95'][1]:.0f}<extra></extra>",
+                         "array": [r.ci95[1] - r.per_1k_miles],
+                         "arrayminus": [r.per_1k_miles - r.ci95[0]]},
+                hovertemplate=f"{_e(name)}<br>{_label(m)}: %{{y:.0f}} /1k mi (n={r.count})"
+                f"<br>95 %: {r.ci95[0]:.0f}–{r.ci95[1]:.0f}<extra></extra>",
                 row=1, col=i + 1,
             )  # fmt: skip
     fig.update_yaxes(title_text="events per 1,000 miles", row=1, col=1)
@@ -60,12 +64,12 @@ def table1_figure(report: dict):
     return fig
 
 
-def experts_figure(report: dict):
+def experts_figure(report: Report):
     """Fig. 3a: the fixed experts' aggressiveness against passiveness (None without them)."""
     import plotly.graph_objects as go
 
     rows = sorted(
-        ((int(k.split(":")[1]), v) for k, v in report["policies"].items() if k.startswith("fixed:"))
+        ((int(k.split(":")[1]), v) for k, v in report.policies.items() if k.startswith("fixed:"))
     )
     if not rows:
         return None
@@ -73,10 +77,10 @@ def experts_figure(report: dict):
     fig = go.Figure()
     for k, v in rows:
         fig.add_scatter(
-            x=[v["aggressiveness"]["per_1k_miles"]], y=[v["passiveness"]["per_1k_miles"]],
+            x=[v.aggressiveness.per_1k_miles], y=[v.passiveness.per_1k_miles],
             mode="markers+text", text=[f"expert {k}"], textposition="top center",
             marker={"size": 14, "color": look.hex_rgb(rgb[k])}, name=f"expert {k}",
-            hovertemplate=f"expert {k}: progress {v['progress'] or 0:.2f}<extra></extra>",
+            hovertemplate=f"expert {k}: progress {v.progress or 0:.2f}<extra></extra>",
         )  # fmt: skip
     fig.update_layout(
         template=_DARK, height=420, showlegend=False,
@@ -86,20 +90,20 @@ def experts_figure(report: dict):
     return fig
 
 
-def families_figure(report: dict):
+def families_figure(report: Report):
     """Rates per scene family: a heatmap per policy (families x metrics)."""
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
-    names = [n for n in report["policies"] if not n.startswith("fixed:")]
+    names = [n for n in report.policies if not n.startswith("fixed:")]
     metrics = list(EVENT_METRICS)
     fig = make_subplots(1, len(names), subplot_titles=[_e(n) for n in names], shared_yaxes=True)
     for i, name in enumerate(names):
-        fams = report["policies"][name].get("families", {})
+        fams = report.policies[name].families
         fl = list(fams)
-        z = [[fams[f][m]["per_1k_miles"] for m in metrics] for f in fl]
+        z = [[fams[f].rate(m).per_1k_miles for m in metrics] for f in fl]
         text = [
-            [f"{fams[f][m]['per_1k_miles']:.0f} (n={int(fams[f][m]['count'])})" for m in metrics]
+            [f"{fams[f].rate(m).per_1k_miles:.0f} (n={fams[f].rate(m).count})" for m in metrics]
             for f in fl
         ]
         fig.add_trace(
@@ -114,13 +118,13 @@ def families_figure(report: dict):
     return fig
 
 
-def calibration_figure(report: dict):
+def calibration_figure(report: Report):
     """Reliability diagrams (open loop): each bin's mean predicted probability against how
     often its plans (agent modes) were the closest to the log, per checkpoint; the diagonal
     is perfect calibration. None without an open-loop section."""
     from plotly.subplots import make_subplots
 
-    ol = report.get("open_loop") or {}
+    ol = report.open_loop
     if not ol:
         return None
     fig = make_subplots(
@@ -128,15 +132,14 @@ def calibration_figure(report: dict):
     )
     palette = [look.hex_rgb(c) for c in look.expert_rgb(max(len(ol), 1))]
     for j, (label, sec) in enumerate(ol.items()):
-        for i, part in enumerate(("sdv", "agents")):
-            cal = sec[part]["calibration"]
-            bins = cal["bins"]
+        for i, cal in enumerate((sec.sdv.calibration, sec.agents.calibration)):
+            bins = cal.bins
             fig.add_scatter(
-                x=[b["p_mean"] for b in bins], y=[b["hit_rate"] for b in bins],
+                x=[b.p_mean for b in bins], y=[b.hit_rate for b in bins],
                 mode="lines+markers", name=_e(label), legendgroup=_e(label), showlegend=i == 0,
-                marker={"size": [6 + 10 * min(1.0, b["count"] / max(cal["samples"], 1)) for b in bins],
+                marker={"size": [6 + 10 * min(1.0, b.count / max(cal.samples, 1)) for b in bins],
                         "color": palette[j]},
-                hovertext=[f"p {b['low']:.1f}–{b['high']:.1f}: {int(b['count'])} forecasts" for b in bins],
+                hovertext=[f"p {b.low:.1f}–{b.high:.1f}: {b.count} forecasts" for b in bins],
                 row=1, col=i + 1,
             )  # fmt: skip
     for i in (1, 2):
@@ -148,7 +151,7 @@ def calibration_figure(report: dict):
     return fig
 
 
-def sweep_figure(report: dict, sweep: dict):
+def sweep_figure(report: Report, sweep: Sweep):
     """One α sweep: each rate against α with its 95 % interval, progress against α, and
     contacts against progress (a trade-off curve, α beside each point); the shipped default
     marked."""
@@ -159,24 +162,24 @@ def sweep_figure(report: dict, sweep: dict):
     metrics = list(EVENT_METRICS)
     titles = [_label(m) for m in metrics] + ["progress", "contacts against progress"]
     fig = make_subplots(1, len(titles), subplot_titles=titles, horizontal_spacing=0.04)
-    es = [report["policies"][n] for n in sweep["policies"]]
-    alphas = sweep["alphas"]
+    es = [report.policies[n] for n in sweep.policies]
+    alphas = list(sweep.alphas)
     color = look.hex_rgb(look.ROLE_RGB["sdv"])
     for i, m in enumerate(metrics):
-        y = [e[m]["per_1k_miles"] for e in es]
+        y = [e.rate(m).per_1k_miles for e in es]
         fig.add_scatter(
             x=alphas, y=y, mode="lines+markers", line={"color": "#8ab4ff"}, showlegend=False,
             error_y={"type": "data", "symmetric": False,
-                     "array": [e[m]["ci95"][1] - e[m]["per_1k_miles"] for e in es],
-                     "arrayminus": [e[m]["per_1k_miles"] - e[m]["ci95"][0] for e in es]},
+                     "array": [e.rate(m).ci95[1] - e.rate(m).per_1k_miles for e in es],
+                     "arrayminus": [e.rate(m).per_1k_miles - e.rate(m).ci95[0] for e in es]},
             hovertemplate="α %{x}: %{y:.0f} /1k mi<extra></extra>", row=1, col=i + 1,
         )  # fmt: skip
         fig.update_xaxes(title_text="α", row=1, col=i + 1)
-    prog = [e["progress"] or 0.0 for e in es]
+    prog = [e.progress or 0.0 for e in es]
     fig.add_scatter(x=alphas, y=prog, mode="lines+markers", line={"color": "#8ab4ff"},
                     showlegend=False, row=1, col=len(metrics) + 1)  # fmt: skip
     fig.update_xaxes(title_text="α", row=1, col=len(metrics) + 1)
-    contacts = [e["estimated_contacts"]["per_1k_miles"] for e in es]
+    contacts = [e.estimated_contacts.per_1k_miles for e in es]
     fig.add_scatter(x=prog, y=contacts, mode="lines+markers+text", text=[f"{a:g}" for a in alphas],
                     textposition="top center", line={"color": "#8ab4ff"}, showlegend=False,
                     row=1, col=len(metrics) + 2)  # fmt: skip
@@ -190,22 +193,22 @@ def sweep_figure(report: dict, sweep: dict):
     return fig
 
 
-def _sweep_html(report: dict, sweep: dict) -> str:
-    from core.evaluation import SWEEP_PROGRESS
+def _sweep_html(report: Report, sweep: Sweep) -> str:
+    from core.analysis import SWEEP_PROGRESS
     from core.policy import DEFAULT_ALPHA
 
-    best = sweep["best"]
-    e = report["policies"][best] if best else None
+    best = sweep.best
+    e = report.policies[best] if best else None
     said = (
         f"at progress ≥ {SWEEP_PROGRESS:g}, the fewest estimated contacts are with "
-        f"<code>{_e(best)}</code>: {e['estimated_contacts']['per_1k_miles']:.0f} /1k mi "
-        f"({e['estimated_contacts']['ci95'][0]:.0f}–{e['estimated_contacts']['ci95'][1]:.0f}), "
-        f"progress {e['progress']:.2f}"
+        f"<code>{_e(best)}</code>: {e.estimated_contacts.per_1k_miles:.0f} /1k mi "
+        f"({e.estimated_contacts.ci95[0]:.0f}–{e.estimated_contacts.ci95[1]:.0f}), "
+        f"progress {e.progress:.2f}"
         if best
         else f"no α keeps progress ≥ {SWEEP_PROGRESS:g}"
     )
     return (
-        f"<p>MinCostCC, {_e(sweep['check'])}, α = {', '.join(f'{a:g}' for a in sweep['alphas'])} "
+        f"<p>MinCostCC, {_e(sweep.check)}, α = {', '.join(f'{a:g}' for a in sweep.alphas)} "
         f"(dotted: the shipped α = {DEFAULT_ALPHA:g}): {said}. Intervals are 95 % (Garwood); "
         "neighbouring α whose intervals overlap are not told apart by these scenes.</p>"
     )
@@ -215,17 +218,16 @@ DIFF_ROWS = 60
 GROUPS = 15
 
 
-def diff_command(row: dict, report: dict) -> str:
+def diff_command(row: DiffRow, report: Report) -> str:
     """The command that opens a changed scene in the debugger at its event, under the new
     checkpoint with the old one as the Compare ghost (the same checkpoint: no ghost)."""
-    ev = row["event"] or row["baseline_event"]
-    policy = row["policy"]
-    new_ck = report.get("checkpoint") or "pretrained"
+    policy = row.policy
+    new_ck = report.checkpoint or "pretrained"
     if "/" in policy:
         label, policy = policy.split("/", 1)
-        new_ck = (report.get("checkpoints") or {}).get(label, new_ck)
-    old_ck = report["diff"].get("old_checkpoint") or "pretrained"
-    cmd = ["spn-viz", "serve", "--scene", row["uri"], "--frame", str(int(ev["start"])),
+        new_ck = report.checkpoints.get(label, new_ck)
+    old_ck = (report.diff.old_checkpoint if report.diff else None) or "pretrained"
+    cmd = ["spn-viz", "serve", "--scene", row.uri, "--frame", str(row.worst().start),
            "--policy", policy]  # fmt: skip
     if new_ck != "pretrained":
         cmd += ["--checkpoint", new_ck]
@@ -234,29 +236,28 @@ def diff_command(row: dict, report: dict) -> str:
     return shlex.join(cmd)
 
 
-def _diff_html(report: dict) -> str:
-    d = report.get("diff")
-    if not d:
+def _diff_html(report: Report) -> str:
+    d = report.diff
+    if d is None:
         return ""
     summ = "".join(
-        f"<tr><td>{_e(r['policy'])}</td><td>{_label(r['metric'])}</td><td>{int(r['scenes'])}</td>"
-        f"<td class='bad'>{int(r['newly_failing'])}</td><td class='good'>{int(r['fixed'])}</td>"
-        f"<td>{int(r['still_failing'])}</td><td>{r['baseline_rate']:.0f} → {r['rate']:.0f} "
-        f"({r['rate'] - r['baseline_rate']:+.0f})</td></tr>"
-        for r in d["summary"]
+        f"<tr><td>{_e(r.policy)}</td><td>{_label(r.metric)}</td><td>{r.scenes}</td>"
+        f"<td class='bad'>{r.newly_failing}</td><td class='good'>{r.fixed}</td>"
+        f"<td>{r.still_failing}</td><td>{r.baseline_rate:.0f} → {r.rate:.0f} "
+        f"({r.rate - r.baseline_rate:+.0f})</td></tr>"
+        for r in d.summary
     )
     rows = []
-    for r in d["rows"][:DIFF_ROWS]:
-        ev, old = r["event"], r["baseline_event"]
-        val = lambda e: "—" if e is None else f"{e['value']:.2f} @ {int(e['start'])}"  # noqa: E731
+    for r in d.rows[:DIFF_ROWS]:
+        val = lambda e: "—" if e is None else f"{e.value:.2f} @ {e.start}"  # noqa: E731
         rows.append(
-            f"<tr class='{'fail' if r['status'] == 'newly failing' else ''}'><td>{_e(r['status'])}</td>"
-            f"<td>{_e(r['policy'])}</td><td>{_label(r['metric'])}</td><td>{_e(r['scene'])}</td>"
-            f"<td>{val(old)}</td><td>{val(ev)}</td><td><code>{_e(diff_command(r, report))}</code></td></tr>"
+            f"<tr class='{'fail' if r.status == 'newly failing' else ''}'><td>{_e(r.status)}</td>"
+            f"<td>{_e(r.policy)}</td><td>{_label(r.metric)}</td><td>{_e(r.scene)}</td>"
+            f"<td>{val(r.baseline_event)}</td><td>{val(r.event)}</td><td><code>{_e(diff_command(r, report))}</code></td></tr>"
         )  # fmt: skip
-    more = len(d["rows"]) - DIFF_ROWS
+    more = len(d.rows) - DIFF_ROWS
     return (
-        f"<h2>What changed, scene by scene</h2><p class='muted'>Against {_e(d['against'])}: each "
+        f"<h2>What changed, scene by scene</h2><p class='muted'>Against {_e(d.against)}: each "
         "scene and metric newly failing (an event now, none before), fixed, still failing or "
         "unchanged; the commands open the scene at its event under the new checkpoint with the "
         "old one as the Compare ghost.</p><table><tr><th>policy</th><th>metric</th><th>scenes"
@@ -268,17 +269,17 @@ def _diff_html(report: dict) -> str:
     )  # fmt: skip
 
 
-def _groups_html(report: dict) -> str:
-    from core.evaluation import failure_groups
+def _groups_html(report: Report) -> str:
+    from core.analysis import failure_groups
 
     gs = failure_groups(report)[:GROUPS]
     if not gs:
         return ""
     rows = "".join(
-        f"<tr><td>{int(g['count'])}</td><td>{_e(g['family'])}</td><td>{_label(g['metric'])}</td>"
-        f"<td>{_e(g['agent_kind'])}</td><td>{_e(g['where'])}</td><td>{_e(g['speed_band'])}</td>"
-        f"<td>{_e(g['worst']['scene'])} @ {int(g['worst']['start'])}<br><code>"
-        f"{_e(debugger_command(g['worst'], report.get('checkpoint'), report.get('checkpoints')))}</code></td></tr>"
+        f"<tr><td>{g.count}</td><td>{_e(g.family)}</td><td>{_label(g.metric)}</td>"
+        f"<td>{_e(g.agent_kind)}</td><td>{_e(g.where)}</td><td>{_e(g.speed_band)}</td>"
+        f"<td>{_e(g.worst.scene)} @ {g.worst.event.start}<br><code>"
+        f"{_e(debugger_command(g.worst, report))}</code></td></tr>"
         for g in gs
     )  # fmt: skip
     return (
@@ -290,8 +291,8 @@ def _groups_html(report: dict) -> str:
     )
 
 
-def _open_loop_html(report: dict) -> str:
-    ol = report.get("open_loop") or {}
+def _open_loop_html(report: Report) -> str:
+    ol = report.open_loop
     if not ol:
         return ""
 
@@ -304,15 +305,15 @@ def _open_loop_html(report: dict) -> str:
             "<th>agent minADE 3 s</th><th>agent ECE</th><th>agent NLL</th></tr>")  # fmt: skip
     rows = []
     for label, sec in ol.items():
-        for fam, x in [("all", sec), *sec.get("families", {}).items()]:
-            sd, ag = x["sdv"], x["agents"]
+        for fam, x in [("all", sec), *sec.families.items()]:
+            sd, ag = x.sdv, x.agents
             rows.append(
-                f"<tr><td>{_e(label)}</td><td>{_e(fam)}</td><td>{int(x['states'])}</td>"
-                + "".join(f"<td>{f(sd[k])}</td>" for k in ("min_ade_3s", "min_fde_3s", "min_ade_4_5s",
-                                                           "min_fde_4_5s", "top_ade_3s", "top_fde_4_5s"))
-                + f"<td>{f(sd['calibration']['ece'], '.3f')}</td><td>{f(sd['calibration']['brier'])}</td>"
-                f"<td>{f(sd['calibration']['nll'])}</td><td>{f(ag['min_ade_3s'])}</td>"
-                f"<td>{f(ag['calibration']['ece'], '.3f')}</td><td>{f(ag['calibration']['nll'])}</td></tr>"
+                f"<tr><td>{_e(label)}</td><td>{_e(fam)}</td><td>{x.states}</td>"
+                + "".join(f"<td>{f(v)}</td>" for v in (sd.min_ade_3s, sd.min_fde_3s, sd.min_ade_4_5s,
+                                                       sd.min_fde_4_5s, sd.top_ade_3s, sd.top_fde_4_5s))
+                + f"<td>{f(sd.calibration.ece, '.3f')}</td><td>{f(sd.calibration.brier)}</td>"
+                f"<td>{f(sd.calibration.nll)}</td><td>{f(ag.min_ade_3s)}</td>"
+                f"<td>{f(ag.calibration.ece, '.3f')}</td><td>{f(ag.calibration.nll)}</td></tr>"
             )  # fmt: skip
     return f"<table>{head}{''.join(rows)}</table>"
 
@@ -321,7 +322,7 @@ USAGE_POLICIES = ("mincost", "mincostcc:0.05:0.1", "mincostcc:0.05:0")
 """The policies whose expert use is drawn (a sweep's other α would crowd the bars)."""
 
 
-def usage_figure(report: dict):
+def usage_figure(report: Report):
     """How the experts are used, a row per checkpoint: the share of frames each is chosen
     under MinCost and MinCostCC (closed loop) and, open loop, the share of states it is the
     closest plan to the log and the most probable one."""
@@ -330,23 +331,19 @@ def usage_figure(report: dict):
     from core.policy import parse_policy
 
     rows: dict[str, list] = {}
-    for name, e in report["policies"].items():
-        if name == LOG or not e.get("chosen") or sum(e["chosen"]) == 0:
+    for name, e in report.policies.items():
+        if name == LOG or sum(e.chosen) == 0:
             continue
         label, _, pname = name.rpartition("/")
         if str(parse_policy(pname)) not in USAGE_POLICIES:
             continue
-        c = np.asarray(e["chosen"], float)
+        c = np.asarray(e.chosen, float)
         rows.setdefault(label, []).append((f"chosen: {pname}", c / c.sum(), None))
-    for label, sec in (report.get("open_loop") or {}).items():
-        key = (
-            label
-            if label in rows or len(report.get("open_loop") or {}) > 1
-            else next(iter(rows), "")
-        )
+    for label, sec in report.open_loop.items():
+        key = label if label in rows or len(report.open_loop) > 1 else next(iter(rows), "")
         rows.setdefault(key, [])
-        rows[key].append(("closest to the log", np.asarray(sec["sdv"]["closest_share"]), "/"))
-        rows[key].append(("most probable", np.asarray(sec["sdv"]["top_share"]), "."))
+        rows[key].append(("closest to the log", np.asarray(sec.sdv.closest_share), "/"))
+        rows[key].append(("most probable", np.asarray(sec.sdv.top_share), "."))
     rows = {k: v for k, v in rows.items() if v}
     if not rows:
         return None
@@ -369,12 +366,12 @@ def usage_figure(report: dict):
     return fig
 
 
-def _usage_html(report: dict) -> str:
+def _usage_html(report: Report) -> str:
     """Experts never used (chosen under no policy, never the closest plan), and how
     different the plans are at 3 s, overall and per family."""
-    chosen = [np.asarray(e["chosen"]) for e in report["policies"].values() if e.get("chosen")]
-    ol = report.get("open_loop") or {}
-    closest = [np.asarray(sec["sdv"]["closest_share"]) for sec in ol.values()]
+    chosen = [np.asarray(e.chosen) for e in report.policies.values() if e.chosen]
+    ol = report.open_loop
+    closest = [np.asarray(sec.sdv.closest_share) for sec in ol.values()]
     parts = []
     if chosen:
         n = max(len(c) for c in chosen)
@@ -398,11 +395,11 @@ def _usage_html(report: dict) -> str:
     if ol:
         rows = []
         for label, sec in ol.items():
-            for fam, x in [("all", sec), *sec.get("families", {}).items()]:
-                sp = x["sdv"]["spread_3s"]
+            for fam, x in [("all", sec), *sec.families.items()]:
+                sp = x.sdv.spread_3s
                 cell = lambda v: "—" if v is None else f"{v:.2f}"  # noqa: E731
-                rows.append(f"<tr><td>{_e(label)}</td><td>{_e(fam)}</td><td>{cell(sp['pairwise_endpoint_m'])}</td>"
-                            f"<td>{cell(sp['lateral_m'])}</td><td>{cell(sp['speed_mps'])}</td></tr>")  # fmt: skip
+                rows.append(f"<tr><td>{_e(label)}</td><td>{_e(fam)}</td><td>{cell(sp.pairwise_endpoint_m)}</td>"
+                            f"<td>{cell(sp.lateral_m)}</td><td>{cell(sp.speed_mps)}</td></tr>")  # fmt: skip
         parts.append(
             "<p class='muted'>How different the plans are at 3 s (open loop): the mean distance "
             "between two plans' ends, the spread of the ends across the lane (std) and of the "
@@ -413,41 +410,32 @@ def _usage_html(report: dict) -> str:
     return "".join(parts)
 
 
-def worst_events(report: dict, per_metric: int = WORST_PER_METRIC) -> list[dict]:
+def worst_events(report: Report, per_metric: int = WORST_PER_METRIC) -> list[Located]:
     """The worst events per metric over the planner policies (log replay left out), most
-    severe first: each with its policy and scene."""
+    severe first."""
     out = []
     for metric in EVENT_METRICS:
-        evs = [
-            dict(ev, policy=name, uri=sc["uri"], scene=sc["scene"], family=sc["family"])
-            for name, e in report["policies"].items()
-            if name != LOG
-            for sc in e.get("scenes", [])
-            for ev in sc["events"]
-            if ev["metric"] == metric
-        ]
-        evs.sort(key=event_severity, reverse=True)
+        evs = [e for e in report.events() if e.event.metric == metric]
+        evs.sort(key=lambda e: e.event.badness(), reverse=True)
         out += evs[:per_metric]
     return out
 
 
-def debugger_command(
-    ev: dict, checkpoint: str | None = None, checkpoints: dict | None = None
-) -> str:
-    """The command that opens `ev` in the debugger at its first frame (a policy named
-    `label/policy` comes from the checkpoint `checkpoints[label]` of a comparison)."""
-    policy = ev["policy"]
-    if "/" in policy and checkpoints:
+def debugger_command(loc: Located, report: Report) -> str:
+    """The command that opens an event in the debugger at its first frame, under the
+    report's checkpoint (a policy named `label/policy`: the checkpoint of that label)."""
+    policy, checkpoint = loc.policy, report.checkpoint
+    if "/" in policy:
         label, policy = policy.split("/", 1)
-        checkpoint = checkpoints.get(label, checkpoint)
-    cmd = ["spn-viz", "serve", "--scene", ev["uri"], "--frame", str(ev["start"])]
+        checkpoint = report.checkpoints.get(label, checkpoint)
+    cmd = ["spn-viz", "serve", "--scene", loc.uri, "--frame", str(loc.event.start)]
     cmd += ["--policy", policy]
     if checkpoint and checkpoint != "pretrained":
         cmd += ["--checkpoint", checkpoint]
     return shlex.join(cmd)
 
 
-def event_picture(ev: dict):
+def event_picture(loc: Located):
     """A small top-down picture of the event's scene at its first frame, the SDV heading up
     as in the debugger: the map, the agents as logged, the SDV where the run had it, the
     agent involved highlighted."""
@@ -455,9 +443,10 @@ def event_picture(ev: dict):
 
     from core.sources import load_scene
 
-    scene = load_scene(ev["uri"])
-    f = int(np.clip(ev["start"], 0, scene.num_frames - 1))
-    pose = ev.get("sdv_pose") or [*scene.sdv.xy[0, f], scene.sdv.yaw[0, f]]
+    ev = loc.event
+    scene = load_scene(loc.uri)
+    f = int(np.clip(ev.start, 0, scene.num_frames - 1))
+    pose = ev.sdv_pose or (*scene.sdv.xy[0, f], scene.sdv.yaw[0, f])
     cx, cy, yaw = pose
     c0, s0 = np.cos(yaw), np.sin(yaw)
 
@@ -485,7 +474,7 @@ def event_picture(ev: dict):
         box = np.array([*ag.xy[i, f], ag.yaw[i, f], *ag.size[i]])
         if np.hypot(box[0] - cx, box[1] - cy) > 1.5 * PICTURE_RADIUS_M:
             continue
-        hit = int(ag.ids[i]) == ev["agent"]
+        hit = int(ag.ids[i]) == ev.agent
         rgb = look.ROLE_RGB["selected_agent"] if hit else look.KIND_RGB[int(ag.kind[i])]
         u, v = up(look.box_corners(box))
         fig.add_scatter(
@@ -509,19 +498,19 @@ def event_picture(ev: dict):
     return fig
 
 
-def _table1_html(report: dict) -> str:
+def _table1_html(report: Report) -> str:
     metrics = list(EVENT_METRICS)
     head = "".join(f"<th>{_label(m)}</th>" for m in metrics)
     rows = []
-    for name, e in report["policies"].items():
+    for name, e in report.policies.items():
         cells = "".join(
-            f"<td>{e[m]['per_1k_miles']:.0f} <small>({e[m]['ci95'][0]:.0f}–{e[m]['ci95'][1]:.0f}) "
-            f"n={int(e[m]['count'])}</small></td>"
+            f"<td>{e.rate(m).per_1k_miles:.0f} <small>({e.rate(m).ci95[0]:.0f}–"
+            f"{e.rate(m).ci95[1]:.0f}) n={e.rate(m).count}</small></td>"
             for m in metrics
         )
-        prog = e.get("progress")
+        prog = e.progress
         rows.append(
-            f"<tr><td>{_e(name)}</td><td>{e['miles']:.1f}</td>"
+            f"<tr><td>{_e(name)}</td><td>{e.miles:.1f}</td>"
             f"<td>{'' if prog is None else f'{prog:.2f}'}</td>{cells}</tr>"
         )
     return (
@@ -531,19 +520,19 @@ def _table1_html(report: dict) -> str:
     )
 
 
-def _baseline_html(report: dict) -> str:
-    b = report.get("baseline")
-    if not b:
+def _baseline_html(report: Report) -> str:
+    b = report.baseline
+    if b is None:
         return ""
     rows = "".join(
-        f"<tr class='{'fail' if r['failed'] is True else ''}'><td>{_e(r['policy'])}</td>"
-        f"<td>{_label(r['metric'])}</td><td>{r['rate']:.0f}</td><td>{r['baseline']:.0f}</td>"
-        f"<td>{r['ratio']:.2f}×</td><td>{r['limit']:g}×</td><td>{'FAIL' if r['failed'] is True else 'ok'}</td></tr>"
-        for r in b["rows"]
+        f"<tr class='{'fail' if r.failed else ''}'><td>{_e(r.policy)}</td>"
+        f"<td>{_label(r.metric)}</td><td>{r.rate:.0f}</td><td>{r.baseline:.0f}</td>"
+        f"<td>{r.ratio:.2f}×</td><td>{r.limit:g}×</td><td>{'FAIL' if r.failed else 'ok'}</td></tr>"
+        for r in b.rows
     )
     return (
-        f"<h2>Against the baseline</h2><p>{_e(b['file'])}, gate "
-        f"<code>{_e(b['fail_on'])}</code></p><table><tr><th>policy</th><th>metric</th>"
+        f"<h2>Against the baseline</h2><p>{_e(b.file)}, gate "
+        f"<code>{_e(b.fail_on)}</code></p><table><tr><th>policy</th><th>metric</th>"
         f"<th>rate /1k mi</th><th>baseline</th><th>ratio</th><th>limit</th><th></th></tr>{rows}</table>"
     )
 
@@ -563,7 +552,7 @@ td.bad { color: #ff6b6b; } td.good { color: #6bdc8b; }
 """
 
 
-def render(report: dict, title: str = "spn-viz evaluation") -> str:
+def render(report: Report, title: str = "spn-viz evaluation") -> str:
     """The report as one HTML document (plotly's JavaScript inlined once)."""
     parts: list[str] = []
     first = [True]
@@ -573,11 +562,11 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
         first[0] = False
         return s
 
-    miles = report.get("miles", 0.0)
+    cks = report.checkpoints or {"": report.checkpoint or "pretrained"}
     parts.append(
         f"<h1>{_e(title)}</h1><p class='muted'>scenes <code>"
-        f"{_e(report.get('scenes', ''))}</code>, mode {_e(report.get('mode', ''))}, "
-        f"checkpoint {_e(', '.join(f'{k}: {v}' for k, v in (report.get('checkpoints') or {'': report.get('checkpoint', 'pretrained')}).items()))}, up to {miles:.1f} miles a "
+        f"{_e(report.scenes or '')}</code>, mode {_e(report.mode or '')}, "
+        f"checkpoint {_e(', '.join(f'{k}: {v}' for k, v in cks.items()))}, up to {report.miles:.1f} miles a "
         "policy; events per 1,000 miles with exact (Garwood) 95 % intervals and raw counts; one event "
         "per metric per scene at most.</p>"
     )
@@ -596,7 +585,7 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
             "forecasts; Brier: the mean over states of Σ (p − outcome)²; NLL: the mean −ln p of "
             "the closest.</p>" + _open_loop_html(report) + fig_html(cal)
         )
-    from core.evaluation import sweeps
+    from core.analysis import sweeps
 
     for sw in sweeps(report):
         parts.append("<h2>Trade-offs of the selector: an α sweep</h2>" + _sweep_html(report, sw)
@@ -618,17 +607,18 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
     cards = []
     from core.errors import SpnVizError
 
-    for ev in worst:
+    for loc in worst:
         try:
-            picture = fig_html(event_picture(ev))
+            picture = fig_html(event_picture(loc))
         except SpnVizError as e:  # the scene is not on this machine (a colleague's eval)
             picture = f"<p class='muted'>no picture: {_e(' '.join(str(e).split())[:300])}</p>"
-        agent = "" if int(ev["agent"]) < 0 else str(int(ev["agent"]))
+        ev = loc.event
+        agent = "" if ev.agent < 0 else str(ev.agent)
         cards.append(
-            f"<div class='card'>{picture}<b>{_label(ev['metric'])}</b> · "
-            f"{_e(ev['policy'])}<br>{_e(ev['scene'])}<br>"
-            f"frames {int(ev['start'])}–{int(ev['end'])}{', agent ' + agent if agent else ''}, value "
-            f"{ev['value']:.2f}<br><code>{_e(debugger_command(ev, report.get('checkpoint'), report.get('checkpoints')))}"
+            f"<div class='card'>{picture}<b>{_label(ev.metric)}</b> · "
+            f"{_e(loc.policy)}<br>{_e(loc.scene)}<br>"
+            f"frames {ev.start}–{ev.end}{', agent ' + agent if agent else ''}, value "
+            f"{ev.value:.2f}<br><code>{_e(debugger_command(loc, report))}"
             "</code></div>"
         )
     parts.append(
@@ -641,7 +631,7 @@ def render(report: dict, title: str = "spn-viz evaluation") -> str:
     )
 
 
-def write_report(report: dict, out: str | Path, title: str = "spn-viz evaluation") -> Path:
+def write_report(report: Report, out: str | Path, title: str = "spn-viz evaluation") -> Path:
     """Render and write atomically; returns the path."""
     from core.fileio import atomic_path
 

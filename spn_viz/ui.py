@@ -40,6 +40,7 @@ from core.policy import (
     parse_policy,
 )
 from core.prediction import FramePrediction
+from core.results import Located, Report
 from core.scene import AgentKind, Scene
 from core.sim import Run, simulate
 from core.sources import load_scene
@@ -162,7 +163,7 @@ class Shared:
         checkpoint_name: str = "pretrained",
         out_dir: Path = Path("recordings"),
         start: Start = Start(),
-        triage: list[dict] | None = None,
+        triage: list[Located] | None = None,
         ghosts: tuple[str, ...] = (),
     ):
         self.scenes = scenes
@@ -1235,30 +1236,15 @@ class AgentsPanel(Panel):
         s.redraw()
 
 
-def triage_events(report: dict) -> list[dict]:
-    """An eval JSON's events over the planner policies, each with its policy, scene and
-    family, most severe first within each metric (contacts first)."""
-    from core.evaluation import LOG, event_severity
+def triage_events(report: Report) -> list[Located]:
+    """An evaluation's events over the planner policies this server's model runs (not a
+    checkpoint comparison's `LABEL/POLICY`), most severe first within each metric (contacts
+    first)."""
     from core.metrics import EVENT_METRICS
 
-    out = []
     order = {m: i for i, m in enumerate(EVENT_METRICS)}
-    status = {
-        (r["policy"], r["uri"], r["metric"]): r["status"]
-        for r in (report.get("diff") or {}).get("rows", [])
-        if r["event"] is not None
-    }  # against a baseline: newly failing or still failing
-    for name, e in report["policies"].items():
-        if name == LOG or "/" in name:  # a checkpoint comparison's: not this server's model
-            continue
-        for sc in e.get("scenes", []):
-            for ev in sc["events"]:
-                st = status.get((name, sc["uri"], ev["metric"]))
-                out.append(
-                    dict(ev, policy=name, uri=sc["uri"], scene=sc["scene"],
-                         family=sc["family"], mode=sc["mode"], **({"status": st} if st else {}))
-                )  # fmt: skip
-    out.sort(key=lambda ev: (order.get(ev["metric"], 99), -event_severity(ev)))
+    out = [e for e in report.events() if "/" not in e.policy]
+    out.sort(key=lambda e: (order.get(e.event.metric, 99), -e.event.badness()))
     return out
 
 
@@ -1278,14 +1264,16 @@ class TriagePanel(Panel):
         self.events = session.shared.triage or []
         ev = self.events
 
-        def opts(key):
-            return (ALL, *sorted({e[key] for e in ev}))
+        def opts(values):
+            return (ALL, *sorted(set(values)))
 
-        self.metric_dd = g.add_dropdown("Metric", opts("metric"), initial_value=ALL)
-        self.policy_dd = g.add_dropdown("Policy", opts("policy"), initial_value=ALL)
-        self.family_dd = g.add_dropdown("Family", opts("family"), initial_value=ALL)
+        self.metric_dd = g.add_dropdown(
+            "Metric", opts(e.event.metric for e in ev), initial_value=ALL
+        )
+        self.policy_dd = g.add_dropdown("Policy", opts(e.policy for e in ev), initial_value=ALL)
+        self.family_dd = g.add_dropdown("Family", opts(e.family for e in ev), initial_value=ALL)
         # against a baseline (eval --baseline): newly failing or still failing
-        statuses = sorted({e["status"] for e in ev if "status" in e})
+        statuses = sorted({e.status for e in ev if e.status})
         self.status_dd = (
             g.add_dropdown("Status", (ALL, *statuses), initial_value=ALL) if statuses else None
         )
@@ -1293,7 +1281,7 @@ class TriagePanel(Panel):
         self.event_dd = g.add_dropdown("Event", ("—",), initial_value="—")
         self.walk = g.add_button_group("Walk", ("◀ previous", "open", "next ▶"))
         self.detail_md = g.add_markdown("")
-        self.shown: list[dict] = []
+        self.shown: list[Located] = []
         self._labels: list[str] = []
         for dd in (self.metric_dd, self.policy_dd, self.family_dd, self.status_dd):
             if dd is not None:
@@ -1303,32 +1291,32 @@ class TriagePanel(Panel):
         self.refilter()
 
     @staticmethod
-    def label(k: int, e: dict) -> str:
-        who = f" agent {e['agent']}" if e["agent"] >= 0 else ""
-        return (
-            f"{k + 1}. {e['metric'].replace('_', ' ')} · {e['policy']} · {e['scene']} "
-            f"@ {e['start']}{who}"
-        )
+    def label(k: int, e: Located) -> str:
+        ev = e.event
+        who = f" agent {ev.agent}" if ev.agent >= 0 else ""
+        return f"{k + 1}. {ev.metric.replace('_', ' ')} · {e.policy} · {e.scene} @ {ev.start}{who}"
 
     @staticmethod
-    def detail(e: dict) -> str:
+    def detail(e: Located) -> str:
         """The event as the Triage tab's markdown (every string from the file escaped)."""
-        who = f", agent **{int(e['agent'])}**" if e["agent"] >= 0 else ""
+        ev = e.event
+        who = f", agent **{ev.agent}**" if ev.agent >= 0 else ""
         return (
-            f"**{look.md_text(e['metric'].replace('_', ' '))}** under {look.md_code(e['policy'])} "
-            f"in {look.md_text(e['scene'])} ({look.md_text(e['family'])}): frames "
-            f"{int(e['start'])}–{int(e['end'])}{who}, value {float(e['value']):.2f}; "
-            f"{look.md_text(scene_label(e['uri']))}"
-            + (f"; **{look.md_text(e['status'])}** against the baseline" if "status" in e else "")
+            f"**{look.md_text(ev.metric.replace('_', ' '))}** under {look.md_code(e.policy)} "
+            f"in {look.md_text(e.scene)} ({look.md_text(e.family)}): frames "
+            f"{ev.start}–{ev.end}{who}, value {ev.value:.2f}; {look.md_text(scene_label(e.uri))}"
+            + (f"; **{look.md_text(e.status)}** against the baseline" if e.status else "")
         )
 
     def refilter(self) -> None:
-        want = {"metric": self.metric_dd.value, "policy": self.policy_dd.value,
-                "family": self.family_dd.value,
-                "status": ALL if self.status_dd is None else self.status_dd.value}  # fmt: skip
-        self.shown = [
-            e for e in self.events if all(v == ALL or e.get(k) == v for k, v in want.items())
-        ]
+        status = ALL if self.status_dd is None else self.status_dd.value
+        want = (
+            (self.metric_dd.value, lambda e: e.event.metric),
+            (self.policy_dd.value, lambda e: e.policy),
+            (self.family_dd.value, lambda e: e.family),
+            (status, lambda e: e.status),
+        )
+        self.shown = [e for e in self.events if all(v == ALL or key(e) == v for v, key in want)]
         self._labels = [self.label(k, e) for k, e in enumerate(self.shown[: self.LIMIT])]
         n = len(self.shown)
         self.count_md.content = f"**{n}** events, most severe first" + (
@@ -1362,10 +1350,10 @@ class TriagePanel(Panel):
             return
         e = self.shown[k]
         s = self.s
-        label = next((lb for lb, u in s.shared.scenes.items() if u == e["uri"]), e["uri"])
+        label = next((lb for lb, u in s.shared.scenes.items() if u == e.uri), e.uri)
         self.detail_md.content = self.detail(e)
         try:
-            s.open_at(label, e["mode"], e["policy"], e["start"], e["agent"])
+            s.open_at(label, e.mode, e.policy, e.event.start, e.event.agent)
         except (KeyError, ValueError, StopIteration) as err:  # checked at load; never fatal
             s.notify(f"event not opened: {_plain(str(err))}")
 
@@ -1910,7 +1898,7 @@ def serve(
     block: bool = True,
     out_dir: Path = Path("recordings"),
     start: Start = Start(),
-    triage: list[dict] | None = None,
+    triage: list[Located] | None = None,
     ghosts: dict[str, str | None] | None = None,
 ) -> DebuggerApp:
     """Start the debugger on host:port (viser moves to the next free port); each tab that
@@ -1940,9 +1928,9 @@ def serve(
     if triage is not None:  # every scene an event names can be opened
         scenes = dict(scenes)
         for e in triage:
-            if e["uri"] not in scenes.values():
-                label = scene_label(e["uri"])
-                scenes[label if label not in scenes else e["uri"]] = e["uri"]
+            if e.uri not in scenes.values():
+                label = scene_label(e.uri)
+                scenes[label if label not in scenes else e.uri] = e.uri
     shared = Shared(
         scenes, planner_for, checkpoint or "pretrained", out_dir, start, triage, tuple(ghosts or {})
     )

@@ -186,13 +186,14 @@ def _markup_in_html(page: str) -> list[str]:
 def eval_sinks(path: Path, base: dict) -> str:
     """Read a (mutated) eval JSON as each reader does; "error" (refused in one line) or
     "valid" (read, and every sink holds only text)."""
+    from core.analysis import compare, parse_gate
     from core.errors import SpnVizError
-    from core.evaluation import compare, parse_gate, read_eval
+    from core.results import Report
     from spn_viz.report import render
     from spn_viz.ui import TriagePanel, triage_events
 
     try:
-        rep = read_eval(path)
+        rep = Report.read(path)
     except SpnVizError as e:
         assert "\n" not in str(e)
         return "error"
@@ -203,7 +204,7 @@ def eval_sinks(path: Path, base: dict) -> str:
         assert "<" not in md and ">" not in md, md
         TriagePanel.label(k, e)
     try:
-        compare(base, rep, parse_gate("estimated_contacts>1.1,passiveness>1.5"))
+        compare(Report.from_json(base), rep, parse_gate("estimated_contacts>1.1,passiveness>1.5"))
     except SpnVizError:
         pass  # a baseline sharing no policy, or with no miles: said in one line
     return "valid"
@@ -257,7 +258,7 @@ def small_eval(tmp: Path) -> dict:
 
     log = write_scene(H.small_scene(frames=40, agents=6), tmp / "eval-scene.mcap")
     res, fail = run_jobs([Job(str(log), "log", "closed_loop")])
-    rep = aggregate(res, fail)
+    rep = json.loads(aggregate(res, fail).dumps())
     entry = copy.deepcopy(rep["policies"]["log"])
     entry["scenes"][0]["events"] = [
         {"metric": m, "start": 12 + i, "end": 14 + i, "agent": i - 1, "severity": "warning",

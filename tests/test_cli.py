@@ -138,7 +138,7 @@ def test_eval_json_layout(tmp_path, capsys):
     assert "estimated contacts" in printed and "fixed:3" in printed
     assert "family" in printed and "signalised_intersection" in printed and " n=" in printed
     rep = json.loads(out.read_text())
-    assert rep["format"] == "spn-viz-eval" and rep["version"] == 2
+    assert rep["format"] == "spn-viz-eval" and rep["version"] == 3
     assert rep["miles"] > 0 and set(rep["policies"]) == {"mincost", "fixed:3", "log"}
     for entry in rep["policies"].values():
         assert entry["miles"] > 0
@@ -171,31 +171,35 @@ def test_eval_json_layout(tmp_path, capsys):
                 assert ev["where"] in ("none", "ahead", "side", "behind") and ev["sdv_speed"] >= 0
                 assert 10 <= ev["start"] <= ev["end"]  # scene frames
     assert rep["policies"]["log"]["estimated_contacts"]["count"] == 0
-    from core.evaluation import read_eval
+    from core.results import Report
 
-    assert read_eval(out) == rep
-    old = dict(rep, version=1)
-    (tmp_path / "old.json").write_text(json.dumps(old))
-    with pytest.raises(SpnVizError, match="version 1"):
-        read_eval(tmp_path / "old.json")
+    typed = Report.read(out)  # the file as read is the file as written
+    assert json.loads(typed.dumps()) == rep
+    for v in (1, 2):  # an older layout: one line that says so and what to do
+        (tmp_path / "old.json").write_text(json.dumps(dict(rep, version=v)))
+        with pytest.raises(SpnVizError, match=f"version {v} \\(an older spn-viz's\\).*rerun"):
+            Report.read(tmp_path / "old.json")
     (tmp_path / "foreign.json").write_text("{}")
     with pytest.raises(SpnVizError, match="not an spn-viz eval JSON"):
-        read_eval(tmp_path / "foreign.json")
+        Report.read(tmp_path / "foreign.json")
     # the report: one file that opens offline, with a debugger command per worst event
     page = (tmp_path / "report.html").read_text()
     assert "<script src=" not in page and "<link" not in page  # nothing fetched: offline
     assert "Plotly.newPlot" in page and "Table 1" in page and "Rates per family" in page
     from spn_viz.report import debugger_command, worst_events
 
-    worst = worst_events(rep)
-    assert worst and all(w["policy"] != "log" for w in worst)
+    worst = worst_events(typed)
+    assert worst and all(w.policy != "log" for w in worst)
     for w in worst:
-        cmd = debugger_command(w)
-        assert cmd.startswith(f"spn-viz serve --scene {w['uri']} --frame {w['start']}")
+        cmd = debugger_command(w, typed)
+        assert cmd.startswith(f"spn-viz serve --scene {w.uri} --frame {w.event.start}")
         assert cmd in page
     assert main(["report", str(out), "--out", str(tmp_path / "again.html")]) == 0
     assert main(["report", str(tmp_path / "old.json"), "--out", str(tmp_path / "x.html")]) == 1
-    assert "version 1" in capsys.readouterr().err and not (tmp_path / "x.html").exists()
+    assert (
+        "version 2 (an older spn-viz's)" in capsys.readouterr().err
+        and not (tmp_path / "x.html").exists()
+    )
 
 
 def test_eval_rejects_bad_policy_and_mode(capsys):
@@ -244,7 +248,7 @@ def test_record_many_scenes_with_an_index_and_partial_results(tmp_path, capsys):
     assert main([*args, "--jobs", "2", "--policy", "mincost"]) == 4
     assert "1 of 3 scenes failed" in capsys.readouterr().err
     index = json.loads((out / "index.json").read_text())
-    assert index["format"] == "spn-viz-recordings" and index["version"] == 1
+    assert index["format"] == "spn-viz-recordings" and index["version"] == 2
     recs = index["recordings"]
     assert [r["scene"] for r in recs] == ["synth:300003", str(bad), "synth:300004"]
     assert recs[1]["error"].startswith(str(bad)) and recs[1]["file"] is None
@@ -310,10 +314,12 @@ def test_eval_compares_checkpoints_on_the_same_scenes(tmp_path, capsys):
     assert rep["checkpoints"] == {"pretrained": "pretrained", "twin": str(twin)}
     a, b = rep["policies"]["pretrained/mincostcc"], rep["policies"]["twin/mincostcc"]
     assert a["scenes"] == b["scenes"]  # the same weights: the same runs
+    from core.results import Event, Located, Report
     from spn_viz.report import debugger_command
 
-    ev = {"uri": "synth:1", "start": 40, "policy": "twin/mincostcc"}
-    assert debugger_command(ev, None, rep["checkpoints"]).endswith(
+    ev = Located(Event("close_calls", 40, 41, -1, 0.5), "twin/mincostcc", "synth:1", "synth-1",
+                 "cut_in", "closed_loop")  # fmt: skip
+    assert debugger_command(ev, Report.read(tmp_path / "c.json")).endswith(
         f"--policy mincostcc --checkpoint {twin}"
     )
 

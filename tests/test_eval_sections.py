@@ -4,26 +4,25 @@ them, on eval JSONs built here."""
 
 from __future__ import annotations
 
-import copy
 import json
+from dataclasses import replace
 
 import pytest
 
-from core.evaluation import Job, aggregate, read_eval, run_jobs, sweeps
-from core.metrics import EVENT_METRICS, rate
+from core.analysis import sweeps
+from core.evaluation import Job, aggregate, run_jobs
+from core.metrics import EVENT_METRICS
+from core.results import Event, PolicyResult, Rate, Report, SceneResult
 
 
-def _entry(contacts: int, progress: float, miles: float = 10.0) -> dict:
-    e = {"miles": miles, "runs": 5, "progress": progress, "sdv_min_ade_3s": None,
-         "agent_min_ade_3s": None, "families": {}, "scenes": [], "chosen": [5, 3, 0, 2]}  # fmt: skip
-    for m in EVENT_METRICS:
-        e[m] = rate(contacts if m == "estimated_contacts" else 1, miles)
-    return e
+def _entry(contacts: int, progress: float, miles: float = 10.0, scenes=()) -> PolicyResult:
+    rates = {m: Rate.of(contacts if m == "estimated_contacts" else 1, miles) for m in EVENT_METRICS}
+    return PolicyResult(miles, 5, **rates, progress=progress, chosen=(5, 3, 0, 2),
+                        scenes=tuple(scenes))  # fmt: skip
 
 
-def _report(entries: dict) -> dict:
-    return {"format": "spn-viz-eval", "version": 2, "miles": 10.0, "policies": entries,
-            "failed": []}  # fmt: skip
+def _report(entries: dict) -> Report:
+    return Report(entries, miles=10.0)
 
 
 def test_a_sweep_is_three_alphas_of_one_check_and_its_best_keeps_progress():
@@ -37,9 +36,9 @@ def test_a_sweep_is_three_alphas_of_one_check_and_its_best_keeps_progress():
         "log": _entry(0, 1.0),
     })  # fmt: skip
     (sw,) = sweeps(rep)
-    assert sw["alphas"] == [0.0, 0.05, 0.2] and "0.1 m margin" in sw["check"]
-    assert sw["best"] in ("mincostcc:0.05:0.1", "mincostcc")
-    del rep["policies"]["mincostcc:0:0.1"]
+    assert sw.alphas == (0.0, 0.05, 0.2) and "0.1 m margin" in sw.check
+    assert sw.best in ("mincostcc:0.05:0.1", "mincostcc")
+    del rep.policies["mincostcc:0:0.1"]
     assert sweeps(rep) == []  # two α are not a sweep
 
 
@@ -53,8 +52,8 @@ def test_sweep_from_the_command_line_runs_each_alpha_once_and_the_report_draws_i
     args = ["eval", "--scenes", "synth:1", "--policies", "mincostcc", "--sweep", "0,0.05,0.2",
             "--json", str(out)]  # fmt: skip
     assert main(args) == 0
-    rep = read_eval(out)
-    assert sorted(rep["policies"]) == ["mincostcc", "mincostcc:0.2:0.1", "mincostcc:0:0.1"]
+    rep = Report.read(out)
+    assert sorted(rep.policies) == ["mincostcc", "mincostcc:0.2:0.1", "mincostcc:0:0.1"]
     page = render(rep)
     assert "an α sweep" in page and "α = 0, 0.05, 0.2" in page
     assert main([*args[:-2], "--sweep", "0,x"]) == 1  # a bad α: one line, nothing run
@@ -65,13 +64,13 @@ def test_chosen_counts_per_run_and_policy_add_up_to_the_frames():
         [Job("synth:1", "mincostcc", "closed_loop"), Job("synth:1", "log", "closed_loop")]
     )
     rep = aggregate(res)
-    sc = rep["policies"]["mincostcc"]["scenes"][0]
+    sc = rep.policies["mincostcc"].scenes[0]
     from core.sources import load_scene
 
     frames = load_scene("synth:1").num_frames - 10  # a run: from 1 s in to the last frame
-    assert sum(sc["chosen"]) == frames and len(sc["chosen"]) == 10
-    assert rep["policies"]["mincostcc"]["chosen"] == sc["chosen"]
-    assert "chosen" not in rep["policies"]["log"]["scenes"][0]  # log replay chooses nothing
+    assert sum(sc.chosen) == frames and len(sc.chosen) == 10
+    assert rep.policies["mincostcc"].chosen == sc.chosen
+    assert rep.policies["log"].scenes[0].chosen == ()  # log replay chooses nothing
 
 
 def test_the_report_shows_calibration_and_expert_use(tmp_path):
@@ -83,30 +82,29 @@ def test_the_report_shows_calibration_and_expert_use(tmp_path):
     out = tmp_path / "e.json"
     assert main(["eval", "--scenes", "synth:1", "--policies", "mincostcc", "--open-loop",
                  "--json", str(out)]) == 0  # fmt: skip
-    rep = read_eval(out)
-    ol = rep["open_loop"]["pretrained"]
-    assert ol["states"] > 0 and 0 <= ol["sdv"]["calibration"]["ece"] <= 1
-    assert sum(b["count"] for b in ol["sdv"]["calibration"]["bins"]) == ol["states"] * 10
+    rep = Report.read(out)
+    ol = rep.open_loop["pretrained"]
+    assert ol.states > 0 and 0 <= ol.sdv.calibration.ece <= 1
+    assert sum(b.count for b in ol.sdv.calibration.bins) == ol.states * 10
     page = render(rep)
     for text in ("How good the probabilities are", "agent modes (closest over 3 s)",
                  "How the experts are used", "Never used", "pairwise end distance"):  # fmt: skip
         assert text in page, text
     # the section is checked like the rest of the file
-    bad = copy.deepcopy(rep)
+    bad = rep.to_json()
     bad["open_loop"]["pretrained"]["sdv"]["calibration"]["ece"] = "low"
     (tmp_path / "bad.json").write_text(json.dumps(bad))
     with pytest.raises(Exception, match=r"open_loop\['pretrained'\]\.sdv\.calibration\.ece"):
-        read_eval(tmp_path / "bad.json")
+        Report.read(tmp_path / "bad.json")
 
 
 def _scene(uri, events, family="cut_in"):
-    return {"uri": uri, "scene": uri.replace(":", "-"), "family": family, "mode": "closed_loop",
-            "miles": 1.0, "progress": 1.0, "events": events}  # fmt: skip
+    return SceneResult(uri, uri.replace(":", "-"), family, "closed_loop", 1.0, 1.0,
+                       events=tuple(events))  # fmt: skip
 
 
 def _ev(metric, start=20, value=1.0, agent=-1, **ctx):
-    return {"metric": metric, "start": start, "end": start + 2, "agent": agent,
-            "severity": "warning", "value": value, "sdv_pose": None, **ctx}  # fmt: skip
+    return Event(metric, start, start + 2, agent, value, **ctx)
 
 
 def test_scene_diff_classifies_every_scene_and_metric_against_a_brute_force():
@@ -116,7 +114,8 @@ def test_scene_diff_classifies_every_scene_and_metric_against_a_brute_force():
 
     import numpy as np
 
-    from core.evaluation import STATUSES, scene_diff
+    from core.analysis import scene_diff
+    from core.results import STATUSES
 
     rng = np.random.default_rng(0)
     uris = [f"synth:{k}" for k in range(30)]
@@ -124,15 +123,13 @@ def test_scene_diff_classifies_every_scene_and_metric_against_a_brute_force():
     for _ in range(2):
         scenes = [_scene(u, [_ev(m, value=float(rng.uniform(0.1, 3))) for m in EVENT_METRICS
                              if rng.random() < 0.3]) for u in uris]  # fmt: skip
-        e = _entry(0, 1.0)
-        e["scenes"] = scenes
-        sides.append(_report({"mincostcc": e}))
+        sides.append(_report({"mincostcc": _entry(0, 1.0, scenes=scenes)}))
     new, old = sides
-    d = scene_diff(new, old)
-    got = {(r["uri"], r["metric"]): r["status"] for r in d["rows"]}
+    d = scene_diff(new, old, "old.json", None)
+    got = {(r.uri, r.metric): r.status for r in d.rows}
     for (i, u), m in itertools.product(enumerate(uris), EVENT_METRICS):
-        a = any(e["metric"] == m for e in new["policies"]["mincostcc"]["scenes"][i]["events"])
-        b = any(e["metric"] == m for e in old["policies"]["mincostcc"]["scenes"][i]["events"])
+        a = any(e.metric == m for e in new.policies["mincostcc"].scenes[i].events)
+        b = any(e.metric == m for e in old.policies["mincostcc"].scenes[i].events)
         want = (
             "newly failing"
             if a and not b
@@ -143,30 +140,25 @@ def test_scene_diff_classifies_every_scene_and_metric_against_a_brute_force():
             else None
         )
         assert got.get((u, m)) == want
-    for r in d["summary"]:
-        assert sum(r[s.replace(" ", "_")] for s in STATUSES) == r["scenes"] == 30
-    ranks = [STATUSES.index(r["status"]) for r in d["rows"]]
+    for r in d.summary:
+        assert sum(getattr(r, s.replace(" ", "_")) for s in STATUSES) == r.scenes == 30
+    ranks = [STATUSES.index(r.status) for r in d.rows]
     assert ranks == sorted(ranks)  # newly failing first
 
 
 def test_failures_group_by_signature_and_name_their_worst():
-    from core.evaluation import failure_groups
+    from core.analysis import failure_groups
 
-    e = _entry(0, 1.0)
-    e["scenes"] = [
+    scenes = [
         _scene("synth:1", [_ev("close_calls", value=0.9, agent=3, agent_kind="vehicle", where="ahead", sdv_speed=8.0)]),
         _scene("synth:2", [_ev("close_calls", value=0.2, agent=4, agent_kind="vehicle", where="ahead", sdv_speed=9.0)]),
         _scene("synth:3", [_ev("close_calls", value=0.5, agent=5, agent_kind="pedestrian", where="side", sdv_speed=3.0)]),
     ]  # fmt: skip
-    g = failure_groups(_report({"mincostcc": e}))
-    assert [x["count"] for x in g] == [2, 1]
-    assert (g[0]["agent_kind"], g[0]["where"], g[0]["speed_band"]) == (
-        "vehicle",
-        "ahead",
-        "5-10 m/s",
-    )
-    assert g[0]["worst"]["uri"] == "synth:2"  # the smallest time to collision
-    assert g[1]["speed_band"] == "< 5 m/s"
+    g = failure_groups(_report({"mincostcc": _entry(0, 1.0, scenes=scenes)}))
+    assert [x.count for x in g] == [2, 1]
+    assert (g[0].agent_kind, g[0].where, g[0].speed_band) == ("vehicle", "ahead", "5-10 m/s")
+    assert g[0].worst.uri == "synth:2"  # the smallest time to collision
+    assert g[1].speed_band == "< 5 m/s"
 
 
 def test_eval_against_a_baseline_writes_the_diff_and_the_report_shows_it(tmp_path):
@@ -191,20 +183,20 @@ def test_eval_against_a_baseline_writes_the_diff_and_the_report_shows_it(tmp_pat
         )
         == 0
     )
-    rep = read_eval(old)
+    rep = Report.read(old)
     # the baseline with every event taken away: what the new run has is newly failing
-    for sc in rep["policies"]["mincost"]["scenes"]:
-        sc["events"] = []
-    (tmp_path / "clean.json").write_text(json.dumps(rep))
+    p = rep.policies["mincost"]
+    clean = replace(p, scenes=tuple(replace(sc, events=()) for sc in p.scenes))
+    replace(rep, policies={"mincost": clean}).write(tmp_path / "clean.json")
     new = tmp_path / "new.json"
     args = ["eval", "--scenes", "synth:300000,synth:300006", "--policies", "mincost", "--baseline",
             str(tmp_path / "clean.json"), "--fail-on", "estimated_contacts>1000", "--json", str(new)]  # fmt: skip
     assert main(args) == 0
-    got = read_eval(new)
-    rows = got["diff"]["rows"]
-    n_events = sum(len(sc["events"]) for sc in got["policies"]["mincost"]["scenes"])
-    assert len(rows) == n_events > 0 and {r["status"] for r in rows} == {"newly failing"}
+    got = Report.read(new)
+    rows = got.diff.rows
+    n_events = sum(len(sc.events) for sc in got.policies["mincost"].scenes)
+    assert len(rows) == n_events > 0 and {r.status for r in rows} == {"newly failing"}
     page = render(got)
     assert "What changed, scene by scene" in page and "Failures grouped" in page
     assert "--frame" in page
-    assert {e.get("status") for e in triage_events(got)} == {"newly failing"}
+    assert {e.status for e in triage_events(got)} == {"newly failing"}

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from core.errors import SpnVizError
-from core.evaluation import Job, aggregate, read_eval, run_jobs
+from core.evaluation import Job, aggregate, run_jobs
+from core.results import Report
 from spn_viz.cli import main
 from tests.conftest import SHARED_DATA
 
@@ -88,7 +89,7 @@ def base_eval() -> dict:
     """A real eval JSON (log replay of two scenes) with a planner policy whose scenes carry
     events, as `spn-viz eval --json` writes it."""
     res, fail = run_jobs([Job(f"synth:{s}", "log", "closed_loop") for s in (0, 3)])
-    rep = aggregate(res, fail)
+    rep = json.loads(aggregate(res, fail).dumps())
     entry = copy.deepcopy(rep["policies"]["log"])
     for sc in entry["scenes"]:
         sc["events"] = [
@@ -150,7 +151,7 @@ def test_the_report_escapes_every_free_text_field(base_eval, payload, tmp_path):
     from spn_viz.report import render
 
     p = write_json(tmp_path / "e.json", free_text_payload(base_eval, payload))
-    page = render(read_eval(p))
+    page = render(Report.read(p))
     for tag, attrs in _elements(page):
         assert "data-pwn" not in attrs and "onerror" not in attrs and "onload" not in attrs, tag
         assert tag not in ("iframe", "svg", "img"), tag
@@ -749,9 +750,10 @@ def test_an_eval_of_a_scene_log_naming_any_source_reads_back(tmp_path):
     log = write_scene(s, tmp_path / "odd.mcap")
     res, fail = run_jobs([Job(str(log), "log", "closed_loop")])
     assert not fail
-    p = write_json(tmp_path / "e.json", aggregate(res, fail))
-    (sc,) = read_eval(p)["policies"]["log"]["scenes"]
-    assert sc["family"] == "my_b_source_b_v2"
+    p = tmp_path / "e.json"
+    aggregate(res, fail).write(p)
+    (sc,) = Report.read(p).policies["log"].scenes
+    assert sc.family == "my_b_source_b_v2"
 
 
 def test_an_eval_whose_sdv_never_moves_reads_back(tmp_path):
@@ -771,16 +773,16 @@ def test_an_eval_whose_sdv_never_moves_reads_back(tmp_path):
     log = write_scene(s.replace(sdv=sdv), tmp_path / "still.mcap")
     res, fail = run_jobs([Job(str(log), "log", "closed_loop")])
     p = tmp_path / "e.json"
-    p.write_text(json.dumps(aggregate(res, fail)))
-    rep = read_eval(p)
-    assert rep["policies"]["log"]["miles"] == 0
+    aggregate(res, fail).write(p)
+    rep = Report.read(p)
+    assert rep.policies["log"].miles == 0
     assert "log" in render(rep)
 
 
 def test_the_gate_fails_a_policy_that_drove_no_miles(base_eval):
     """An evaluation whose policy never moved has no rates (NaN): the gate says so as a
     regression, never a pass on NaN."""
-    from core.evaluation import compare, parse_gate
+    from core.analysis import compare, parse_gate
 
     new = copy.deepcopy(base_eval)
     e = new["policies"]["mincostcc"]
@@ -793,6 +795,8 @@ def test_the_gate_fails_a_policy_that_drove_no_miles(base_eval):
         "aggressiveness",
     ):
         e[m] = {"count": 0, "per_1k_miles": float("nan"), "ci95": [float("nan")] * 2}
-    rows, fails = compare(new, base_eval, parse_gate("estimated_contacts>1.5"))
+    rows, fails = compare(
+        Report.from_json(new), Report.from_json(base_eval), parse_gate("estimated_contacts>1.5")
+    )
     assert any("mincostcc drove no miles" in f for f in fails)
-    assert all(r[0] != "mincostcc" for r in rows)
+    assert all(r.policy != "mincostcc" for r in rows)

@@ -3,7 +3,8 @@
 import pytest
 
 from core.evaluation import log_run
-from core.metrics import EVENT_METRICS, VALUE_METRICS, evaluate_run, poisson_ci, rate
+from core.metrics import EVENT_METRICS, VALUE_METRICS, evaluate_run, poisson_ci
+from core.results import Rate
 from tests.conftest import scene
 
 
@@ -14,9 +15,9 @@ def test_exact_poisson_ci(k, lo, hi):
 
 
 def test_rate_scales_to_1k_miles():
-    r = rate(3, 2.0)
-    assert r["count"] == 3 and r["per_1k_miles"] == pytest.approx(1500.0)
-    assert r["ci95"][0] < 1500.0 < r["ci95"][1]
+    r = Rate.of(3, 2.0)
+    assert r.count == 3 and r.per_1k_miles == pytest.approx(1500.0)
+    assert r.ci95[0] < 1500.0 < r.ci95[1]
 
 
 def test_log_replay_has_no_contacts_and_full_progress():

@@ -45,26 +45,26 @@ def test_calibration_agrees_with_a_brute_force(seed):
     outcome = np.array([rng.choice(10, p=p) for p in probs])
     got = calibration(probs, outcome)
     ece, brier, nll = _brute(probs, outcome)
-    assert got["ece"] == pytest.approx(ece) and got["brier"] == pytest.approx(brier)
-    assert got["nll"] == pytest.approx(nll)
-    assert sum(b["count"] for b in got["bins"]) == probs.size
-    for b in got["bins"]:
-        assert b["low"] <= b["p_mean"] <= b["high"] + 1e-12
+    assert got.ece == pytest.approx(ece) and got.brier == pytest.approx(brier)
+    assert got.nll == pytest.approx(nll)
+    assert sum(b.count for b in got.bins) == probs.size
+    for b in got.bins:
+        assert b.low <= b.p_mean <= b.high + 1e-12
 
 
 def test_calibration_of_a_sure_and_right_forecaster_and_of_a_calibrated_one():
     outcome = np.arange(50) % 4
     sure = np.eye(4)[outcome]
     got = calibration(sure, outcome)
-    assert got["ece"] == 0 and got["brier"] == 0 and got["nll"] == pytest.approx(0, abs=1e-9)
+    assert got.ece == 0 and got.brier == 0 and got.nll == pytest.approx(0, abs=1e-9)
     # outcomes drawn from the forecasts themselves: the ECE goes to 0 with more samples
     rng = np.random.default_rng(0)
     probs = rng.dirichlet(np.ones(5), size=20_000)
     drawn = np.array([rng.choice(5, p=p) for p in probs])
-    assert calibration(probs, drawn)["ece"] < 0.01
+    assert calibration(probs, drawn).ece < 0.01
     # an overconfident one: always sure of a random option
     wrong = np.eye(5)[rng.integers(0, 5, 20_000)]
-    assert calibration(wrong, drawn)["ece"] == pytest.approx(0.32, abs=0.02)  # 0.8·0.2 + 0.2·0.8
+    assert calibration(wrong, drawn).ece == pytest.approx(0.32, abs=0.02)  # 0.8·0.2 + 0.2·0.8
 
 
 def test_plan_spread_by_hand():
@@ -111,14 +111,12 @@ def test_scene_samples_against_an_oracle():
     s = scene_samples(sc, _Oracle(favour=0), "x")
     assert len(s.plan_probs) == len(eval_frames(sc.num_frames))
     sec = summarize([s])
-    assert sec["sdv"]["min_ade_3s"] == pytest.approx(0) and sec["sdv"][
-        "min_fde_4_5s"
-    ] == pytest.approx(0)
-    assert sec["sdv"]["top_ade_4_5s"] == pytest.approx(0)
-    assert sec["sdv"]["closest_share"] == [1.0, 0.0, 0.0, 0.0]
-    assert sec["agents"]["min_ade_3s"] == pytest.approx(0) and sec["agents"]["agent_states"] > 0
+    assert sec.sdv.min_ade_3s == pytest.approx(0) and sec.sdv.min_fde_4_5s == pytest.approx(0)
+    assert sec.sdv.top_ade_4_5s == pytest.approx(0)
+    assert sec.sdv.closest_share == (1.0, 0.0, 0.0, 0.0)
+    assert sec.agents.min_ade_3s == pytest.approx(0) and sec.agents.agent_states > 0
     off = summarize([scene_samples(sc, _Oracle(favour=2), "x")])
-    assert off["sdv"]["top_ade_3s"] == pytest.approx(2.0) and off["sdv"]["top_share"][2] == 1.0
-    assert off["sdv"]["calibration"]["nll"] > sec["sdv"]["calibration"]["nll"]
-    assert set(sec["families"]) == {"x"}
-    assert sec["sdv"]["spread_3s"]["lateral_m"] == pytest.approx(np.std(np.arange(4.0)))
+    assert off.sdv.top_ade_3s == pytest.approx(2.0) and off.sdv.top_share[2] == 1.0
+    assert off.sdv.calibration.nll > sec.sdv.calibration.nll
+    assert set(sec.families) == {"x"}
+    assert sec.sdv.spread_3s.lateral_m == pytest.approx(np.std(np.arange(4.0)))

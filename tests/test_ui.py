@@ -912,26 +912,26 @@ def test_triage_opens_the_worst_event_at_its_frame_and_walks_on(browser, tmp_pat
     """`serve --eval`: the Triage tab lists an evaluation's events; picking the worst
     contact (or, without contacts, the worst event) opens its scene under its policy at its
     first frame with its agent selected; "next" opens the next one."""
-    from core.evaluation import read_eval
+    from core.results import Report
     from spn_viz.cli import main
     from spn_viz.ui import triage_events
 
     ev_json = tmp_path / "eval.json"
     args = ["eval", "--scenes", "synth:300000..300008", "--policies", "mincost", "--jobs", "2"]
     assert main([*args, "--json", str(ev_json)]) == 0
-    events = triage_events(read_eval(ev_json))
+    events = triage_events(Report.read(ev_json))
     assert len(events) >= 2
-    a = serve(scenes_from([events[0]["uri"]], None), None, port=8807, block=False, triage=events)
+    a = serve(scenes_from([events[0].uri], None), None, port=8807, block=False, triage=events)
     try:
         page, s = open_page(a, browser)
         tops = {round(t.bounding_box()["y"]) for t in page.get_by_role("tab").all()}
         assert len(tops) == 1, "the tab row wraps onto two lines with the Triage tab"
         label = page.get_by_role("combobox", name="Scene").input_value()
-        seed = int(events[0]["uri"].split(":")[1])
-        assert label == f"synth:{seed} ({events[0]['family']})"  # with its family
+        seed = int(events[0].uri.split(":")[1])
+        assert label == f"synth:{seed} ({events[0].family})"  # with its family
         tab(page, "Triage")
-        metrics = {e["metric"] for e in events}
-        want = [e for e in events if e["metric"] == "estimated_contacts"] or events
+        metrics = {e.event.metric for e in events}
+        want = [e for e in events if e.event.metric == "estimated_contacts"] or events
         if "estimated_contacts" in metrics:
             page.get_by_role("combobox", name="Metric").click()
             page.get_by_role("option", name="estimated_contacts", exact=True).click()
@@ -943,13 +943,15 @@ def test_triage_opens_the_worst_event_at_its_frame_and_walks_on(browser, tmp_pat
         def opened(e):
             st = s.state
             return (
-                st.run is not None and st.uri == e["uri"] and st.run.policy == e["policy"]
-                and st.frame == e["start"] and st.selected_agent == e["agent"]
+                st.run is not None and st.uri == e.uri and st.run.policy == e.policy
+                and st.frame == e.event.start and st.selected_agent == e.event.agent
             )  # fmt: skip
 
         wait_for(lambda: opened(first), 120, "the worst event opened at its frame")
         slider = page.get_by_role("slider").first
-        wait_for(lambda: slider.get_attribute("aria-valuenow") == str(first["start"]), 30, "slider")
+        wait_for(
+            lambda: slider.get_attribute("aria-valuenow") == str(first.event.start), 30, "slider"
+        )
         if len(want) > 1:
             page.get_by_role("button", name="next ▶").click()
             wait_for(lambda: opened(want[1]), 120, "the next event opened")

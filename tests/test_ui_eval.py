@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import time
+from dataclasses import replace
 
 from spn_viz.ui import serve, triage_events
 from tests.test_hostile_files import base_eval  # noqa: F401
@@ -16,18 +17,15 @@ from tests.test_ui import browser, needs_browser, open_page, tab, wait_for  # no
 def test_triage_filters_by_status_against_a_baseline(base_eval, browser):  # noqa: F811
     """Events newly failing and still failing against a baseline: choosing a status in the
     Triage tab's Status dropdown lists only those events, and the detail names the status."""
-    from core.evaluation import scene_diff
+    from core.analysis import scene_diff
+    from core.results import Report
 
-    rep = copy.deepcopy(base_eval)
-    old = copy.deepcopy(rep)
-    old_sc = old["policies"]["mincostcc"]["scenes"]
-    old_sc[0]["events"] = []  # scene 0's events are new; scene 1's were there before
-    rep["diff"] = {"against": "old.json", "old_checkpoint": None, **scene_diff(rep, old)}
+    rep = Report.from_json(base_eval)
+    old_json = copy.deepcopy(base_eval)
+    old_json["policies"]["mincostcc"]["scenes"][0]["events"] = []  # scene 0's events are new
+    rep = replace(rep, diff=scene_diff(rep, Report.from_json(old_json), "old.json", None))
     events = triage_events(rep)
-    want = {
-        st: [e for e in events if e.get("status") == st]
-        for st in ("newly failing", "still failing")
-    }
+    want = {st: [e for e in events if e.status == st] for st in ("newly failing", "still failing")}
     assert all(want.values())
     a = serve({"signal": "synth:0"}, None, port=8810, block=False, triage=events)
     try:

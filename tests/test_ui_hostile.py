@@ -35,13 +35,13 @@ def test_the_report_runs_no_script_from_the_file(base_eval, browser, tmp_path): 
     """Each payload in every free-text field of the JSON: the report, opened in Chromium
     and given time to run its plots, has no element from the payload, no script of it ran,
     and the payload reads as text where the file's names are shown."""
-    from core.evaluation import read_eval
+    from core.results import Report
     from spn_viz.report import write_report
 
     for k, payload in enumerate(PAYLOADS):
         p = tmp_path / f"e{k}.json"
         p.write_text(json.dumps(free_text_payload(base_eval, payload)))
-        out = write_report(read_eval(p), tmp_path / f"r{k}.html")
+        out = write_report(Report.read(p), tmp_path / f"r{k}.html")
         page = browser.new_page()
         dialogs: list[str] = []
         page.on("dialog", lambda d, seen=dialogs: (seen.append(d.message), d.dismiss()))
@@ -59,7 +59,7 @@ def test_triage_shows_markup_in_an_eval_as_text(base_eval, browser, tmp_path):  
     """`serve --eval` with events whose scene URIs hold markup (a real scene log whose file
     name is markup, and URIs that do not load): picking each in the Triage tab shows the
     names as text, runs nothing and injects nothing in the debugger's page."""
-    from core.evaluation import read_eval
+    from core.results import Report
     from core.scene_log import write_scene
     from tests.hostile import small_scene
 
@@ -82,7 +82,7 @@ def test_triage_shows_markup_in_an_eval_as_text(base_eval, browser, tmp_path):  
         rep["policies"]["mincostcc"]["scenes"].append(sc)
     p = tmp_path / "e.json"
     p.write_text(json.dumps(rep))
-    events = triage_events(read_eval(p))
+    events = triage_events(Report.read(p))
     a = serve({"signal": "synth:0"}, None, port=8809, block=False, triage=events)
     try:
         page, s = open_page(a, browser)
@@ -93,7 +93,7 @@ def test_triage_shows_markup_in_an_eval_as_text(base_eval, browser, tmp_path):  
             page.get_by_role("combobox", name="Event").click()
             page.get_by_role("option", name=s.triage.label(k, e), exact=True).click()
             if k < len(named):  # it loads: the run opens at the event's frame
-                wait_for(lambda e=e: s.state.uri == e["uri"] and s.state.frame == 12, 60, "opened")
+                wait_for(lambda e=e: s.state.uri == e.uri and s.state.frame == 12, 60, "opened")
             else:
                 time.sleep(1.5)  # loading, then its one-line error
             _clean(page)
