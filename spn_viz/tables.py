@@ -85,10 +85,11 @@ def format_diff_summary(report: Report) -> str:
     if report.diff is None:
         return ""
     lines = [f"scene by scene, against {report.diff.against}:"]
+    width = max((len(r.policy) for r in report.diff.summary), default=0)
     for r in report.diff.summary:
         if r.newly_failing or r.fixed:
             lines.append(
-                f"  {r.policy:<24} {r.metric:<20} {r.newly_failing} newly failing, "
+                f"  {r.policy:<{width}} {r.metric:<20} {r.newly_failing} newly failing, "
                 f"{r.fixed} fixed, {r.still_failing} still failing of {r.scenes}"
             )
     return "\n".join(lines)
@@ -99,9 +100,10 @@ def format_gate(report: Report) -> str:
     if report.baseline is None:
         return ""
     lines = [f"against {report.baseline.file}:"]
+    width = max((len(r.policy) for r in report.baseline.rows), default=0)
     for r in report.baseline.rows:
         lines.append(
-            f"  {r.policy:<14} {r.metric:<20} {r.rate:7.0f} vs {r.baseline:7.0f}  {r.ratio:5.2f}x "
+            f"  {r.policy:<{max(width, 14)}} {r.metric:<20} {r.rate:7.0f} vs {r.baseline:7.0f}  {r.ratio:5.2f}x "
             f"(limit {r.limit:g}x) {'FAIL' if r.failed else 'ok'}"
         )
     return "\n".join(lines)
