@@ -28,9 +28,7 @@ LABELS = [f"synth:{i}" for i in range(8)]  # the default scenes' labels start so
 
 
 def start_server(port: int) -> subprocess.Popen:
-    code = (
-        f"from spn_viz.ui import default_scenes, serve; serve(default_scenes(), None, port={port})"
-    )
+    code = f"from spn_viz.debugger import default_scenes, serve; serve(default_scenes(), None, port={port})"
     proc = subprocess.Popen(
         [sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
     )

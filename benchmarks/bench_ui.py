@@ -26,7 +26,7 @@ RAF = "() => new Promise(r => requestAnimationFrame(() => requestAnimationFrame(
 def main() -> None:
     from playwright.sync_api import sync_playwright
 
-    from spn_viz.ui import serve
+    from spn_viz.debugger import serve
 
     app = serve({"busy": "synth:33?family=curved_road"}, None, port=8870, block=False)
     if not os.path.exists(CHROMIUM):

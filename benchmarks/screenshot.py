@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from spn_viz.ui import default_scenes, serve
+from spn_viz.debugger import default_scenes, serve
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 

@@ -1021,7 +1021,7 @@ def serve_cmd(
 ) -> None:
     """Serve the web debugger."""
     from core.sources import load_scene
-    from spn_viz.ui import Start, scenes_from, serve, triage_events
+    from spn_viz.debugger import Start, scenes_from, serve, triage_events
 
     triage = None
     if eval_json is not None:
@@ -1077,7 +1077,7 @@ def serve_cmd(
 @app.command("demo")
 def demo_cmd() -> None:
     """The main job: synthetic scenes of every family, the shipped checkpoint, served on 127.0.0.1."""
-    from spn_viz.ui import default_scenes, serve
+    from spn_viz.debugger import default_scenes, serve
 
     serve(default_scenes(), None, host="127.0.0.1", port=8080)
 

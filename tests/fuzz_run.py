@@ -189,8 +189,8 @@ def eval_sinks(path: Path, base: dict) -> str:
     from core.analysis import compare, parse_gate
     from core.errors import SpnVizError
     from core.results import Report
+    from spn_viz.debugger import TriagePanel, triage_events
     from spn_viz.report import render
-    from spn_viz.ui import TriagePanel, triage_events
 
     try:
         rep = Report.read(path)

@@ -53,7 +53,7 @@ def test_a_cache_holds_at_least_one_entry():
 
 def test_the_debuggers_run_and_scene_caches_stay_bounded_over_many_alphas_and_scenes():
     from core.planner import Planner
-    from spn_viz.ui import MAX_SCENES, SCENE_BYTES, Shared
+    from spn_viz.debugger import MAX_SCENES, SCENE_BYTES, Shared
 
     base = Planner.from_pretrained("mincost")
     planners = {}

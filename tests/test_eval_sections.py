@@ -165,8 +165,8 @@ def test_eval_against_a_baseline_writes_the_diff_and_the_report_shows_it(tmp_pat
     """`eval --baseline OLD.json`: the JSON has every scene's status per metric, the report
     a table of them with the commands that open both checkpoints there, and the groups."""
     from spn_viz.cli import main
+    from spn_viz.debugger import triage_events
     from spn_viz.report import render
-    from spn_viz.ui import triage_events
 
     old = tmp_path / "old.json"
     assert (

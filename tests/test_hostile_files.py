@@ -471,7 +471,7 @@ def test_serve_a_folder_of_many_scene_logs_loads_none_until_chosen(tmp_path, mon
     """`serve --scenes-dir` with 2,000 scene logs: it serves after loading one (the first),
     not all 2,000 (before: not serving after 90 s with 10,000)."""
     import core.sources
-    import spn_viz.ui
+    import spn_viz.debugger
     from core.scene_log import write_scene
     from tests.hostile import small_scene
 
@@ -483,7 +483,7 @@ def test_serve_a_folder_of_many_scene_logs_loads_none_until_chosen(tmp_path, mon
     loads, served = [], {}
     real = core.sources.load_scene
     monkeypatch.setattr(core.sources, "load_scene", lambda u: loads.append(u) or real(u))
-    monkeypatch.setattr(spn_viz.ui, "serve", lambda scenes, *a, **k: served.update(scenes))
+    monkeypatch.setattr(spn_viz.debugger, "serve", lambda scenes, *a, **k: served.update(scenes))
     t0 = time.time()
     assert main(["serve", "--scenes-dir", str(d)]) == 0
     assert time.time() - t0 < 10

@@ -137,7 +137,7 @@ def test_scenarionet_refuses_a_pickle_that_runs_code(tmp_path):
 
 def test_import_cli_and_ui_picker(tmp_path, capsys):
     from spn_viz.cli import main
-    from spn_viz.ui import scenes_from
+    from spn_viz.debugger import scenes_from
 
     out = tmp_path / "imported" / "av2.mcap"
     assert main(["import", f"av2:{AV2_F}", "--out", str(out)]) == 0

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from core.scene import AgentKind
-from spn_viz.ui import scenes_from, serve
+from spn_viz.debugger import scenes_from, serve
 
 CHROMIUM = "/usr/bin/chromium"
 needs_browser = pytest.mark.skipif(
@@ -914,7 +914,7 @@ def test_triage_opens_the_worst_event_at_its_frame_and_walks_on(browser, tmp_pat
     first frame with its agent selected; "next" opens the next one."""
     from core.results import Report
     from spn_viz.cli import main
-    from spn_viz.ui import triage_events
+    from spn_viz.debugger import triage_events
 
     ev_json = tmp_path / "eval.json"
     args = ["eval", "--scenes", "synth:300000..300008", "--policies", "mincost", "--jobs", "2"]

@@ -1,0 +1,326 @@
+"""One browser tab: its state, its panels, its renderer, its render and play threads."""
+
+from __future__ import annotations
+
+import threading
+import time
+from urllib.parse import parse_qs, urlencode
+
+import numpy as np
+import viser
+
+from core.policy import (
+    parse_policy,
+)
+from spn_viz.debugger.common import MODE_LABELS, REST_S, SPEEDS, _plain
+from spn_viz.debugger.page import KEYS_JS, LINK_JS
+from spn_viz.debugger.panels.agents import AgentsPanel
+from spn_viz.debugger.panels.events import EventsPanel, ExportPanel
+from spn_viz.debugger.panels.inspect import InspectPanel
+from spn_viz.debugger.panels.plans import PlansPanel
+from spn_viz.debugger.panels.plots import PlotsPanel
+from spn_viz.debugger.panels.top import TopPanel
+from spn_viz.debugger.panels.triage import TriagePanel
+from spn_viz.debugger.renderer import Renderer
+from spn_viz.debugger.shared import Shared
+from spn_viz.debugger.state import State, ViewOptions
+
+
+class Session:
+    """One browser tab: its state, its panels, its renderer, its render and play threads."""
+
+    def __init__(self, client: viser.ClientHandle, shared: Shared):
+        self.client, self.shared = client, shared
+        self.state = State()
+        self.lock = threading.RLock()
+        self.last_update_ms = 0.0
+        self.rendered: tuple[int, float] = (-1, 0.0)  # (frame, when) of the last render
+        self.slid_at = 0.0  # when the frame slider's last change reached the server
+        self._rested: tuple | None = None
+        self.render_started = 0.0
+        self.alive = True
+        self._want: int | None = None
+        self._wake = threading.Condition()
+        self.playing = False
+        gui = client.gui
+        gui.configure_theme(control_width="large", dark_mode=True)
+        gui.add_html(KEYS_JS)
+        gui.add_html(LINK_JS)
+        self.top = TopPanel(self)
+        self._start_frame = shared.start.frame
+        self._start_agent = -1
+        self._start_uri: str | None = None  # the scene the start frame is for (None: the first)
+        if shared.start.policy is not None:
+            self.top.set_policy(shared.start.policy)
+        tabs = gui.add_tab_group()
+        built = {}
+        panels = [
+            ("Plans", PlansPanel),
+            ("Inspect", InspectPanel),
+            ("Agents", AgentsPanel),
+            ("Events", EventsPanel),
+            ("Plots", PlotsPanel),
+        ]
+        if shared.triage is not None:
+            panels.insert(0, ("Triage", TriagePanel))
+        for name, cls in panels:
+            tab = tabs.add_tab(name)
+            with tab:
+                built[name] = cls(self, tab)
+            if name == "Events":  # the run's files, under its events: one row of tabs
+                with tab, gui.add_folder("Export", expand_by_default=True) as folder:
+                    built["Export"] = ExportPanel(self, folder)
+        self.plans, self.inspect, self.agents = built["Plans"], built["Inspect"], built["Agents"]
+        self.events, self.plots, self.export = built["Events"], built["Plots"], built["Export"]
+        self.triage = built.get("Triage")
+        self.panels = [self.top, self.plans, self.inspect, self.agents, self.events, self.plots]
+        self.renderer = Renderer(self)
+        threading.Thread(target=self._render_loop, daemon=True).start()
+        threading.Thread(target=self._play_loop, daemon=True).start()
+
+    # -- threads and errors --
+
+    def spawn(self, fn, *args) -> None:
+        def run():
+            try:
+                fn(*args)
+            except Exception as e:  # shown to the user, never a dead thread in silence
+                self.notify(f"{type(e).__name__}: {e}")
+
+        threading.Thread(target=run, daemon=True).start()
+
+    def notify(self, text: str, color: str = "red") -> None:
+        try:
+            self.client.add_notification("spn-viz", text, color=color, auto_close_seconds=8.0)
+        except Exception:  # the tab is gone
+            pass
+
+    def close(self) -> None:
+        """The tab is gone: stop its threads and drop what it shows (a thread still busy for
+        it, such as a run in progress, then holds no frame data of it)."""
+        self.alive = False
+        self.playing = False
+        with self.lock:
+            self.state = State(generation=self.state.generation + 1)
+        self.renderer.forget()
+        with self._wake:
+            self._wake.notify()
+
+    # -- loading and running --
+
+    def load_scene(self, label: str) -> None:
+        """Show the scene `label` and its run for the current mode and policy."""
+        with self.lock:
+            self.state.generation += 1
+            gen = self.state.generation
+            self.state = State(label=label, uri=self.shared.scenes[label], generation=gen)
+        self.top.loading(label)
+        scene = self.shared.scene(self.shared.scenes[label])
+        with self.lock:
+            if gen != self.state.generation:
+                return  # another scene was picked meanwhile
+            self.state.scene = scene
+        self.renderer.draw_map(scene)
+        self.top.scene_loaded(scene)
+        self.run_selected(gen)
+
+    def run_selected(self, gen: int | None = None) -> None:
+        with self.lock:
+            if gen is None:
+                self.state.generation += 1
+                gen = self.state.generation
+            uri, scene = self.state.uri, self.state.scene
+        if scene is None:
+            return
+        mode, policy = self.top.mode(), self.top.policy()
+        t0 = time.perf_counter()
+        self.top.computing(mode, policy)
+        run = self.shared.run(uri, mode, policy, progress=self.top.progress_tick(scene, gen))
+        with self.lock:
+            if gen != self.state.generation or self.state.uri != uri:
+                return  # the user asked for something else meanwhile: drop this result
+            first = self.state.run is None
+            self.state.run = run
+            self.state.whatif = self.state.whatif_scene = self.state.whatif_sdv = None
+            lo, hi = int(run.frames[0]), int(run.frames[-1])
+            if (
+                first and self._start_frame is not None and self._start_uri in (None, uri)
+            ):  # opened at a given frame of this scene, once
+                self.state.frame, self._start_frame = int(np.clip(self._start_frame, lo, hi)), None
+                self.state.selected_agent, self._start_agent = self._start_agent, -1
+            else:
+                self.state.frame = lo if first else int(np.clip(self.state.frame, lo, hi))
+            self.state.compare = None
+        for p in self.panels:
+            p.on_run(run, time.perf_counter() - t0)
+        self.agents.update_compare()
+        self.redraw()
+        self.spawn(self.renderer.prepare, run, gen)
+
+    def open_at(self, label: str, mode: str, policy: str, frame: int, agent: int = -1) -> None:
+        """Load scene `label`'s run under `mode` and `policy` and show scene frame `frame`
+        with `agent` selected (what a triage event opens)."""
+        self.top.mode_dd.value = next(k for k, v in MODE_LABELS.items() if v == mode)
+        self.top.set_policy(policy)
+        self._start_frame, self._start_agent = int(frame), int(agent)
+        self._start_uri = self.shared.scenes[label]
+        if self.top.scene_dd.value != label:
+            self.top.scene_dd.value = label  # its callback loads the scene (and the run)
+        else:
+            self.spawn(self.load_scene, label)
+
+    def view_link(self, st: State) -> str:
+        """The view `st` as a URL query (what the Link field and the page's URL carry)."""
+        q = {"scene": st.uri, "mode": st.run.mode, "policy": st.run.policy, "frame": st.frame}
+        if st.selected_agent >= 0:
+            q["agent"] = st.selected_agent
+        q["plan"] = self.inspect.chosen()[0]
+        return urlencode(q)
+
+    def open_link(self, query: str) -> None:
+        """Open the view a link names: one of this server's scenes (never another file),
+        a mode, a policy, a frame, the selected agent and the inspected plan. A link that
+        names anything else is refused with one line."""
+        try:
+            q = parse_qs(query, strict_parsing=True, max_num_fields=8)
+            q = {k: v[-1] for k, v in q.items()}
+            label = next((lb for lb, u in self.shared.scenes.items() if u == q.get("scene")), None)
+            if label is None:
+                raise ValueError(f"scene {q.get('scene')!r} is not one of this server's scenes")
+            mode = q.get("mode", "closed_loop")
+            if mode not in MODE_LABELS.values():
+                raise ValueError(f"unknown mode {mode!r}")
+            policy = str(parse_policy(q.get("policy", "mincostcc")))
+            frame, agent = int(q.get("frame", 0)), int(q.get("agent", -1))
+            plan = int(q.get("plan", 0))
+            if not 0 <= plan < self.shared.num_plans:
+                raise ValueError(f"plan {plan} is not one of 0..{self.shared.num_plans - 1}")
+        except Exception as e:
+            self.notify(f"link not opened: {_plain(str(e))}")
+            return
+        self.inspect.plan_dd.value = str(plan)
+        self.open_at(label, mode, policy, frame, agent)
+
+    # -- frames --
+
+    def set_frame(self, frame: int) -> None:
+        """Go to scene frame `frame` (clamped to the run) and redraw."""
+        run = self.state.run
+        if run is None:
+            return
+        frame = int(np.clip(frame, run.frames[0], run.frames[-1]))
+        self.top.frame_slider.value = frame  # fires the slider's callback, which redraws
+
+    def redraw(self, frame: int | None = None) -> None:
+        with self._wake:
+            self._want = self.state.frame if frame is None else frame
+            self._wake.notify()
+
+    def _render_loop(self) -> None:
+        rested = True
+        while self.alive:
+            with self._wake:
+                if self._want is None and not rested:
+                    self._wake.wait(timeout=REST_S)
+                    if self._want is None:
+                        rested = True
+                        self._safely(self._at_rest)
+                        continue
+                while self._want is None and self.alive:
+                    self._wake.wait()
+                want, self._want = self._want, None
+            if want is None:
+                continue
+            self._safely(self.render, want)
+            rested = False
+
+    def _safely(self, fn, *args) -> None:
+        try:
+            fn(*args)
+        except Exception as e:  # keep drawing later frames
+            self.notify(f"{fn.__name__}: {type(e).__name__}: {e}")
+
+    def _at_rest(self) -> None:
+        with self.lock:
+            st = self.state
+            if st.run is None:
+                return
+            pred = st.prediction()
+            key = (id(pred), st.frame)
+        if key == self._rested:
+            return  # nothing the charts show has changed since they were last sent
+        self._rested = key
+        self.top.show_time(st)
+        link = self.view_link(st)  # the Link field and the page's URL, once scrubbing rests
+        if self.top.link.value != link:
+            self.top.link.value = link
+        self.plots.on_rest(st)
+        self.plans.on_rest(st, pred)
+        self.inspect.on_rest(st, pred)
+        self.agents.on_rest(st)
+
+    def render(self, frame: int) -> float:
+        """Draw scene frame `frame`; returns the server-side time taken (ms)."""
+        t0 = self.render_started = time.perf_counter()
+        with self.lock:
+            st = self.state
+            if st.run is None or not self.alive:
+                return 0.0
+            st.frame = int(np.clip(frame, st.run.frames[0], st.run.frames[-1]))
+            pred = st.prediction()
+        if pred is not None:
+            self.inspect.follow_collision(pred)
+        drawn = self.renderer.render(
+            st, pred, self.view_options(pred.num_plans), self.top.follow_cb.value
+        )
+        self.plans.on_frame(st, pred, {c.plan: c for c in drawn.every_collision})
+        self.inspect.on_frame(st, pred)
+        self.agents.on_frame(st, pred)
+        self.last_update_ms = (time.perf_counter() - t0) * 1e3
+        self.rendered = (st.frame, time.perf_counter())
+        return self.last_update_ms
+
+    def view_options(self, num_plans: int) -> ViewOptions:
+        """What the panels ask the scene to show, read once per frame."""
+        k, step = self.inspect.chosen()
+        return ViewOptions(
+            shown=tuple(bool(v) for v in self.plans.shown(num_plans)),
+            inspect_plan=k,
+            inspect_step=step,
+            predictions=bool(self.agents.pred_cb.value),
+            modes=str(self.agents.pred_dd.value),
+            floor=float(self.agents.floor.value),
+        )
+
+    # -- what the scene's controls ask of the panels (the renderer knows no panel) --
+
+    def stop_following(self, why: str | None = None) -> None:
+        """Untick "Follow the SDV" (a camera move of the user's or the debugger's), saying
+        `why` if it was ticked."""
+        if self.top.follow_cb.value:
+            self.top.follow_cb.value = False
+            if why:
+                self.notify(why, color="blue")
+
+    def select_agent(self, agent: int) -> None:
+        """An agent clicked in the scene: selected, highlighted and labelled."""
+        self.state.selected_agent = agent
+        self.agents.whatif_md.content = f"selected agent {agent}"
+        self.redraw()
+
+    def reset_whatif(self) -> None:
+        self.agents.reset()
+
+    def drag(self, target: int, xy, yaw: float) -> None:
+        """The what-if gizmo moved `target` (the SDV or an agent id) to `xy`, `yaw` (world)."""
+        self.agents.drag(target, xy, yaw)
+
+    def _play_loop(self) -> None:
+        while self.alive:
+            time.sleep(0.1 / SPEEDS.get(self.top.speed_dd.value, 1.0))
+            run = self.state.run
+            if self.playing and run is not None:
+                if self.state.frame >= int(run.frames[-1]):
+                    self.playing = False
+                else:
+                    self.set_frame(self.state.frame + 1)
