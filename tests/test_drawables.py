@@ -14,12 +14,8 @@ from core.policy import checked_boxes, plan_boxes
 from core.sim import simulate
 from core.sources import load_scene
 from spn_viz import look
-from spn_viz.debugger.drawables import (
-    BACKGROUND,
-    PLAN_Z,
-    blend,
-    frame_drawables,
-)
+from spn_viz.debugger.drawables import PLAN_Z, frame_drawables
+from spn_viz.debugger.geometry import BACKGROUND, blend, clear_of
 from spn_viz.debugger.state import State, ViewOptions
 from spn_viz.display import line_rgb
 
@@ -215,3 +211,75 @@ def test_an_agents_card_agrees_with_its_track_and_the_prediction(runs):
         assert np.isclose(c.ttc_s, c.gap_m / c.closing_mps)
     text = c.markdown()
     assert f"agent {aid}" in text and "predicted modes p:" in text and "gap to the SDV" in text
+
+
+def test_the_inspector_outlines_its_boxes_only_while_its_tab_is_open(runs):
+    run = runs["synth:7"]
+    i = colliding_frame(run)
+    p = run.predictions[i]
+    k = int(np.flatnonzero(p.first_collision_step < 45)[0])
+    view = dataclasses.replace(ViewOptions.everything(10), inspect_plan=k,
+                               inspect_step=int(p.first_collision_step[k]))  # fmt: skip
+    opened = frame_drawables(state_at(run, i), p, view, origin_of(run))
+    assert [o.role for o in opened.outlined] == ["inspect_sdv", "inspect_agent"]
+    closed = frame_drawables(
+        state_at(run, i), p, dataclasses.replace(view, inspecting=False), origin_of(run)
+    )
+    assert closed.outlined == ()
+    # nothing else changes: the outlines are the overlays' only difference (4 segments a box)
+    assert len(opened.overlays.points) - len(closed.overlays.points) == 8
+    assert np.array_equal(opened.dots, closed.dots)
+    assert [(lb.text, lb.agent) for lb in opened.labels] == [
+        (lb.text, lb.agent) for lb in closed.labels
+    ]
+
+
+def test_clear_of_a_path_agrees_with_shapely():
+    from shapely.geometry import LineString, Point
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        path = np.cumsum(rng.normal(0, 2, (12, 2)), 0)
+        dots = path.mean(0) + rng.normal(0, 4, (6, 5, 2))
+        within = float(rng.uniform(0.3, 3))
+        got = clear_of(dots, path, within)
+        line = LineString(path)
+        want = np.array([[line.distance(Point(d)) > within for d in row] for row in dots])
+        assert (got == want).all()
+    assert not clear_of(path[None], path).any()  # the path's own points are on it
+
+
+def test_where_plans_run_together_only_the_chosen_plans_dots_show(runs):
+    """synth:0 at frame 80: the plans run along one line; another plan's dot within
+    OVERLAP_M of the chosen plan's path is not drawn, so the chosen plan's dots read; where
+    a plan parts from it, its dots show; with the chosen plan hidden, every dot shows."""
+    from spn_viz.debugger.geometry import OVERLAP_M
+
+    run = runs["synth:0"]
+    i = int(np.flatnonzero(run.frames == 80)[0])
+    p = run.predictions[i]
+    origin = origin_of(run)
+    d = frame_drawables(state_at(run, i), p, ViewOptions.everything(10), origin)
+    pl = look.plans_look(run.scene, p, run.sdv[i, :2])
+    chosen = pl.xy[p.selected] - origin
+    mine = pl.dots[p.selected] - origin
+    drawn = d.dots[:, :2]
+    # the chosen plan's dots are all drawn, in its colour
+    for dot in mine:
+        hit = np.flatnonzero(np.linalg.norm(drawn - dot, axis=1) < 1e-4)
+        assert len(hit) and (d.dot_rgb[hit] == pl.rgb[p.selected]).all(axis=1).any()
+    # every other drawn dot stands clear of the chosen path
+    others = ~(d.dot_rgb == pl.rgb[p.selected]).all(axis=1)
+    assert clear_of(drawn[others][None], chosen, OVERLAP_M - 1e-6).all()
+    n_all = pl.dots.shape[0] * pl.dots.shape[1]
+    assert len(drawn) < n_all  # the plans run together here: some dots are left out
+    # a plan's dot that is clear of the chosen path is drawn
+    clear = clear_of(pl.dots - origin, chosen)
+    clear[p.selected] = True
+    assert len(drawn) == int(clear.sum())
+    # the chosen plan hidden: nothing to read against, every shown plan's dots drawn
+    shown = tuple(k != p.selected for k in range(10))
+    h = frame_drawables(
+        state_at(run, i), p, dataclasses.replace(ViewOptions.everything(10), shown=shown), origin
+    )
+    assert len(h.dots) == n_all - pl.dots.shape[1]

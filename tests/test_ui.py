@@ -483,7 +483,7 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
     (they once all drew white: lines created with one colour, recoloured later)."""
     from core.scene import LightState
     from spn_viz import look
-    from spn_viz.debugger.drawables import BACKGROUND
+    from spn_viz.debugger.geometry import BACKGROUND
     from spn_viz.display import line_rgb, shown_rgb
 
     page, s = open_page(app, browser)
@@ -1002,3 +1002,58 @@ def test_compare_ghost_drives_another_checkpoint(browser, tmp_path):
         page.close()
     finally:
         a.server.stop()
+
+
+def outlined(s, box) -> bool:
+    """Whether the scene's overlays hold the outline of `box` (world (5,)): its 4 segments."""
+    from spn_viz.look import box_corners
+
+    seg = np.array(s.renderer.overlays.points)[:, 0, :2]
+    want = s.renderer.to_scene(box_corners(box))
+    return any(np.allclose(seg[i : i + 4], want, atol=1e-3) for i in range(len(seg) - 3))
+
+
+@needs_browser
+def test_the_inspectors_boxes_show_only_under_its_tab_and_a_link_keeps_the_tab(app, browser):
+    """Clicking the Inspect tab outlines the inspected plan's SDV box (and the agent's) in the
+    scene; clicking another tab takes them away; the tab open is in the page's URL, and a
+    reload opens the Inspect tab again with its boxes drawn."""
+    from urllib.parse import parse_qs, urlparse
+
+    from core.policy import plan_boxes
+
+    page, s = open_page(app, browser)
+    run = s.state.run
+    hits = [(i, p) for i, p in enumerate(run.predictions) if (p.first_collision_step < 45).any()]
+    assert hits, "the first scene's run has a predicted collision"
+    i, p = hits[len(hits) // 2]
+    s.set_frame(int(run.frames[i]))
+    wait_for(lambda: s.state.frame == int(run.frames[i]) and s.rendered[0] == s.state.frame)
+    k = int(np.flatnonzero(p.first_collision_step < 45)[0])
+    box = plan_boxes(run.scene, p)[k, int(p.first_collision_step[k])]
+    time.sleep(0.8)
+    assert not outlined(s, box), "outlined with the Inspect tab closed"
+    tab(page, "Inspect")
+    page.get_by_role("combobox", name="Plan").click()
+    page.get_by_role("option", name=str(k), exact=True).click()
+    wait_for(lambda: outlined(s, box), 20, "the inspected box outlined under its tab")
+    tab(page, "Plans")
+    wait_for(lambda: not outlined(s, box), 20, "the outline gone under the Plans tab")
+    tab(page, "Inspect")
+    wait_for(lambda: outlined(s, box), 20, "the outline back")
+
+    def url_tab():
+        return parse_qs(urlparse(page.evaluate("() => location.href")).query).get("tab")
+
+    wait_for(lambda: url_tab() == ["Inspect"], 20, f"the tab in the URL ({s.top.link.value})")
+    before = set(app.sessions)
+    page.reload()
+    wait_for(lambda: set(app.sessions) - before, what="a session after the reload")
+    (cid,) = set(app.sessions) - before
+    s = app.sessions[cid]
+    wait_for(lambda: s.state.run is not None and s.state.frame == int(run.frames[i]), 90,
+             "the frame after the reload")  # fmt: skip
+    selected = page.get_by_role("tab", name="Inspect")
+    wait_for(lambda: selected.get_attribute("aria-selected") == "true", 30, "the Inspect tab open")
+    wait_for(lambda: s.tab == "Inspect" and outlined(s, box), 30, "its boxes drawn")
+    page.close()

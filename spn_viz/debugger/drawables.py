@@ -10,7 +10,6 @@ keep the identity and read the colours as seen).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,83 +19,24 @@ from core.prediction import FramePrediction
 from core.scene import AgentKind, Scene
 from spn_viz import look
 from spn_viz.cache import BoundedCache
+from spn_viz.debugger.geometry import (
+    Colour,
+    blend,
+    circle,
+    clear_of,
+    identity,
+    outline,
+    paint,
+    segments,
+)
 from spn_viz.debugger.state import State, ViewOptions
 
-BACKGROUND = np.array([20, 20, 20], np.float64)  # the canvas, as Chromium shows it
 KIND_TABLE = np.array([look.KIND_RGB[k] for k in sorted(AgentKind)], np.uint8)
 HEIGHT_TABLE = np.array([look.HEIGHT[k] for k in sorted(AgentKind)], np.float64)
 CUE_RGB = np.array([20, 20, 20], np.uint8)  # the heading chevrons on box tops
 MARK_Z = 2.2  # collision markers, above every box (the tallest is 1.6 m)
 OUTLINE_Z, PLAN_Z, SELECTED_Z, DOT_Z, PRED_Z, LIGHT_Z = 2.2, 0.15, 0.2, 0.3, 0.1, 0.05
 LABEL_Z = 2.5
-
-Colour = Callable[[np.ndarray], np.ndarray]
-
-
-def identity(rgb: np.ndarray) -> np.ndarray:
-    return np.asarray(rgb, np.uint8)
-
-
-# --- geometry ---------------------------------------------------------------------------------
-
-
-def blend(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Opacity on a line without per-segment alpha: blend towards the background, in the
-    colours shown."""
-    # in 1/64 steps: no eye tells them apart, and a sink's colour transform then meets a
-    # few dozen colours per base colour, not a new one every frame
-    a = np.round(np.asarray(alpha, np.float64) * 64.0)[..., None] / 64.0
-    return (BACKGROUND + (rgb.astype(np.float64) - BACKGROUND) * a).astype(np.uint8)
-
-
-def segments(lines: np.ndarray, z: float) -> np.ndarray:
-    """(K, P, 2) polylines -> (K * (P - 1), 2, 3) segments at height z."""
-    lines = np.asarray(lines, np.float64)
-    if lines.ndim != 3 or lines.shape[0] == 0 or lines.shape[1] < 2:
-        return np.zeros((0, 2, 3), np.float32)
-    seg = np.stack([lines[:, :-1], lines[:, 1:]], 2).reshape(-1, 2, 2)
-    return np.concatenate([seg, np.full((len(seg), 2, 1), z)], -1).astype(np.float32)
-
-
-def polyline_segments(lines: list[np.ndarray], z: float) -> tuple[np.ndarray, np.ndarray]:
-    """Ragged polylines -> (S, 2, 3) segments and (S,) the polyline index of each."""
-    segs, owner = [], []
-    for i, p in enumerate(lines):
-        if len(p) >= 2:
-            segs.append(np.stack([p[:-1], p[1:]], 1))
-            owner.append(np.full(len(p) - 1, i))
-    if not segs:
-        return np.zeros((0, 2, 3), np.float32), np.zeros(0, np.int64)
-    s = np.concatenate(segs)
-    return (
-        np.concatenate([s, np.full((*s.shape[:2], 1), z)], -1).astype(np.float32),
-        np.concatenate(owner),
-    )
-
-
-def outline(boxes: np.ndarray, z: float) -> np.ndarray:
-    """(K, 5) boxes -> (4 K, 2, 3) their outlines as segments."""
-    boxes = np.asarray(boxes, np.float64).reshape(-1, 5)
-    if not len(boxes):
-        return np.zeros((0, 2, 3), np.float32)
-    c = look.box_corners(boxes)  # (K, 4, 2)
-    return segments(np.concatenate([c, c[:, :1]], 1), z)
-
-
-def circle(xy: np.ndarray, r: float, z: float, n: int = 16) -> np.ndarray:
-    a = np.linspace(0, 2 * np.pi, n + 1)
-    ring = np.asarray(xy, np.float64)[:, None] + r * np.stack([np.cos(a), np.sin(a)], -1)[None]
-    return segments(ring, z)
-
-
-def paint(rgb: np.ndarray, per: int) -> np.ndarray:
-    """(K, 3) colours -> (K * per, 2, 3): each item's colour on its `per` segments' ends."""
-    rgb = np.asarray(rgb, np.uint8).reshape(-1, 3)
-    return np.repeat(rgb, per, 0)[:, None].repeat(2, 1)
-
-
-# --- the frame model --------------------------------------------------------------------------
-
 
 @dataclass(frozen=True)
 class Lines:
@@ -201,6 +141,7 @@ def plan_layers(
             "sel_col": paint(line_colour(pl.rgb), t1),
             "dots": np.concatenate([pl.dots - origin, np.full((*pl.dots.shape[:2], 1), DOT_Z)], -1),
             "dot_col": np.repeat(pl.rgb[:, None], d, 1),
+            "dot_clear": clear_of(pl.dots, pl.xy[pl.selected]) if pl.selected >= 0 else None,
         }
         hit = (pred, pl, plan_boxes(scene, pred), checked_boxes(scene, pred), drawn)
         if memo is not None:
@@ -322,15 +263,22 @@ def frame_drawables(
     under = Lines(
         selected.points, paint(line_colour(np.array(look.ROLE_RGB["selected_plan"])), len(sel_idx))
     )
+    # dots: the chosen plan's all, another's only where it parts from the chosen (shown) path
+    dot_keep = np.ones(drawn["dots"].shape[:2], bool)
+    if sel >= 0 and shown[sel]:
+        dot_keep = drawn["dot_clear"].copy()
+        dot_keep[sel] = True
+    dot_keep = dot_keep[vis]
     hits = tuple(c for c in pl.collisions if shown[c.plan])
     # first collisions marked where the boxes meet, above the boxes: a ring and a dot
     contact = np.array([c.contact for c in hits]).reshape(-1, 2) - origin
     rings = circle(contact, 0.6, MARK_Z)
     ring_lines = Lines(rings, paint(line_colour(np.array(look.ROLE_RGB["collision"])), len(rings)))
-    # inspector: the SDV on plan k at step s, and the colliding agent's box as checked
+    # inspector (its tab open): the SDV on plan k at step s, and the colliding agent's box
+    # as checked
     k, s_ = min(view.inspect_plan, n - 1), view.inspect_step
     outlined: list[Outline] = []
-    if shown[k]:
+    if view.inspecting and shown[k]:
         outlined.append(Outline("inspect_sdv", sdv_boxes[k, s_].copy()))
         if pred.colliding_agent[k] != -1:
             j = int(np.flatnonzero(checked_ids == pred.colliding_agent[k])[0])
@@ -385,8 +333,8 @@ def frame_drawables(
         predictions=prediction_layer(pred, view, origin, line_colour, memo),
         lights=bar_lines,
         overlays=Lines.join(ring_lines, out_lines, cue_lines, ghost),
-        dots=drawn["dots"][vis].reshape(-1, 3).astype(np.float32),
-        dot_rgb=drawn["dot_col"][vis].reshape(-1, 3).astype(np.uint8),
+        dots=drawn["dots"][vis][dot_keep].reshape(-1, 3).astype(np.float32),
+        dot_rgb=drawn["dot_col"][vis][dot_keep].reshape(-1, 3).astype(np.uint8),
         hits=np.c_[contact, np.full(len(hits), MARK_Z)].astype(np.float32),
         hit_rgb=np.tile(np.array(look.ROLE_RGB["collision"], np.uint8), (len(hits), 1)),
         outlined=tuple(outlined),

@@ -18,24 +18,42 @@ if (!window.__spnKeys) { window.__spnKeys = true;
   });
 }">"""
 # The page's URL and the Link field carry the view (scene, mode, policy, frame, agent,
-# plan): once the field exists, a URL query is typed into it (the server restores that
-# view); after that the URL follows the field, which the server keeps current.
+# plan, tab): once the field exists, a URL query is typed into it (the server restores that
+# view) and its tab is clicked; after that the field follows the tab the user opens (the
+# server, told, redraws what the tab shows) and the URL follows the field, which the server
+# keeps current.
 LINK_JS = """<img src="data:," style="display:none" onerror="
 if (!window.__spnLink) { window.__spnLink = true;
   const want = location.search.slice(1);
-  const scene = (q) => new URLSearchParams(q).get('scene');
-  let tries = 0, typedAt = 0, shown = null;
+  const view = (q) => { const p = new URLSearchParams(q); p.delete('tab'); p.sort();
+    return p.toString(); };
+  const tabOf = (q) => new URLSearchParams(q).get('tab');
+  let tries = 0, typedAt = 0, shown = null, restored = false, tabTries = 0;
+  let tabDone = !tabOf(want);
   const field = () => { const l = [...document.querySelectorAll('label')]
       .find(l => l.textContent.trim() === 'Link');
     return l ? l.closest('div').parentElement.querySelector('input') : null; };
+  const type = (el, v) => {
+    Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set.call(el, v);
+    el.dispatchEvent(new Event('input', {bubbles: true})); };
+  const tabs = () => [...document.querySelectorAll('[role=tab]')];
+  const active = () => { const t = tabs().find(t => t.getAttribute('aria-selected') === 'true');
+    return t ? t.textContent.trim() : null; };
   setInterval(() => {
     const el = field();
     if (!el || !el.value) return;
-    const pending = want && tries < 4 && scene(el.value) !== scene(want);
-    if (pending) {
-      if (Date.now() - typedAt > 2500) { tries += 1; typedAt = Date.now();
-        Object.getOwnPropertyDescriptor(HTMLInputElement.prototype, 'value').set.call(el, want);
-        el.dispatchEvent(new Event('input', {bubbles: true})); }
+    if (view(el.value) === view(want)) restored = true;  // once: then the view is the user's
+    if (want && !restored && tries < 4) {
+      if (Date.now() - typedAt > 2500) { tries += 1; typedAt = Date.now(); type(el, want); }
+      return; }
+    if (!tabDone) {  // the link's tab, clicked until it is the one open
+      const t = tabs().find(t => t.textContent.trim() === tabOf(want));
+      if (!t || active() === tabOf(want) || tabTries >= 10) tabDone = true;
+      else { tabTries += 1;  // viser's dock tabs open on a pointer drag or a key, not click()
+        t.dispatchEvent(new KeyboardEvent('keydown', {key: 'Enter', bubbles: true})); return; } }
+    const tab = active();
+    if (tab && tabOf(el.value) !== tab && document.activeElement !== el) {
+      const q = new URLSearchParams(el.value); q.set('tab', tab); type(el, q.toString());
       return; }
     if (el.value !== shown && document.activeElement !== el) {
       shown = el.value; history.replaceState(null, '', '?' + el.value); }

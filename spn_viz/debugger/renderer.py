@@ -11,12 +11,8 @@ from core.scene import Scene
 from core.sim import Run
 from spn_viz import look
 from spn_viz.debugger.common import MAX_LABELS, OFF, SDV
-from spn_viz.debugger.drawables import (
-    LABEL_Z,
-    frame_drawables,
-    plan_layers,
-    polyline_segments,
-)
+from spn_viz.debugger.drawables import LABEL_Z, frame_drawables, plan_layers
+from spn_viz.debugger.geometry import polyline_segments
 from spn_viz.debugger.state import State, ViewOptions
 from spn_viz.display import line_rgb
 

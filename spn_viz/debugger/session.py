@@ -37,6 +37,7 @@ class Session:
         self.rendered: tuple[int, float] = (-1, 0.0)  # (frame, when) of the last render
         self.slid_at = 0.0  # when the frame slider's last change reached the server
         self._rested: tuple | None = None
+        self._link_sent = ""  # the Link field's value as the server last set it
         self.render_started = 0.0
         self.alive = True
         self._want: int | None = None
@@ -73,6 +74,8 @@ class Session:
         self.plans, self.inspect, self.agents = built["Plans"], built["Inspect"], built["Agents"]
         self.events, self.plots, self.export = built["Events"], built["Plots"], built["Export"]
         self.triage = built.get("Triage")
+        self.tab_names = tuple(name for name, _ in panels)
+        self.tab = self.tab_names[0]  # the tab open in the page (the page says which)
         self.panels = [self.top, self.plans, self.inspect, self.agents, self.events, self.plots]
         self.renderer = Renderer(self)
         threading.Thread(target=self._render_loop, daemon=True).start()
@@ -175,14 +178,24 @@ class Session:
         if st.selected_agent >= 0:
             q["agent"] = st.selected_agent
         q["plan"] = self.inspect.chosen()[0]
+        q["tab"] = self.tab
         return urlencode(q)
+
+    def show_link(self, st: State) -> None:
+        """The Link field (which the page's URL follows) to the view shown."""
+        link = self.view_link(st)
+        self._link_sent = link
+        if self.top.link.value != link:
+            self.top.link.value = link
 
     def open_link(self, query: str) -> None:
         """Open the view a link names: one of this server's scenes (never another file),
-        a mode, a policy, a frame, the selected agent and the inspected plan. A link that
-        names anything else is refused with one line."""
+        a mode, a policy, a frame, the selected agent, the inspected plan and the tab open. A
+        link that names anything else is refused with one line. A link that differs from
+        the view shown only in its tab (the page saying which tab the user opened) redraws
+        what that tab shows, nothing else."""
         try:
-            q = parse_qs(query, strict_parsing=True, max_num_fields=8)
+            q = parse_qs(query, strict_parsing=True, max_num_fields=9)
             q = {k: v[-1] for k, v in q.items()}
             label = next((lb for lb, u in self.shared.scenes.items() if u == q.get("scene")), None)
             if label is None:
@@ -195,8 +208,22 @@ class Session:
             plan = int(q.get("plan", 0))
             if not 0 <= plan < self.shared.num_plans:
                 raise ValueError(f"plan {plan} is not one of 0..{self.shared.num_plans - 1}")
+            tab = q.get("tab", self.tab)
+            if tab not in self.tab_names:
+                raise ValueError(f"tab {tab!r} is not one of {', '.join(self.tab_names)}")
         except Exception as e:
             self.notify(f"link not opened: {_plain(str(e))}")
+            return
+        self.tab = tab
+        sent = {k: v[-1] for k, v in parse_qs(self._link_sent).items() if k != "tab"}
+        if self._link_sent and sent == {k: v for k, v in q.items() if k != "tab"}:
+            # the link the server last showed with another tab: the page telling which tab
+            # is open (even if the view has moved on since), not a view to open
+            self.redraw()
+            with self.lock:
+                st = self.state
+            if st.run is not None:
+                self.show_link(st)
             return
         self.inspect.plan_dd.value = str(plan)
         self.open_at(label, mode, policy, frame, agent)
@@ -247,13 +274,11 @@ class Session:
                 return
             pred = st.prediction()
             key = (id(pred), st.frame)
+        self.show_link(st)  # the Link field and the page's URL, once scrubbing rests
         if key == self._rested:
             return  # nothing the charts show has changed since they were last sent
         self._rested = key
         self.top.show_time(st)
-        link = self.view_link(st)  # the Link field and the page's URL, once scrubbing rests
-        if self.top.link.value != link:
-            self.top.link.value = link
         self.plots.on_rest(st)
         self.plans.on_rest(st, pred)
         self.inspect.on_rest(st, pred)
@@ -285,6 +310,7 @@ class Session:
         k, step = self.inspect.chosen()
         return ViewOptions(
             shown=tuple(bool(v) for v in self.plans.shown(num_plans)),
+            inspecting=self.tab == "Inspect",
             inspect_plan=k,
             inspect_step=step,
             predictions=bool(self.agents.pred_cb.value),

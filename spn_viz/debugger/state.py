@@ -46,12 +46,14 @@ class ViewOptions:
     """What the panels ask the scene to show.
 
     shown:        per expert, whether its plan is drawn (hidden: nothing of it is drawn).
+    inspecting:   whether the Inspect tab is open: only then are its boxes outlined.
     inspect_plan: the plan the Inspect tab names; inspect_step its step index 0..T-1.
     predictions:  whether agent predictions are drawn; modes "all" or "most probable";
                   floor the probability below which a mode is not drawn.
     """
 
     shown: tuple[bool, ...]
+    inspecting: bool = True
     inspect_plan: int = 0
     inspect_step: int = 0
     predictions: bool = True
