@@ -38,6 +38,7 @@ MARK_Z = 2.2  # collision markers, above every box (the tallest is 1.6 m)
 OUTLINE_Z, PLAN_Z, SELECTED_Z, DOT_Z, PRED_Z, LIGHT_Z = 2.2, 0.15, 0.2, 0.3, 0.1, 0.05
 LABEL_Z = 2.5
 
+
 @dataclass(frozen=True)
 class Lines:
     """One batch of line segments: (S, 2, 3) float32 ends, (S, 2, 3) uint8 colours."""
