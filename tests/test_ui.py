@@ -1057,3 +1057,39 @@ def test_the_inspectors_boxes_show_only_under_its_tab_and_a_link_keeps_the_tab(a
     wait_for(lambda: selected.get_attribute("aria-selected") == "true", 30, "the Inspect tab open")
     wait_for(lambda: s.tab == "Inspect" and outlined(s, box), 30, "its boxes drawn")
     page.close()
+
+
+@needs_browser
+def test_clicking_a_plot_seeks_to_its_frame(app, browser):
+    """In the Plots tab, a click on the SDV speed curve at a frame goes to that frame (the
+    slider, the scene and the URL follow); so does a click on the plan probability plot."""
+    page, s = open_page(app, browser)
+    run = s.state.run
+    tab(page, "Plots")
+    wait_for(lambda: s.plots.speed is not None, 30, "the plots")
+    time.sleep(1.5)
+    for title, frame, y_of in (
+        ("SDV speed", int(run.frames[len(run.frames) // 2]), lambda i: float(run.sdv[i, 3])),
+        ("plan probability", int(run.frames[len(run.frames) // 4]),
+         lambda i: float(run.predictions[i].plan_probs[0])),
+    ):  # fmt: skip
+        i = frame - int(run.frames[0])
+        xy = page.evaluate(
+            """([title, x, y]) => {
+              const p = [...document.querySelectorAll('.js-plotly-plot')]
+                .find(p => p.layout && p.layout.title && p.layout.title.text.includes(title));
+              p.scrollIntoView(); const r = p.getBoundingClientRect(), L = p._fullLayout;
+              return [r.left + L.margin.l + L.xaxis.l2p(x), r.top + L.margin.t + L.yaxis.l2p(y)];
+            }""",
+            [title, frame, y_of(i)],
+        )
+        page.mouse.click(*xy)
+        wait_for(lambda frame=frame: s.state.frame == frame and s.rendered[0] == frame, 20,
+                 f"frame {frame} after clicking the {title} plot (at {s.state.frame})")  # fmt: skip
+        slider = page.get_by_role("slider").first
+        wait_for(
+            lambda frame=frame, sl=slider: sl.get_attribute("aria-valuenow") == str(frame),
+            20,
+            "slider",
+        )
+    page.close()

@@ -20,8 +20,9 @@ if (!window.__spnKeys) { window.__spnKeys = true;
 # The page's URL and the Link field carry the view (scene, mode, policy, frame, agent,
 # plan, tab): once the field exists, a URL query is typed into it (the server restores that
 # view) and its tab is clicked; after that the field follows the tab the user opens (the
-# server, told, redraws what the tab shows) and the URL follows the field, which the server
-# keeps current.
+# server, told, redraws what the tab shows), a click on a plot over frames (layout meta
+# `spn-seek`) puts its frame into the field (the server seeks there), and the URL follows
+# the field, which the server keeps current.
 LINK_JS = """<img src="data:," style="display:none" onerror="
 if (!window.__spnLink) { window.__spnLink = true;
   const want = location.search.slice(1);
@@ -40,6 +41,14 @@ if (!window.__spnLink) { window.__spnLink = true;
   const active = () => { const t = tabs().find(t => t.getAttribute('aria-selected') === 'true');
     return t ? t.textContent.trim() : null; };
   setInterval(() => {
+    for (const p of document.querySelectorAll('.js-plotly-plot')) {
+      if (p.__spnSeek || !p.on || !p.layout || p.layout.meta !== 'spn-seek') continue;
+      p.__spnSeek = true;
+      p.on('plotly_click', (ev) => { const f = field(); const pt = ev && ev.points && ev.points[0];
+        if (!f || !f.value || !pt) return;
+        const q = new URLSearchParams(f.value); q.set('frame', String(Math.round(pt.x)));
+        type(f, q.toString()); });
+    }
     const el = field();
     if (!el || !el.value) return;
     if (view(el.value) === view(want)) restored = true;  // once: then the view is the user's

@@ -192,8 +192,9 @@ class Session:
         """Open the view a link names: one of this server's scenes (never another file),
         a mode, a policy, a frame, the selected agent, the inspected plan and the tab open. A
         link that names anything else is refused with one line. A link that differs from
-        the view shown only in its tab (the page saying which tab the user opened) redraws
-        what that tab shows, nothing else."""
+        the one last shown only in its tab and frame (the page saying which tab the user
+        opened, or which frame a plot was clicked at) switches the tab and seeks to the
+        frame, nothing else."""
         try:
             q = parse_qs(query, strict_parsing=True, max_num_fields=9)
             q = {k: v[-1] for k, v in q.items()}
@@ -215,15 +216,19 @@ class Session:
             self.notify(f"link not opened: {_plain(str(e))}")
             return
         self.tab = tab
-        sent = {k: v[-1] for k, v in parse_qs(self._link_sent).items() if k != "tab"}
-        if self._link_sent and sent == {k: v for k, v in q.items() if k != "tab"}:
-            # the link the server last showed with another tab: the page telling which tab
-            # is open (even if the view has moved on since), not a view to open
-            self.redraw()
+        sent = {k: v[-1] for k, v in parse_qs(self._link_sent).items() if k not in ("tab", "frame")}
+        if self._link_sent and sent == {k: v for k, v in q.items() if k not in ("tab", "frame")}:
+            # the link the server last showed with another tab or frame: the page telling
+            # which tab is open or where a plot was clicked, not a view to open
             with self.lock:
                 st = self.state
-            if st.run is not None:
-                self.show_link(st)
+            if st.run is None:
+                return
+            if frame != st.frame:
+                self.set_frame(frame)  # the slider's callback redraws
+            else:
+                self.redraw()
+            self.show_link(st)
             return
         self.inspect.plan_dd.value = str(plan)
         self.open_at(label, mode, policy, frame, agent)

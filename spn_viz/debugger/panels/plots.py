@@ -60,6 +60,8 @@ class PlotsPanel(Panel):
         fp.update_layout(
             title={"text": "plan probability per expert", "font": {"size": 12}}, **layout
         )
+        # over frames: a click on either seeks there (the page's script, `page.LINK_JS`)
+        fp.update_layout(meta="spn-seek")
         fs = go.Figure()
         fs.add_scatter(
             x=x, y=run.sdv[:, 3], mode="lines", name="SDV", line={"color": "#ffffff", "width": 2}
@@ -69,6 +71,7 @@ class PlotsPanel(Panel):
             line={"color": "#999999", "width": 1, "dash": "dot"},
         )  # fmt: skip
         fs.update_layout(title={"text": "SDV speed (m/s)", "font": {"size": 12}}, **layout)
+        fs.update_layout(meta="spn-seek")
         self._figs = (fp, fs)
         self._usage = self.usage_figure(run, layout)
         self._show(int(run.frames[0]))
