@@ -68,6 +68,7 @@ ROLE_RGB = {
     "inspect_sdv": (0, 255, 255),
     "inspect_agent": (255, 30, 30),
     "selected_agent": (255, 230, 0),
+    "measure": (120, 255, 120),
 }
 LEGEND = (  # (role colour, what it marks): the debugger's legend
     ("selected_plan", "selected plan: a white underlay under its expert's colour"),
@@ -78,6 +79,7 @@ LEGEND = (  # (role colour, what it marks): the debugger's legend
     ("inspect_sdv", "inspector: the SDV's box at the chosen plan step"),
     ("inspect_agent", "inspector: the agent's box as the check saw it"),
     ("selected_agent", "the selected agent"),
+    ("measure", "a distance measured with Measure (two clicks in the scene)"),
 )
 HEIGHT = {
     AgentKind.VEHICLE: 1.6,

@@ -283,3 +283,16 @@ def test_where_plans_run_together_only_the_chosen_plans_dots_show(runs):
         state_at(run, i), p, dataclasses.replace(ViewOptions.everything(10), shown=shown), origin
     )
     assert len(h.dots) == n_all - pl.dots.shape[1]
+
+
+def test_a_click_ray_meets_the_ground_and_a_measurement_draws_its_points():
+    from spn_viz.debugger.geometry import ground_point, measure_segments
+
+    p = ground_point((1.0, 2.0, 50.0), (0.0, 0.6, -0.8))
+    assert np.allclose(p, (1.0, 2.0 + 0.6 * 62.5, 0.0))
+    assert ground_point((0, 0, 10), (1, 0, 0)) is None  # parallel
+    assert ground_point((0, 0, 10), (0, 0, 1)) is None  # away from the ground
+    one = measure_segments(np.array([[3.0, 4.0]]), 2.0)
+    assert one.shape == (2, 2, 3) and np.allclose(one.mean((0, 1)), (3.0, 4.0, 2.0))
+    two = measure_segments(np.array([[0.0, 0.0], [3.0, 4.0]]), 2.0)
+    assert two.shape == (5, 2, 3) and np.allclose(two[-1, :, :2], [[0, 0], [3, 4]])

@@ -1093,3 +1093,36 @@ def test_clicking_a_plot_seeks_to_its_frame(app, browser):
             "slider",
         )
     page.close()
+
+
+@needs_browser
+def test_measure_gives_the_distance_between_two_clicks(app, browser):
+    """Measure, then a click on the SDV and one on an agent: the distance between them
+    (on the ground, as drawn top-down), drawn as a line with its length; Measure again
+    clears it and measures anew."""
+    page, s = open_page(app, browser)
+    run = s.state.run
+    i = s.state.index()
+    sdv = run.sdv[i, :2]
+    ok = np.flatnonzero(run.agents_valid[:, i])
+    near = ok[np.argsort(np.linalg.norm(run.agents_xy[ok, i] - sdv, axis=1))]
+    a = next(j for j in near if 8.0 < np.linalg.norm(run.agents_xy[j, i] - sdv) < 40.0)
+    agent = run.agents_xy[a, i]
+    time.sleep(1.0)
+    page.get_by_role("button", name="Measure").click()
+    wait_for(lambda: "measuring" in s.top.measure_md.content, 20, "measuring")
+    for xy in (sdv, agent):
+        sx, sy = _to_screen(s, page, s.renderer.to_scene(xy[None]))
+        page.mouse.click(float(sx[0]), float(sy[0]))
+        time.sleep(0.5)
+    wait_for(lambda: len(s.measure_points) == 2, 20, "two points measured")
+    want = float(np.linalg.norm(agent - sdv))
+    got = float(np.linalg.norm(s.measure_points[1] - s.measure_points[0]))
+    assert abs(got - want) < 0.5, (got, want)
+    assert f"{got:.2f} m" in s.top.measure_md.content
+    assert s.renderer.measure_label.visible and s.renderer.measure_label.text == f"{got:.1f} m"
+    assert len(np.array(s.renderer.measure.points)) == 5  # a cross at each end, the line
+    page.get_by_role("button", name="Measure").click()
+    wait_for(lambda: len(np.array(s.renderer.measure.points)) == 0, 20, "cleared")
+    assert s.measure_points == [] and not s.renderer.measure_label.visible
+    page.close()

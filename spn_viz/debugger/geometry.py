@@ -94,3 +94,26 @@ def clear_of(dots: np.ndarray, path: np.ndarray, within: float = OVERLAP_M) -> n
     t = np.clip(((pts - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
     d = np.linalg.norm(pts - (a + t[..., None] * ab), axis=-1).min(1)  # (N * D,)
     return (d > within).reshape(dots.shape[:2])
+
+
+def ground_point(ray_origin, ray_direction, z: float = 0.0) -> np.ndarray | None:
+    """(3,) where a ray (a click's, scene coordinates) meets the plane at height `z` (m), or
+    None for a ray that runs parallel to it or away from it."""
+    o, d = np.asarray(ray_origin, np.float64), np.asarray(ray_direction, np.float64)
+    if abs(d[2]) < 1e-9:
+        return None
+    t = (z - o[2]) / d[2]
+    return o + t * d if t > 0 else None
+
+
+def measure_segments(points: np.ndarray, z: float, cross_m: float = 0.6) -> np.ndarray:
+    """(S, 2, 3) what a measurement draws at height `z`: a cross at each point (2, scene
+    metres) and, with two, the line between them."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    out = []
+    for p in pts:
+        for d in ((cross_m, cross_m), (cross_m, -cross_m)):
+            out.append([[p[0] - d[0], p[1] - d[1], z], [p[0] + d[0], p[1] + d[1], z]])
+    if len(pts) == 2:
+        out.append([[*pts[0], z], [*pts[1], z]])
+    return np.array(out, np.float32).reshape(-1, 2, 3)

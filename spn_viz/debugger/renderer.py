@@ -12,12 +12,14 @@ from core.sim import Run
 from spn_viz import look
 from spn_viz.debugger.common import MAX_LABELS, OFF, SDV
 from spn_viz.debugger.drawables import LABEL_Z, frame_drawables, plan_layers
-from spn_viz.debugger.geometry import polyline_segments
+from spn_viz.debugger.geometry import measure_segments, polyline_segments
 from spn_viz.debugger.state import State, ViewOptions
 from spn_viz.display import line_rgb
 
 if TYPE_CHECKING:
     from spn_viz.debugger.session import Session
+
+MEASURE_Z = 2.6  # a measurement's height: above every box and label anchor
 
 
 def unit_box() -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +67,8 @@ class Renderer:
         self.selected = lines("/plan_selected", 5.0)
         # collision rings, the inspector's outlines and the heading cues: one node
         self.overlays = lines("/overlays", 2.5)
+        self.measure = lines("/measure", 3.0)  # Measure: the points clicked, the line between
+        self.measure_label = sc.add_label("/measure_label", "", visible=False)
         # first collisions: a red dot where the two boxes meet
         self.hit_points = sc.add_point_cloud(
             "/collision_points", e2, e2.astype(np.uint8), point_size=0.3, point_shape="circle"
@@ -98,6 +102,21 @@ class Renderer:
         self._sent.clear()
         self._label_state.clear()
         self._agent_boxes, self._agent_ids = np.zeros((0, 5)), np.zeros(0, np.int64)
+
+    def show_measure(self, points_world: np.ndarray, text: str = "") -> None:
+        """Draw a measurement: its points (K, 2) world metres, K <= 2 (none: cleared), and
+        `text` beside the line's middle."""
+        pts = self.to_scene(np.asarray(points_world, np.float64).reshape(-1, 2))
+        seg = measure_segments(pts, MEASURE_Z)
+        rgb = line_rgb(np.array(look.ROLE_RGB["measure"], np.uint8))
+        with self.s.client.atomic():  # colours first: the points then take them
+            self.measure.colors = np.broadcast_to(rgb, (*seg.shape[:2], 3)).copy()
+            self.measure.points = seg
+            self.measure_label.visible = bool(text)
+            if text:
+                mid = pts.mean(0)
+                self.measure_label.text = text
+                self.measure_label.position = (float(mid[0]), float(mid[1]), MEASURE_Z)
 
     def to_scene(self, xy: np.ndarray) -> np.ndarray:
         return np.asarray(xy, np.float64) - self.origin

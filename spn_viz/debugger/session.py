@@ -13,6 +13,7 @@ from core.policy import (
     parse_policy,
 )
 from spn_viz.debugger.common import MODE_LABELS, REST_S, SPEEDS, _plain
+from spn_viz.debugger.geometry import ground_point
 from spn_viz.debugger.page import KEYS_JS, LINK_JS
 from spn_viz.debugger.panels.agents import AgentsPanel
 from spn_viz.debugger.panels.events import EventsPanel, ExportPanel
@@ -38,6 +39,8 @@ class Session:
         self.slid_at = 0.0  # when the frame slider's last change reached the server
         self._rested: tuple | None = None
         self._link_sent = ""  # the Link field's value as the server last set it
+        self._measure_cb = None  # the scene click callback while measuring
+        self.measure_points: list[np.ndarray] = []  # world xy of the points clicked
         self.render_started = 0.0
         self.alive = True
         self._want: int | None = None
@@ -335,9 +338,37 @@ class Session:
 
     def select_agent(self, agent: int) -> None:
         """An agent clicked in the scene: selected, highlighted and labelled."""
+        if self._measure_cb is not None:
+            return  # a click of a measurement, not a selection
         self.state.selected_agent = agent
         self.agents.whatif_md.content = f"selected agent {agent}"
         self.redraw()
+
+    def measure(self) -> None:
+        """Measure: the next two clicks in the scene are measured (a cross at each, the line
+        between, its length); pressed again, or once measured, it starts anew (a measurement
+        shown is cleared)."""
+        if self._measure_cb is not None:
+            self.client.scene.remove_click_callback(self._measure_cb)
+        self.measure_points = []
+        self.renderer.show_measure(np.zeros((0, 2)))
+        self._measure_cb = self.client.scene.on_click()(self._measure_click)
+        self.top.measure_md.content = "measuring: click two points in the scene"
+
+    def _measure_click(self, event) -> None:
+        p = ground_point(event.ray_origin, event.ray_direction)
+        if p is None or self._measure_cb is None:
+            return
+        self.measure_points.append(self.renderer.to_world(p[:2]))
+        pts = np.array(self.measure_points)
+        if len(pts) < 2:
+            self.renderer.show_measure(pts)
+            return
+        self.client.scene.remove_click_callback(self._measure_cb)
+        self._measure_cb = None
+        d = float(np.linalg.norm(pts[1] - pts[0]))
+        self.renderer.show_measure(pts, f"{d:.1f} m")
+        self.top.measure_md.content = f"distance **{d:.2f} m** (Measure again to measure anew)"
 
     def reset_whatif(self) -> None:
         self.agents.reset()

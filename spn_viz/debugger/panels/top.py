@@ -74,6 +74,8 @@ class TopPanel(Panel):
             self.speed_dd = g.add_dropdown("Speed", tuple(SPEEDS), initial_value="1x")
             self.follow_cb = g.add_checkbox("Follow the SDV", True)
             self.fit_btn = g.add_button("Frame the collision", icon=viser.Icon.FOCUS_2)
+            self.measure_btn = g.add_button("Measure", icon=viser.Icon.RULER_MEASURE)
+            self.measure_md = g.add_markdown("")
             self.keys_md = g.add_markdown("keys: space play/pause, ←/→ step, Home/End")
             # the frames that matter: each label maps to its kind once
             self._find = {text: kind for kind, text in MOMENTS.items()}
@@ -92,6 +94,7 @@ class TopPanel(Panel):
         self.policy_dd.on_update(lambda _: self._policy_fields())
         self.play_btns.on_click(lambda e: self._playback(e.target.value))
         self.fit_btn.on_click(lambda _: s.renderer.frame_collision())
+        self.measure_btn.on_click(lambda _: s.measure())
         self.find_dd.on_update(lambda _: self._show_moments())
         self.find_btns.on_click(lambda e: self._go(e.target.value == FIND_BUTTONS[1]))
         self.follow_cb.on_update(lambda _: s.redraw())
