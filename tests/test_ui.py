@@ -1106,11 +1106,18 @@ def test_measure_gives_the_distance_between_two_clicks(app, browser):
     sdv = run.sdv[i, :2]
     ok = np.flatnonzero(run.agents_valid[:, i])
     near = ok[np.argsort(np.linalg.norm(run.agents_xy[ok, i] - sdv, axis=1))]
-    a = next(j for j in near if 8.0 < np.linalg.norm(run.agents_xy[j, i] - sdv) < 40.0)
+
+    def on_canvas(xy):  # clear of the control panel and the notifications
+        sx, sy = _to_screen(s, page, s.renderer.to_scene(np.asarray(xy)[None]))
+        return 320 < sx[0] < 1150 and 60 < sy[0] < 940
+
+    a = next(j for j in near if 8.0 < np.linalg.norm(run.agents_xy[j, i] - sdv) < 40.0
+             and on_canvas(run.agents_xy[j, i]))  # fmt: skip
     agent = run.agents_xy[a, i]
     time.sleep(1.0)
     page.get_by_role("button", name="Measure").click()
-    wait_for(lambda: "measuring" in s.top.measure_md.content, 20, "measuring")
+    # the page has the click filter once it shows the text sent after it
+    page.get_by_text("measuring: click two points").wait_for(timeout=20000)
     for xy in (sdv, agent):
         sx, sy = _to_screen(s, page, s.renderer.to_scene(xy[None]))
         page.mouse.click(float(sx[0]), float(sy[0]))
