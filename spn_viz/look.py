@@ -484,3 +484,12 @@ def md_code(x) -> str:
     """`x` as an inline code span in viser's markdown (a span's content is never parsed as
     HTML; a backtick in `x`, which would close it, becomes a quote)."""
     return "`" + " ".join(str(x).replace("`", "'").split()) + "`"
+
+
+def follow_view(sdv: np.ndarray, plans_xy: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Top-down, heading up, the SDV in the lower third, zoomed to the plans' reach:
+    (centre world xy, heading, metres shown top to bottom)."""
+    reach = float(np.linalg.norm(plans_xy[:, -1] - sdv[:2], axis=-1).max())
+    visible = 1.15 * float(np.clip(reach, 20.0, 120.0)) / 0.75  # 3/4 of it ahead
+    d = np.array([np.cos(sdv[2]), np.sin(sdv[2])])
+    return sdv[:2] + d * visible / 4, float(sdv[2]), visible

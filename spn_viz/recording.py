@@ -372,17 +372,36 @@ def log_extra_run(rec, name: str, run: Run, origin: np.ndarray, colour) -> None:
     )
 
 
-def blueprint(extra: list[str]) -> rrb.Blueprint:
+VIEWER_FOV_Y = np.radians(55.0)
+"""The vertical field of view of rerun's 3D eye (its default)."""
+
+
+def sdv_up_eye(run: Run) -> tuple[list[float], list[float], list[float]]:
+    """The top-down eye in the SDV's frame (x ahead, y left): (position, look target, up),
+    straight down, heading up the screen, the SDV in the lower part, zoomed to the plans'
+    reach over the run (the debugger's follow view, `look.follow_view`)."""
+    reach = [
+        look.follow_view(np.r_[0.0, 0.0, 0.0], p.plans_xy - sdv[:2])[2]
+        for p, sdv in zip(run.predictions, run.sdv, strict=True)
+    ] or [60.0]
+    visible = float(np.median(reach))  # m, top to bottom of the view
+    ahead = visible / 4  # the centre ahead of the SDV: the SDV a quarter from the bottom
+    height = visible / (2 * np.tan(VIEWER_FOV_Y / 2))
+    return [ahead, 0.0, height], [ahead, 0.0, 0.0], [1.0, 0.0, 0.0]
+
+
+def blueprint(extra: list[str], run: Run | None = None) -> rrb.Blueprint:
+    """The recording's layout: the top-down view in the SDV's own frame (`/world/sdv`, a
+    transform per frame: the world turns and slides under the SDV, heading up), zoomed to
+    the plans' reach; beside it the probabilities, the speed and the events."""
+    position, target, up = (
+        sdv_up_eye(run) if run is not None else ([15.0, 0, 60.0], [15.0, 0, 0], [1.0, 0, 0])
+    )
     spatial = rrb.Spatial3DView(
-        name="top-down, following the SDV",
-        origin="/",
+        name="top-down, SDV up",
+        origin="/world/sdv",
         contents=["/world/**", "/runs/**"],
-        eye_controls=rrb.EyeControls3D(  # straight down from 90 m, map north up
-            position=[0.0, 0.0, 90.0],
-            look_target=[0.0, 0.0, 0.0],
-            eye_up=[0.0, 1.0, 0.0],
-            tracking_entity="/world/sdv",
-        ),
+        eye_controls=rrb.EyeControls3D(position=position, look_target=target, eye_up=up),
     )
     side = [
         rrb.TimeSeriesView(name="plan probability per expert", origin="/metrics/plan_prob"),
@@ -416,7 +435,7 @@ def record(
         rec = rr.RecordingStream(
             application_id, recording_id=f"{run.scene.id}-{run.mode}-{run.policy}"
         )
-        rec.save(str(tmp), default_blueprint=blueprint(list(extra_runs)))
+        rec.save(str(tmp), default_blueprint=blueprint(list(extra_runs), run))
         rec.send_recording_name(f"{run.scene.id} {run.mode} {run.policy}")
         props = {"scene": run.scene.id, "source": run.scene.source, "mode": run.mode,
                  "policy": run.policy, **(checkpoint or {})}  # fmt: skip

@@ -218,3 +218,23 @@ def test_recordings_name_their_checkpoint(tmp_path):
     props = _properties(rrd)
     assert props["checkpoint"] == "pretrained"
     assert props["sha256"] == hashlib.sha256(PRETRAINED.read_bytes()).hexdigest()
+
+
+def test_the_top_down_view_is_sdv_up_and_zoomed_to_the_plans_reach(short_run):
+    """The saved layout's top-down view is in the SDV's own frame (`/world/sdv`, a transform
+    per frame: heading up the screen), looking straight down at a point ahead, high enough
+    for the plans' usual reach to fit top to bottom, the SDV in the lower half."""
+    import numpy as np
+
+    from spn_viz.recording import VIEWER_FOV_Y, blueprint, sdv_up_eye
+
+    view = blueprint([], short_run).root_container.contents[0]
+    assert view.origin == "/world/sdv" and "SDV up" in view.name
+    position, target, up = sdv_up_eye(short_run)
+    assert up == [1.0, 0.0, 0.0]  # the SDV's heading (its frame's +x) up the screen
+    assert position[:2] == target[:2] and target[2] == 0.0 and position[2] > 0  # straight down
+    visible = 2 * position[2] * np.tan(VIEWER_FOV_Y / 2)  # metres top to bottom
+    reach = [np.linalg.norm(p.plans_xy[:, -1] - s[:2], axis=-1).max()
+             for p, s in zip(short_run.predictions, short_run.sdv, strict=True)]  # fmt: skip
+    assert visible >= np.median(reach)  # the plans' usual reach fits
+    assert 0 < target[0] < visible / 2  # the view's centre ahead: the SDV in the lower half

@@ -197,15 +197,6 @@ def _labels(
     return tuple(out)
 
 
-def follow_view(sdv: np.ndarray, plans_xy: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Top-down, heading up, the SDV in the lower third, zoomed to the plans' reach:
-    (centre world xy, heading, metres shown top to bottom)."""
-    reach = float(np.linalg.norm(plans_xy[:, -1] - sdv[:2], axis=-1).max())
-    visible = 1.15 * float(np.clip(reach, 20.0, 120.0)) / 0.75  # 3/4 of it ahead
-    d = np.array([np.cos(sdv[2]), np.sin(sdv[2])])
-    return sdv[:2] + d * visible / 4, float(sdv[2]), visible
-
-
 def frame_drawables(
     st: State,
     pred: FramePrediction,
@@ -342,5 +333,5 @@ def frame_drawables(
         collisions=hits,
         every_collision=pl.collisions,
         labels=_labels(pred, scene.dt, important, agent_boxes, ids),
-        follow=follow_view(sdv, pl.xy),
+        follow=look.follow_view(sdv, pl.xy),
     )
