@@ -249,40 +249,72 @@ def test_clear_of_a_path_agrees_with_shapely():
     assert not clear_of(path[None], path).any()  # the path's own points are on it
 
 
-def test_where_plans_run_together_only_the_chosen_plans_dots_show(runs):
-    """synth:0 at frame 80: the plans run along one line; another plan's dot within
-    OVERLAP_M of the chosen plan's path is not drawn, so the chosen plan's dots read; where
-    a plan parts from it, its dots show; with the chosen plan hidden, every dot shows."""
+def _thinned_by_hand(dots, order, path, within):
+    """The dots to draw, one at a time with shapely: a plan's dot is drawn when it is the
+    first plan's, or farther than `within` from the chosen path and from every dot of an
+    earlier plan already drawn."""
+    from shapely.geometry import LineString, Point
+
+    line = LineString(path) if path is not None else None
+    drawn, keep = [], set()
+    for i, k in enumerate(order):
+        mine = []
+        for j, dot in enumerate(dots[k]):
+            p = Point(dot)
+            ok = i == 0 or (
+                (line is None or line.distance(p) > within)
+                and all(p.distance(Point(q)) > within for q in drawn)
+            )
+            if ok:
+                keep.add((k, j))
+                mine.append(dot)
+        drawn += mine
+    return keep
+
+
+def test_where_plans_run_together_one_dot_shows_per_place(runs):
+    """synth:0 at frame 80: the plans run along one line and, past the chosen plan's end,
+    pile up. The chosen plan's dots all show; another plan's dot shows only clear of the
+    chosen path and of every dot already drawn of a more probable plan, so no two plans'
+    dots sit within OVERLAP_M and the plans that part from the rest still show; the same
+    by hand with shapely. With the chosen plan hidden, the most probable shown plan leads."""
     from spn_viz.debugger.geometry import OVERLAP_M
 
     run = runs["synth:0"]
     i = int(np.flatnonzero(run.frames == 80)[0])
     p = run.predictions[i]
     origin = origin_of(run)
-    d = frame_drawables(state_at(run, i), p, ViewOptions.everything(10), origin)
     pl = look.plans_look(run.scene, p, run.sdv[i, :2])
-    chosen = pl.xy[p.selected] - origin
-    mine = pl.dots[p.selected] - origin
-    drawn = d.dots[:, :2]
-    # the chosen plan's dots are all drawn, in its colour
-    for dot in mine:
-        hit = np.flatnonzero(np.linalg.norm(drawn - dot, axis=1) < 1e-4)
-        assert len(hit) and (d.dot_rgb[hit] == pl.rgb[p.selected]).all(axis=1).any()
-    # every other drawn dot stands clear of the chosen path
-    others = ~(d.dot_rgb == pl.rgb[p.selected]).all(axis=1)
-    assert clear_of(drawn[others][None], chosen, OVERLAP_M - 1e-6).all()
-    n_all = pl.dots.shape[0] * pl.dots.shape[1]
-    assert len(drawn) < n_all  # the plans run together here: some dots are left out
-    # a plan's dot that is clear of the chosen path is drawn
-    clear = clear_of(pl.dots - origin, chosen)
-    clear[p.selected] = True
-    assert len(drawn) == int(clear.sum())
-    # the chosen plan hidden: nothing to read against, every shown plan's dots drawn
+    dots = pl.dots - origin
+    by_prob = [int(k) for k in np.argsort(-p.plan_probs, kind="stable")]
+
+    def check(view, order, path):
+        d = frame_drawables(state_at(run, i), p, view, origin)
+        want = _thinned_by_hand(dots, order, path, OVERLAP_M)
+        drawn = d.dots[:, :2]
+        assert len(drawn) == len(want)
+        for k, j in want:  # each dot drawn is one the hand's rule keeps, in its plan's colour
+            at = np.flatnonzero(np.linalg.norm(drawn - dots[k, j], axis=1) < 1e-4)
+            assert len(at) and (d.dot_rgb[at] == pl.rgb[k]).all(axis=1).any()
+        plan_of = np.array([k for k, _ in sorted(want)])
+        pos = np.array([dots[k, j] for k, j in sorted(want)])
+        gap = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        assert (gap[plan_of[:, None] != plan_of[None]] > OVERLAP_M).all()
+        return want
+
+    chosen = [p.selected] + [k for k in by_prob if k != p.selected]
+    want = check(ViewOptions.everything(10), chosen, pl.xy[p.selected] - origin)
+    n_all = dots.shape[0] * dots.shape[1]
+    assert {j for k, j in want if k == p.selected} == set(range(dots.shape[1]))
+    assert len(want) < n_all - 8  # the plans run together here: most dots are one place
+    assert len({k for k, _ in want}) >= 2  # a plan that parts from the chosen one shows
+    # the chosen plan hidden: the most probable shown plan's dots all show
     shown = tuple(k != p.selected for k in range(10))
-    h = frame_drawables(
-        state_at(run, i), p, dataclasses.replace(ViewOptions.everything(10), shown=shown), origin
-    )
-    assert len(h.dots) == n_all - pl.dots.shape[1]
+    rest = [k for k in by_prob if k != p.selected]
+    hidden = dataclasses.replace(ViewOptions.everything(10), shown=shown)
+    want = check(hidden, rest, None)
+    assert {j for k, j in want if k == rest[0]} == set(range(dots.shape[1]))
+    assert not any(k == p.selected for k, _ in want)
 
 
 def test_a_click_ray_meets_the_ground_and_a_measurement_draws_its_points():

@@ -139,7 +139,7 @@ def test_the_inspector_outlines_the_checked_boxes_only_under_its_tab(runs, uri):
 
 
 @pytest.mark.parametrize("uri", SCENES)
-def test_the_chosen_plans_dots_read_where_the_plans_run_together(runs, uri):
+def test_the_chosen_plans_dots_read_and_one_dot_shows_per_place(runs, uri):
     run = runs[uri]
     origin = run.scene.sdv.xy[0, 0]
     for i in frames(run):
@@ -150,6 +150,10 @@ def test_the_chosen_plans_dots_read_where_the_plans_run_together(runs, uri):
         assert mine.sum() >= pl.dots.shape[1]  # all the chosen plan's dots
         path = pl.xy[p.selected] - origin
         assert clear_of(d.dots[~mine, :2][None], path, OVERLAP_M - 1e-6).all()
+        # one dot per place: two plans' dots (two colours) never sit within OVERLAP_M
+        gap = np.linalg.norm(d.dots[:, None, :2] - d.dots[None, :, :2], axis=-1)
+        other = (d.dot_rgb[:, None] != d.dot_rgb[None]).any(-1)
+        assert (gap[other] > OVERLAP_M - 1e-5).all()
 
 
 @pytest.mark.parametrize("uri", SCENES)

@@ -23,11 +23,11 @@ from spn_viz.debugger.geometry import (
     Colour,
     blend,
     circle,
-    clear_of,
     identity,
     outline,
     paint,
     segments,
+    thin_dots,
 )
 from spn_viz.debugger.state import State, ViewOptions
 
@@ -142,7 +142,6 @@ def plan_layers(
             "sel_col": paint(line_colour(pl.rgb), t1),
             "dots": np.concatenate([pl.dots - origin, np.full((*pl.dots.shape[:2], 1), DOT_Z)], -1),
             "dot_col": np.repeat(pl.rgb[:, None], d, 1),
-            "dot_clear": clear_of(pl.dots, pl.xy[pl.selected]) if pl.selected >= 0 else None,
         }
         hit = (pred, pl, plan_boxes(scene, pred), checked_boxes(scene, pred), drawn)
         if memo is not None:
@@ -255,12 +254,11 @@ def frame_drawables(
     under = Lines(
         selected.points, paint(line_colour(np.array(look.ROLE_RGB["selected_plan"])), len(sel_idx))
     )
-    # dots: the chosen plan's all, another's only where it parts from the chosen (shown) path
-    dot_keep = np.ones(drawn["dots"].shape[:2], bool)
-    if sel >= 0 and shown[sel]:
-        dot_keep = drawn["dot_clear"].copy()
-        dot_keep[sel] = True
-    dot_keep = dot_keep[vis]
+    # dots: the chosen plan's all; another's only where no plan before it (the chosen, then
+    # by probability) has a dot and clear of the chosen path: where plans run together, one
+    order = sorted(vis.tolist(), key=lambda k: (k != sel, -float(pred.plan_probs[k])))
+    path = pl.xy[sel] if sel >= 0 and shown[sel] else None
+    dot_keep = thin_dots(pl.dots, order, path)[vis]
     hits = tuple(c for c in pl.collisions if shown[c.plan])
     # first collisions marked where the boxes meet, above the boxes: a ring and a dot
     contact = np.array([c.contact for c in hits]).reshape(-1, 2) - origin

@@ -81,8 +81,28 @@ def paint(rgb: np.ndarray, per: int) -> np.ndarray:
 
 
 OVERLAP_M = 1.0
-"""A plan's dot this close to the chosen plan's path (m) is not drawn while the chosen plan
-is: where the plans run together their dots would bury the chosen one's in confetti."""
+"""Two plans' dots this close (m) are one place: only the first plan's is drawn, so where
+the plans run together their dots do not bury each other (and the chosen plan's) in
+confetti; a plan's dot this close to the chosen plan's path is not drawn either."""
+
+
+def thin_dots(dots: np.ndarray, order, path: np.ndarray | None, within: float = OVERLAP_M):
+    """(N, D) which dots (N plans, D dots, 2) to draw, taking the plans in `order` (indices,
+    first the most important): all of the first plan's; of each next plan's, those farther
+    than `within` from every dot already drawn of another plan and, given a `path` (P, 2, the
+    chosen plan's), from that path. A plan not in `order` draws none."""
+    keep = np.zeros(dots.shape[:2], bool)
+    clear = clear_of(dots, path, within) if path is not None else np.ones_like(keep)
+    drawn = np.empty((0, 2))
+    for i, k in enumerate(order):
+        mine = dots[k]
+        ok = np.ones(len(mine), bool) if i == 0 else clear[k].copy()
+        if len(drawn):
+            near = np.linalg.norm(mine[:, None] - drawn[None], axis=-1).min(1) <= within
+            ok &= ~near
+        keep[k] = ok
+        drawn = np.concatenate([drawn, mine[ok]])
+    return keep
 
 
 def clear_of(dots: np.ndarray, path: np.ndarray, within: float = OVERLAP_M) -> np.ndarray:
