@@ -322,6 +322,16 @@ class PredictionsLook:
     alpha: np.ndarray
 
 
+def prediction_mask(pred: FramePrediction, which: str = "all", floor: float = 0.0) -> np.ndarray:
+    """(A, M) which agent modes pass the filter: `which` "all" modes or the "most probable"
+    per agent; modes below `floor` dropped."""
+    probs = pred.agent_probs
+    keep = probs >= floor
+    if which == "most probable" and probs.size:
+        keep &= probs == probs.max(1, keepdims=True)
+    return keep
+
+
 def predictions_look(
     pred: FramePrediction, which: str = "all", floor: float = 0.0
 ) -> PredictionsLook:
@@ -330,10 +340,7 @@ def predictions_look(
     if probs.size == 0:
         z = np.zeros(0)
         return PredictionsLook(np.zeros((0, 0, 2)), z, z.astype(np.int64), z.astype(np.int64), z)
-    keep = probs >= floor
-    if which == "most probable":
-        keep &= probs == probs.max(1, keepdims=True)
-    ai, mi = np.nonzero(keep)
+    ai, mi = np.nonzero(prediction_mask(pred, which, floor))
     prob = probs[ai, mi]
     return PredictionsLook(
         xy=pred.agent_xy[ai, mi],

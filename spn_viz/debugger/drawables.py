@@ -142,7 +142,9 @@ def plan_layers(
             "sel_col": paint(line_colour(pl.rgb), t1),
             "dots": np.concatenate([pl.dots - origin, np.full((*pl.dots.shape[:2], 1), DOT_Z)], -1),
             "dot_col": np.repeat(pl.rgb[:, None], d, 1),
+            "by_shown": {},  # what the shown plans draw, by the shown set (`_shown_plans`)
         }
+        _shown_plans(pl, pred, np.ones(pred.num_plans, bool), drawn, origin, line_colour)
         hit = (pred, pl, plan_boxes(scene, pred), checked_boxes(scene, pred), drawn)
         if memo is not None:
             memo.put(key, hit)
@@ -156,24 +158,33 @@ def prediction_layer(
     line_colour: Colour = identity,
     memo: BoundedCache | None = None,
 ) -> Lines:
-    """The agent predictions that pass the view's filter (violet, opacity by probability)."""
-    if not view.predictions:
+    """The agent predictions that pass the view's filter (violet, opacity by probability):
+    every mode's segments are made once per prediction (in `memo`), a filter selects."""
+    if not view.predictions or pred.agent_probs.size == 0:
         return Lines.empty()
-    key = ("pred", id(pred), view.modes, view.floor, *origin.tolist(), id(line_colour))
+    seg, col, t1 = prediction_segments(pred, origin, line_colour, memo)
+    keep = np.repeat(look.prediction_mask(pred, view.modes, view.floor).reshape(-1), t1)
+    return Lines(seg[keep], col[keep])
+
+
+def prediction_segments(
+    pred: FramePrediction,
+    origin: np.ndarray,
+    line_colour: Colour = identity,
+    memo: BoundedCache | None = None,
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """(segments, colours, segments per mode) of every agent mode, agent by agent, mode by
+    mode: made once per prediction and origin (in `memo`)."""
+    key = ("pred", id(pred), *np.asarray(origin, np.float64).tolist(), id(line_colour))
     hit = memo.get(key) if memo is not None else None
     if hit is None or hit[0] is not pred:
-        pr = look.predictions_look(pred, view.modes, view.floor)
-        if len(pr.prob):
-            rgb = blend(np.tile(look.ROLE_RGB["prediction"], (len(pr.prob), 1)), pr.alpha)
-            lines = Lines(
-                segments(pr.xy - origin, PRED_Z), paint(line_colour(rgb), pr.xy.shape[1] - 1)
-            )
-        else:
-            lines = Lines.empty()
-        hit = (pred, lines)
+        pr = look.predictions_look(pred, "all", -np.inf)  # every mode, agent by agent
+        rgb = blend(np.tile(look.ROLE_RGB["prediction"], (len(pr.prob), 1)), pr.alpha)
+        t1 = pr.xy.shape[1] - 1
+        hit = (pred, segments(pr.xy - origin, PRED_Z), paint(line_colour(rgb), t1), t1)
         if memo is not None:
             memo.put(key, hit)
-    return hit[1]
+    return hit[1:]
 
 
 def _labels(
@@ -194,6 +205,73 @@ def _labels(
         if j.size:
             out.append(Label(f"{aid} {why}", boxes[int(j[0]), :2].copy(), int(aid)))
     return tuple(out)
+
+
+@dataclass(frozen=True)
+class ShownPlans:
+    """What the shown plans of one prediction draw: their lines, the chosen one's (and its
+    underlay), the dots (one per place), their first collisions marked (a ring and a dot
+    where the boxes meet)."""
+
+    plans: Lines
+    selected_under: Lines
+    selected: Lines
+    dots: np.ndarray
+    dot_rgb: np.ndarray
+    collisions: tuple[look.Collision, ...]
+    hits: np.ndarray
+    hit_rgb: np.ndarray
+    rings: Lines
+
+
+def _shown_plans(
+    pl: look.PlansLook,
+    pred: FramePrediction,
+    shown: np.ndarray,
+    drawn: dict,
+    origin: np.ndarray,
+    line_colour: Colour,
+) -> ShownPlans:
+    """`ShownPlans` of the (N,) shown plans, kept in the prediction's `drawn` by the shown
+    set: with every plan shown it is computed ahead (`plan_layers`), a scrub looks it up.
+    A hidden expert draws nothing, chosen or not (no line, underlay, dots, marker)."""
+    memo, key = drawn["by_shown"], shown.tobytes()
+    hit = memo.get(key)
+    if hit is not None:
+        return hit
+    vis = np.flatnonzero(shown)
+    t1 = pl.xy.shape[1] - 1
+    seg_idx = (vis[:, None] * t1 + np.arange(t1)[None]).reshape(-1)
+    sel = pl.selected
+    sel_idx = sel * t1 + np.arange(t1 if sel >= 0 and shown[sel] else 0)
+    selected = Lines(drawn["sel_seg"][sel_idx], drawn["sel_col"][sel_idx])
+    under = Lines(
+        selected.points, paint(line_colour(np.array(look.ROLE_RGB["selected_plan"])), len(sel_idx))
+    )
+    # dots: the chosen plan's all; another's only where no plan before it (the chosen, then
+    # by probability) has a dot and clear of the chosen path: where plans run together, one
+    order = sorted(vis.tolist(), key=lambda k: (k != sel, -float(pred.plan_probs[k])))
+    path = pl.xy[sel] if sel >= 0 and shown[sel] else None
+    keep = thin_dots(pl.dots, order, path)[vis]
+    hits = tuple(c for c in pl.collisions if shown[c.plan])
+    # first collisions marked where the boxes meet, above the boxes: a ring and a dot
+    contact = np.array([c.contact for c in hits]).reshape(-1, 2) - origin
+    rings = circle(contact, 0.6, MARK_Z)
+    out = ShownPlans(
+        plans=Lines(drawn["plan_seg"][seg_idx], drawn["plan_col"][seg_idx]),
+        selected_under=under,
+        selected=selected,
+        dots=drawn["dots"][vis][keep].reshape(-1, 3).astype(np.float32),
+        dot_rgb=drawn["dot_col"][vis][keep].reshape(-1, 3).astype(np.uint8),
+        collisions=hits,
+        hits=np.c_[contact, np.full(len(hits), MARK_Z)].astype(np.float32),
+        hit_rgb=np.tile(np.array(look.ROLE_RGB["collision"], np.uint8), (len(hits), 1)),
+        rings=Lines(rings, paint(line_colour(np.array(look.ROLE_RGB["collision"])), len(rings))),
+    )
+    if len(memo) > 8:  # a few shown sets a prediction (the presets, a box ticked)
+        memo.clear()
+    memo[key] = out
+    return out
 
 
 def frame_drawables(
@@ -245,25 +323,8 @@ def frame_drawables(
     )
     n = pred.num_plans
     shown = np.array([view.shown[k] if k < len(view.shown) else True for k in range(n)])
-    vis = np.flatnonzero(shown)
-    t1 = pl.xy.shape[1] - 1
-    seg_idx = (vis[:, None] * t1 + np.arange(t1)[None]).reshape(-1)
-    sel = pl.selected
-    sel_idx = sel * t1 + np.arange(t1 if sel >= 0 and shown[sel] else 0)
-    selected = Lines(drawn["sel_seg"][sel_idx], drawn["sel_col"][sel_idx])
-    under = Lines(
-        selected.points, paint(line_colour(np.array(look.ROLE_RGB["selected_plan"])), len(sel_idx))
-    )
-    # dots: the chosen plan's all; another's only where no plan before it (the chosen, then
-    # by probability) has a dot and clear of the chosen path: where plans run together, one
-    order = sorted(vis.tolist(), key=lambda k: (k != sel, -float(pred.plan_probs[k])))
-    path = pl.xy[sel] if sel >= 0 and shown[sel] else None
-    dot_keep = thin_dots(pl.dots, order, path)[vis]
-    hits = tuple(c for c in pl.collisions if shown[c.plan])
-    # first collisions marked where the boxes meet, above the boxes: a ring and a dot
-    contact = np.array([c.contact for c in hits]).reshape(-1, 2) - origin
-    rings = circle(contact, 0.6, MARK_Z)
-    ring_lines = Lines(rings, paint(line_colour(np.array(look.ROLE_RGB["collision"])), len(rings)))
+    sp = _shown_plans(pl, pred, shown, drawn, origin, line_colour)
+    hits = sp.collisions
     # inspector (its tab open): the SDV on plan k at step s, and the colliding agent's box
     # as checked
     k, s_ = min(view.inspect_plan, n - 1), view.inspect_step
@@ -317,16 +378,16 @@ def frame_drawables(
         box_opacity=np.concatenate(alphas).astype(np.float32),
         agent_boxes=agent_boxes,
         agent_ids=ids,
-        plans=Lines(drawn["plan_seg"][seg_idx], drawn["plan_col"][seg_idx]),
-        selected_under=under,
-        selected=selected,
+        plans=sp.plans,
+        selected_under=sp.selected_under,
+        selected=sp.selected,
         predictions=prediction_layer(pred, view, origin, line_colour, memo),
         lights=bar_lines,
-        overlays=Lines.join(ring_lines, out_lines, cue_lines, ghost),
-        dots=drawn["dots"][vis][dot_keep].reshape(-1, 3).astype(np.float32),
-        dot_rgb=drawn["dot_col"][vis][dot_keep].reshape(-1, 3).astype(np.uint8),
-        hits=np.c_[contact, np.full(len(hits), MARK_Z)].astype(np.float32),
-        hit_rgb=np.tile(np.array(look.ROLE_RGB["collision"], np.uint8), (len(hits), 1)),
+        overlays=Lines.join(sp.rings, out_lines, cue_lines, ghost),
+        dots=sp.dots,
+        dot_rgb=sp.dot_rgb,
+        hits=sp.hits,
+        hit_rgb=sp.hit_rgb,
         outlined=tuple(outlined),
         collisions=hits,
         every_collision=pl.collisions,

@@ -11,7 +11,12 @@ from core.scene import Scene
 from core.sim import Run
 from spn_viz import look
 from spn_viz.debugger.common import MAX_LABELS, OFF, SDV
-from spn_viz.debugger.drawables import LABEL_Z, frame_drawables, plan_layers
+from spn_viz.debugger.drawables import (
+    LABEL_Z,
+    frame_drawables,
+    plan_layers,
+    prediction_segments,
+)
 from spn_viz.debugger.geometry import measure_segments, polyline_segments
 from spn_viz.debugger.state import State, ViewOptions
 from spn_viz.display import line_rgb
@@ -71,10 +76,20 @@ class Renderer:
         self.measure_label = sc.add_label("/measure_label", "", visible=False)
         # first collisions: a red dot where the two boxes meet
         self.hit_points = sc.add_point_cloud(
-            "/collision_points", e2, e2.astype(np.uint8), point_size=0.3, point_shape="circle"
+            "/collision_points",
+            e2,
+            e2.astype(np.uint8),
+            point_size=0.3,
+            point_shape="circle",
+            precision="float32",
         )
         self.dots = sc.add_point_cloud(
-            "/plan_dots", e2, e2.astype(np.uint8), point_size=0.45, point_shape="circle"
+            "/plan_dots",
+            e2,
+            e2.astype(np.uint8),
+            point_size=0.45,
+            point_shape="circle",
+            precision="float32",
         )
         v, f = unit_box()
         self.boxes = sc.add_batched_meshes_simple(
@@ -91,7 +106,7 @@ class Renderer:
             for i in range(MAX_LABELS)
         ]
         self.gizmo = None
-        self._sent: dict[tuple, np.ndarray] = {}
+        self._sent: dict[int, dict[str, np.ndarray]] = {}
         self._label_state: dict[int, tuple] = {}
         self._lights = (np.zeros((0, 2, 2)), np.zeros(0, np.int64))
         self._agent_boxes = np.zeros((0, 5))
@@ -154,43 +169,60 @@ class Renderer:
             (self.overlays, d.overlays),
         )
         with self.s.client.atomic():
-            put = self._put  # colours before points: each node takes both at once
-            put(self.boxes, "batched_positions", d.box_positions, np.float32)
-            put(self.boxes, "batched_scales", d.box_scales, np.float32)
-            put(self.boxes, "batched_wxyzs", d.box_wxyzs, np.float32)
-            put(self.boxes, "batched_colors", d.box_rgb, np.uint8)
-            put(self.boxes, "batched_opacities", d.box_opacity, np.float32)
+            send, f32, u8 = self._send, np.float32, np.uint8
+            send(
+                self.boxes,
+                batched_positions=(d.box_positions, f32), batched_scales=(d.box_scales, f32),
+                batched_wxyzs=(d.box_wxyzs, f32), batched_colors=(d.box_rgb, u8),
+                batched_opacities=(d.box_opacity, f32),
+            )  # fmt: skip
             for node, layer in layers:
-                put(node, "colors", layer.colors, np.uint8)
-            put(self.dots, "colors", d.dot_rgb, np.uint8)
-            put(self.hit_points, "colors", d.hit_rgb, np.uint8)
-            for node, layer in layers:
-                put(node, "points", layer.points, np.float32)
-            put(self.dots, "points", d.dots, np.float32)
-            put(self.hit_points, "points", d.hits, np.float32)
+                send(node, colors=(layer.colors, u8), points=(layer.points, f32))
+            send(self.dots, colors=(d.dot_rgb, u8), points=(d.dots, f32))
+            send(self.hit_points, colors=(d.hit_rgb, u8), points=(d.hits, f32))
             self._labels(d.labels)
             if follow:
                 self._camera(*d.follow)
         return d
 
-    def prepare(self, run: Run, gen: int) -> None:
-        """Compute every frame's plan drawables ahead (0.5 ms a frame), as the run itself
-        holds every frame's prediction: scrubbing then only assembles and sends."""
-        for i, pred in enumerate(run.predictions):
-            if gen != self.s.state.generation or not self.s.alive:
-                return
-            plan_layers(run.scene, pred, run.sdv[i], self.origin, line_rgb, self.s.shared.drawables)
+    def prepare(self, run: Run, i: int) -> look.PlansLook:
+        """Compute frame `i`'s plan and prediction drawables ahead (0.5 ms a frame; `Session.prepare` does
+        a run's, as the run holds every frame's prediction): scrubbing then only assembles
+        and sends. Returns the plans as drawn."""
+        pred, memo = run.predictions[i], self.s.shared.drawables
+        prediction_segments(pred, self.origin, line_rgb, memo)
+        return plan_layers(run.scene, pred, run.sdv[i], self.origin, line_rgb, memo)[0]
 
-    def _put(self, handle, attr: str, value: np.ndarray, dtype) -> None:
-        """Set a node property only when it changed since the last frame (unchanged layers,
-        such as the lights between phases, cost nothing)."""
-        value = np.ascontiguousarray(value, dtype)
-        key = (id(handle), attr)
-        last = self._sent.get(key)
-        if last is not None and last.shape == value.shape and np.array_equal(last, value):
+    def _send(self, handle, **props: tuple[np.ndarray, type]) -> None:
+        """Set a node's properties (name=(value, dtype)) when any changed since the last
+        frame (unchanged layers, such as the lights between phases, cost nothing), all in
+        one update message: the client then never sees a node's colours and points of two
+        frames, and a newer frame's update replaces one still queued for the node.
+
+        (Setting the handle's properties one by one sends a message each and spends ~25 us
+        each in viser's casts and copies; the message is what those setters send.)"""
+        vals = {k: np.ascontiguousarray(v, dt) for k, (v, dt) in props.items()}
+        last = self._sent.get(id(handle))
+        if last is not None and all(
+            last[k].shape == v.shape and np.array_equal(last[k], v) for k, v in vals.items()
+        ):
             return
-        self._sent[key] = value
-        setattr(handle, attr, value)
+        self._sent[id(handle)] = vals
+        impl = getattr(handle, "_impl", None)
+        if impl is None or not hasattr(impl, "props") or not hasattr(impl, "api"):
+            for k, v in vals.items():  # pragma: no cover - another viser: the setters
+                setattr(handle, k, v)
+            return
+        if impl.removed:
+            return
+        from viser import _messages as m
+
+        for k, v in vals.items():
+            cur = getattr(impl.props, k)
+            if v.dtype != cur.dtype:  # the dtype the node was made with (its wire format)
+                vals[k] = v = v.astype(cur.dtype)
+            setattr(impl.props, k, v)
+        impl.api._queue_scene_message(m.SceneNodeUpdateMessage(impl.name, dict(vals)))
 
     def _labels(self, labels) -> None:
         """The frame's labels on the pool of label nodes (only changes are sent)."""

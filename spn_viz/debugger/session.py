@@ -12,6 +12,7 @@ import viser
 from core.policy import (
     parse_policy,
 )
+from core.sim import Run
 from spn_viz.debugger.common import MODE_LABELS, REST_S, SPEEDS, _plain
 from spn_viz.debugger.geometry import ground_point
 from spn_viz.debugger.page import KEYS_JS, LINK_JS
@@ -161,7 +162,17 @@ class Session:
             p.on_run(run, time.perf_counter() - t0)
         self.agents.update_compare()
         self.redraw()
-        self.spawn(self.renderer.prepare, run, gen)
+        self.spawn(self.prepare, run, gen)
+
+    def prepare(self, run: Run, gen: int) -> None:
+        """Every frame's plan drawables and plan texts ahead, in the background (the run
+        holds every frame's prediction): scrubbing then only assembles and sends. Stops when
+        another run is loaded or the tab closes."""
+        for i, pred in enumerate(run.predictions):
+            if gen != self.state.generation or not self.alive:
+                return
+            pl = self.renderer.prepare(run, i)
+            self.plans.texts(run.scene, pred, {c.plan: c for c in pl.collisions})
 
     def open_at(self, label: str, mode: str, policy: str, frame: int, agent: int = -1) -> None:
         """Load scene `label`'s run under `mode` and `policy` and show scene frame `frame`

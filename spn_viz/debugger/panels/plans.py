@@ -12,6 +12,7 @@ from core.policy import (
     parse_policy,
 )
 from core.prediction import FramePrediction
+from core.scene import Scene
 from spn_viz import look
 from spn_viz.debugger.common import PLOTLY_CONFIG
 from spn_viz.debugger.panels.base import Panel
@@ -82,39 +83,21 @@ class PlansPanel(Panel):
     def on_frame(self, st: State, pred: FramePrediction, hits: dict | None = None) -> None:
         """The why text and the plans table; `hits` ({plan: look.Collision}) names each
         plan's first collision (what, when, where on the SDV)."""
-        hits = hits or {}
         scene = st.whatif_scene if st.whatif is not None else st.run.scene
-        why = self.why(st, pred, hits)
+        why, html = self.texts(scene, pred, hits or {})
         if why != self.why_md.content:
             self.why_md.content = why
-        n, t = pred.plans_xy.shape[:2]
-        rgb = look.expert_rgb(n)
-        steps = pred.first_collision_step
-        rows = []
-        for k in np.argsort(-pred.plan_probs):
-            hit = steps[k] < t
-            tb = (
-                look.collision_text(scene, hits[k], st.scene.dt)
-                if k in hits
-                else (f"step {int(steps[k]) + 1}" if hit else "—")
-            )
-            sel = k == pred.selected
-            style = "font-weight:700;background:#333" if sel else ""
-            rows.append(
-                f"<tr style='{style}'><td><span style='color:{look.hex_rgb(rgb[k])};"
-                f"font-size:16px'>■</span> {k}</td><td>{pred.plan_probs[k]:.3f}</td>"
-                f"<td>{pred.costs[k]:+.3f}</td><td style='color:{'#ff5050' if hit else '#aaa'}'>"
-                f"{tb}</td><td>{'◀ chosen' if sel else ''}</td></tr>"
-            )
-        html = (
-            "<table style='width:100%;font-size:12px;border-collapse:collapse'>"
-            "<tr style='color:#aaa'><th align=left>expert</th><th align=left>p</th>"
-            "<th align=left>cost</th><th align=left>first collision</th><th></th></tr>"
-            + "".join(rows)
-            + "</table>"
-        )
         if html != self._html:  # the table is resent only when it changes
             self.table.content = self._html = html
+
+    def texts(self, scene: Scene, pred: FramePrediction, hits: dict) -> tuple[str, str]:
+        """(why, table) of one prediction, computed once per prediction (`prepare` does a
+        run's ahead; the tabs showing it share them)."""
+        memo, key = self.s.shared.drawables, ("plans_text", id(pred))
+        hit = memo.get(key)
+        if hit is None or hit[0] is not pred:
+            hit = memo.put(key, (pred, why_text(scene, pred, hits), plans_table(scene, pred, hits)))
+        return hit[1], hit[2]
 
     def on_rest(self, st: State, pred: FramePrediction) -> None:
         import plotly.graph_objects as go
@@ -152,41 +135,71 @@ class PlansPanel(Panel):
         else:
             self.cost_plot.figure = fig
 
-    def why(self, st: State, pred: FramePrediction, hits: dict | None = None) -> str:
-        """One paragraph: the chosen plan, its probability rank and collision (what, when,
-        where on the SDV), its winning margin in cost, and what MinCostCC's α would have to
-        be for another choice."""
-        hits = hits or {}
-        scene = st.whatif_scene if st.whatif is not None else st.run.scene
-        policy = parse_policy(pred.policy or "mincost")
-        k, t = pred.selected, pred.plans_xy.shape[1]
-        rank = int((pred.plan_probs > pred.plan_probs[k]).sum()) + 1
-        step = int(pred.first_collision_step[k])
-        if k in hits:
-            hit = f"first collision with {look.collision_text(scene, hits[k], st.scene.dt)}"
-        elif step < t:
-            hit = f"first collision at {(step + 1) * st.scene.dt:.1f} s"
-        else:
-            hit = "no predicted collision"
-        text = (
-            f"**chosen: plan {k}** (`{policy}`): p={pred.plan_probs[k]:.3f}, rank {rank} of "
-            f"{pred.num_plans} by probability; {hit}"
+
+def why_text(scene: Scene, pred: FramePrediction, hits: dict) -> str:
+    """One paragraph: the chosen plan, its probability rank and collision (what, when,
+    where on the SDV), its winning margin in cost, and what MinCostCC's α would have to
+    be for another choice."""
+    policy = parse_policy(pred.policy or "mincost")
+    k, t = pred.selected, pred.plans_xy.shape[1]
+    rank = int((pred.plan_probs > pred.plan_probs[k]).sum()) + 1
+    step = int(pred.first_collision_step[k])
+    if k in hits:
+        hit = f"first collision with {look.collision_text(scene, hits[k], scene.dt)}"
+    elif step < t:
+        hit = f"first collision at {(step + 1) * scene.dt:.1f} s"
+    else:
+        hit = "no predicted collision"
+    text = (
+        f"**chosen: plan {k}** (`{policy}`): p={pred.plan_probs[k]:.3f}, rank {rank} of "
+        f"{pred.num_plans} by probability; {hit}"
+    )
+    if pred.costs is not None and pred.num_plans > 1:
+        order = np.argsort(pred.costs, kind="stable")
+        other = int(order[1] if order[0] == k else order[0])
+        text += (
+            f"; it wins by {pred.costs[other] - pred.costs[k]:.3f} in cost over plan "
+            f"**{other}**, the next cheapest"
         )
-        if pred.costs is not None and pred.num_plans > 1:
-            order = np.argsort(pred.costs, kind="stable")
-            other = int(order[1] if order[0] == k else order[0])
-            text += (
-                f"; it wins by {pred.costs[other] - pred.costs[k]:.3f} in cost over plan "
-                f"**{other}**, the next cheapest"
-            )
-        if isinstance(policy, MinCostCC):
-            lo, hi, below, above = look.alpha_window(pred, policy.alpha)
-            hi_s = "∞" if not np.isfinite(hi) else f"{hi:.3f}"
-            text += f". MinCostCC keeps it for α in [{lo:.3f}, {hi_s}]"
-            if below >= 0:
-                text += f"; below, plan **{below}**"
-            if above >= 0:
-                text += f"; above, plan **{above}**"
-        elif isinstance(policy, MinCost):
-            text += ": MinCost takes the most probable plan"
-        return text
+    if isinstance(policy, MinCostCC):
+        lo, hi, below, above = look.alpha_window(pred, policy.alpha)
+        hi_s = "∞" if not np.isfinite(hi) else f"{hi:.3f}"
+        text += f". MinCostCC keeps it for α in [{lo:.3f}, {hi_s}]"
+        if below >= 0:
+            text += f"; below, plan **{below}**"
+        if above >= 0:
+            text += f"; above, plan **{above}**"
+    elif isinstance(policy, MinCost):
+        text += ": MinCost takes the most probable plan"
+    return text
+
+
+def plans_table(scene: Scene, pred: FramePrediction, hits: dict) -> str:
+    """The plans table (HTML): per expert, most probable first, its swatch, p, cost and
+    first collision (named from `hits`, {plan: look.Collision}), the chosen one marked."""
+    n, t = pred.plans_xy.shape[:2]
+    rgb = look.expert_rgb(n)
+    steps = pred.first_collision_step
+    rows = []
+    for k in np.argsort(-pred.plan_probs):
+        hit = steps[k] < t
+        tb = (
+            look.collision_text(scene, hits[k], scene.dt)
+            if k in hits
+            else (f"step {int(steps[k]) + 1}" if hit else "—")
+        )
+        sel = k == pred.selected
+        style = "font-weight:700;background:#333" if sel else ""
+        rows.append(
+            f"<tr style='{style}'><td><span style='color:{look.hex_rgb(rgb[k])};"
+            f"font-size:16px'>■</span> {k}</td><td>{pred.plan_probs[k]:.3f}</td>"
+            f"<td>{pred.costs[k]:+.3f}</td><td style='color:{'#ff5050' if hit else '#aaa'}'>"
+            f"{tb}</td><td>{'◀ chosen' if sel else ''}</td></tr>"
+        )
+    return (
+        "<table style='width:100%;font-size:12px;border-collapse:collapse'>"
+        "<tr style='color:#aaa'><th align=left>expert</th><th align=left>p</th>"
+        "<th align=left>cost</th><th align=left>first collision</th><th></th></tr>"
+        + "".join(rows)
+        + "</table>"
+    )
