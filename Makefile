@@ -25,7 +25,7 @@ setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip >/dev/null
-	$(BIN)/pip install -e ".[dev,ray]" $(PIP_EXTRA)
+	$(BIN)/pip install -e ".[dev,ray,onnx]" $(PIP_EXTRA)
 	-$(BIN)/rerun analytics disable >/dev/null 2>&1
 	touch $@
 

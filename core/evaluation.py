@@ -97,24 +97,83 @@ def _try_job(job: Job) -> tuple[Job, RunMetrics | str]:
         return job, " ".join(str(e).split())
 
 
-def _map(fn, jobs: Sequence[Job], checkpoint, processes: int, progress) -> list:
-    """`fn` over `jobs` in this process or a pool of `processes`, each process loading the
-    checkpoint once; results as they finish."""
+def run_scene_jobs(jobs: Sequence[Job]) -> list[tuple[Job, RunMetrics]]:
+    """The jobs of one scene and mode: the log replayed, the policies simulated together in
+    lockstep (`core.sim.simulate_policies`: one network forward per frame while the
+    policies agree; each run exactly what it would be alone)."""
+    from dataclasses import replace
+
+    from core.sim import simulate_policies
+    from core.sources import load_scene
+
+    scene = load_scene(jobs[0].uri)
+    sims = [j for j in jobs if j.policy != LOG]
+    runs = (
+        simulate_policies(scene, [_planner(j.policy) for j in sims], jobs[0].mode) if sims else []
+    )
+    by_job = dict(zip(sims, runs))
     out = []
+    for j in jobs:
+        run = log_run(scene) if j.policy == LOG else by_job[j]
+        out.append((j, replace(evaluate_run(run), scene=scene.id, family=family_of(scene))))
+    return out
+
+
+def _try_scene(jobs: tuple[Job, ...]) -> list[tuple[Job, RunMetrics | str]]:
+    """`run_scene_jobs`, with a scene that cannot be read or run reported, for each of its
+    jobs, as its one-line reason."""
+    from core.errors import SpnVizError
+
+    try:
+        return run_scene_jobs(jobs)
+    except (SpnVizError, OSError, ValueError) as e:
+        return [(j, " ".join(str(e).split())) for j in jobs]
+
+
+def by_scene(jobs: Sequence[Job]) -> list[tuple[Job, ...]]:
+    """The jobs grouped by (scene, mode), in the order they first appear."""
+    groups: dict[tuple[str, str], list[Job]] = {}
+    for j in jobs:
+        groups.setdefault((j.uri, j.mode), []).append(j)
+    return [tuple(g) for g in groups.values()]
+
+
+def _map(fn, jobs: Sequence, checkpoint, processes: int, progress, ticks=lambda res: 1) -> list:
+    """`fn` over `jobs` in this process or a pool of `processes`, each process loading the
+    checkpoint once; results as they finish, `progress` called `ticks(result)` times each."""
+    out = []
+
+    def done(res):
+        out.append(res)
+        for _ in range(ticks(res) if progress else 0):
+            progress()
+
     if processes <= 1:
         _init(checkpoint)
         for j in jobs:
-            out.append(fn(j))
-            if progress:
-                progress()
+            done(fn(j))
         return out
+    prepare_backend(checkpoint)  # an export needed is made once, here, not in every worker
     ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
     with ctx.Pool(processes, initializer=_init, initargs=(checkpoint,)) as pool:
         for res in pool.imap_unordered(fn, jobs, chunksize=1):
-            out.append(res)
-            if progress:
-                progress()
+            done(res)
     return out
+
+
+def prepare_backend(checkpoint: str | None) -> None:
+    """Make the checkpoint's inference backend once in this process (an ONNX export, when
+    it is not in the cache yet, is made and checked here), so that the workers find it."""
+    from core.backend import default_backend, onnx_available
+
+    if default_backend() == "torch" or not onnx_available():
+        return
+    from core.planner import Planner
+
+    if checkpoint:
+        Planner.from_checkpoint(checkpoint, "mincost")
+    else:
+        Planner.from_pretrained("mincost")
 
 
 def run_jobs(
@@ -126,7 +185,9 @@ def run_jobs(
     """The jobs in this process or a pool of `processes` (the checkpoint loaded once per
     process). Returns (results, failures): a scene that fails is reported with why, the
     others are kept."""
-    out = _map(_try_job, jobs, checkpoint, processes, progress)
+    # a scene's jobs finish together: a tick for each
+    per_scene = _map(_try_scene, by_scene(jobs), checkpoint, processes, progress, len)
+    out = [r for rs in per_scene for r in rs]
     ok = [(j, m) for j, m in out if not isinstance(m, str)]
     return ok, [(j, m) for j, m in out if isinstance(m, str)]
 
@@ -195,6 +256,7 @@ def run_jobs_ray(
         ) from None
     from core.checkpoint import PRETRAINED
 
+    prepare_backend(checkpoint)  # an ONNX export made once here, not by every actor
     started = not ray.is_initialized()
     if started:
         ray.init(

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -188,6 +189,14 @@ class SafePathNet(nn.Module):
             nn.init.zeros_(head[-1].bias)
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        out = self.heads(batch)
+        out["plans"] = decode_plans(batch["sdv_state"], out["controls"], self.cfg.max_speed)
+        return out
+
+    def heads(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The network up to the kinematic decoder: every output but `plans` (which
+        `decode_plans` rolls out of the controls). Its graph has no data-dependent branch,
+        so it exports to ONNX with dynamic batch, agent and map sizes (`core.backend`)."""
         c = self.cfg
         pad = torch.nn.functional.pad
         sdv = self.enc_actor(pad(batch["sdv"], (F_AGENT, 0)), batch["sdv_mask"])  # (B, 1, P)
@@ -232,8 +241,6 @@ class SafePathNet(nn.Module):
         ctrl = s[..., : 2 * c.sdv_horizon].reshape(b, c.num_plans, c.sdv_horizon, 2)
         jerk = c.max_jerk * torch.tanh(ctrl[..., 0] / c.max_jerk)
         curv = c.max_curvature * torch.tanh(ctrl[..., 1] / c.max_curvature)
-        state0 = batch["sdv_state"][:, None].expand(b, c.num_plans, 5)
-        plans = unicycle_rollout(state0, jerk, curv, DT, c.max_speed)
         logit = self.plan_prob_head(h_sdv)[..., 0] if c.separate_prob_head else s[..., -1]
         plan_logits = logit if c.prob_head else torch.zeros_like(logit)
         g = self.agent_head(h_ag)  # (B, A, M, 3 T + 1)
@@ -250,12 +257,22 @@ class SafePathNet(nn.Module):
         ath = cyaw[..., None, None] + local[..., 2]
         agents = torch.stack([ax, ay, ath], -1)
         return {
-            "plans": plans,
             "controls": torch.stack([jerk, curv], -1),
             "plan_logits": plan_logits,
             "agents": agents,
             "agent_logits": g[..., -1],
         }
+
+
+def decode_plans(sdv_state, controls, max_speed: float):
+    """The kinematic decoder: (B, 5) x, y, theta, v, a and (B, N, T, 2) jerk, curvature ->
+    (B, N, T, 5) plans (SDV frame), torch or numpy alike (`unicycle_rollout`)."""
+    n = controls.shape[1]
+    if isinstance(controls, torch.Tensor):
+        state0 = sdv_state[:, None].expand(-1, n, 5)
+    else:
+        state0 = np.broadcast_to(sdv_state[:, None], (len(sdv_state), n, 5))
+    return unicycle_rollout(state0, controls[..., 0], controls[..., 1], DT, max_speed)
 
 
 def num_parameters(model: nn.Module) -> int:

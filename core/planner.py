@@ -8,9 +8,10 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from core.backend import Heads, make_heads
 from core.checkpoint import PRETRAINED, load_model
 from core.features import FeatureConfig, collate, featurize, from_frame, map_pieces
-from core.model import SafePathNet
+from core.model import SafePathNet, decode_plans
 from core.policy import Policy, apply_policy, parse_policy
 from core.prediction import FramePrediction
 from core.scene import Scene
@@ -25,26 +26,44 @@ class Planner:
         meta: dict | None = None,
         features: FeatureConfig | None = None,
         policy: str | Policy = "mincostcc",
+        backend: str | Heads | None = "torch",
     ):
+        """backend: how the network runs at inference, "torch", "onnx" or "auto" (ONNX
+        Runtime when installed and agreeing with torch, see `core.backend`; None the
+        default, `$SPN_VIZ_BACKEND` or "auto"), or heads already made for this model
+        (shared by planners of one network)."""
         self.model = model.eval()
         self.meta = meta or {}
         self.features = features or FeatureConfig(**self.meta.get("features", {}))
         self.policy: Policy = parse_policy(policy, model.cfg.num_plans)  # parsed once, here
         self._pieces_cache: tuple = ()
+        self.heads: Heads = (
+            make_heads(model, backend, self.features)
+            if backend is None or isinstance(backend, str)
+            else backend
+        )
+
+    @property
+    def backend(self) -> str:
+        """ "torch" or "onnx": what runs the network."""
+        return "torch" if getattr(self.heads, "__self__", None) is self.model else "onnx"
 
     @staticmethod
-    def from_checkpoint(path: str | os.PathLike, policy: str = "mincostcc") -> Planner:
+    def from_checkpoint(
+        path: str | os.PathLike, policy: str = "mincostcc", backend: str | None = None
+    ) -> Planner:
+        """backend: None is `core.backend.default_backend()` ("auto" unless set)."""
         model, meta = load_model(path)
-        return Planner(model, meta, policy=policy)
+        return Planner(model, meta, policy=policy, backend=backend)
 
     def with_policy(self, policy: str | Policy) -> Planner:
-        """The same network and features under another policy (no reload)."""
-        return Planner(self.model, self.meta, self.features, policy=policy)
+        """The same network, features and backend under another policy (no reload)."""
+        return Planner(self.model, self.meta, self.features, policy=policy, backend=self.heads)
 
     @staticmethod
-    def from_pretrained(policy: str = "mincostcc") -> Planner:
+    def from_pretrained(policy: str = "mincostcc", backend: str | None = None) -> Planner:
         """The checkpoint shipped with the package (config `small`)."""
-        return Planner.from_checkpoint(PRETRAINED, policy=policy)
+        return Planner.from_checkpoint(PRETRAINED, policy=policy, backend=backend)
 
     def _pieces(self, scene: Scene):
         """The scene's map pieces, cached while the map and route objects stay the same."""
@@ -78,8 +97,11 @@ class Planner:
             )
             for k, f in enumerate(frames)
         ]
-        out = self.model(collate(feats))
-        plans = out["plans"].double().numpy()  # (B, N, T, 5)
+        batch = collate(feats)
+        out = self.heads(batch)
+        # the kinematic decoder in float32 as the network's own forward has it
+        plans = decode_plans(batch["sdv_state"], out["controls"], self.model.cfg.max_speed)
+        plans = plans.double().numpy()  # (B, N, T, 5)
         pp = torch.softmax(out["plan_logits"].double(), -1).numpy()
         ctrl = out["controls"].double().numpy()  # (B, N, T, 2)
         ag = out["agents"].double().numpy()  # (B, A, M, T, 3)
@@ -108,16 +130,22 @@ class Planner:
     def plan(self, scene: Scene, frame: int, **kw) -> FramePrediction:
         return self.plan_frames(scene, [frame], **kw)[0]
 
-    def plan_frames(
+    def predict_frames(
         self, scene: Scene, frames: Sequence[int], batch: int = 64, **kw
     ) -> list[FramePrediction]:
+        """`predict` over many frames, `batch` at a time (no decision)."""
         out: list[FramePrediction] = []
         frames = list(frames)
         for i in range(0, len(frames), batch):
             sub = {k: v[i : i + batch] for k, v in kw.items() if v is not None}
-            preds = self.predict(scene, frames[i : i + batch], **sub)
-            out += [self.decide(scene, p) for p in preds]
+            out += self.predict(scene, frames[i : i + batch], **sub)
         return out
+
+    def plan_frames(
+        self, scene: Scene, frames: Sequence[int], batch: int = 64, **kw
+    ) -> list[FramePrediction]:
+        """Predictions with this planner's decisions, `batch` frames at a time."""
+        return [self.decide(scene, p) for p in self.predict_frames(scene, frames, batch, **kw)]
 
     def decide(self, scene: Scene, pred: FramePrediction) -> FramePrediction:
         """Apply the planner's policy (see core.policy)."""

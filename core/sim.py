@@ -13,7 +13,7 @@ Modes:
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -287,60 +287,114 @@ def simulate(
 ) -> Run:
     """Roll `planner` out over frames start..end (default: from 1 s in, so there is a
     second of history, to the scene's last frame)."""
+    return simulate_policies(scene, [planner], mode, start, end, progress)[0]
+
+
+def simulate_policies(
+    scene: Scene,
+    planners: Sequence,
+    mode: str = "closed_loop",
+    start: int | None = None,
+    end: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> list[Run]:
+    """Roll K planners of one network (its policies, as `Planner.with_policy` makes them)
+    out on one scene in lockstep: at each frame, the runs whose simulation has been the
+    same so far (the same SDV state and speeds; in reactive mode the same agents too, at
+    every frame) share one network forward, and each decides by its own policy. MinCost
+    and MinCostCC agree on most frames, so two policies cost little more than one. Each run
+    is exactly `simulate(scene, planners[k], mode)`: the same calls on the same inputs.
+    `progress` is called with 1 per frame of every run."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
     check_runnable(scene)
-    ks = planner.features.sdv_history
+    first = planners[0]
+    # one planner: any object with `features`, `policy`, `plan` and `plan_frames`; several:
+    # `Planner`s of one network, sharing its forward
+    shared = len(planners) > 1
+    if shared and any(p.model is not first.model or p.heads is not first.heads for p in planners):
+        raise ValueError("simulate_policies: the planners must share one network and backend")
+    ks = first.features.sdv_history
     start = min(10, scene.num_frames - 2) if start is None else start
     end = scene.num_frames - 1 if end is None else end
     if not 0 <= start < end <= scene.num_frames - 1:
         raise ValueError(f"need 0 <= start < end <= {scene.num_frames - 1}, got {start}, {end}")
-    state = initial_state(scene, start, ks, mode)
-    prog = log_progress(scene.agents) if mode == "closed_loop_reactive" else None
     frames = np.arange(start, end + 1)
-    if mode == "open_loop":  # predictions from the log: one batch
-        preds = planner.plan_frames(scene, list(frames))
+    if mode == "open_loop":  # predictions from the log: one batch, every policy decides
         from core.features import sdv_state_at
 
+        if shared:
+            raw = first.predict_frames(scene, list(frames))
+            decided = [[p.decide(scene, r) for r in raw] for p in planners]
+        else:
+            decided = [first.plan_frames(scene, list(frames))]
         sdv = np.stack([sdv_state_at(scene, f) for f in frames])
-        return Run(
+        if progress is not None:
+            progress(len(frames) * len(planners))
+        return [
+            Run(
+                scene,
+                mode,
+                str(p.policy),
+                frames,
+                sdv,
+                scene.agents.xy[:, frames],
+                scene.agents.yaw[:, frames],
+                scene.agents.valid[:, frames],
+                tuple(preds),
+            )
+            for p, preds in zip(planners, decided)
+        ]
+    k_runs = len(planners)
+    states = [initial_state(scene, start, ks, mode)] * k_runs
+    prog = log_progress(scene.agents) if mode == "closed_loop_reactive" else None
+    obs = [scene] * k_runs
+    lineage = [0] * k_runs  # runs of one lineage have been simulated the same so far
+    out = [([], [], [], []) for _ in planners]
+    for f in frames:
+        groups: dict[tuple, list[int]] = {}
+        for k, st in enumerate(states):
+            key = (lineage[k], st.sdv.tobytes(), st.speeds.tobytes())
+            if prog is not None:
+                key += (st.agent_s.tobytes(), st.agent_v.tobytes())
+            groups.setdefault(key, []).append(k)
+        for g, members in enumerate(groups.values()):
+            k0 = members[0]
+            st = states[k0]
+            xy, yaw = agents_at(scene, st, prog)
+            o = obs[k0]
+            if prog is not None:  # the planner sees the agents as simulated so far
+                vel = st.agent_v[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+                o = _observed(o, f, xy, yaw, vel)
+            kw = {"sdv_states": [st.sdv], "sdv_speeds": [st.speeds]}
+            if shared:
+                raw = first.predict(o, [int(f)], **kw)[0]
+            for k in members:
+                pred = planners[k].decide(o, raw) if shared else first.plan(o, int(f), **kw)
+                sdv, axy, ayaw, preds = out[k]
+                sdv.append(st.sdv)
+                axy.append(xy)
+                ayaw.append(yaw)
+                preds.append(pred)
+                obs[k], lineage[k] = o, (f, g)
+                if progress is not None:
+                    progress(1)
+                if f < end:
+                    states[k] = step(scene, st, pred, mode, prog)
+    return [
+        Run(
             scene,
             mode,
-            str(planner.policy),
+            str(p.policy),
             frames,
-            sdv,
-            scene.agents.xy[:, frames],
-            scene.agents.yaw[:, frames],
+            np.stack(sdv),
+            np.stack(axy, 1),
+            np.stack(ayaw, 1),
             scene.agents.valid[:, frames],
             tuple(preds),
-        )
-    sdv, axy, ayaw, preds = [], [], [], []
-    obs = scene
-    for f in frames:
-        xy, yaw = agents_at(scene, state, prog)
-        if prog is not None:  # the planner sees the agents as simulated so far
-            vel = state.agent_v[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
-            obs = _observed(obs, f, xy, yaw, vel)
-        pred = planner.plan(obs, int(f), sdv_states=[state.sdv], sdv_speeds=[state.speeds])
-        sdv.append(state.sdv)
-        axy.append(xy)
-        ayaw.append(yaw)
-        preds.append(pred)
-        if progress is not None:
-            progress(1)
-        if f < end:
-            state = step(scene, state, pred, mode, prog)
-    return Run(
-        scene,
-        mode,
-        str(planner.policy),
-        frames,
-        np.stack(sdv),
-        np.stack(axy, 1),
-        np.stack(ayaw, 1),
-        scene.agents.valid[:, frames],
-        tuple(preds),
-    )
+        )  # fmt: skip
+        for p, (sdv, axy, ayaw, preds) in zip(planners, out)
+    ]
 
 
 def _observed(obs: Scene, frame: int, xy: np.ndarray, yaw: np.ndarray, vel: np.ndarray) -> Scene:

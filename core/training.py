@@ -311,7 +311,8 @@ def _rollout_init(checkpoint: str, policy: str) -> None:
     from core.planner import Planner
 
     torch.set_num_threads(1)
-    _ROLLOUT["planner"] = Planner.from_checkpoint(checkpoint, policy)
+    # torch: each DAgger round has new weights, an ONNX export each would cost more than it saves
+    _ROLLOUT["planner"] = Planner.from_checkpoint(checkpoint, policy, backend="torch")
 
 
 def _rollout_one(args: tuple[int, int]) -> tuple[int, list[tuple[int, np.ndarray, np.ndarray]]]:

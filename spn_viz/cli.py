@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -23,6 +24,14 @@ CheckpointOpt = Annotated[
 ModeOpt = Annotated[
     str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
 ]
+BackendOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--backend",
+        help="what runs the network: auto (ONNX Runtime when installed, else torch) | onnx | "
+        "torch (default $SPN_VIZ_BACKEND or auto)",
+    ),
+]
 PolicyOpt = Annotated[
     str, typer.Option("--policy", help="mincostcc[:ALPHA[:MARGIN]] | mincost | fixed:K")
 ]
@@ -33,6 +42,17 @@ try:  # typer >= 0.22 carries its own click
     from typer._click.exceptions import ClickException, NoArgsIsHelpError
 except ImportError:  # pragma: no cover - older typer on click
     from click.exceptions import ClickException, NoArgsIsHelpError
+
+
+def use_backend(backend: str | None) -> None:
+    """`--backend`: checked, then the default of this process and of its workers."""
+    from core.backend import BACKENDS
+
+    if backend is None:
+        return
+    if backend not in BACKENDS:
+        raise SpnVizError(f"--backend: unknown backend {backend!r} (known: {', '.join(BACKENDS)})")
+    os.environ["SPN_VIZ_BACKEND"] = backend
 
 
 def check_port(port: int, option: str) -> int:
@@ -396,9 +416,11 @@ def study_cmd(
     open_loop_scenes: Annotated[
         str | None, typer.Option("--open-loop-scenes", help="synth:A..B for the open loop")
     ] = None,
+    backend: BackendOpt = None,
 ) -> None:
     """Train and evaluate a study's variants with one reduced recipe (a rerun skips what is
     done), then write docs/studies/<study>.md with its tables, plot and raw JSON."""
+    use_backend(backend)
     import shlex
     from dataclasses import replace
 
@@ -640,9 +662,11 @@ def eval_cmd(
             f"more than RATIO x the baseline's (default {DEFAULT_GATE})",
         ),
     ] = None,
+    backend: BackendOpt = None,
 ) -> None:
     """Closed-loop evaluation: the paper's Table 1 and the Fig. 3a expert profile; the JSON
     keeps every scene's result and events."""
+    use_backend(backend)
     from tqdm import tqdm
 
     from core.evaluation import EvalSpec, add_open_loop, against_baseline, closed_loop
@@ -858,8 +882,10 @@ def record_cmd(
     grpc_port: Annotated[
         int, typer.Option("--grpc-port", help="rerun's gRPC data port with --serve")
     ] = 9876,
+    backend: BackendOpt = None,
 ) -> None:
     """Simulate a scene (or many) and write a rerun recording of each run."""
+    use_backend(backend)
     from core.fileio import check_writable, output_file
     from core.sim import check_runnable
     from core.sources import load_scene
@@ -971,8 +997,10 @@ def export_run_cmd(
     policy: PolicyOpt = "mincostcc",
     mode: ModeOpt = "closed_loop",
     checkpoint: CheckpointOpt = None,
+    backend: BackendOpt = None,
 ) -> None:
     """Simulate a scene and write the run for Foxglove (plans, predictions, collisions)."""
+    use_backend(backend)
     from core.fileio import check_writable
     from core.sim import check_runnable
     from core.sources import load_scene
@@ -1018,8 +1046,10 @@ def serve_cmd(
             help="another checkpoint (or pretrained) the Compare ghost can drive (repeatable)",
         ),
     ] = None,
+    backend: BackendOpt = None,
 ) -> None:
     """Serve the web debugger."""
+    use_backend(backend)
     from core.sources import load_scene
     from spn_viz.debugger import Start, scenes_from, serve, triage_events
 

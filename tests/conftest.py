@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,11 @@ import pytest
 from core.synth import generate
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# the ONNX export of the weights under test is made once into an ignored folder of the
+# checkout (never the user's cache); subprocesses of the CLI inherit it
+os.environ.setdefault(
+    "SPN_VIZ_CACHE", str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "spn-viz")
+)
 
 
 @functools.cache
