@@ -194,6 +194,10 @@ class OnnxHeads:
         so = ort.SessionOptions()
         so.intra_op_num_threads = int(threads or torch.get_num_threads())
         so.inter_op_num_threads = 1
+        # no spinning between runs: the simulator's own work runs between two forwards, and
+        # threads spinning for the next one take its cores (measured: with 2 threads a
+        # closed loop took 2.7 s spinning, 1.3 s not)
+        so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
         self.path = path
@@ -235,13 +239,20 @@ def onnx_heads(model: torch.nn.Module, features=None, threads: int | None = None
     path = cache_dir() / "onnx" / f"safepathnet-{weights_key(model)}.onnx"
     checked = path.with_suffix(".checked.json")
     batch = None
-    try:
-        if not path.exists():
+    heads = None
+    if path.exists():
+        try:
+            heads = OnnxHeads(path, threads)
+        except Exception:  # a cached file that does not load (truncated, corrupt): made anew
+            path.unlink(missing_ok=True)
+    if heads is None:
+        try:
             batch = check_batch(features)
             export(model, path, batch)
-        heads = OnnxHeads(path, threads)
-    except Exception as e:  # the exporter and the runtime raise many kinds
-        raise BackendError(f"export to {path} failed: {' '.join(str(e).split())[:200]}") from None
+            heads = OnnxHeads(path, threads)
+        except Exception as e:  # the exporter and the runtime raise many kinds
+            why = " ".join(str(e).split())[:200]
+            raise BackendError(f"export to {path} failed: {why}") from None
     # checked once per export file (its hash recorded beside it); a file changed since is
     # checked again
     digest = hashlib.sha256(path.read_bytes()).hexdigest()

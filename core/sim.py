@@ -265,6 +265,33 @@ class Run:
         )
 
 
+@dataclass(frozen=True)
+class Divergence:
+    """Where two runs of one scene first choose differently (e.g. under two backends).
+
+    index: the frame's index in the runs; frame: the scene frame.
+    plans: (a's choice, b's choice).
+    gap:   a's cost of b's choice minus a's cost of its own (>= 0): how near a tie it was.
+    """
+
+    index: int
+    frame: int
+    plans: tuple[int, int]
+    gap: float
+
+
+def first_divergence(a: Run, b: Run) -> Divergence | None:
+    """The first frame where runs `a` and `b` (same scene and frames) choose different plans,
+    with the cost gap in `a`'s costs; None when every choice is the same."""
+    n = min(len(a.predictions), len(b.predictions))
+    for i in range(n):
+        pa, pb = a.predictions[i], b.predictions[i]
+        if pa.selected != pb.selected:
+            gap = float(pa.costs[pb.selected] - pa.costs[pa.selected])
+            return Divergence(i, int(a.frames[i]), (int(pa.selected), int(pb.selected)), gap)
+    return None
+
+
 MIN_RUN_FRAMES = 2
 
 

@@ -98,6 +98,9 @@ def record_many(
             if progress:
                 progress(out[i])
     else:
+        from core.evaluation import prepare_backend
+
+        prepare_backend(checkpoint)  # an ONNX export made once here, not in every worker
         ctx = mp.get_context("fork" if os.name == "posix" else "spawn")
         with ctx.Pool(processes, initializer=_init, initargs=(checkpoint,)) as pool:
             for i, e in pool.imap_unordered(_indexed, list(enumerate(jobs)), chunksize=1):

@@ -1,0 +1,158 @@
+"""The ONNX Runtime backend and the policies stepped together: the same outputs and the
+same decisions as torch and as each policy alone, and a clear line when it cannot be used."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+
+from core import backend as B
+from core.errors import SpnVizError
+from core.metrics import evaluate_run
+from core.planner import Planner
+from core.sim import first_divergence, simulate, simulate_policies
+from core.sources import load_scene
+
+onnx = pytest.mark.skipif(not B.onnx_available(), reason="onnxruntime / onnxscript missing")
+
+
+@pytest.fixture(scope="module")
+def planners():
+    return (
+        Planner.from_pretrained("mincost", backend="torch"),
+        Planner.from_pretrained("mincost", backend="onnx") if B.onnx_available() else None,
+    )
+
+
+@onnx
+def test_onnx_outputs_agree_with_torch_on_unseen_frames(planners):
+    """Other scenes and frames than the check's, batched (padding), within the tolerance."""
+    t, o = planners
+    assert t.backend == "torch" and o.backend == "onnx"
+    from core.features import collate, featurize
+
+    feats = [featurize(load_scene(u), f, t.features) for u, f in (("synth:41", 50), ("synth:12", 150), ("synth:5", 30))]  # fmt: skip
+    batch = collate(feats)
+    assert B.check(t.model, o.heads, batch) < B.ATOL
+    one = collate(feats[1:2])
+    assert B.check(t.model, o.heads, one) < B.ATOL
+
+
+@onnx
+@pytest.mark.parametrize("uri", ["synth:300201", "synth:300202", "synth:300203"])
+def test_the_same_decisions_under_torch_and_onnx(planners, uri):
+    """Closed loop under MinCost and MinCostCC: the chosen plan equal at every frame and
+    every metric equal, or, where float rounding flips a near-tie, the first such frame's
+    cost gap within 1e-4."""
+    t, o = planners
+    scene = load_scene(uri)
+    for policy in ("mincost", "mincostcc"):
+        rt = simulate(scene, t.with_policy(policy))
+        ro = simulate(scene, o.with_policy(policy))
+        d = first_divergence(rt, ro)
+        if d is None:
+            assert np.abs(rt.sdv - ro.sdv).max() < 1e-3
+            mt, mo = evaluate_run(rt), evaluate_run(ro)
+            assert mt.values.keys() == mo.values.keys()
+            for k in mt.values:
+                assert mt.values[k] == pytest.approx(mo.values[k], abs=1e-6), k
+        else:
+            assert 0 <= d.gap <= 1e-4, d
+
+
+@pytest.mark.parametrize("mode", ["closed_loop", "closed_loop_reactive", "open_loop"])
+def test_policies_in_lockstep_are_each_run_alone(planners, mode):
+    """simulate_policies gives, bit for bit, what simulate gives each policy alone."""
+    base = planners[1] or planners[0]
+    ps = [base.with_policy(p) for p in ("mincost", "mincostcc", "mincostcc:0.2")]
+    for uri in ("synth:27", "synth:3"):
+        scene = load_scene(uri)
+        both = simulate_policies(scene, ps, mode, end=120)
+        for p, run in zip(ps, both):
+            alone = simulate(scene, p, mode, end=120)
+            assert run.policy == alone.policy
+            assert np.array_equal(run.sdv, alone.sdv)
+            assert np.array_equal(run.agents_xy, alone.agents_xy)
+            assert np.array_equal(run.selected, alone.selected)
+            for a, b in zip(run.predictions, alone.predictions):
+                assert np.array_equal(a.plans_xy, b.plans_xy)
+                assert np.array_equal(a.costs, b.costs)
+    other = Planner.from_pretrained("mincost", backend="torch")
+    with pytest.raises(ValueError, match="share one network"):
+        simulate_policies(load_scene("synth:3"), [ps[0], other])
+
+
+def test_the_first_divergence_names_the_frame_and_the_gap(planners):
+    t = planners[0]
+    scene = load_scene("synth:27")
+    a = simulate(scene, t.with_policy("mincost"), end=60)
+    b = simulate(scene, t.with_policy("mincostcc"), end=60)
+    d = first_divergence(a, b)
+    assert d is not None and a.selected[d.index] != b.selected[d.index]
+    assert (a.selected[: d.index] == b.selected[: d.index]).all()
+    p = a.predictions[d.index]
+    assert d.gap == pytest.approx(p.costs[b.selected[d.index]] - p.costs[a.selected[d.index]])
+    assert first_divergence(a, a) is None
+
+
+def _copy_export(tmp_path, monkeypatch, model) -> str:
+    """The session's export of `model` copied into an empty cache (no check recorded)."""
+    src = B.cache_dir() / "onnx" / f"safepathnet-{B.weights_key(model)}.onnx"
+    assert src.exists()
+    (tmp_path / "onnx").mkdir()
+    dst = tmp_path / "onnx" / src.name
+    shutil.copy(src, dst)
+    monkeypatch.setenv("SPN_VIZ_CACHE", str(tmp_path))
+    return dst
+
+
+@onnx
+def test_an_export_that_disagrees_with_torch_is_not_used(planners, tmp_path, monkeypatch, capsys):
+    t, _ = planners
+    _copy_export(tmp_path, monkeypatch, t.model)
+
+    def differs(*_):
+        raise B.BackendError("output controls differs from torch's by 0.5")
+
+    monkeypatch.setattr(B, "check", differs)
+    heads = B.make_heads(t.model, "auto", t.features)
+    assert heads == t.model.heads  # torch, and one line saying why
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        "spn-viz: ONNX Runtime backend not used (output controls differs from torch's by "
+        "0.5); using torch"
+    ]
+    with pytest.raises(B.BackendError, match=r"^--backend onnx: output controls differs"):
+        B.make_heads(t.model, "onnx", t.features)
+    assert not list(tmp_path.glob("onnx/*.checked.json"))  # nothing recorded as checked
+
+
+@onnx
+def test_a_corrupt_export_in_the_cache_is_made_anew(planners, tmp_path, monkeypatch):
+    t, _ = planners
+    good = _copy_export(tmp_path, monkeypatch, t.model)
+    data = good.read_bytes()
+    good.write_bytes(b"\x08\x07 not an onnx file")
+    made = []
+
+    def export(model, path, example):  # the real export takes 20 s: the good file instead
+        made.append(path)
+        path.write_bytes(data)
+
+    monkeypatch.setattr(B, "export", export)
+    heads = B.make_heads(t.model, "onnx", t.features)
+    assert made == [good] and isinstance(heads, B.OnnxHeads)
+    assert (tmp_path / "onnx" / (good.stem + ".checked.json")).exists()  # checked, recorded
+
+
+def test_an_unknown_backend_is_one_line(monkeypatch, capsys):
+    from spn_viz.cli import main
+
+    assert main(["eval", "--scenes", "synth:0..1", "--backend", "tensorrt"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: --backend: unknown backend 'tensorrt' (known: auto, torch, onnx)"]
+    monkeypatch.setenv("SPN_VIZ_BACKEND", "gpu")
+    with pytest.raises(SpnVizError, match=r"SPN_VIZ_BACKEND='gpu': unknown backend"):
+        Planner.from_pretrained()
