@@ -39,11 +39,19 @@ def main() -> None:
             rt = simulate(scene, torch_p.with_policy(policy))
             d = first_divergence(rt, rf)
             mt, mf = evaluate_run(rt), evaluate_run(rf)
-            same_metrics = all(abs(mt.values[k] - mf.values[k]) <= 1e-6 for k in mt.values)
+            # event counts exactly, ADEs and progress to float32's precision, every event
+            same_metrics = all(
+                abs(mt.values[k] - mf.values[k]) <= 1e-6 + 1e-5 * abs(mt.values[k])
+                for k in mt.values
+            ) and [(e.kind, e.start, e.agent) for e in mt.events] == [
+                (e.kind, e.start, e.agent) for e in mf.events
+            ]
             sdv = float(abs(rt.sdv - rf.sdv).max())
             if d is None and same_metrics:
                 equal += 1
-                print(f"{scene.id} {policy}: every choice and metric equal (SDV within {sdv:.1e} m)")
+                print(
+                    f"{scene.id} {policy}: every choice and metric equal (SDV within {sdv:.1e} m)"
+                )
             else:
                 gap = d.gap if d is not None else 0.0
                 worst = max(worst, gap)

@@ -33,35 +33,41 @@ def unicycle_rollout(state0, jerk, curvature, dt: float, max_speed: float = MAX_
     """
     xp = _xp(jerk)
     x, y, th, v, a = (state0[..., i] for i in range(5))
-    # where no step reaches a speed bound, the closed form (cumulative sums) is the same
-    # rollout, and much faster than stepping
+    cat = torch.cat if xp is torch else np.concatenate
+    # while no step reaches a speed bound, the closed form (cumulative sums) is the rollout:
+    # up to the first step where any plan would leave [0, max_speed]; from there the speed
+    # and acceleration are stepped (the bound is a data-dependent branch). Heading and
+    # position follow from the speeds by cumulative sums either way.
     a_t = a[..., None] + xp.cumsum(jerk * dt, -1)
     v_t = v[..., None] + xp.cumsum(a_t * dt, -1)
-    if not bool(((v_t < 0.0) | (v_t > max_speed)).any()):
-        th_t = th[..., None] + xp.cumsum(curvature * v_t * dt, -1)
-        x_t = x[..., None] + xp.cumsum(v_t * xp.cos(th_t) * dt, -1)
-        y_t = y[..., None] + xp.cumsum(v_t * xp.sin(th_t) * dt, -1)
-        return xp.stack([x_t, y_t, th_t, v_t, a_t], -1)
-    if xp is torch:
+    bad = (v_t < 0.0) | (v_t > max_speed)
+    if bool(bad.any()):
+        t0 = int(bad.reshape(-1, bad.shape[-1]).any(0).nonzero()[0][0])
+        if xp is torch:
 
-        def clip(u):
-            return torch.clamp(u, 0.0, max_speed)
-    else:
+            def clip(u):
+                return torch.clamp(u, 0.0, max_speed)
+        else:
 
-        def clip(u):
-            return np.clip(u, 0.0, max_speed)
+            def clip(u):
+                return np.clip(u, 0.0, max_speed)
 
-    out = []
-    for t in range(jerk.shape[-1]):
-        a_cmd = a + jerk[..., t] * dt
-        v_next = clip(v + a_cmd * dt)
-        a = (v_next - v) / dt  # the acceleration the speed had (0 held at standstill)
-        v = v_next
-        th = th + curvature[..., t] * v * dt
-        x = x + v * xp.cos(th) * dt
-        y = y + v * xp.sin(th) * dt
-        out.append(xp.stack([x, y, th, v, a], -1))
-    return xp.stack(out, -2)
+        v_prev = v_t[..., t0 - 1] if t0 else v
+        a_prev = a_t[..., t0 - 1] if t0 else a
+        vs, acc = [], []
+        jdt = jerk * dt
+        for t in range(t0, jerk.shape[-1]):
+            v_next = clip(v_prev + (a_prev + jdt[..., t]) * dt)
+            a_prev = (v_next - v_prev) / dt  # the acceleration the speed had (0 held at standstill)
+            v_prev = v_next
+            vs.append(v_next)
+            acc.append(a_prev)
+        v_t = cat([v_t[..., :t0], xp.stack(vs, -1)], -1)
+        a_t = cat([a_t[..., :t0], xp.stack(acc, -1)], -1)
+    th_t = th[..., None] + xp.cumsum(curvature * v_t * dt, -1)
+    x_t = x[..., None] + xp.cumsum(v_t * xp.cos(th_t) * dt, -1)
+    y_t = y[..., None] + xp.cumsum(v_t * xp.sin(th_t) * dt, -1)
+    return xp.stack([x_t, y_t, th_t, v_t, a_t], -1)
 
 
 def unicycle_controls(state0, states, dt: float):

@@ -99,11 +99,13 @@ class Planner:
         ]
         batch = collate(feats)
         out = self.heads(batch)
-        # the kinematic decoder in float32 as the network's own forward has it
-        plans = decode_plans(batch["sdv_state"], out["controls"], self.model.cfg.max_speed)
-        plans = plans.double().numpy()  # (B, N, T, 5)
+        # the kinematic decoder in float32 as the network's forward has it, in numpy (no
+        # gradient here; per-step tensor ops cost more than the arithmetic)
+        controls = out["controls"].numpy()
+        plans = decode_plans(batch["sdv_state"].numpy(), controls, self.model.cfg.max_speed)
+        plans = plans.astype(np.float64)  # (B, N, T, 5)
         pp = torch.softmax(out["plan_logits"].double(), -1).numpy()
-        ctrl = out["controls"].double().numpy()  # (B, N, T, 2)
+        ctrl = controls.astype(np.float64)  # (B, N, T, 2)
         ag = out["agents"].double().numpy()  # (B, A, M, T, 3)
         ap = torch.softmax(out["agent_logits"].double(), -1).numpy()
         preds = []

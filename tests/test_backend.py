@@ -44,8 +44,8 @@ def test_onnx_outputs_agree_with_torch_on_unseen_frames(planners):
 @pytest.mark.parametrize("uri", ["synth:300201", "synth:300202", "synth:300203"])
 def test_the_same_decisions_under_torch_and_onnx(planners, uri):
     """Closed loop under MinCost and MinCostCC: the chosen plan equal at every frame and
-    every metric equal, or, where float rounding flips a near-tie, the first such frame's
-    cost gap within 1e-4."""
+    every metric and event equal (ADEs and progress to float32's precision), or, where float
+    rounding flips a near-tie, the first such frame's cost gap within 1e-4."""
     t, o = planners
     scene = load_scene(uri)
     for policy in ("mincost", "mincostcc"):
@@ -56,8 +56,12 @@ def test_the_same_decisions_under_torch_and_onnx(planners, uri):
             assert np.abs(rt.sdv - ro.sdv).max() < 1e-3
             mt, mo = evaluate_run(rt), evaluate_run(ro)
             assert mt.values.keys() == mo.values.keys()
-            for k in mt.values:
-                assert mt.values[k] == pytest.approx(mo.values[k], abs=1e-6), k
+            for k in mt.values:  # event counts exactly; ADEs and progress to float32
+                assert mt.values[k] == pytest.approx(mo.values[k], rel=1e-5, abs=1e-6), k
+            assert [e.kind for e in mt.events] == [e.kind for e in mo.events]
+            assert [(e.start, e.agent) for e in mt.events] == [
+                (e.start, e.agent) for e in mo.events
+            ]
         else:
             assert 0 <= d.gap <= 1e-4, d
 
