@@ -36,6 +36,7 @@ class Session:
         self.state = State()
         self.lock = threading.RLock()
         self.last_update_ms = 0.0
+        self.prepared = (-1, 0.0)  # (run generation, seconds) of the last run prepared ahead
         self.rendered: tuple[int, float] = (-1, 0.0)  # (frame, when) of the last render
         self.slid_at = 0.0  # when the frame slider's last change reached the server
         self._rested: tuple | None = None
@@ -168,11 +169,13 @@ class Session:
         """Every frame's plan drawables and plan texts ahead, in the background (the run
         holds every frame's prediction): scrubbing then only assembles and sends. Stops when
         another run is loaded or the tab closes."""
+        t0 = time.perf_counter()
         for i, pred in enumerate(run.predictions):
             if gen != self.state.generation or not self.alive:
                 return
             pl = self.renderer.prepare(run, i)
             self.plans.texts(run.scene, pred, {c.plan: c for c in pl.collisions})
+        self.prepared = (gen, time.perf_counter() - t0)
 
     def open_at(self, label: str, mode: str, policy: str, frame: int, agent: int = -1) -> None:
         """Load scene `label`'s run under `mode` and `policy` and show scene frame `frame`

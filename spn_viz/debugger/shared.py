@@ -25,6 +25,21 @@ from spn_viz.debugger.common import (
 )
 
 
+def warm_line_colours(num_plans: int) -> None:
+    """Every colour a plan or prediction line can take (its colour blended at each of the
+    65 opacity steps) through the line colour transform, in one batch: found one frame at a
+    time, a few new colours a frame, it took 20 ms a call and 5 s of a run's preparation."""
+    import numpy as np
+
+    from spn_viz import look
+    from spn_viz.debugger.geometry import blend
+    from spn_viz.display import line_rgb
+
+    base = np.concatenate([look.expert_rgb(num_plans), [look.ROLE_RGB["prediction"]]])
+    levels = np.arange(65) / 64.0
+    line_rgb(blend(np.repeat(base, len(levels), 0).astype(np.uint8), np.tile(levels, len(base))))
+
+
 @dataclass(frozen=True)
 class Start:
     """Where a new tab opens: the first scene's run under `policy` at scene frame `frame`
@@ -63,6 +78,7 @@ class Shared:
         base = planner_for("mincost")
         self.num_plans = int(base.model.cfg.num_plans)  # the model's, never a literal
         self.horizon = int(base.model.cfg.sdv_horizon)
+        warm_line_colours(self.num_plans)
         self._lock = threading.Lock()
         self.scene_cache: BoundedCache[Scene] = BoundedCache(MAX_SCENES, SCENE_BYTES)
         self.runs: BoundedCache[Run] = BoundedCache(MAX_RUNS, RUN_BYTES)
