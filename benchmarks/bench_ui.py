@@ -119,25 +119,29 @@ def scrub(s, page) -> None:
     sliders = page.get_by_role("slider")
     frame_slider, floor_slider = sliders.first, sliders.last
 
-    def measure(slider, want_fn, done_fn, n=30):
+    def press(slider, want_fn, done_fn):
         slider.focus()
-        lat, srv = [], []
-        for _ in range(n):
-            want = want_fn()
-            t0 = time.perf_counter()
-            page.keyboard.press("ArrowRight")
-            while not done_fn(want) and time.perf_counter() - t0 < 3:
-                time.sleep(0.0005)
-            t1 = time.perf_counter()
-            page.evaluate(RAF)  # two animation frames: the update applied and painted
-            lat.append((time.perf_counter() - t0) * 1e3)
-            srv.append((t1 - t0) * 1e3)
-            time.sleep(0.25)
-        return statistics.median(lat), statistics.median(srv)
+        time.sleep(0.1)
+        want = want_fn()
+        t0 = time.perf_counter()
+        page.keyboard.press("ArrowRight")
+        while not done_fn(want) and time.perf_counter() - t0 < 3:
+            time.sleep(0.0005)
+        t1 = time.perf_counter()
+        page.evaluate(RAF)  # two animation frames: the update applied and painted
+        lat = (time.perf_counter() - t0) * 1e3
+        time.sleep(0.25)
+        return lat, (t1 - t0) * 1e3
 
     s.top.follow_cb.value = True
-    lat, srv = measure(frame_slider, lambda: s.state.frame + 1, lambda w: s.rendered[0] == w)
-    flat, fsrv = measure(floor_slider, lambda: done["v"] + 1, lambda w: done["v"] == w)
+    # the scene's slider and the floor's pressed in turn, so that the machine's drift (its
+    # speed varies by 2x within an hour) weighs on both alike
+    scene, base = [], []
+    for _ in range(40):
+        scene.append(press(frame_slider, lambda: s.state.frame + 1, lambda w: s.rendered[0] == w))
+        base.append(press(floor_slider, lambda: done["v"] + 1, lambda w: done["v"] == w))
+    lat, srv = (statistics.median(x) for x in zip(*scene))
+    flat, fsrv = (statistics.median(x) for x in zip(*base))
     ratio = lat / flat
     print(
         f"ui: scrub latency in headless Chromium, key press to redrawn scene: {lat:.0f} ms median "

@@ -237,6 +237,10 @@ def onnx_heads(model: torch.nn.Module, features=None, threads: int | None = None
             "onnx and onnxscript)"
         )
     path = cache_dir() / "onnx" / f"safepathnet-{weights_key(model)}.onnx"
+    threads = int(threads or torch.get_num_threads())
+    hit = _SESSIONS.get((path, threads))
+    if hit is not None and path.exists():  # one session per export and thread count
+        return hit
     checked = path.with_suffix(".checked.json")
     batch = None
     heads = None
@@ -266,7 +270,16 @@ def onnx_heads(model: torch.nn.Module, features=None, threads: int | None = None
         with os.fdopen(fd, "w") as f:
             json.dump({"sha256": digest, "max_abs_error": worst, "atol": ATOL, "rtol": RTOL}, f)
         os.replace(tmp, checked)
+    _SESSIONS[(path, threads)] = heads
     return heads
+
+
+# the process's sessions (ORT runs one session from many threads): every planner of one
+# set of weights shares one, rather than each holding its own memory arena
+_SESSIONS: dict[tuple[Path, int], OnnxHeads] = {}
+# a forked worker makes its own (a session's thread pool does not survive a fork)
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_SESSIONS.clear)
 
 
 def make_heads(

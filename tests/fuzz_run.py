@@ -35,6 +35,19 @@ from tests.test_synth import _arrays
 CASE_LIMIT_S = 10
 
 
+def _peak_rss_mb() -> float:
+    """This process's own peak resident memory (MB): Linux's VmHWM, which an exec starts
+    afresh. (`ru_maxrss` keeps, across the exec, the parent's size when it forked: a child
+    of a 1 GB pytest process reads 1 GB before it has done anything.)"""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 class Hang(Exception):
     pass
 
@@ -349,7 +362,7 @@ def main(out: str, seed: int, n_mcap: int, n_pickle: int, n_eval: int = 0, n_met
             )
     report = {
         "cases": cases,
-        "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "maxrss_mb": _peak_rss_mb(),
     }
     Path(out).write_text(json.dumps(report))
 
