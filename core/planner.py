@@ -45,7 +45,7 @@ class Planner:
 
     @property
     def backend(self) -> str:
-        """ "torch" or "onnx": what runs the network."""
+        """What runs the network: "torch" or "onnx"."""
         return "torch" if getattr(self.heads, "__self__", None) is self.model else "onnx"
 
     @staticmethod
