@@ -277,9 +277,24 @@ def onnx_heads(model: torch.nn.Module, features=None, threads: int | None = None
 # the process's sessions (ORT runs one session from many threads): every planner of one
 # set of weights shares one, rather than each holding its own memory arena
 _SESSIONS: dict[tuple[Path, int], OnnxHeads] = {}
-# a forked worker makes its own (a session's thread pool does not survive a fork)
+_FORKED: list[OnnxHeads] = []
+
+
+def _after_fork_in_child() -> None:
+    """A forked worker makes sessions of its own: a session's thread pool does not survive
+    a fork, and destroying the inherited object would wait on threads that are not there
+    (a hang), so it is set aside, never used nor destroyed."""
+    _FORKED.extend(_SESSIONS.values())
+    _SESSIONS.clear()
+
+
+def forget_sessions() -> None:
+    """Destroy this process's sessions (before forking workers: none inherits a pool)."""
+    _SESSIONS.clear()
+
+
 if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_SESSIONS.clear)
+    os.register_at_fork(after_in_child=_after_fork_in_child)
 
 
 def make_heads(

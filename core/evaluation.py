@@ -168,12 +168,14 @@ def prepare_backend(checkpoint: str | None) -> None:
 
     if default_backend() == "torch" or not onnx_available():
         return
+    from core.backend import forget_sessions
     from core.planner import Planner
 
     if checkpoint:
         Planner.from_checkpoint(checkpoint, "mincost")
     else:
         Planner.from_pretrained("mincost")
+    forget_sessions()  # the workers are forked next: no session's threads in this process
 
 
 def run_jobs(

@@ -160,3 +160,35 @@ def test_an_unknown_backend_is_one_line(monkeypatch, capsys):
     monkeypatch.setenv("SPN_VIZ_BACKEND", "gpu")
     with pytest.raises(SpnVizError, match=r"SPN_VIZ_BACKEND='gpu': unknown backend"):
         Planner.from_pretrained()
+
+
+def _one_frame(uri: str) -> int:
+    from core.planner import Planner
+
+    p = Planner.from_pretrained("mincost")
+    return int(p.plan(load_scene(uri), 30).selected)
+
+
+@onnx
+def test_workers_forked_while_this_process_holds_a_session(planners):
+    """A worker forked from a process whose ONNX Runtime session (and its threads) is alive
+    makes its own and runs: the inherited one is set aside, not destroyed (destroying it
+    waited on threads the fork did not copy: a hang); eval's pool also works after it."""
+    import multiprocessing as mp
+    import threading
+
+    from core.evaluation import Job, run_jobs
+
+    assert planners[1].backend == "onnx" and B._SESSIONS  # a live session here
+    out = {}
+
+    def work():
+        with mp.get_context("fork").Pool(2) as pool:
+            out["fork"] = pool.map(_one_frame, ["synth:3", "synth:5"])
+        out["eval"] = run_jobs([Job("synth:3", "mincost", "closed_loop")] * 1, processes=2)
+
+    t = threading.Thread(target=work, daemon=True)
+    t.start()
+    t.join(240)
+    assert not t.is_alive(), "forked workers hung"
+    assert len(out["fork"]) == 2 and len(out["eval"][0]) == 1
