@@ -63,11 +63,14 @@ class MapPieces:
     xy:        (E, P, 2) float64 points.
     kind:      (E,) int, PolylineKind, or -1 route, -2 obstacle.
     light_row: (E,) int, row in scene.lights.state controlling it, -1 none.
+    source:    (E,) int, what the piece was cut from: the map polyline's index (kind >= 0),
+               the obstacle's row in `scene.map.obstacles` (obstacle), 0 (route).
     """
 
     xy: np.ndarray
     kind: np.ndarray
     light_row: np.ndarray
+    source: np.ndarray
 
 
 ROUTE, OBSTACLE = -1, -2
@@ -87,30 +90,34 @@ def _pieces(pts: np.ndarray, length: float, p: int) -> list[np.ndarray]:
 def map_pieces(scene: Scene, cfg: FeatureConfig) -> MapPieces:
     m = scene.map
     light_of = {int(lane): r for r, lane in enumerate(scene.lights.lane_ids)}
-    xy, kind, light = [], [], []
+    xy, kind, light, source = [], [], [], []
     for e in range(m.num_polylines):
         pts = m.polyline(e)
         for piece in _pieces(pts, cfg.piece_length, cfg.points_per_piece):
             xy.append(piece)
             kind.append(int(m.kind[e]))
             light.append(light_of.get(int(m.lane_id[e]), -1))
+            source.append(e)
     if len(scene.route) >= 2:
         for piece in _pieces(scene.route, cfg.piece_length, cfg.points_per_piece):
             xy.append(piece)
             kind.append(ROUTE)
             light.append(-1)
+            source.append(0)
     from core.collision import box_corners
 
-    for box in m.obstacles:
+    for o, box in enumerate(m.obstacles):
         c = box_corners(box)
         xy.append(resample(np.concatenate([c, c[:1]]), num=cfg.points_per_piece))
         kind.append(OBSTACLE)
         light.append(-1)
+        source.append(o)
     p = cfg.points_per_piece
     return MapPieces(
         xy=np.array(xy, np.float64).reshape(-1, p, 2),
         kind=np.array(kind, np.int64),
         light_row=np.array(light, np.int64),
+        source=np.array(source, np.int64),
     )
 
 
@@ -121,7 +128,8 @@ class Features:
     sdv:         (1, Ks + 1, F_SDV);  sdv_mask (1, Ks + 1)
     agents:      (A, Ka + 1, F_AGENT); agents_mask (A, Ka + 1); agent_index (A,) into
                  scene.agents (the agents kept, nearest first)
-    map:         (E, P, F_MAP); map_mask (E, P)
+    map:         (E, P, F_MAP); map_mask (E, P); map_index (E,) into the scene's
+                 `MapPieces` (the pieces kept, nearest first)
     sdv_state:   (5,) x, y, theta, v, a of the SDV now (x = y = theta = 0: SDV frame)
     pose:        (3,) the SDV's world pose (x, y, yaw) defining the frame
     """
@@ -135,6 +143,7 @@ class Features:
     map_mask: np.ndarray
     sdv_state: np.ndarray
     pose: np.ndarray
+    map_index: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,6 +182,29 @@ def sdv_state_at(scene: Scene, frame: int) -> np.ndarray:
     v = scene.sdv.speed[0]
     a = (v[frame] - v[frame - 1]) / scene.dt if frame > 0 else 0.0
     return np.array([*scene.sdv.xy[0, frame], scene.sdv.yaw[0, frame], v[frame], a])
+
+
+def input_agents(scene: Scene, frame: int, xy: np.ndarray, cfg: FeatureConfig) -> np.ndarray:
+    """(A,) rows of `scene.agents` the input holds at `frame` around world point `xy`: the
+    `cfg.max_agents` nearest valid agents within `cfg.agent_radius`, nearest first."""
+    ag = scene.agents
+    if not ag.num_objects:
+        return np.zeros(0, np.int64)
+    d = np.linalg.norm(ag.xy[:, frame] - xy, axis=-1)
+    cand = np.flatnonzero(ag.valid[:, frame] & (d < cfg.agent_radius))
+    return cand[np.argsort(d[cand], kind="stable")][: cfg.max_agents]
+
+
+def input_pieces(pieces: MapPieces, pose: np.ndarray, cfg: FeatureConfig):
+    """(E,) rows of `pieces` the input holds seen from `pose`: the `cfg.max_map` nearest
+    within `cfg.map_radius` (by their nearest point), nearest first; and every piece's
+    points in the frame of `pose` (E_all, P, 2)."""
+    if not pieces.xy.shape[0]:
+        return np.zeros(0, np.int64), np.zeros((0, cfg.points_per_piece, 2))
+    local = to_frame(pieces.xy, pose)  # (E, P, 2)
+    dmin = np.linalg.norm(local, axis=-1).min(axis=1)
+    near = np.flatnonzero(dmin < cfg.map_radius)
+    return near[np.argsort(dmin[near], kind="stable")][: cfg.max_map], local
 
 
 def featurize(
@@ -221,12 +253,7 @@ def featurize(
     # --- agents: the nearest valid at this frame
     ag = scene.agents
     ka = cfg.agent_history
-    if ag.num_objects:
-        d = np.linalg.norm(ag.xy[:, frame] - pose[:2], axis=-1)
-        cand = np.flatnonzero(ag.valid[:, frame] & (d < cfg.agent_radius))
-        order = cand[np.argsort(d[cand], kind="stable")][: cfg.max_agents]
-    else:
-        order = np.zeros(0, np.int64)
+    order = input_agents(scene, frame, pose[:2], cfg)
     hist = frame - np.arange(ka + 1)
     hist_ok = hist >= 0
     hc = np.clip(hist, 0, None)
@@ -248,14 +275,7 @@ def featurize(
         agents[~amask] = 0.0
 
     # --- map pieces near the SDV
-    e_all = pieces.xy.shape[0]
-    if e_all:
-        local = to_frame(pieces.xy, pose)  # (E, P, 2)
-        dmin = np.linalg.norm(local, axis=-1).min(axis=1)
-        near = np.flatnonzero(dmin < cfg.map_radius)
-        sel = near[np.argsort(dmin[near], kind="stable")][: cfg.max_map]
-    else:
-        local, sel = np.zeros((0, cfg.points_per_piece, 2)), np.zeros(0, np.int64)
+    sel, local = input_pieces(pieces, pose, cfg)
     e_n, p = len(sel), cfg.points_per_piece
     mp = np.zeros((e_n, p, F_MAP), np.float32)
     if e_n:
@@ -289,6 +309,7 @@ def featurize(
         map_mask=map_mask,
         sdv_state=np.array([0.0, 0.0, 0.0, now[3], now[4]], np.float32),
         pose=pose,
+        map_index=sel,
     )
 
 

@@ -10,7 +10,7 @@ import torch
 
 from core.backend import Heads, make_heads
 from core.checkpoint import PRETRAINED, load_model
-from core.features import FeatureConfig, collate, featurize, from_frame, map_pieces
+from core.features import FeatureConfig, Features, collate, featurize, from_frame, map_pieces
 from core.model import SafePathNet, decode_plans
 from core.policy import Policy, apply_policy, parse_policy
 from core.prediction import FramePrediction
@@ -66,11 +66,13 @@ class Planner:
         return Planner.from_checkpoint(PRETRAINED, policy=policy, backend=backend)
 
     def _pieces(self, scene: Scene):
-        """The scene's map pieces, cached while the map and route objects stay the same."""
+        """The scene's map pieces, cached while the map, route and lights' lanes (which
+        light controls which piece) stay the same objects."""
+        key = (scene.map, scene.route, scene.lights.lane_ids)
         hit = self._pieces_cache
-        if not hit or hit[0] is not scene.map or hit[1] is not scene.route:
-            self._pieces_cache = (scene.map, scene.route, map_pieces(scene, self.features))
-        return self._pieces_cache[2]
+        if not hit or any(a is not b for a, b in zip(hit[0], key)):
+            self._pieces_cache = (key, map_pieces(scene, self.features))
+        return self._pieces_cache[1]
 
     @torch.no_grad()
     def predict(
@@ -97,7 +99,15 @@ class Planner:
             )
             for k, f in enumerate(frames)
         ]
-        batch = collate(feats)
+        return self.predict_features(scene, frames, feats)
+
+    @torch.no_grad()
+    def predict_features(
+        self, scene: Scene, frames: Sequence[int], feats: Sequence[Features]
+    ) -> list[FramePrediction]:
+        """`predict` from inputs already made (one `Features` per frame, of `scene`; e.g.
+        the input with an element taken out, `core.explain`), in one batch."""
+        batch = collate(list(feats))
         out = self.heads(batch)
         # the kinematic decoder in float32 as the network's forward has it, in numpy (no
         # gradient here; per-step tensor ops cost more than the arithmetic)

@@ -217,6 +217,9 @@ class Run:
     predictions: F FramePredictions (with decisions); the last frame's is the one that
                  would drive the next step.
     events:      metric events, filled by `core.metrics.evaluate_run`.
+    agents_s:    (A, F) m progress of the reactive agents along their logged paths, and
+    agents_v:    (A, F) m/s their speeds (reactive mode; None otherwise): with the rest,
+                 the whole simulation state at each frame (`run_input`).
     """
 
     scene: Scene
@@ -229,6 +232,8 @@ class Run:
     agents_valid: np.ndarray
     predictions: tuple
     events: tuple = ()
+    agents_s: np.ndarray | None = None
+    agents_v: np.ndarray | None = None
 
     @property
     def selected(self) -> np.ndarray:
@@ -324,6 +329,8 @@ def simulate_policies(
     start: int | None = None,
     end: int | None = None,
     progress: Callable[[int], None] | None = None,
+    state: SimState | None = None,
+    observed: Scene | None = None,
 ) -> list[Run]:
     """Roll K planners of one network (its policies, as `Planner.with_policy` makes them)
     out on one scene in lockstep: at each frame, the runs whose simulation has been the
@@ -331,7 +338,9 @@ def simulate_policies(
     every frame) share one network forward, and each decides by its own policy. MinCost
     and MinCostCC agree on most frames, so two policies cost little more than one. Each run
     is exactly `simulate(scene, planners[k], mode)`: the same calls on the same inputs.
-    `progress` is called with 1 per frame of every run."""
+    `progress` is called with 1 per frame of every run. `state` (at frame `start`) and
+    `observed` (the scene as the planner has seen it until then, reactive mode) resume a
+    simulation from where another left it (`run_input`) instead of from the log."""
     if mode not in MODES:
         raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
     check_runnable(scene)
@@ -373,11 +382,14 @@ def simulate_policies(
             for p, preds in zip(planners, decided)
         ]
     k_runs = len(planners)
-    states = [initial_state(scene, start, ks, mode)] * k_runs
+    if state is not None and state.frame != start:
+        raise ValueError(f"the state is at frame {state.frame}, the run starts at {start}")
+    states = [initial_state(scene, start, ks, mode) if state is None else state] * k_runs
     prog = log_progress(scene.agents) if mode == "closed_loop_reactive" else None
-    obs = [scene] * k_runs
+    obs = [scene if observed is None else observed] * k_runs
+    reactive = prog is not None
     lineage = [0] * k_runs  # runs of one lineage have been simulated the same so far
-    out = [([], [], [], []) for _ in planners]
+    out = [([], [], [], [], [], []) for _ in planners]
     for f in frames:
         groups: dict[tuple, list[int]] = {}
         for k, st in enumerate(states):
@@ -398,11 +410,13 @@ def simulate_policies(
                 raw = first.predict(o, [int(f)], **kw)[0]
             for k in members:
                 pred = planners[k].decide(o, raw) if shared else first.plan(o, int(f), **kw)
-                sdv, axy, ayaw, preds = out[k]
+                sdv, axy, ayaw, preds, a_s, a_v = out[k]
                 sdv.append(st.sdv)
                 axy.append(xy)
                 ayaw.append(yaw)
                 preds.append(pred)
+                a_s.append(st.agent_s)
+                a_v.append(st.agent_v)
                 obs[k], lineage[k] = o, (f, g)
                 if progress is not None:
                     progress(1)
@@ -419,9 +433,91 @@ def simulate_policies(
             np.stack(ayaw, 1),
             scene.agents.valid[:, frames],
             tuple(preds),
+            agents_s=np.stack(a_s, 1) if reactive else None,
+            agents_v=np.stack(a_v, 1) if reactive else None,
         )  # fmt: skip
-        for p, (sdv, axy, ayaw, preds) in zip(planners, out)
+        for p, (sdv, axy, ayaw, preds, a_s, a_v) in zip(planners, out)
     ]
+
+
+@dataclass(frozen=True, eq=False)
+class FrameInput:
+    """Everything the planner is given at one frame of a run, and the simulation's state
+    there: what explaining a decision re-predicts from and what re-simulating resumes.
+
+    log:      the scene as logged (what the simulation replays and reactive agents follow).
+    observed: the scene as the planner has seen it until `frame` (reactive mode: the agents
+              as simulated; else `log` itself).
+    frame:    the scene frame.
+    sdv:      (5,) world x, y, yaw, v, a of the SDV; None in open loop (the log's).
+    speeds:   (Ks,) m/s its speeds 1..Ks steps ago, newest first; None in open loop.
+    state:    the `SimState` at `frame` (None in open loop).
+    mode:     the run's mode.
+    """
+
+    log: Scene
+    observed: Scene
+    frame: int
+    sdv: np.ndarray | None
+    speeds: np.ndarray | None
+    state: SimState | None
+    mode: str
+
+    def predict(self, planner) -> FramePrediction:
+        """The planner's raw prediction (no decision) for this input."""
+        kw = {} if self.sdv is None else {"sdv_states": [self.sdv], "sdv_speeds": [self.speeds]}
+        return planner.predict(self.observed, [self.frame], **kw)[0]
+
+
+def run_input(run: Run, i: int, ks: int) -> FrameInput:
+    """The planner's input at index `i` of `run` (exactly what the simulation gave it) and
+    the state there; `ks` the planner's SDV history (`FeatureConfig.sdv_history`)."""
+    f = int(run.frames[i])
+    scene = run.scene
+    if run.mode in ("open_loop", "log"):
+        return FrameInput(scene, scene, f, None, None, None, run.mode)
+    back = np.arange(1, ks + 1)  # the run's own past speeds, the log's before its start
+    logged = scene.sdv.speed[0, np.clip(f - back, 0, None)]
+    speeds = np.where(i - back >= 0, run.sdv[np.clip(i - back, 0, None), 3], logged)
+    observed, s, v = scene, np.zeros(0), np.zeros(0)
+    if run.mode == "closed_loop_reactive":
+        s, v = run.agents_s[:, i], run.agents_v[:, i]
+        cols = run.frames[: i + 1]
+        ag = scene.agents
+        ok = ag.valid[:, cols]
+        yaw = run.agents_yaw[:, : i + 1]
+        vel = run.agents_v[:, : i + 1, None] * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+        new_xy, new_yaw, new_vel = ag.xy.copy(), ag.yaw.copy(), ag.velocity.copy()
+        new_xy[:, cols] = np.where(ok[..., None], run.agents_xy[:, : i + 1], 0.0)
+        new_yaw[:, cols] = np.where(ok, yaw, 0.0)
+        new_vel[:, cols] = np.where(ok[..., None], vel, 0.0)
+        observed = scene.replace(agents=replace(ag, xy=new_xy, yaw=new_yaw, velocity=new_vel))
+    state = SimState(f, run.sdv[i].copy(), speeds, s, v)
+    return FrameInput(scene, observed, f, run.sdv[i].copy(), speeds, state, run.mode)
+
+
+def resimulate(planner, inp: FrameInput, seconds: float, mode: str | None = None) -> Run:
+    """The closed loop from `inp` (a run's frame, edited or not) for `seconds` (to the
+    scene's end at most), under `mode` (the input's; open loop resumes closed loop with
+    log-replay agents). From an unedited `run_input` of a closed-loop run this is that run's
+    own continuation, frame for frame."""
+    mode = mode or (inp.mode if inp.mode.startswith("closed_loop") else "closed_loop")
+    if mode not in ("closed_loop", "closed_loop_reactive"):
+        raise ValueError(f"re-simulation runs closed loop, not {mode!r}")
+    scene, f = inp.log, inp.frame
+    end = min(scene.num_frames - 1, f + max(1, int(round(seconds / scene.dt))))
+    if f >= end:
+        raise ValueError(f"frame {f} is the scene's last: nothing to re-simulate")
+    st = inp.state
+    if st is None:  # from the log at an open-loop frame
+        st = initial_state(scene, f, planner.features.sdv_history, mode)
+    elif mode == "closed_loop_reactive" and st.agent_s.size != scene.agents.num_objects:
+        prog = log_progress(scene.agents)  # from a non-reactive run: agents on their logs
+        st = SimState(f, st.sdv, st.speeds, prog[:, f].copy(), scene.agents.speed[:, f].copy())
+    elif mode == "closed_loop" and st.agent_s.size:
+        st = SimState(f, st.sdv, st.speeds, np.zeros(0), np.zeros(0))
+    observed = inp.observed if mode == inp.mode else scene
+    return simulate_policies(scene, [planner], mode, f, end, state=st, observed=observed)[0]
 
 
 def _observed(obs: Scene, frame: int, xy: np.ndarray, yaw: np.ndarray, vel: np.ndarray) -> Scene:
