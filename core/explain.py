@@ -532,3 +532,78 @@ def decision_margin(planner, inp: FrameInput, agent_id: int, chosen: int) -> lis
         if old is None or (hi is not None and (old.amount is None or abs(hi) < abs(old.amount))):
             best[kind] = m
     return [best[k] for k in MARGIN_RANGE if k in best]
+
+
+# --- a whole run ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class RunExplanation:
+    """Per frame of a run: the chosen plan's removal attribution per agent and the input's
+    cut (what `spn-viz record --explain` logs).
+
+    influence:   (A, F) float64 each scene agent's influence on the chosen plan (`Attribution.
+                 influence`), nan where it is not in the input.
+    flips:       (A, F) bool, taking the agent out changes the choice.
+    cut:         (A, F) bool, the agent is observed but cut from the input.
+    agents_in, agents_cut, pieces_in, pieces_cut: (F,) int counts (cut: by the caps or
+                 beyond the radii).
+    why:         F lines: the three elements the choice depends on most, e.g.
+                 `agent 12 (vehicle) 0.081 flips; lane 3 0.020; route 0.011`.
+    summary:     F lines, `InputView.summary`.
+    """
+
+    influence: np.ndarray
+    flips: np.ndarray
+    cut: np.ndarray
+    agents_in: np.ndarray
+    agents_cut: np.ndarray
+    pieces_in: np.ndarray
+    pieces_cut: np.ndarray
+    why: tuple[str, ...]
+    summary: tuple[str, ...]
+
+
+def why_line(att: Attribution, top: int = 3, plan: int | None = None) -> str:
+    """The `top` elements plan `plan` (the chosen) depends on most, with their influence."""
+    inf = att.influence(plan)
+    parts = [
+        f"{att.elements[k].label} {inf[k]:.3f}" + (" flips" if att.flips[k] else "")
+        for k in att.ranked(plan)[:top]
+    ]
+    return "; ".join(parts) or "no input element"
+
+
+def explain_run(planner, run, progress=None) -> RunExplanation:
+    """`attribute` and `input_view` at every frame of `run` (`planner` the one that ran it,
+    its policy deciding). `progress` is called with 1 a frame."""
+    from core.sim import run_input
+
+    ids = run.scene.agents.ids
+    a, f = len(ids), len(run.frames)
+    influence, flips, cut = np.full((a, f), np.nan), np.zeros((a, f), bool), np.zeros((a, f), bool)
+    counts = np.zeros((4, f), np.int64)
+    why, summary = [], []
+    row = {int(x): r for r, x in enumerate(ids)}
+    for i, pred in enumerate(run.predictions):
+        inp = run_input(run, i, planner.features.sdv_history)
+        att = attribute(planner, inp)
+        view = input_view(planner, inp, pred)
+        inf = att.influence()
+        for k, e in enumerate(att.elements):
+            if e.kind == "agent":
+                influence[row[e.ref], i] = inf[k]
+                flips[row[e.ref], i] = att.flips[k]
+        for x in (*view.cut_cap, *view.cut_far):
+            cut[row[int(x)], i] = True
+        counts[:, i] = (
+            len(view.agent_ids),
+            len(view.cut_cap) + len(view.cut_far),
+            len(view.pieces),
+            len(view.pieces_cap) + view.pieces_far,
+        )
+        why.append(why_line(att))
+        summary.append(view.summary())
+        if progress is not None:
+            progress(1)
+    return RunExplanation(influence, flips, cut, *counts, tuple(why), tuple(summary))

@@ -29,6 +29,7 @@ class RecordJob:
     mode: str
     experts: bool  # also every FixedExpert(k), closed loop
     out_dir: str
+    explain: bool = False  # also the why per frame (`core.explain.explain_run`)
 
 
 def _provenance() -> dict[str, str]:
@@ -66,7 +67,12 @@ def record_one(job: RecordJob) -> dict:
         out = output_file(
             job.out_dir, f"{scene.id}-{job.mode}-{entity_name(job.policy)}{tail}", ".rrd"
         )
-        path = record(run, out, extra, checkpoint=_provenance())
+        explanation = None
+        if job.explain:
+            from core.explain import explain_run
+
+            explanation = explain_run(planner, run)
+        path = record(run, out, extra, checkpoint=_provenance(), explanation=explanation)
         entry.update(
             scene_id=scene.id,
             family=family_of(scene),

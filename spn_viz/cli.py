@@ -883,6 +883,14 @@ def record_cmd(
         int, typer.Option("--grpc-port", help="rerun's gRPC data port with --serve")
     ] = 9876,
     backend: BackendOpt = None,
+    explain: Annotated[
+        bool,
+        typer.Option(
+            "--explain",
+            help="also log, per frame, each input agent's removal influence on the chosen "
+            "plan (agents coloured by it) and what the input cut (about 0.1 s a frame)",
+        ),
+    ] = False,
 ) -> None:
     """Simulate a scene (or many) and write a rerun recording of each run."""
     use_backend(backend)
@@ -896,7 +904,7 @@ def record_cmd(
     if (scene is None) == (scenes is None):
         raise SpnVizError("record: give --scene URI or --scenes LIST (one of the two)")
     if scenes is not None:
-        _record_many(scenes, out_dir, jobs, policy, mode, experts == "all", checkpoint)
+        _record_many(scenes, out_dir, jobs, policy, mode, experts == "all", checkpoint, explain)
         return
     if serve:
         check_port(port, "--port")
@@ -917,9 +925,17 @@ def record_cmd(
     if out is None:
         tail = "-experts" if extra else ""
         out = output_file("recordings", f"{sc.id}-{mode}-{entity_name(policy)}{tail}", ".rrd")
+    explanation = None
+    if explain:
+        from tqdm import tqdm
+
+        from core.explain import explain_run
+
+        with tqdm(total=len(run.frames), desc="explain", unit="frame") as bar:
+            explanation = explain_run(planner, run, progress=bar.update)
     from core.checkpoint import provenance
 
-    path = record(run, out, extra, checkpoint=provenance(checkpoint))
+    path = record(run, out, extra, checkpoint=provenance(checkpoint), explanation=explanation)
     print(
         f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {len(run.frames)} frames, "
         f"{len(run.events)} events)"
@@ -931,7 +947,14 @@ def record_cmd(
 
 
 def _record_many(
-    scenes: str, out_dir: Path, jobs: int, policy: str, mode: str, experts: bool, checkpoint
+    scenes: str,
+    out_dir: Path,
+    jobs: int,
+    policy: str,
+    mode: str,
+    experts: bool,
+    checkpoint,
+    explain: bool = False,
 ) -> None:
     from tqdm import tqdm
 
@@ -953,7 +976,7 @@ def _record_many(
         raise SpnVizError(f"--policy: {e}") from None
     uris = _scene_uris(scenes)
     folder = output_dir(out_dir)
-    todo = [RecordJob(u, policy, mode, experts, str(folder)) for u in uris]
+    todo = [RecordJob(u, policy, mode, experts, str(folder), explain) for u in uris]
     with tqdm(total=len(todo), desc="recordings", unit="scene") as bar:
 
         def tick(entry: dict) -> None:

@@ -91,6 +91,24 @@ HEIGHT = {
 DOT_EVERY_S = 1.0
 
 
+INFLUENCE_RAMP = np.array([(70, 70, 80), (30, 130, 175), (0, 235, 210)], np.float64)
+"""Removal influence, none to most: grey to teal (no red, the collisions'; no yellow, the
+selected agent's)."""
+INFLUENCE_FLOOR = 0.02  # the influence that is full colour where no element has more
+CUT_RGB = (95, 95, 95)  # an agent cut from the network's input
+
+
+def influence_rgb(values: np.ndarray, top: float | None = None) -> np.ndarray:
+    """(K, 3) uint8 colours of influences (K,) >= 0 on `INFLUENCE_RAMP`, full at `top`
+    (default: the largest, at least `INFLUENCE_FLOOR`); nan gets the ramp's start."""
+    v = np.nan_to_num(np.asarray(values, np.float64), nan=0.0)
+    top = max(float(v.max(initial=0.0)), INFLUENCE_FLOOR) if top is None else top
+    x = np.clip(v / top, 0.0, 1.0) * (len(INFLUENCE_RAMP) - 1)
+    lo = np.minimum(x.astype(int), len(INFLUENCE_RAMP) - 2)
+    w = (x - lo)[:, None]
+    return np.round(INFLUENCE_RAMP[lo] * (1 - w) + INFLUENCE_RAMP[lo + 1] * w).astype(np.uint8)
+
+
 def hex_rgb(rgb) -> str:
     r, g, b = (int(c) for c in rgb)
     return f"#{r:02x}{g:02x}{b:02x}"

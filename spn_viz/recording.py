@@ -17,6 +17,12 @@ position, so coordinates stay small):
   /metrics/sdv/{speed,accel,jerk}
 - /events                  a text-log entry per metric event
 - /runs/<name>/...         further runs (e.g. every fixed expert): SDV box and selected plan
+- with an explanation (`record --explain`, `core.explain.explain_run`):
+  /world/influence         the input's agents coloured by their removal influence on the
+                           chosen plan (grey none, teal most), labels "id: influence";
+  /world/cut               the agents observed but cut from the input (grey);
+  /explain/influence/agent_<id>  each agent's influence series; /explain/input/* the
+                           input's counts; /explain/why the elements the choice depends on
 """
 
 from __future__ import annotations
@@ -372,6 +378,59 @@ def log_extra_run(rec, name: str, run: Run, origin: np.ndarray, colour) -> None:
     )
 
 
+def log_explanation(rec, run: Run, ex, fr: Frames, origin: np.ndarray) -> None:
+    """The run's `RunExplanation`: influence-coloured and cut agents per frame, each agent's
+    influence series, the input's counts and the why line."""
+    ag = run.scene.agents
+    for path, mask in (("/world/influence", np.isfinite(ex.influence)), ("/world/cut", ex.cut)):
+        fi, ai = np.nonzero(mask.T)  # frame-major
+        h = np.array([HEIGHT[AgentKind(int(k))] for k in ag.kind[ai]]) if len(ai) else np.zeros(0)
+        if path == "/world/influence":
+            colours = np.zeros((len(ai), 3), np.uint8)
+            for f in np.unique(fi):  # full colour for the frame's most influential agent
+                at = fi == f
+                colours[at] = look.influence_rgb(ex.influence[ai[at], f])
+            labels = [f"{int(ag.ids[a])}: {ex.influence[a, f]:.3f}" for a, f in zip(ai, fi)]
+        else:
+            colours = np.tile(look.CUT_RGB, (len(ai), 1)).astype(np.uint8)
+            labels = [f"{int(ag.ids[a])} cut" for a in ai]
+        rec.send_columns(
+            path,
+            indexes=fr.indexes(),
+            columns=rr.Boxes3D.columns(
+                centers=np.c_[run.agents_xy[ai, fi] - origin, h / 2 + 0.05],
+                half_sizes=np.c_[ag.size[ai] / 2 + 0.1, h / 2 + 0.05],
+                quaternions=_quat_z(run.agents_yaw[ai, fi]),
+                colors=colours,
+                labels=labels,
+            ).partition(mask.sum(0)),
+        )
+    for a in np.flatnonzero(np.isfinite(ex.influence).any(1)):
+        f = np.flatnonzero(np.isfinite(ex.influence[a]))
+        sub = Frames(run.frames[f], run.scene.dt)
+        ent = f"/explain/influence/agent_{int(ag.ids[a])}"
+        rec.log(ent, rr.SeriesLines(names=f"agent {int(ag.ids[a])}"), static=True)
+        rec.send_columns(
+            ent, indexes=sub.indexes(), columns=rr.Scalars.columns(scalars=ex.influence[a, f])
+        )
+    for name in ("agents_in", "agents_cut", "pieces_in", "pieces_cut"):
+        rec.send_columns(
+            f"/explain/input/{name}",
+            indexes=fr.indexes(),
+            columns=rr.Scalars.columns(scalars=getattr(ex, name).astype(np.float64)),
+        )
+    for k, f in enumerate(run.frames):
+        rec.set_time(FRAME, sequence=int(f))
+        rec.set_time(SIM_TIME, duration=float(f) * run.scene.dt)
+        rec.log(
+            "/explain/why",
+            rr.TextDocument(
+                f"frame {int(f)}: the choice (plan {run.predictions[k].selected}) depends most "
+                f"on {ex.why[k]}\n\ninput: {ex.summary[k]}"
+            ),
+        )
+
+
 VIEWER_FOV_Y = np.radians(55.0)
 """The vertical field of view of rerun's 3D eye (its default)."""
 
@@ -390,7 +449,7 @@ def sdv_up_eye(run: Run) -> tuple[list[float], list[float], list[float]]:
     return [ahead, 0.0, height], [ahead, 0.0, 0.0], [1.0, 0.0, 0.0]
 
 
-def blueprint(extra: list[str], run: Run | None = None) -> rrb.Blueprint:
+def blueprint(extra: list[str], run: Run | None = None, explained: bool = False) -> rrb.Blueprint:
     """The recording's layout: the top-down view in the SDV's own frame (`/world/sdv`, a
     transform per frame: the world turns and slides under the SDV, heading up), zoomed to
     the plans' reach; beside it the probabilities, the speed and the events."""
@@ -410,6 +469,13 @@ def blueprint(extra: list[str], run: Run | None = None) -> rrb.Blueprint:
     ]
     if extra:
         side.insert(2, rrb.TimeSeriesView(name="speed per run (m/s)", origin="/metrics/runs"))
+    if explained:
+        side += [
+            rrb.TimeSeriesView(
+                name="removal influence per agent (chosen plan)", origin="/explain/influence"
+            ),
+            rrb.TextDocumentView(name="why", origin="/explain/why"),
+        ]
     return rrb.Blueprint(
         rrb.Horizontal(spatial, rrb.Vertical(*side), column_shares=[3, 2]),
         rrb.TimePanel(timeline=FRAME, play_state="paused", loop_mode="off"),
@@ -423,10 +489,12 @@ def record(
     extra_runs: dict[str, Run] | None = None,
     application_id: str = "spn_viz",
     checkpoint: dict[str, str] | None = None,
+    explanation=None,
 ) -> Path:
     """Write `run` (and `extra_runs` under /runs/<name>) to a .rrd file at `path`, atomically.
     `checkpoint` (`core.checkpoint.provenance`) names the weights in the recording's
-    properties (the viewer's recording panel), beside the scene, mode and policy."""
+    properties (the viewer's recording panel), beside the scene, mode and policy;
+    `explanation` (`core.explain.RunExplanation` of `run`) the why per frame."""
     extra_runs = extra_runs or {}
     path = Path(path)
     origin = run.sdv[0, :2].copy()
@@ -435,7 +503,9 @@ def record(
         rec = rr.RecordingStream(
             application_id, recording_id=f"{run.scene.id}-{run.mode}-{run.policy}"
         )
-        rec.save(str(tmp), default_blueprint=blueprint(list(extra_runs), run))
+        rec.save(
+            str(tmp), default_blueprint=blueprint(list(extra_runs), run, explanation is not None)
+        )
         rec.send_recording_name(f"{run.scene.id} {run.mode} {run.policy}")
         props = {"scene": run.scene.id, "source": run.scene.source, "mode": run.mode,
                  "policy": run.policy, **(checkpoint or {})}  # fmt: skip
@@ -477,6 +547,8 @@ def record(
             log_collisions(rec, run, fr, origin)
             log_metrics(rec, run, fr)
         log_events(rec, run.events, run.scene.dt)
+        if explanation is not None:
+            log_explanation(rec, run, explanation, fr, origin)
         cols = expert_rgb(max(len(extra_runs), 1))
         for k, (name, other) in enumerate(extra_runs.items()):
             log_extra_run(rec, name, other, origin, tuple(int(c) for c in cols[k]))

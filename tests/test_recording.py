@@ -238,3 +238,38 @@ def test_the_top_down_view_is_sdv_up_and_zoomed_to_the_plans_reach(short_run):
              for p, s in zip(short_run.predictions, short_run.sdv, strict=True)]  # fmt: skip
     assert visible >= np.median(reach)  # the plans' usual reach fits
     assert 0 < target[0] < visible / 2  # the view's centre ahead: the SDV in the lower half
+
+
+def test_explain_logs_each_agents_influence_and_the_input_cut(tmp_path):
+    """`record --explain`: per frame, the input's agents coloured by their removal
+    influence (the same numbers as `explain.attribute` at that frame), the cut agents, the
+    influence series and the why line."""
+    import numpy as np
+
+    from core import explain
+    from core.sim import run_input
+    from spn_viz.cli import main
+
+    out = tmp_path / "explained.rrd"
+    args = ["record", "--scene", "synth:3", "--mode", "closed_loop", "--explain", "--out", str(out)]
+    assert main(args) == 0
+    check_recording(out)
+    ents = {c.entity_path for c in RrdReader(str(out)).stream()}
+    assert {"/world/influence", "/world/cut", "/explain/why", "/explain/input/agents_in"} <= ents
+    series = sorted(e for e in ents if e.startswith("/explain/influence/agent_"))
+    assert series
+    # the numbers at one frame agree with an attribution made here
+    p = Planner.from_pretrained("mincostcc")
+    run = simulate(scene(3), p, "closed_loop")
+    i = 40
+    att = explain.attribute(p, run_input(run, i, p.features.sdv_history))
+    labels = _column(out, "/world/influence", "labels")[i]
+    got = {int(t.split(":")[0]): float(t.split(":")[1]) for t in labels}
+    want = att.agent_influence()
+    assert set(got) == set(want)
+    for aid, v in want.items():
+        assert abs(got[aid] - v) < 1e-3 + 1e-9
+    why = _column(out, "/explain/why", "text")[i][0]
+    assert f"frame {int(run.frames[i])}" in why and "input:" in why
+    agents_in = [v[0] for v in _column(out, "/explain/input/agents_in", "scalars")]
+    assert agents_in[i] == len(want) and np.all(np.array(agents_in) >= 0)
