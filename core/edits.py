@@ -7,6 +7,8 @@ function that applies them to a run's input (`core.sim.FrameInput`).
 - `AddStoppedVehicle(x, y, yaw)`: a stopped vehicle there, at every frame (a new id).
 - `SetLight(row, state)`:        light `row` of `scene.lights` shows `state` from the frame on.
 - `SetSdvSpeed(v)`:              the SDV's current speed is v m/s (its past speeds stay).
+- `PlaceAgent(id, x, y, yaw)`, `PlaceSdv(x, y, yaw)`: moved there at the frame (the what-if
+  drag); an agent's last second of history and its future move with it.
 - `RemovePolyline(e)`, `RemoveObstacle(o)`, `RemoveLight(row)`, `RemoveRoute()`: a map
   element taken out
   (what removal attribution takes out, `core.explain`; a removed light's lane shows no
@@ -62,6 +64,24 @@ class ShiftAgent:
 
 
 @dataclass(frozen=True)
+class PlaceAgent:
+    agent_id: int
+    x: float  # m, world, at the frame edited
+    y: float
+    yaw: float  # rad
+
+
+@dataclass(frozen=True)
+class PlaceSdv:
+    x: float
+    y: float
+    yaw: float
+
+
+PLACE_HISTORY = 10  # frames of an agent's history that move with it when placed (1 s)
+
+
+@dataclass(frozen=True)
 class SetLight:
     row: int  # into scene.lights
     state: LightState
@@ -95,6 +115,8 @@ class RemoveRoute:
 Edit = (
     RemoveAgent
     | ShiftAgent
+    | PlaceAgent
+    | PlaceSdv
     | AddStoppedVehicle
     | SetLight
     | SetSdvSpeed
@@ -120,6 +142,10 @@ def describe(edit: Edit) -> str:
             if v
         ]
         return f"agent {edit.agent_id} " + (", ".join(parts) or "unchanged")
+    if isinstance(edit, PlaceAgent):
+        return f"agent {edit.agent_id} moved to ({edit.x:.1f}, {edit.y:.1f})"
+    if isinstance(edit, PlaceSdv):
+        return f"SDV moved to ({edit.x:.1f}, {edit.y:.1f})"
     if isinstance(edit, AddStoppedVehicle):
         return f"stopped vehicle added at ({edit.x:.1f}, {edit.y:.1f})"
     if isinstance(edit, SetLight):
@@ -185,6 +211,18 @@ def edit_scene(scene: Scene, frame: int, edit: Edit) -> Scene:
         return scene.replace(
             agents=_shift(scene.agents, _agent_row(scene, edit.agent_id), frame, edit, scene.dt)
         )
+    if isinstance(edit, PlaceAgent):
+        ag, r = scene.agents, _agent_row(scene, edit.agent_id)
+        if not all(np.isfinite([edit.x, edit.y, edit.yaw])):
+            raise EditError("a placed agent needs a finite position and heading")
+        d_xy = np.array([edit.x, edit.y]) - ag.xy[r, frame]
+        d_yaw = edit.yaw - ag.yaw[r, frame]
+        xy, yaw = ag.xy.copy(), ag.yaw.copy()
+        lo = max(0, frame - PLACE_HISTORY)  # its recent history and its future move with it
+        ok = ag.valid[r, lo:]
+        xy[r, lo:] = np.where(ok[:, None], xy[r, lo:] + d_xy, 0.0)
+        yaw[r, lo:] = np.where(ok, yaw[r, lo:] + d_yaw, 0.0)
+        return scene.replace(agents=replace(ag, xy=xy, yaw=yaw))
     if isinstance(edit, AddStoppedVehicle):
         if scene.agents.num_objects >= limits.MAX_AGENTS:
             raise EditError(f"{scene.id}: {limits.MAX_AGENTS} agents already, no more fit")
@@ -225,7 +263,7 @@ def edit_scene(scene: Scene, frame: int, edit: Edit) -> Scene:
         return scene.replace(map=replace(m, obstacles=m.obstacles[keep]))
     if isinstance(edit, RemoveRoute):
         return scene.replace(route=np.zeros((0, 2)))
-    if isinstance(edit, SetSdvSpeed):
+    if isinstance(edit, (SetSdvSpeed, PlaceSdv)):
         return scene
     raise EditError(f"unknown edit {edit!r}")
 
@@ -248,16 +286,19 @@ def apply_edits(inp: FrameInput, edits: Sequence[Edit]) -> FrameInput:
     to the SDV's state and to the simulation state."""
     for edit in edits:
         f = inp.frame
-        if isinstance(edit, SetSdvSpeed):
-            v = float(edit.speed)
-            if not 0.0 <= v <= limits.MAX_SPEED_MS:
-                raise EditError(f"an SDV speed must be in 0..{limits.MAX_SPEED_MS:g} m/s")
-            if inp.sdv is None:
-                raise EditError("the SDV replays its log in open loop: run closed loop to edit it")
-            sdv = inp.sdv.copy()
-            sdv[3] = v
+        if isinstance(edit, (SetSdvSpeed, PlaceSdv)):
+            sdv, speeds = inp.sdv.copy(), inp.speeds
+            if isinstance(edit, SetSdvSpeed):
+                v = float(edit.speed)
+                if not 0.0 <= v <= limits.MAX_SPEED_MS:
+                    raise EditError(f"an SDV speed must be in 0..{limits.MAX_SPEED_MS:g} m/s")
+                sdv[3] = v
+            else:
+                if not all(np.isfinite([edit.x, edit.y, edit.yaw])):
+                    raise EditError("a placed SDV needs a finite position and heading")
+                sdv[:3] = edit.x, edit.y, edit.yaw
             state = None if inp.state is None else replace(inp.state, sdv=sdv.copy())
-            inp = replace(inp, sdv=sdv, state=state)
+            inp = replace(inp, sdv=sdv, speeds=speeds, state=state)
             continue
         log = edit_scene(inp.log, f, edit)
         observed = log if inp.observed is inp.log else edit_scene(inp.observed, f, edit)

@@ -78,7 +78,8 @@ class InputView:
         """e.g. `5 agents in, 7 beyond the 32 nearest, 2 beyond 60 m; 96 map pieces in,
         12 beyond the 96 nearest, 300 beyond 70 m`."""
         c = self.config
-        parts = [f"{len(self.agent_ids)} agents in"]
+        n = len(self.agent_ids)
+        parts = [f"{n} agent{'' if n == 1 else 's'} in"]
         if len(self.cut_cap):
             parts.append(f"{len(self.cut_cap)} beyond the {c.max_agents} nearest")
         if len(self.cut_far):

@@ -449,23 +449,23 @@ class FrameInput:
     observed: the scene as the planner has seen it until `frame` (reactive mode: the agents
               as simulated; else `log` itself).
     frame:    the scene frame.
-    sdv:      (5,) world x, y, yaw, v, a of the SDV; None in open loop (the log's).
-    speeds:   (Ks,) m/s its speeds 1..Ks steps ago, newest first; None in open loop.
-    state:    the `SimState` at `frame` (None in open loop).
+    sdv:      (5,) world x, y, yaw, v, a of the SDV (in open loop the log's).
+    speeds:   (Ks,) m/s its speeds 1..Ks steps ago, newest first (in open loop the log's).
+    state:    the `SimState` at `frame` (None in open loop: the log is its state).
     mode:     the run's mode.
     """
 
     log: Scene
     observed: Scene
     frame: int
-    sdv: np.ndarray | None
-    speeds: np.ndarray | None
+    sdv: np.ndarray
+    speeds: np.ndarray
     state: SimState | None
     mode: str
 
     def predict(self, planner) -> FramePrediction:
         """The planner's raw prediction (no decision) for this input."""
-        kw = {} if self.sdv is None else {"sdv_states": [self.sdv], "sdv_speeds": [self.speeds]}
+        kw = {"sdv_states": [self.sdv], "sdv_speeds": [self.speeds]}
         return planner.predict(self.observed, [self.frame], **kw)[0]
 
 
@@ -474,10 +474,10 @@ def run_input(run: Run, i: int, ks: int) -> FrameInput:
     the state there; `ks` the planner's SDV history (`FeatureConfig.sdv_history`)."""
     f = int(run.frames[i])
     scene = run.scene
-    if run.mode in ("open_loop", "log"):
-        return FrameInput(scene, scene, f, None, None, None, run.mode)
     back = np.arange(1, ks + 1)  # the run's own past speeds, the log's before its start
-    logged = scene.sdv.speed[0, np.clip(f - back, 0, None)]
+    logged = scene.sdv.speed[0, np.clip(f - back, 0, None)].astype(np.float64)
+    if run.mode in ("open_loop", "log"):  # the log's own state, as `featurize` takes it
+        return FrameInput(scene, scene, f, run.sdv[i].copy(), logged, None, run.mode)
     speeds = np.where(i - back >= 0, run.sdv[np.clip(i - back, 0, None), 3], logged)
     observed, s, v = scene, np.zeros(0), np.zeros(0)
     if run.mode == "closed_loop_reactive":
@@ -509,8 +509,9 @@ def resimulate(planner, inp: FrameInput, seconds: float, mode: str | None = None
     if f >= end:
         raise ValueError(f"frame {f} is the scene's last: nothing to re-simulate")
     st = inp.state
-    if st is None:  # from the log at an open-loop frame
+    if st is None:  # from an open-loop frame: the log's state there, with any SDV edits
         st = initial_state(scene, f, planner.features.sdv_history, mode)
+        st = SimState(f, inp.sdv.copy(), inp.speeds, st.agent_s, st.agent_v)
     elif mode == "closed_loop_reactive" and st.agent_s.size != scene.agents.num_objects:
         prog = log_progress(scene.agents)  # from a non-reactive run: agents on their logs
         st = SimState(f, st.sdv, st.speeds, prog[:, f].copy(), scene.agents.speed[:, f].copy())

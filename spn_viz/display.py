@@ -1,5 +1,7 @@
 """What viser's browser client does to a line's colour, and its inverse, so that a line
-shows the colour `spn_viz.look` gives it (the legend's, the plots', rerun's).
+shows the colour `spn_viz.look` gives it (the legend's, the plots', rerun's). Boxes lit by
+ambient light of intensity pi alone (the debugger's lighting, `debugger.renderer`) show
+their colours as lines do, so the same inverse serves them.
 
 viser draws line segments with three.js's `LineMaterial` inside a react-three-fiber canvas,
 whose defaults tone-map every tone-mapped material with ACES Filmic (exposure 1) and encode

@@ -91,9 +91,9 @@ HEIGHT = {
 DOT_EVERY_S = 1.0
 
 
-INFLUENCE_RAMP = np.array([(70, 70, 80), (30, 130, 175), (0, 235, 210)], np.float64)
+INFLUENCE_RAMP = np.array([(70, 70, 80), (55, 125, 135), (40, 180, 190)], np.float64)
 """Removal influence, none to most: grey to teal (no red, the collisions'; no yellow, the
-selected agent's)."""
+selected agent's), every step within what the browser's tone curve can show."""
 INFLUENCE_FLOOR = 0.02  # the influence that is full colour where no element has more
 CUT_RGB = (95, 95, 95)  # an agent cut from the network's input
 

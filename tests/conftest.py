@@ -26,3 +26,21 @@ def scene(seed: int, family: str | None = None):
 @pytest.fixture
 def small_scene():
     return scene(3)
+
+
+CHROMIUM = "/usr/bin/chromium"
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """Debian's Chromium (software WebGL) through Playwright, one per test module."""
+    if not os.path.exists(CHROMIUM):
+        pytest.skip("no chromium")
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(
+            executable_path=CHROMIUM, args=["--no-sandbox", "--use-gl=swiftshader"]
+        )
+        yield b
+        b.close()

@@ -156,7 +156,7 @@ def test_the_input_view_lists_exactly_what_featurize_used(tight):
         assert len(view.agent_ids) == p.features.max_agents or not len(view.cut_cap)
         total = p._pieces(inp.observed).xy.shape[0]
         assert len(view.pieces) + len(view.pieces_cap) + view.pieces_far == total
-        assert "agents in" in view.summary()
+        assert " in" in view.summary() and "map pieces in" in view.summary()
 
 
 def test_a_cut_agent_in_the_chosen_plans_way_is_named(planner):

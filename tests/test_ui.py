@@ -13,8 +13,8 @@ import pytest
 
 from core.scene import AgentKind
 from spn_viz.debugger import scenes_from, serve
+from tests.conftest import CHROMIUM
 
-CHROMIUM = "/usr/bin/chromium"
 needs_browser = pytest.mark.skipif(
     not os.path.exists(CHROMIUM), reason="Debian's chromium is not installed (.ci/run installs it)"
 )
@@ -36,20 +36,6 @@ def app():
     a = serve(SCENES, None, port=8801, block=False)
     yield a
     a.server.stop()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    if not os.path.exists(CHROMIUM):
-        pytest.skip("no chromium")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as pw:
-        b = pw.chromium.launch(
-            executable_path=CHROMIUM, args=["--no-sandbox", "--use-gl=swiftshader"]
-        )
-        yield b
-        b.close()
 
 
 def open_page(app, browser):

@@ -10,7 +10,7 @@ from dataclasses import replace
 
 from spn_viz.debugger import serve, triage_events
 from tests.test_hostile_files import base_eval  # noqa: F401
-from tests.test_ui import browser, needs_browser, open_page, tab, wait_for  # noqa: F401
+from tests.test_ui import needs_browser, open_page, tab, wait_for
 
 
 @needs_browser

@@ -12,7 +12,7 @@ import pytest
 
 from spn_viz.debugger import serve, triage_events
 from tests.test_hostile_files import PAYLOADS, base_eval, free_text_payload  # noqa: F401
-from tests.test_ui import browser, needs_browser, open_page, tab, wait_for  # noqa: F401
+from tests.test_ui import needs_browser, open_page, tab, wait_for
 
 PWNED_JS = """() => {
   const docs = [document];

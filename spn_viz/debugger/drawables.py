@@ -274,6 +274,43 @@ def _shown_plans(
     return out
 
 
+CUT_OPACITY = 0.35  # an agent cut from the network's input
+TOP_LABELS = 3  # the most influential agents labelled with their influence
+WHY_Z = 0.25
+WHY_RGB = {"radius": (110, 110, 130), "capped": (170, 120, 60), "highlight": (40, 180, 190)}
+
+
+def ghost_index(st: State) -> int | None:
+    """The compare ghost's index at the frame shown (it may start later than the run, a
+    re-simulation from a frame does), None where it draws nothing: no ghost, a what-if
+    shown, or a frame before the ghost's first."""
+    g = st.compare
+    if g is None or st.editing or st.frame < int(g.frames[0]):
+        return None
+    return int(min(st.frame - int(g.frames[0]), len(g.frames) - 1))
+
+
+def why_layer(why, origin: np.ndarray, line_colour: Colour = identity) -> Lines:
+    """The Why tab's lines: the input's two radii around the SDV, the map pieces the cap
+    cut (dashed), the map element picked in the list."""
+    parts = []
+    if why.centre is not None:
+        for r in why.radii:
+            if r > 0:
+                ring = circle(np.asarray(why.centre)[None] - origin, r, WHY_Z, n=96)
+                parts.append(
+                    Lines(ring, paint(line_colour(np.array(WHY_RGB["radius"])), len(ring)))
+                )
+    if why.capped is not None and len(why.capped):
+        seg = segments(np.asarray(why.capped) - origin, WHY_Z)  # (C * (P-1), 2, 3)
+        seg = seg[::2]  # every other segment: dashed
+        parts.append(Lines(seg, paint(line_colour(np.array(WHY_RGB["capped"])), len(seg))))
+    if why.highlight is not None and len(why.highlight) >= 2:
+        seg = segments((np.asarray(why.highlight) - origin)[None], WHY_Z + 0.05)
+        parts.append(Lines(seg, paint(line_colour(np.array(WHY_RGB["highlight"])), len(seg))))
+    return Lines.join(Lines.empty(), *parts)
+
+
 def frame_drawables(
     st: State,
     pred: FramePrediction,
@@ -287,9 +324,8 @@ def frame_drawables(
     `lights` is `look.light_geometry` of the run's scene (computed once per scene)."""
     run, idx, f = st.run, st.index(), st.frame
     origin = np.asarray(origin, np.float64)
-    whatif = st.whatif is not None
-    scene = st.whatif_scene if whatif else run.scene
-    sdv = st.whatif_sdv if whatif else run.sdv[idx]
+    whatif = st.editing
+    scene, sdv = st.shown_scene(), st.shown_sdv()
     ag = scene.agents
     if whatif:
         a_xy, a_yaw, a_ok = ag.xy[:, f], ag.yaw[:, f], ag.valid[:, f]
@@ -301,13 +337,24 @@ def frame_drawables(
     kinds = ag.kind[a_ok]
     # boxes: agents, SDV, logged SDV, compare ghost
     rgb = KIND_TABLE[kinds].copy()
+    alpha = np.ones(len(ids))
+    why = view.why
+    if why is not None:  # the Why tab: agents by removal influence, those cut greyed
+        if why.influence is not None:
+            has = np.array([int(a) in why.influence for a in ids], bool)
+            vals = np.array([why.influence.get(int(a), 0.0) for a in ids])
+            if has.any():
+                rgb[has] = look.influence_rgb(vals[has])
+        cut = np.isin(ids, np.asarray(why.cut, np.int64))
+        rgb[cut], alpha[cut] = look.CUT_RGB, CUT_OPACITY
     rgb[ids == st.selected_agent] = look.ROLE_RGB["selected_agent"]
-    boxes, cols, alphas, hs = [agent_boxes], [rgb], [np.ones(len(ids))], [HEIGHT_TABLE[kinds]]
+    boxes, cols, alphas, hs = [agent_boxes], [rgb], [alpha], [HEIGHT_TABLE[kinds]]
     log_xy, log_yaw = run.scene.sdv.xy[0, f], run.scene.sdv.yaw[0, f]
     extra = [((sdv[0], sdv[1], sdv[2]), look.ROLE_RGB["sdv"], 1.0, 1.6)]
     extra.append(((log_xy[0], log_xy[1], log_yaw), look.ROLE_RGB["log_ghost"], 0.3, 1.5))
-    if st.compare is not None and not whatif:
-        c = st.compare.sdv[min(idx, len(st.compare.frames) - 1)]
+    gi = ghost_index(st)
+    if gi is not None:
+        c = st.compare.sdv[gi]
         extra.append(((c[0], c[1], c[2]), look.ROLE_RGB["compare_ghost"], 0.45, 1.55))
     for (x, y, yaw), c, a, h in extra:
         boxes.append(np.array([[x, y, yaw, size[0], size[1]]]))
@@ -343,7 +390,7 @@ def frame_drawables(
     if len(bars):
         bar_lines = Lines(
             segments(bars - origin, LIGHT_Z),
-            paint(line_colour(look.light_colours(run.scene, rows, f)), 1),
+            paint(line_colour(look.light_colours(scene, rows, f)), 1),
         )
     else:
         bar_lines = Lines.empty()
@@ -357,16 +404,21 @@ def frame_drawables(
     cue_lines = Lines(cue_seg, paint(line_colour(CUE_RGB), len(cue_seg)))
     # the compare ghost's chosen plan at this frame (magenta), beside this run's
     ghost = Lines.empty()
-    if st.compare is not None and not whatif and st.compare.predictions:
-        gp = st.compare.predictions[min(idx, len(st.compare.predictions) - 1)]
-        line = np.r_[st.compare.sdv[min(idx, len(st.compare.frames) - 1)][None, :2],
-                     gp.plans_xy[gp.selected]]  # fmt: skip
+    if gi is not None and st.compare.predictions:
+        gp = st.compare.predictions[gi]
+        line = np.r_[st.compare.sdv[gi][None, :2], gp.plans_xy[gp.selected]]
         seg = segments((line - origin)[None], 0.1)
         ghost = Lines(seg, paint(line_colour(np.array(look.ROLE_RGB["compare_ghost"])), len(seg)))
+    why_lines = why_layer(why, origin, line_colour) if why is not None else Lines.empty()
     # labels: colliding agents, the selected agent, this frame's event agents
     important = {c.agent_id: "collides" for c in hits}
     if st.selected_agent >= 0:
         important.setdefault(st.selected_agent, "selected")
+    if why is not None and why.influence:  # the most influential agents, by their number
+        top = sorted(why.influence.items(), key=lambda kv: -kv[1])[:TOP_LABELS]
+        for aid, v in top:
+            if v > 0:
+                important.setdefault(aid, f"influence {v:.3f}")
     for e in run.events:
         if e.agent >= 0 and e.start <= f <= e.end:
             important.setdefault(e.agent, e.kind.replace("_", " "))
@@ -383,7 +435,7 @@ def frame_drawables(
         selected=sp.selected,
         predictions=prediction_layer(pred, view, origin, line_colour, memo),
         lights=bar_lines,
-        overlays=Lines.join(sp.rings, out_lines, cue_lines, ghost),
+        overlays=Lines.join(sp.rings, out_lines, cue_lines, ghost, why_lines),
         dots=sp.dots,
         dot_rgb=sp.dot_rgb,
         hits=sp.hits,

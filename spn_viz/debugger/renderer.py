@@ -49,6 +49,16 @@ class Renderer:
         self.s = session
         sc = session.client.scene
         sc.set_up_direction("+z")
+        # Boxes show the colours they are given, as lines do. viser's default lighting (an
+        # environment map and directional lights on three.js's standard material) washed
+        # every box top towards white: vehicle blue (70, 110, 170) showed (214, 226, 238),
+        # grey (70, 70, 80) (208, 209, 218), measured in Chromium. Under ambient light of
+        # intensity pi alone, a standard material's colour c shows as an unlit line's does
+        # (Lambert's 1/pi cancelled), so `line_rgb` inverts the tone curve for boxes too
+        # (tests/test_ui_why.py reads the pixels).
+        sc.configure_environment_map(None)
+        sc.configure_default_lights(enabled=False, cast_shadow=False)
+        sc.add_light_ambient("/ambient", intensity=float(np.pi))
         self.origin = np.zeros(2)
         e3, e2 = np.zeros((0, 2, 3), np.float32), np.zeros((0, 3), np.float32)
 
@@ -173,7 +183,7 @@ class Renderer:
             send(
                 self.boxes,
                 batched_positions=(d.box_positions, f32), batched_scales=(d.box_scales, f32),
-                batched_wxyzs=(d.box_wxyzs, f32), batched_colors=(d.box_rgb, u8),
+                batched_wxyzs=(d.box_wxyzs, f32), batched_colors=(line_rgb(d.box_rgb), u8),
                 batched_opacities=(d.box_opacity, f32),
             )  # fmt: skip
             for node, layer in layers:
@@ -273,7 +283,7 @@ class Renderer:
         pred = st.prediction()
         if pred is None:
             return
-        scene = st.whatif_scene if st.whatif is not None else st.run.scene
+        scene = st.shown_scene()
         hits = look.collisions(scene, pred)
         if not hits:
             self.s.notify("no predicted collision at this frame")
@@ -282,7 +292,7 @@ class Renderer:
         c = next(
             (h for want in (inspected, pred.selected) for h in hits if h.plan == want), hits[0]
         )
-        sdv = st.whatif_sdv if st.whatif is not None else st.run.sdv[st.index()]
+        sdv = st.shown_sdv()
         pts = np.array([sdv[:2], c.sdv_box[:2], c.agent_box[:2]])
         span = float(np.ptp(pts, axis=0).max())
         self.s.stop_following(

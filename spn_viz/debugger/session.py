@@ -9,10 +9,12 @@ from urllib.parse import parse_qs, urlencode
 import numpy as np
 import viser
 
+from core.edits import EditError, PlaceAgent, PlaceSdv, SetLight, SetSdvSpeed, apply_edits
 from core.policy import (
     parse_policy,
 )
-from core.sim import Run
+from core.prediction import FramePrediction
+from core.sim import FrameInput, Run, run_input
 from spn_viz.debugger.common import MODE_LABELS, REST_S, SPEEDS, _plain
 from spn_viz.debugger.geometry import ground_point
 from spn_viz.debugger.page import KEYS_JS, LINK_JS
@@ -23,6 +25,7 @@ from spn_viz.debugger.panels.plans import PlansPanel
 from spn_viz.debugger.panels.plots import PlotsPanel
 from spn_viz.debugger.panels.top import TopPanel
 from spn_viz.debugger.panels.triage import TriagePanel
+from spn_viz.debugger.panels.why import WhyPanel
 from spn_viz.debugger.renderer import Renderer
 from spn_viz.debugger.shared import Shared
 from spn_viz.debugger.state import State, ViewOptions
@@ -62,6 +65,7 @@ class Session:
         built = {}
         panels = [
             ("Plans", PlansPanel),
+            ("Why", WhyPanel),
             ("Inspect", InspectPanel),
             ("Agents", AgentsPanel),
             ("Events", EventsPanel),
@@ -77,11 +81,14 @@ class Session:
                 with tab, gui.add_folder("Export", expand_by_default=True) as folder:
                     built["Export"] = ExportPanel(self, folder)
         self.plans, self.inspect, self.agents = built["Plans"], built["Inspect"], built["Agents"]
+        self.why = built["Why"]
         self.events, self.plots, self.export = built["Events"], built["Plots"], built["Export"]
         self.triage = built.get("Triage")
         self.tab_names = tuple(name for name, _ in panels)
         self.tab = self.tab_names[0]  # the tab open in the page (the page says which)
-        self.panels = [self.top, self.plans, self.inspect, self.agents, self.events, self.plots]
+        self.panels = [
+            self.top, self.plans, self.why, self.inspect, self.agents, self.events, self.plots
+        ]  # fmt: skip
         self.renderer = Renderer(self)
         threading.Thread(target=self._render_loop, daemon=True).start()
         threading.Thread(target=self._play_loop, daemon=True).start()
@@ -150,6 +157,7 @@ class Session:
             first = self.state.run is None
             self.state.run = run
             self.state.whatif = self.state.whatif_scene = self.state.whatif_sdv = None
+            self.state.edits, self.state.edited = (), None
             lo, hi = int(run.frames[0]), int(run.frames[-1])
             if (
                 first and self._start_frame is not None and self._start_uri in (None, uri)
@@ -295,7 +303,7 @@ class Session:
             if st.run is None:
                 return
             pred = st.prediction()
-            key = (id(pred), st.frame)
+            key = (id(pred), st.frame, self.tab)  # (the Why tab explains once it is open)
         self.show_link(st)  # the Link field and the page's URL, once scrubbing rests
         if key == self._rested:
             return  # nothing the charts show has changed since they were last sent
@@ -303,6 +311,7 @@ class Session:
         self.top.show_time(st)
         self.plots.on_rest(st)
         self.plans.on_rest(st, pred)
+        self.why.on_rest(st, pred)
         self.inspect.on_rest(st, pred)
         self.agents.on_rest(st)
 
@@ -321,6 +330,7 @@ class Session:
             st, pred, self.view_options(pred.num_plans), self.top.follow_cb.value
         )
         self.plans.on_frame(st, pred, {c.plan: c for c in drawn.every_collision})
+        self.why.on_frame(st, pred)
         self.inspect.on_frame(st, pred)
         self.agents.on_frame(st, pred)
         self.last_update_ms = (time.perf_counter() - t0) * 1e3
@@ -330,6 +340,7 @@ class Session:
     def view_options(self, num_plans: int) -> ViewOptions:
         """What the panels ask the scene to show, read once per frame."""
         k, step = self.inspect.chosen()
+        st = self.state
         return ViewOptions(
             shown=tuple(bool(v) for v in self.plans.shown(num_plans)),
             inspecting=self.tab == "Inspect",
@@ -338,6 +349,7 @@ class Session:
             predictions=bool(self.agents.pred_cb.value),
             modes=str(self.agents.pred_dd.value),
             floor=float(self.agents.floor.value),
+            why=self.why.why_view(st, st.prediction()) if st.run is not None else None,
         )
 
     # -- what the scene's controls ask of the panels (the renderer knows no panel) --
@@ -386,6 +398,70 @@ class Session:
 
     def reset_whatif(self) -> None:
         self.agents.reset()
+
+    # -- edits: the what-if --
+
+    def frame_input(self) -> FrameInput:
+        """The planner's input at the frame shown: the what-if's (edited), else the run's."""
+        with self.lock:
+            st = self.state
+            if st.editing:
+                return st.edited
+            run, i = st.run, st.index()
+        ks = self.shared.planner_for(run.policy or "mincost").features.sdv_history
+        return run_input(run, i, ks)
+
+    def add_edit(self, edit) -> FramePrediction | None:
+        """One more edit at the frame shown (a new placement of the SDV or an agent, a new
+        speed or a light's new state replaces the last of its kind)."""
+        with self.lock:
+            prior = self.state.edits if self.state.editing else ()
+
+        def same(e) -> bool:
+            if isinstance(edit, PlaceAgent):
+                return isinstance(e, PlaceAgent) and e.agent_id == edit.agent_id
+            if isinstance(edit, SetLight):
+                return isinstance(e, SetLight) and e.row == edit.row
+            return isinstance(edit, (PlaceSdv, SetSdvSpeed)) and type(e) is type(edit)
+
+        return self.edit(tuple(e for e in prior if not same(e)) + (edit,))
+
+    def edit(self, edits: tuple) -> FramePrediction | None:
+        """Re-predict the frame shown with `edits` (`core.edits`, all of this frame's, in
+        order) and show it; none: the run's own frame again (Reset)."""
+        t0 = time.perf_counter()
+        with self.lock:
+            st = self.state
+            run, gen = st.run, st.generation
+            if run is None:
+                return None
+            i = st.index()
+        if not edits:
+            with self.lock:
+                st.edits, st.edited = (), None
+                st.whatif = st.whatif_scene = st.whatif_sdv = None
+            self.why.show_edits(())
+            self.redraw()
+            return None
+        planner = self.shared.planner_for(run.policy or "mincost")
+        try:
+            inp = apply_edits(run_input(run, i, planner.features.sdv_history), edits)
+        except EditError as e:
+            self.notify(f"edit not made: {e}")
+            return None
+        pred = planner.decide(inp.observed, inp.predict(planner))
+        with self.lock:
+            if gen != self.state.generation or self.state.index() != i:
+                return None  # another run or frame meanwhile
+            st.edits, st.edited = tuple(edits), inp
+            st.whatif, st.whatif_scene, st.whatif_sdv = pred, inp.observed, inp.sdv.copy()
+        ms = (time.perf_counter() - t0) * 1e3
+        self.agents.whatif_md.content = (
+            f"re-predicted frame {inp.frame} in {ms:.0f} ms: plan **{pred.selected}** chosen"
+        )
+        self.why.show_edits(tuple(edits))
+        self.redraw()
+        return pred
 
     def drag(self, target: int, xy, yaw: float) -> None:
         """The what-if gizmo moved `target` (the SDV or an agent id) to `xy`, `yaw` (world)."""

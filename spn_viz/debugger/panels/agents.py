@@ -2,16 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
-import time
 from typing import TYPE_CHECKING
 
 import numpy as np
 import viser
 
-from core.policy import (
-    apply_policy,
-)
+from core.edits import PlaceAgent, PlaceSdv
 from core.prediction import FramePrediction
 from core.scene import AgentKind
 from core.sim import Run
@@ -181,49 +177,18 @@ class AgentsPanel(Panel):
             self.diverge_btn.visible = False
         s.redraw()
 
-    def drag(self, target: int, xy: np.ndarray, yaw: float) -> FramePrediction:
+    def drag(self, target: int, xy: np.ndarray, yaw: float) -> FramePrediction | None:
         """Move `target` (`SDV` or an agent id) to `xy` (world metres) and `yaw` at the
-        current frame and re-predict."""
-        s = self.s
-        t0 = time.perf_counter()
-        with s.lock:
-            st = s.state
-            run, i = st.run, st.index()
-        f = int(run.frames[i])
-        planner = s.shared.planner_for(run.policy or "mincost")
-        scene = run.scene
-        sdv = run.sdv[i].copy()
+        current frame and re-predict (an edit of the frame, `core.edits`)."""
         if target == SDV:
-            sdv[:2], sdv[2] = xy, yaw
-        else:
-            a = int(np.flatnonzero(scene.agents.ids == target)[0])
-            ag = scene.agents
-            d_xy, d_yaw = xy - ag.xy[a, f], yaw - ag.yaw[a, f]
-            new_xy, new_yaw = ag.xy.copy(), ag.yaw.copy()
-            lo = max(0, f - 10)  # its history moves with it, so it keeps its motion
-            new_xy[a, lo : f + 1] += d_xy
-            new_yaw[a, lo : f + 1] += d_yaw
-            scene = scene.replace(agents=dataclasses.replace(ag, xy=new_xy, yaw=new_yaw))
-            s.state.selected_agent = target
-        back = np.arange(1, planner.features.sdv_history + 1)  # the run's own past speeds
-        logged = run.scene.sdv.speed[0, np.clip(f - back, 0, None)]
-        speeds = np.where(i - back >= 0, run.sdv[np.clip(i - back, 0, None), 3], logged)
-        pred = planner.predict(scene, [f], sdv_states=[sdv], sdv_speeds=[speeds])[0]
-        pred = apply_policy(planner.policy, scene, pred)
-        with s.lock:
-            s.state.whatif, s.state.whatif_scene, s.state.whatif_sdv = pred, scene, sdv
-        s.redraw()
-        ms = (time.perf_counter() - t0) * 1e3
-        self.whatif_md.content = (
-            f"re-predicted frame {f} in {ms:.0f} ms: plan **{pred.selected}** chosen"
-        )
-        return pred
+            return self.s.add_edit(PlaceSdv(float(xy[0]), float(xy[1]), float(yaw)))
+        self.s.state.selected_agent = target
+        return self.s.add_edit(PlaceAgent(int(target), float(xy[0]), float(xy[1]), float(yaw)))
 
     def reset(self) -> None:
+        """Every edit of the frame undone (the gizmo's drags and the Why tab's)."""
         s = self.s
-        with s.lock:
-            s.state.whatif = s.state.whatif_scene = s.state.whatif_sdv = None
+        s.edit(())
         self.whatif_md.content = ""
         if self.target() != OFF:
             s.renderer.place_gizmo(self.target())
-        s.redraw()

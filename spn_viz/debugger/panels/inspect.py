@@ -95,7 +95,7 @@ class InspectPanel(Panel):
     def on_rest(self, st: State, pred: FramePrediction) -> None:
         import plotly.graph_objects as go
 
-        sdv = st.whatif_sdv if st.whatif is not None else st.run.sdv[st.index()]
+        sdv = st.shown_sdv()
         c = look.st_curves(pred, sdv[:2], st.scene.dt)
         rgb = [look.hex_rgb(x) for x in look.expert_rgb(pred.num_plans)]
         fig = go.Figure()

@@ -83,7 +83,7 @@ class PlansPanel(Panel):
     def on_frame(self, st: State, pred: FramePrediction, hits: dict | None = None) -> None:
         """The why text and the plans table; `hits` ({plan: look.Collision}) names each
         plan's first collision (what, when, where on the SDV)."""
-        scene = st.whatif_scene if st.whatif is not None else st.run.scene
+        scene = st.shown_scene()
         why, html = self.texts(scene, pred, hits or {})
         if why != self.why_md.content:
             self.why_md.content = why

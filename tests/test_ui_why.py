@@ -1,0 +1,246 @@
+"""The Why tab in Chromium, through its own controls: the input view, the attribution list
+and the agents coloured by it, a margin search, each edit, re-simulating with its ghost."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from core import explain
+from core.scene import LightState
+from spn_viz import look
+from spn_viz.debugger import serve
+from spn_viz.debugger.drawables import WHY_RGB
+from spn_viz.display import line_rgb
+from tests.test_ui import (
+    _to_screen,
+    label_rects,
+    needs_browser,
+    open_page,
+    screenshot,
+    tab,
+    wait_for,
+)
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    out = tmp_path_factory.mktemp("why-out")
+    a = serve({"signal": "synth:0", "stop": "synth:1"}, None, port=8807, block=False, out_dir=out)
+    yield a
+    a.server.stop()
+
+
+def _at(s, index):
+    run = s.state.run
+    s.set_frame(int(run.frames[0]) + index)
+    wait_for(lambda: s.state.frame == int(run.frames[0]) + index, what="the frame")
+
+
+def _explained(page, s):
+    tab(page, "Why")
+    wait_for(lambda: s.why._for and s.why._for[0] is s.state.prediction(), 60, "the attribution")
+    time.sleep(0.5)
+
+
+def _click_world(s, page, xy):
+    sx, sy = _to_screen(s, page, s.renderer.to_scene(np.asarray(xy, np.float64)[None]))
+    page.mouse.click(float(sx[0]), float(sy[0]))
+
+
+def _planner(s):
+    return s.shared.planner_for(s.state.run.policy)
+
+
+@needs_browser
+def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser):
+    page, s = open_page(app, browser)
+    _at(s, 60)
+    _explained(page, s)
+    p = _planner(s)
+    inp = s.frame_input()
+    pred = s.state.prediction()
+    view = explain.input_view(p, inp, pred)
+    assert view.summary() in s.why.input_md.content
+    page.get_by_text("What the network saw").first.wait_for(timeout=10000)
+    att = explain.attribute(p, inp)  # the same numbers as the tab's
+    np.testing.assert_allclose(att.probs, s.why.att.probs, atol=1e-6)
+    ranked = att.ranked(pred.selected)[:8]
+    rows = [b for b in s.why.rows if b.visible]
+    assert [b.label for b in rows] == [
+        __import__("spn_viz.debugger.panels.why", fromlist=["row_text"]).row_text(
+            att, int(k), pred.selected, pred.plans_xy.shape[1]
+        )
+        for k in ranked
+    ]
+    for b in rows[:3]:  # the rows as the page shows them
+        page.get_by_role("button", name=b.label).wait_for(timeout=10000)
+    # the agents as coloured in the scene: by influence, the largest the ramp's end
+    inf = att.agent_influence(pred.selected)
+    wait_for(lambda: s.renderer._sent.get(id(s.renderer.boxes)) is not None)
+    sent = s.renderer._sent[id(s.renderer.boxes)]["batched_colors"]
+    ids = s.renderer._agent_ids
+    want = line_rgb(look.influence_rgb(np.array([inf[int(a)] for a in ids if int(a) in inf])))
+    got = np.array(
+        [sent[j] for j, a in enumerate(ids) if int(a) in inf and int(a) != s.state.selected_agent]
+    )
+    assert len(got) and np.array_equal(
+        got, want[[int(a) != s.state.selected_agent for a in ids if int(a) in inf]]
+    )
+    # and on the canvas: the most influential agent's box shows teal (off its label)
+    top = max(inf, key=inf.get)
+    a = int(np.flatnonzero(s.state.run.scene.agents.ids == top)[0])
+    i = s.state.index()
+    box = np.r_[
+        s.state.run.agents_xy[a, i], s.state.run.agents_yaw[a, i], s.state.run.scene.agents.size[a]
+    ]
+    u, v = np.meshgrid(np.linspace(-0.35, 0.35, 7), np.linspace(-0.3, 0.3, 3))
+    c, sn = np.cos(box[2]), np.sin(box[2])
+    lx, ly = u.ravel() * box[3], v.ravel() * box[4]
+    inside = box[:2] + np.c_[c * lx - sn * ly, sn * lx + c * ly]
+    sx, sy = _to_screen(s, page, s.renderer.to_scene(inside))
+    img = screenshot(page)
+    covered = label_rects(s, page)
+    px = [
+        img[int(y), int(x)]
+        for x, y in zip(sx, sy)
+        if not any(x0 <= x <= x1 and y0 <= y <= y1 for x0, y0, x1, y1 in covered)
+    ]
+    assert len(px) >= 3
+    px = np.array(px)
+    end = look.influence_rgb(np.array([inf[top]]))[0]  # the ramp's end: the top agent's
+    near = np.linalg.norm(px - end.astype(int), axis=1) <= 12
+    assert near.mean() > 0.8, (end.tolist(), px.tolist())
+    # a row clicked: an agent's selects it; a map element's is drawn highlighted
+    agent_row = next(r for r, k in enumerate(ranked) if att.elements[k].kind == "agent")
+    page.get_by_role("button", name=rows[agent_row].label).click()
+    k = ranked[agent_row]
+    wait_for(lambda: s.state.selected_agent == att.elements[k].ref, 20, "the agent selected")
+    map_row = next(r for r, k in enumerate(ranked) if att.elements[k].kind != "agent")
+    page.get_by_role("button", name=rows[map_row].label).click()
+    wait_for(lambda: s.why._picked == ranked[map_row], 20, "the map element picked")
+    hl = line_rgb(np.array(WHY_RGB["highlight"], np.uint8))
+    wait_for(
+        lambda: (
+            (s.renderer._sent[id(s.renderer.overlays)]["colors"].reshape(-1, 3) == hl).all(1).any()
+        ),
+        20,
+        "the element highlighted",
+    )
+    page.close()
+
+
+@needs_browser
+def test_a_margin_search_from_its_button(app, browser):
+    page, s = open_page(app, browser)
+    _at(s, 60)
+    _explained(page, s)
+    pred = s.state.prediction()
+    aid = next(e.ref for e in s.why.att.elements if e.kind == "agent")
+    a = int(np.flatnonzero(s.state.run.scene.agents.ids == aid)[0])
+    _click_world(s, page, s.state.run.agents_xy[a, s.state.index()])  # select it in the scene
+    wait_for(lambda: s.state.selected_agent == aid, 20, "the agent clicked selected")
+    page.get_by_role("button", name="Margin of the selected agent").click()
+    wait_for(lambda: "Decision margin of agent" in s.why.margin_md.content, 60, "the margin")
+    inp = s.frame_input()
+    for m in s.why.margins:
+        if m.amount is None:
+            continue
+        assert m.text() in s.why.margin_md.content.replace("\\", "")
+        at, below = explain.choices_with(
+            _planner(s),
+            inp,
+            [explain._shift(m.kind, aid, m.amount), explain._shift(m.kind, aid, m.below)],
+        )
+        assert at.selected != pred.selected and below.selected == pred.selected
+    page.close()
+
+
+@needs_browser
+def test_each_edit_through_its_control_and_reset(app, browser):
+    page, s = open_page(app, browser)
+    _at(s, 60)
+    _explained(page, s)
+    run, i = s.state.run, s.state.index()
+    f = s.state.frame
+    # remove the agent selected by a click
+    ok = np.flatnonzero(run.agents_valid[:, i])
+    near = ok[np.argsort(np.linalg.norm(run.agents_xy[ok, i] - run.sdv[i, :2], axis=1))]
+    a = int(near[0])
+    aid = int(run.scene.agents.ids[a])
+    _click_world(s, page, run.agents_xy[a, i])
+    wait_for(lambda: s.state.selected_agent == aid, 20, "the agent selected")
+    page.get_by_role("button", name="Remove the selected agent").click()
+    wait_for(lambda: s.state.editing, 30, "a re-prediction")
+    assert aid not in s.state.whatif.agent_ids.tolist()
+    assert aid not in s.renderer._agent_ids.tolist()
+    # add a stopped vehicle 15 m ahead of the SDV, where the click lands
+    sdv = run.sdv[i]
+    spot = sdv[:2] + 15.0 * np.array([np.cos(sdv[2]), np.sin(sdv[2])])
+    page.get_by_role("button", name="Add a stopped vehicle (then click where)").click()
+    page.get_by_text("adding a stopped vehicle").wait_for(timeout=20000)
+    _click_world(s, page, spot)
+    wait_for(lambda: len(s.state.edits) == 2, 30, "the vehicle added")
+    new = s.state.whatif_scene.agents
+    assert new.num_objects == run.scene.agents.num_objects  # one out, one in
+    assert np.linalg.norm(new.xy[-1, f] - spot) < 1.0 and np.allclose(new.speed[-1], 0.0)
+    assert int(new.ids[-1]) in s.state.whatif.agent_ids.tolist()
+    # the light to green
+    page.get_by_role("button", name="green").click()
+    wait_for(lambda: len(s.state.edits) == 3, 30, "the light set")
+    assert s.state.whatif_scene.lights.state[0, f] == LightState.GREEN
+    green = line_rgb(np.array(look.LIGHT_RGB[LightState.GREEN], np.uint8))
+    lights = s.renderer._sent[id(s.renderer.lights)]["colors"].reshape(-1, 3)
+    assert (lights == green).all(1).sum() >= 2 * 2  # its bar and the others' green ones
+    # the SDV's speed with the slider's keys
+    row = page.get_by_text("SDV speed (m/s)").locator(
+        "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]"
+    )
+    v0 = float(s.why.speed.value)
+    row.get_by_role("slider").focus()
+    for _ in range(4):
+        page.keyboard.press("ArrowRight")
+    wait_for(
+        lambda: len(s.state.edits) == 4 and abs(s.state.whatif_sdv[3] - (v0 + 2.0)) < 1e-9,
+        30,
+        "the speed set 2 m/s up",
+    )
+    assert abs(s.state.whatif_sdv[3] - float(s.why.speed.value)) < 1e-9
+    assert "SDV speed set to" in s.why.edits_md.content
+    page.get_by_role("button", name="Reset edits").click()
+    wait_for(lambda: not s.state.editing and s.state.edits == (), 30, "reset")
+    assert s.state.prediction() is run.predictions[i]
+    page.close()
+
+
+@needs_browser
+def test_resimulate_from_an_edited_frame_draws_a_ghost_with_its_events(app, browser):
+    page, s = open_page(app, browser)
+    _at(s, 40)
+    _explained(page, s)
+    run, i = s.state.run, s.state.index()
+    sdv = run.sdv[i]
+    spot = sdv[:2] + 12.0 * np.array([np.cos(sdv[2]), np.sin(sdv[2])])
+    page.get_by_role("button", name="Add a stopped vehicle (then click where)").click()
+    page.get_by_text("adding a stopped vehicle").wait_for(timeout=20000)
+    _click_world(s, page, spot)
+    wait_for(lambda: s.state.editing, 30, "the vehicle added")
+    page.get_by_role("button", name="Re-simulate").click()
+    wait_for(lambda: s.why.resim is not None and s.state.compare is s.why.resim, 60, "the ghost")
+    g = s.state.compare
+    assert int(g.frames[0]) == int(run.frames[i]) and len(g.frames) == 51
+    assert g.scene.agents.num_objects == run.scene.agents.num_objects + 1  # the vehicle in it
+    assert "magenta ghost: re-simulated frames" in s.why.resim_md.content
+    # scrub into the ghost: its SDV box drawn magenta beside the run's
+    _at(s, 60)
+    time.sleep(1.0)
+    cols = s.renderer._sent[id(s.renderer.boxes)]["batched_colors"]
+    assert (cols == line_rgb(np.array(look.ROLE_RGB["compare_ghost"], np.uint8))).all(1).any()
+    # the ghost as a recording
+    page.get_by_role("button", name="Re-simulation as rerun recording (.rrd)").click()
+    wait_for(lambda: "wrote" in s.why.resim_md.content, 60, "the recording written")
+    files = list(s.shared.out_dir.glob("*resim*.rrd"))
+    assert files and files[0].stat().st_size > 0
+    page.close()
