@@ -1,7 +1,10 @@
 """Take the README's screenshots of the debugger in headless Chromium (software WebGL):
 docs/demo.png (the default view at the signalised intersection, its lights in view),
 docs/ui-inspector.png (a plan's first collision in the
-collision inspector, with the ST graph) and docs/ui-why.png (why this plan: the cost split).
+collision inspector, with the ST graph), docs/ui-why.png (why this plan: the cost split),
+docs/ui-attribution.png (the Why tab: what the network saw and what the choice depends on,
+agents coloured by their removal influence) and docs/ui-resim.png (a stopped vehicle added
+ahead, re-simulated from there: the magenta ghost beside the run).
 
 python benchmarks/screenshot.py
 """
@@ -79,9 +82,48 @@ def main() -> None:
         page.mouse.wheel(0, 900)  # the panel's cost split, below the experts' table
         time.sleep(1.5)
         page.screenshot(path=str(DOCS / "ui-why.png"))
+        page.mouse.wheel(0, -2000)
+        why_shots(page, s)
         b.close()
     app.server.stop()
-    print(f"wrote {DOCS / 'demo.png'}, {DOCS / 'ui-inspector.png'}, {DOCS / 'ui-why.png'}")
+    print(f"wrote {', '.join(str(DOCS / n) for n in NAMES)}")
+
+
+NAMES = ("demo.png", "ui-inspector.png", "ui-why.png", "ui-attribution.png", "ui-resim.png")
+
+
+def why_shots(page, s) -> None:
+    """The Why tab on the lead vehicle that brakes: its attribution, then a stopped vehicle
+    added 25 m ahead and the closed loop re-simulated from there."""
+    page.get_by_role("combobox", name="Scene").click()
+    page.get_by_role("option", name="synth:2 (lead_vehicle_brakes)", exact=True).click()
+    while s.state.run is None or not s.state.run.scene.id.endswith("lead_vehicle_brakes"):
+        time.sleep(0.1)
+    run = s.state.run
+    s.set_frame(int(run.frames[0]) + 50)
+    s.top.follow_cb.value = True
+    page.get_by_role("tab", name="Why").click()
+    while not s.why._for or s.why._for[0] is not s.state.prediction():
+        time.sleep(0.1)
+    settle(page, s, 4.0)
+    page.mouse.move(1400, 800)
+    page.mouse.wheel(0, 650)  # the panel down to the list
+    time.sleep(1.5)
+    page.screenshot(path=str(DOCS / "ui-attribution.png"))
+    page.mouse.wheel(0, -2000)
+    from core.edits import AddStoppedVehicle
+
+    i = s.state.index()
+    sdv = run.sdv[i]
+    spot = sdv[:2] + 25.0 * np.array([np.cos(sdv[2]), np.sin(sdv[2])])
+    s.add_edit(AddStoppedVehicle(float(spot[0]), float(spot[1]), float(sdv[2])))
+    s.why.resimulate()
+    s.set_frame(int(run.frames[i]) + 30)
+    settle(page, s, 4.0)
+    page.mouse.move(1400, 800)
+    page.mouse.wheel(0, 1400)  # the panel down to the re-simulation
+    time.sleep(1.5)
+    page.screenshot(path=str(DOCS / "ui-resim.png"))
 
 
 if __name__ == "__main__":

@@ -9,7 +9,7 @@ function that applies them to a run's input (`core.sim.FrameInput`).
 - `SetSdvSpeed(v)`:              the SDV's current speed is v m/s (its past speeds stay).
 - `PlaceAgent(id, x, y, yaw)`, `PlaceSdv(x, y, yaw)`: moved there at the frame (the what-if
   drag); an agent's last second of history and its future move with it.
-- `RemovePolyline(e)`, `RemoveObstacle(o)`, `RemoveLight(row)`, `RemoveRoute()`: a map
+- `RemovePolylines(e, ...)`, `RemoveObstacle(o)`, `RemoveLight(row)`, `RemoveRoute()`: a map
   element taken out
   (what removal attribution takes out, `core.explain`; a removed light's lane shows no
   state, as an unknown light).
@@ -93,8 +93,8 @@ class SetSdvSpeed:
 
 
 @dataclass(frozen=True)
-class RemovePolyline:
-    index: int  # into scene.map's polylines
+class RemovePolylines:
+    indices: tuple[int, ...]  # into scene.map's polylines (a lane and its boundaries)
 
 
 @dataclass(frozen=True)
@@ -120,7 +120,7 @@ Edit = (
     | AddStoppedVehicle
     | SetLight
     | SetSdvSpeed
-    | RemovePolyline
+    | RemovePolylines
     | RemoveObstacle
     | RemoveLight
     | RemoveRoute
@@ -152,8 +152,8 @@ def describe(edit: Edit) -> str:
         return f"light {edit.row} set to {LightState(edit.state).name.lower()}"
     if isinstance(edit, SetSdvSpeed):
         return f"SDV speed set to {edit.speed:.1f} m/s"
-    if isinstance(edit, RemovePolyline):
-        return f"map polyline {edit.index} removed"
+    if isinstance(edit, RemovePolylines):
+        return f"map polylines {', '.join(str(i) for i in edit.indices)} removed"
     if isinstance(edit, RemoveObstacle):
         return f"static obstacle {edit.index} removed"
     if isinstance(edit, RemoveRoute):
@@ -241,17 +241,18 @@ def edit_scene(scene: Scene, frame: int, edit: Edit) -> Scene:
         return scene.replace(
             lights=replace(lights, lane_ids=lights.lane_ids[keep], state=lights.state[keep])
         )
-    if isinstance(edit, RemovePolyline):
-        if not 0 <= edit.index < m.num_polylines:
-            raise EditError(f"{scene.id}: there is no map polyline {edit.index}")
-        lo, hi = int(m.starts[edit.index]), int(m.starts[edit.index + 1])
-        keep = np.arange(m.num_polylines) != edit.index
-        lengths = np.diff(m.starts)[keep]
+    if isinstance(edit, RemovePolylines):
+        bad = [i for i in edit.indices if not 0 <= i < m.num_polylines]
+        if bad:
+            raise EditError(f"{scene.id}: there is no map polyline {bad[0]}")
+        keep = ~np.isin(np.arange(m.num_polylines), np.asarray(edit.indices, np.int64))
+        lengths = np.diff(m.starts)
+        point_keep = np.repeat(keep, lengths)
         return scene.replace(
             map=replace(
                 m,
-                points=np.concatenate([m.points[:lo], m.points[hi:]]),
-                starts=np.r_[0, np.cumsum(lengths)].astype(np.int64),
+                points=m.points[point_keep],
+                starts=np.r_[0, np.cumsum(lengths[keep])].astype(np.int64),
                 kind=m.kind[keep],
                 lane_id=m.lane_id[keep],
             )

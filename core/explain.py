@@ -4,9 +4,10 @@ inputs a decision depends on, and how far the scene is from another choice.
 - `input_view`: the agents and map pieces the input holds (`core.features.featurize`'s own
   selection) and those its caps cut, beyond the radius or beyond the nearest N, with the
   cut agents the chosen plan would meet on their logged futures.
-- `attribute`: removal attribution. Each input element in turn (an agent, a map polyline:
-  a lane, a boundary, a crosswalk, a stop line; the route; a static obstacle; a traffic
-  light) is taken out and every plan re-predicted and re-decided, all in one batch. The
+- `attribute`: removal attribution. Each input element in turn (an agent; a map group: a
+  lane with the boundaries and edges beside it, a crosswalk, a stop line, an intersection;
+  the route; a static obstacle; a traffic light) is taken out and every plan re-predicted
+  and re-decided, all in one batch. The
   input without an element is exactly the input of the scene without it (`core.edits`):
   the input is cut from a wider selection, so an agent or piece the caps had cut moves up
   as the scene's own input would have it.
@@ -31,7 +32,7 @@ from core.edits import (
     RemoveAgent,
     RemoveLight,
     RemoveObstacle,
-    RemovePolyline,
+    RemovePolylines,
     RemoveRoute,
     ShiftAgent,
     edit_scene,
@@ -164,15 +165,18 @@ def _featurize(planner, inp: FrameInput, cfg: FeatureConfig) -> Features:
 class Element:
     """One input element that removal attribution takes out.
 
-    kind:  "agent", "route", "obstacle", "light" or a polyline kind ("lane", "lane
-           boundary", "road edge", "crosswalk", "stop line", "intersection").
-    ref:   the agent's id; the polyline's index in the map; the obstacle's or light's row.
-    label: what a person reads, e.g. `agent 12 (vehicle)`, `crosswalk 17`.
+    kind:      "agent", "route", "obstacle", "light" or a map group's kind ("lane", "lane
+               boundary", "road edge", "crosswalk", "stop line", "intersection").
+    ref:       the agent's id; the group's first polyline's index in the map (a lane's:
+               its centreline's); the obstacle's or light's row.
+    label:     what a person reads, e.g. `agent 12 (vehicle)`, `lane 3`, `crosswalk 17`.
+    polylines: a map group's polylines (`map_groups`).
     """
 
     kind: str
     ref: int
     label: str
+    polylines: tuple[int, ...] = ()
 
     def edit(self) -> Edit:
         """The scene edit that takes this element out."""
@@ -184,7 +188,7 @@ class Element:
             return RemoveLight(self.ref)
         if self.kind == "route":
             return RemoveRoute()
-        return RemovePolyline(self.ref)
+        return RemovePolylines(self.polylines)
 
 
 POLYLINE_NAMES = {
@@ -195,6 +199,54 @@ POLYLINE_NAMES = {
     PolylineKind.STOP_LINE: "stop line",
     PolylineKind.INTERSECTION: "intersection",
 }
+
+
+LANE_SIDE_M = 4.0  # a boundary or road edge this near a lane centreline (mean) is the lane's
+
+
+def map_groups(scene: Scene) -> np.ndarray:
+    """(E,) the map group of each polyline, as the index of its group's first polyline: a
+    lane is its centreline with the lane boundaries and road edges that run beside it (the
+    centreline nearest, by the mean distance of their points, within `LANE_SIDE_M`); every
+    other polyline (a crosswalk, a stop line, an intersection, a boundary far from any
+    lane) is a group of its own."""
+    m = scene.map
+    hit = _GROUPS.get(id(m))
+    if hit is not None and hit[0] is m:
+        return hit[1]
+    group = np.arange(m.num_polylines)
+    lanes = np.flatnonzero(m.kind == PolylineKind.LANE_CENTER)
+    sides = np.flatnonzero(np.isin(m.kind, (PolylineKind.LANE_BOUNDARY, PolylineKind.ROAD_EDGE)))
+    if len(lanes) and len(sides):
+        for e in sides:
+            pts = m.polyline(int(e))
+            best, owner = LANE_SIDE_M, -1
+            for lane in lanes:
+                d = _mean_distance(pts, m.polyline(int(lane)))
+                if d < best:
+                    best, owner = d, int(lane)
+            if owner >= 0:
+                group[e] = owner
+    if len(_GROUPS) > 16:
+        _GROUPS.clear()
+    _GROUPS[id(m)] = (m, group)
+    return group
+
+
+_GROUPS: dict[int, tuple] = {}
+
+
+def _mean_distance(pts: np.ndarray, line: np.ndarray) -> float:
+    """Mean over `pts` (K, 2) of the distance to the polyline `line` (L, 2)."""
+    a, b = line[:-1], line[1:]
+    ab = b - a
+    t = np.clip(
+        np.einsum("kld,ld->kl", pts[:, None] - a[None], ab) / np.maximum((ab**2).sum(-1), 1e-12),
+        0.0,
+        1.0,
+    )
+    near = a[None] + t[..., None] * ab[None]
+    return float(np.linalg.norm(pts[:, None] - near, axis=-1).min(1).mean())
 
 
 @dataclass(frozen=True, eq=False)
@@ -276,21 +328,26 @@ def attribute(planner, inp: FrameInput) -> Attribution:
         elements.append(Element("agent", aid, f"agent {aid} ({kind})"))
         scenes.append(scene)
     kinds, sources = pieces.kind[wide.map_index], pieces.source[wide.map_index]
+    groups = map_groups(scene)
+    members: dict[int, list[int]] = {}
+    for e in range(scene.map.num_polylines):
+        members.setdefault(int(groups[e]), []).append(e)
     seen: set[tuple[int, int]] = set()
     for r in range(ne):  # map elements, by their nearest piece in the input
         src = int(sources[r])
         if kinds[r] == ROUTE:
-            e = Element("route", 0, "route")
+            e, key = Element("route", 0, "route"), (ROUTE, 0)
         elif kinds[r] == OBSTACLE:
-            e = Element("obstacle", src, f"static obstacle {src}")
+            e, key = Element("obstacle", src, f"static obstacle {src}"), (OBSTACLE, src)
         else:
-            name = POLYLINE_NAMES[PolylineKind(int(kinds[r]))]
-            e = Element(name, src, f"{name} {src}")
-        key = (min(int(kinds[r]), 0), src)  # every polyline kind: (0, its index)
+            g = int(groups[src])
+            name = POLYLINE_NAMES[PolylineKind(int(scene.map.kind[g]))]
+            e, key = Element(name, g, f"{name} {g}", tuple(members[g])), (0, g)
         if key in seen:
             continue
         seen.add(key)
-        variants.append(_take(wide, all_a[:na], all_e[~_group(e.kind, src, kinds, sources)][:ne]))
+        out = _group(e, kinds, sources)
+        variants.append(_take(wide, all_a[:na], all_e[~out][:ne]))
         elements.append(e)
         scenes.append(edit_scene(scene, f, e.edit()) if e.kind == "obstacle" else scene)
     rows_light = pieces.light_row[wide.map_index[:ne]]
@@ -395,17 +452,17 @@ def element_attention(planner, inp: FrameInput, att: Attribution, plan: int) -> 
         if e.kind == "agent":
             out[k] = w[1 + int(np.flatnonzero(ids == e.ref)[0])]
         elif e.kind != "light":
-            out[k] = w[1 + a + np.flatnonzero(_group(e.kind, e.ref, kind, source))].sum()
+            out[k] = w[1 + a + np.flatnonzero(_group(e, kind, source))].sum()
     return out
 
 
-def _group(kind_name: str, ref: int, kind: np.ndarray, source: np.ndarray) -> np.ndarray:
-    """(E,) bool: the pieces (of kinds `kind`, cut from `source`) of a map element."""
-    if kind_name == "route":
+def _group(e: Element, kind: np.ndarray, source: np.ndarray) -> np.ndarray:
+    """(E,) bool: the pieces (of kinds `kind`, cut from `source`) of map element `e`."""
+    if e.kind == "route":
         return kind == ROUTE
-    if kind_name == "obstacle":
-        return (kind == OBSTACLE) & (source == ref)
-    return (kind >= 0) & (source == ref)
+    if e.kind == "obstacle":
+        return (kind == OBSTACLE) & (source == e.ref)
+    return (kind >= 0) & np.isin(source, np.asarray(e.polylines, np.int64))
 
 
 def attention_agreement(planner, inp: FrameInput, att: Attribution, plan: int | None = None):

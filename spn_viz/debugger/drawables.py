@@ -81,7 +81,8 @@ class FrameDrawables:
     """Everything one frame draws, in scene coordinates.
 
     box_positions (K, 3), box_scales (K, 3), box_wxyzs (K, 4), box_rgb (K, 3) uint8,
-    box_opacity (K,): the agents, then the SDV, the logged SDV and the compare ghost.
+    box_opacity (K,): the agents, then the SDV, the logged SDV and the compare ghost (and,
+    for a re-simulation of an edited scene, the agents its edits added, in the ghost's colour).
     agent_boxes (A, 5) world and agent_ids (A,): the agents drawn (what a click picks).
     plans, selected_under, selected, predictions, lights, overlays (collision rings, the
     inspector's outlines, heading cues, the ghost's plan): line layers.
@@ -354,12 +355,27 @@ def frame_drawables(
     extra.append(((log_xy[0], log_xy[1], log_yaw), look.ROLE_RGB["log_ghost"], 0.3, 1.5))
     gi = ghost_index(st)
     if gi is not None:
-        c = st.compare.sdv[gi]
+        g = st.compare
+        c = g.sdv[gi]
         extra.append(((c[0], c[1], c[2]), look.ROLE_RGB["compare_ghost"], 0.45, 1.55))
+        # a re-simulation of an edited scene: the agents its edits added, in its colour
+        gag = g.scene.agents
+        added = np.flatnonzero(~np.isin(gag.ids, ag.ids) & g.agents_valid[:, gi])
+        ghost_added = [
+            (np.r_[g.agents_xy[r, gi], g.agents_yaw[r, gi], gag.size[r]], HEIGHT_TABLE[int(gag.kind[r])])
+            for r in added
+        ]  # fmt: skip
+    else:
+        ghost_added = []
     for (x, y, yaw), c, a, h in extra:
         boxes.append(np.array([[x, y, yaw, size[0], size[1]]]))
         cols.append(np.array([c], np.uint8))
         alphas.append(np.array([a]))
+        hs.append(np.array([h]))
+    for box, h in ghost_added:
+        boxes.append(box[None])
+        cols.append(np.array([look.ROLE_RGB["compare_ghost"]], np.uint8))
+        alphas.append(np.array([0.45]))
         hs.append(np.array([h]))
     bx, hz = np.concatenate(boxes), np.concatenate(hs)
     bx_scene = bx.copy()

@@ -2,8 +2,13 @@
 
 from __future__ import annotations
 
+# KEYS_JS also narrows the tabs' side padding (viser's dock tabs: 0.9 em a side) so all seven
+# tabs (Triage, Plans, Why, Inspect, Agents, Events, Plots) sit on one row of the panel.
 KEYS_JS = """<img src="data:," style="display:none" onerror="
 if (!window.__spnKeys) { window.__spnKeys = true;
+  const st = document.createElement('style');
+  st.textContent = '[role=tab][data-dock-tab] { padding: 0 0.5em !important; }';
+  document.head.appendChild(st);
   const click = (t) => { const b = [...document.querySelectorAll('button')]
       .find(b => b.textContent.trim() === t); if (b) b.click(); };
   document.addEventListener('keydown', (e) => {

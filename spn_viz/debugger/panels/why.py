@@ -400,7 +400,7 @@ def element_points(scene, pieces, e: explain.Element) -> np.ndarray | None:
         return m.polyline(int(rows[0])) if rows.size else None
     if e.kind == "agent":
         return None
-    return m.polyline(e.ref)
+    return m.polyline(e.ref)  # a lane's centreline (its boundaries are in the group too)
 
 
 def lane_heading(scene, xy: np.ndarray, default: float, within: float = 3.0) -> float:
