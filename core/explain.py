@@ -167,8 +167,8 @@ class Element:
 
     kind:      "agent", "route", "obstacle", "light" or a map group's kind ("lane", "lane
                boundary", "road edge", "crosswalk", "stop line", "intersection").
-    ref:       the agent's id; the group's first polyline's index in the map (a lane's:
-               its centreline's); the obstacle's or light's row.
+    ref:       the agent's id; a map group's polyline index in the map (a lane's: its
+               centreline's, `map_groups`); the obstacle's or light's row.
     label:     what a person reads, e.g. `agent 12 (vehicle)`, `lane 3`, `crosswalk 17`.
     polylines: a map group's polylines (`map_groups`).
     """
@@ -205,8 +205,8 @@ LANE_SIDE_M = 4.0  # a boundary or road edge this near a lane centreline (mean) 
 
 
 def map_groups(scene: Scene) -> np.ndarray:
-    """(E,) the map group of each polyline, as the index of its group's first polyline: a
-    lane is its centreline with the lane boundaries and road edges that run beside it (the
+    """(E,) the map group of each polyline, as the index of the polyline that names the
+    group (a lane's centreline, else the polyline itself): a lane is its centreline with the lane boundaries and road edges that run beside it (the
     centreline nearest, by the mean distance of their points, within `LANE_SIDE_M`); every
     other polyline (a crosswalk, a stop line, an intersection, a boundary far from any
     lane) is a group of its own."""

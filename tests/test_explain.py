@@ -239,3 +239,30 @@ def test_resimulating_with_an_agent_removed_runs_without_it(planner):
     assert a0 not in ghost.scene.agents.ids.tolist()
     assert all(a0 not in p.agent_ids.tolist() for p in ghost.predictions)
     assert len(ghost.frames) == 31
+
+
+def test_an_open_loop_frames_input_is_the_logs_and_predicts_as_the_run_did(planner):
+    run = simulate(scene(3), planner, "open_loop")
+    inp = run_input(run, 30, planner.features.sdv_history)
+    assert inp.state is None and np.array_equal(inp.sdv, run.sdv[30])
+    pred = planner.decide(inp.observed, inp.predict(planner))
+    np.testing.assert_allclose(pred.plan_probs, run.predictions[30].plan_probs, atol=1e-9)
+    assert pred.selected == run.predictions[30].selected
+    ghost = resimulate(planner, inp, 2.0)  # from the log's state there, closed loop
+    assert ghost.mode == "closed_loop" and len(ghost.frames) == 21
+    assert np.array_equal(ghost.sdv[0], run.sdv[30])
+
+
+def test_a_lane_is_removed_with_the_boundaries_beside_it(planner):
+    _, inp, p = _inp(planner, 3, 40)
+    att = explain.attribute(p, inp)
+    lanes = [e for e in att.elements if e.kind == "lane"]
+    assert lanes and any(len(e.polylines) > 1 for e in lanes)
+    groups = explain.map_groups(inp.observed)
+    m = inp.observed.map
+    for e in lanes:
+        assert e.ref in e.polylines and m.kind[e.ref] == 0  # named by its centreline
+        assert all(groups[x] == e.ref for x in e.polylines)
+    # every map polyline is in one group at most
+    seen = [x for e in att.elements for x in e.polylines]
+    assert len(seen) == len(set(seen))

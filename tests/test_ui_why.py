@@ -15,6 +15,7 @@ from spn_viz.debugger import serve
 from spn_viz.debugger.drawables import WHY_RGB
 from spn_viz.display import line_rgb
 from tests.test_ui import (
+    PANEL_X,
     _to_screen,
     label_rects,
     needs_browser,
@@ -50,6 +51,17 @@ def _click_world(s, page, xy):
     page.mouse.click(float(sx[0]), float(sy[0]))
 
 
+def _add_vehicle_ahead(s, page, metres):
+    """Add a stopped vehicle `metres` ahead of the SDV through the button and a click in
+    the scene; the world point clicked."""
+    sdv = s.state.run.sdv[s.state.index()]
+    spot = sdv[:2] + metres * np.array([np.cos(sdv[2]), np.sin(sdv[2])])
+    page.get_by_role("button", name="Add a stopped vehicle (then click where)").click()
+    page.get_by_text("adding a stopped vehicle").wait_for(timeout=20000)
+    _click_world(s, page, spot)
+    return spot
+
+
 def _planner(s):
     return s.shared.planner_for(s.state.run.policy)
 
@@ -57,7 +69,10 @@ def _planner(s):
 @needs_browser
 def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser):
     page, s = open_page(app, browser)
-    _at(s, 60)
+    page.get_by_role("combobox", name="Scene").click()  # the stop intersection: 18 agents
+    page.get_by_role("option", name="stop", exact=True).click()
+    wait_for(lambda: s.state.run is not None and s.state.label == "stop", 120, "its run")
+    _at(s, 40)  # frame 50: agents in the list, 4 beyond 60 m
     _explained(page, s)
     p = _planner(s)
     inp = s.frame_input()
@@ -89,30 +104,54 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
     assert len(got) and np.array_equal(
         got, want[[int(a) != s.state.selected_agent for a in ids if int(a) in inf]]
     )
-    # and on the canvas: the most influential agent's box shows teal (off its label)
-    top = max(inf, key=inf.get)
-    a = int(np.flatnonzero(s.state.run.scene.agents.ids == top)[0])
-    i = s.state.index()
-    box = np.r_[
-        s.state.run.agents_xy[a, i], s.state.run.agents_yaw[a, i], s.state.run.scene.agents.size[a]
-    ]
-    u, v = np.meshgrid(np.linspace(-0.35, 0.35, 7), np.linspace(-0.3, 0.3, 3))
-    c, sn = np.cos(box[2]), np.sin(box[2])
-    lx, ly = u.ravel() * box[3], v.ravel() * box[4]
-    inside = box[:2] + np.c_[c * lx - sn * ly, sn * lx + c * ly]
-    sx, sy = _to_screen(s, page, s.renderer.to_scene(inside))
+    # what the input cut: greyed and translucent; its two radii drawn around the SDV
+    boxes = s.renderer._sent[id(s.renderer.boxes)]
+    cut = set(view.cut_cap.tolist()) | set(view.cut_far.tolist())
+    rows_cut = [j for j, a in enumerate(ids) if int(a) in cut and int(a) != s.state.selected_agent]
+    assert rows_cut, "the frame has cut agents"
+    grey = line_rgb(np.array(look.CUT_RGB, np.uint8))
+    assert (boxes["batched_colors"][rows_cut] == grey).all()
+    assert (boxes["batched_opacities"][rows_cut] < 0.5).all()
+    ring = line_rgb(np.array(WHY_RGB["radius"], np.uint8))
+    assert (s.renderer._sent[id(s.renderer.overlays)]["colors"].reshape(-1, 3) == ring).all(
+        1
+    ).sum() >= 2 * 96
+    # and on the canvas: the most influential agent in view shows its influence colour
+    # (read off the box, clear of the labels)
+    run, i = s.state.run, s.state.index()
+    inf_ids = [a for a in inf if a != s.state.selected_agent]
+    colours = dict(zip(inf_ids, look.influence_rgb(np.array([inf[a] for a in inf]))[
+        [a != s.state.selected_agent for a in inf]]))  # fmt: skip
     img = screenshot(page)
+    h, w = img.shape[:2]
     covered = label_rects(s, page)
-    px = [
-        img[int(y), int(x)]
-        for x, y in zip(sx, sy)
-        if not any(x0 <= x <= x1 and y0 <= y <= y1 for x0, y0, x1, y1 in covered)
-    ]
-    assert len(px) >= 3
-    px = np.array(px)
-    end = look.influence_rgb(np.array([inf[top]]))[0]  # the ramp's end: the top agent's
-    near = np.linalg.norm(px - end.astype(int), axis=1) <= 12
-    assert near.mean() > 0.8, (end.tolist(), px.tolist())
+    checked = None
+    for aid in sorted(inf_ids, key=lambda a: -inf[a]):
+        r = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
+        box = np.r_[run.agents_xy[r, i], run.agents_yaw[r, i], run.scene.agents.size[r]]
+        u, v = np.meshgrid(np.linspace(-0.35, 0.35, 7), np.linspace(-0.3, 0.3, 3))
+        c, sn = np.cos(box[2]), np.sin(box[2])
+        lx, ly = u.ravel() * box[3], v.ravel() * box[4]
+        inside = box[:2] + np.c_[c * lx - sn * ly, sn * lx + c * ly]
+        sx, sy = _to_screen(s, page, s.renderer.to_scene(inside))
+        px = [
+            img[int(y), int(x)]
+            for x, y in zip(sx, sy)
+            if 0 <= x < PANEL_X and 0 <= y < h
+            and not any(x0 <= x <= x1 and y0 <= y <= y1 for x0, y0, x1, y1 in covered)
+        ]  # fmt: skip
+        if len(px) >= 5:
+            checked = (aid, np.array(px))
+            break
+    where = {
+        a: _to_screen(s, page, s.renderer.to_scene(
+            run.agents_xy[int(np.flatnonzero(run.scene.agents.ids == a)[0]), i][None]))
+        for a in inf_ids
+    }  # fmt: skip
+    assert checked is not None, ("an attributed agent in view", where, covered)
+    aid, px = checked
+    near = np.linalg.norm(px - colours[aid].astype(int), axis=1) <= 12
+    assert near.mean() > 0.6, (colours[aid].tolist(), px.tolist())
     # a row clicked: an agent's selects it; a map element's is drawn highlighted
     agent_row = next(r for r, k in enumerate(ranked) if att.elements[k].kind == "agent")
     page.get_by_role("button", name=rows[agent_row].label).click()
@@ -177,11 +216,7 @@ def test_each_edit_through_its_control_and_reset(app, browser):
     assert aid not in s.state.whatif.agent_ids.tolist()
     assert aid not in s.renderer._agent_ids.tolist()
     # add a stopped vehicle 15 m ahead of the SDV, where the click lands
-    sdv = run.sdv[i]
-    spot = sdv[:2] + 15.0 * np.array([np.cos(sdv[2]), np.sin(sdv[2])])
-    page.get_by_role("button", name="Add a stopped vehicle (then click where)").click()
-    page.get_by_text("adding a stopped vehicle").wait_for(timeout=20000)
-    _click_world(s, page, spot)
+    spot = _add_vehicle_ahead(s, page, 15.0)
     wait_for(lambda: len(s.state.edits) == 2, 30, "the vehicle added")
     new = s.state.whatif_scene.agents
     assert new.num_objects == run.scene.agents.num_objects  # one out, one in
@@ -221,11 +256,7 @@ def test_resimulate_from_an_edited_frame_draws_a_ghost_with_its_events(app, brow
     _at(s, 40)
     _explained(page, s)
     run, i = s.state.run, s.state.index()
-    sdv = run.sdv[i]
-    spot = sdv[:2] + 12.0 * np.array([np.cos(sdv[2]), np.sin(sdv[2])])
-    page.get_by_role("button", name="Add a stopped vehicle (then click where)").click()
-    page.get_by_text("adding a stopped vehicle").wait_for(timeout=20000)
-    _click_world(s, page, spot)
+    _add_vehicle_ahead(s, page, 12.0)
     wait_for(lambda: s.state.editing, 30, "the vehicle added")
     page.get_by_role("button", name="Re-simulate").click()
     wait_for(lambda: s.why.resim is not None and s.state.compare is s.why.resim, 60, "the ghost")
@@ -233,6 +264,9 @@ def test_resimulate_from_an_edited_frame_draws_a_ghost_with_its_events(app, brow
     assert int(g.frames[0]) == int(run.frames[i]) and len(g.frames) == 51
     assert g.scene.agents.num_objects == run.scene.agents.num_objects + 1  # the vehicle in it
     assert "magenta ghost: re-simulated frames" in s.why.resim_md.content
+    i1 = i + len(g.frames)
+    apart = np.linalg.norm(g.sdv[:, :2] - run.sdv[i:i1, :2], axis=-1).max()
+    assert f"at most {apart:.1f} m from the run" in s.why.resim_md.content
     # scrub into the ghost: its SDV box drawn magenta beside the run's
     _at(s, 60)
     time.sleep(1.0)

@@ -430,6 +430,9 @@ def frame_drawables(
     important = {c.agent_id: "collides" for c in hits}
     if st.selected_agent >= 0:
         important.setdefault(st.selected_agent, "selected")
+    if why is not None:  # cut from the input, yet in the chosen plan's way: said
+        for aid in why.in_path:
+            important[int(aid)] = "cut from the input, in the plan's way"
     if why is not None and why.influence:  # the most influential agents, by their number
         top = sorted(why.influence.items(), key=lambda kv: -kv[1])[:TOP_LABELS]
         for aid, v in top:

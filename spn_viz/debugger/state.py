@@ -95,6 +95,7 @@ class WhyView:
     centre:     (2,) the SDV's position the radii are around; radii (agents', map's) in m.
     capped:     (C, P, 2) the map pieces within the radius that the cap cut: dashed.
     highlight:  (K, 2) a map element's points picked in the list, and its name.
+    in_path:    ids of cut agents the chosen plan meets on their logged futures: labelled.
     """
 
     influence: dict[int, float] | None = None
@@ -104,3 +105,4 @@ class WhyView:
     capped: np.ndarray | None = None
     highlight: np.ndarray | None = None
     highlight_name: str = ""
+    in_path: tuple[int, ...] = ()

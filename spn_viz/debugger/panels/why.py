@@ -4,6 +4,7 @@ re-simulating from the frame shown (`core.explain`, `core.edits`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 import time
 from typing import TYPE_CHECKING
@@ -80,6 +81,7 @@ class WhyPanel(Panel):
         self._syncing = False
         self._busy = threading.Lock()
         self.resim = None  # the last re-simulation (a Run)
+        self.margins: list[explain.Margin] = []  # the last margin search's
         for h in (self.show_input, self.colour_cb):
             h.on_update(lambda _: session.redraw())
         self.plan_dd.on_update(lambda _: session.spawn(self.refresh))
@@ -163,7 +165,11 @@ class WhyPanel(Panel):
                 f"\n\n**⚠ cut from the input, in the chosen plan's way (logged future):** "
                 f"agent {ids}"
             )
-        text = f"**What the network saw** (frame {st.frame}): {view.summary()}{warn}"
+        text = (
+            f"**What the network saw** (frame {st.frame}): {view.summary()}{warn}\n\n"
+            "drawn: the input's two radii around the SDV, the agents it cut in grey, the map "
+            "pieces its cap cut dashed"
+        )
         if self.input_md.content != text:
             self.input_md.content = text
         k = self.plan(pred)
@@ -185,7 +191,8 @@ class WhyPanel(Panel):
         self.attn_md.content = (
             "attention (last decoder layer, heads averaged) agrees with removal here: "
             + ("too few elements" if not np.isfinite(rho) else f"Spearman ρ = {rho:+.2f}")
-            + " (over unseen frames its mean is about +0.1: a weak guide, removal is the measure)"
+            + " (over 40 unseen frames its mean is +0.25, `benchmarks/bench_explain.py`: a weak"
+            " guide; removal is the measure)"
         )
 
     def why_view(self, st: State, pred: FramePrediction | None) -> WhyView | None:
@@ -212,6 +219,7 @@ class WhyPanel(Panel):
             capped=capped,
             highlight=hl,
             highlight_name=name,
+            in_path=tuple(int(a) for a in view.cut_in_path),
         )
 
     # -- the list --
@@ -321,8 +329,6 @@ class WhyPanel(Panel):
         except ValueError as e:
             self.resim_md.content = look.md_text(str(e))
             return
-        import dataclasses
-
         ghost = dataclasses.replace(ghost, events=evaluate_run(ghost).events)
         s = time.perf_counter() - t0
         with self.s.lock:
@@ -336,9 +342,9 @@ class WhyPanel(Panel):
             f"{e.kind.replace('_', ' ')}{f' agent {e.agent}' if e.agent >= 0 else ''} @ {e.start}"
             for e in sorted(ghost.events, key=lambda e: e.start)
         )
-        n = min(len(ghost.frames), int(np.searchsorted(run.frames, ghost.frames[-1])) + 1)
-        i0 = int(np.searchsorted(run.frames, ghost.frames[0]))
-        gap = np.linalg.norm(ghost.sdv[: n - i0, :2] - run.sdv[i0:n, :2], axis=-1)
+        i0 = int(np.searchsorted(run.frames, ghost.frames[0]))  # the ghost's first in the run
+        i1 = min(len(run.frames), i0 + len(ghost.frames))
+        gap = np.linalg.norm(ghost.sdv[: i1 - i0, :2] - run.sdv[i0:i1, :2], axis=-1)
         self.resim_md.content = (
             f"magenta ghost: re-simulated frames {int(ghost.frames[0])}-{int(ghost.frames[-1])} "
             f"({self.resim_dd.value}, {look.md_text(what)}) in {s:.1f} s; "
