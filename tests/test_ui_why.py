@@ -278,3 +278,27 @@ def test_resimulate_from_an_edited_frame_draws_a_ghost_with_its_events(app, brow
     files = list(s.shared.out_dir.glob("*resim*.rrd"))
     assert files and files[0].stat().st_size > 0
     page.close()
+
+
+@needs_browser
+def test_a_tab_opened_right_after_a_scene_switch_stays_on_the_new_scene(app, browser):
+    """The page tells the server which tab opened by typing the Link field's value with the
+    tab: read just before the server's new link arrived, that value names the scene shown
+    before. The server takes the tab and keeps the scene (the Why tab's screenshot once
+    came out of the old scene this way)."""
+    page, s = open_page(app, browser)
+    wait_for(lambda: s._link_sent, 30, "the first link")
+    old = s._link_sent
+    page.get_by_role("combobox", name="Scene").click()
+    page.get_by_role("option", name="stop", exact=True).click()
+    wait_for(lambda: s.state.run is not None and s.state.label == "stop", 120, "the new run")
+    field = (  # as the page's own script finds it
+        page.locator("label", has_text="Link").locator("xpath=ancestor::div[1]/..").locator("input")
+    )
+    field.fill(old.replace("tab=Plans", "tab=Why"))  # what the page's poll types
+    field.press("Enter")
+    wait_for(lambda: s.tab == "Why", 20, "the tab taken")
+    time.sleep(2.0)
+    assert s.state.label == "stop" and s.state.run.scene.id.endswith("stop_intersection")
+    wait_for(lambda: "synth%3A1" in field.input_value(), 20, "the field naming the new scene")
+    page.close()

@@ -362,7 +362,8 @@ def frame_drawables(
         gag = g.scene.agents
         added = np.flatnonzero(~np.isin(gag.ids, ag.ids) & g.agents_valid[:, gi])
         ghost_added = [
-            (np.r_[g.agents_xy[r, gi], g.agents_yaw[r, gi], gag.size[r]], HEIGHT_TABLE[int(gag.kind[r])])
+            (np.r_[g.agents_xy[r, gi], g.agents_yaw[r, gi], gag.size[r]], HEIGHT_TABLE[int(gag.kind[r])],
+             int(gag.ids[r]))
             for r in added
         ]  # fmt: skip
     else:
@@ -372,7 +373,7 @@ def frame_drawables(
         cols.append(np.array([c], np.uint8))
         alphas.append(np.array([a]))
         hs.append(np.array([h]))
-    for box, h in ghost_added:
+    for box, h, _ in ghost_added:
         boxes.append(box[None])
         cols.append(np.array([look.ROLE_RGB["compare_ghost"]], np.uint8))
         alphas.append(np.array([0.45]))
@@ -462,6 +463,7 @@ def frame_drawables(
         outlined=tuple(outlined),
         collisions=hits,
         every_collision=pl.collisions,
-        labels=_labels(pred, scene.dt, important, agent_boxes, ids),
+        labels=_labels(pred, scene.dt, important, agent_boxes, ids)
+        + tuple(Label(f"{aid} added (ghost)", box[:2].copy(), aid) for box, _, aid in ghost_added),
         follow=look.follow_view(sdv, pl.xy),
     )

@@ -30,6 +30,14 @@ from spn_viz.debugger.renderer import Renderer
 from spn_viz.debugger.shared import Shared
 from spn_viz.debugger.state import State, ViewOptions
 
+STALE_LINK_S = 2.0  # a link naming the view shown until this long ago is the page's echo
+
+
+def _view_of(query: str) -> tuple:
+    """A link's view without its tab and frame (what a tab switch or a seek leaves as is)."""
+    q = parse_qs(query)
+    return tuple(sorted((k, v[-1]) for k, v in q.items() if k not in ("tab", "frame")))
+
 
 class Session:
     """One browser tab: its state, its panels, its renderer, its render and play threads."""
@@ -44,6 +52,8 @@ class Session:
         self.slid_at = 0.0  # when the frame slider's last change reached the server
         self._rested: tuple | None = None
         self._link_sent = ""  # the Link field's value as the server last set it
+        # views the Link field showed before (without tab and frame), when each was replaced
+        self._links_before: dict[tuple, float] = {}
         self._measure_cb = None  # the scene click callback while measuring
         self.measure_points: list[np.ndarray] = []  # world xy of the points clicked
         self.render_started = 0.0
@@ -170,6 +180,7 @@ class Session:
         for p in self.panels:
             p.on_run(run, time.perf_counter() - t0)
         self.agents.update_compare()
+        self.show_link(self.state)  # the field names the new view at once, not at rest
         self.redraw()
         self.spawn(self.prepare, run, gen)
 
@@ -209,6 +220,10 @@ class Session:
     def show_link(self, st: State) -> None:
         """The Link field (which the page's URL follows) to the view shown."""
         link = self.view_link(st)
+        if self._link_sent and _view_of(self._link_sent) != _view_of(link):
+            self._links_before[_view_of(self._link_sent)] = time.monotonic()
+            if len(self._links_before) > 16:
+                self._links_before.pop(next(iter(self._links_before)))
         self._link_sent = link
         if self.top.link.value != link:
             self.top.link.value = link
@@ -241,8 +256,20 @@ class Session:
             self.notify(f"link not opened: {_plain(str(e))}")
             return
         self.tab = tab
-        sent = {k: v[-1] for k, v in parse_qs(self._link_sent).items() if k not in ("tab", "frame")}
-        if self._link_sent and sent == {k: v for k, v in q.items() if k not in ("tab", "frame")}:
+        view = _view_of(query)
+        replaced = self._links_before.get(view)
+        if view != _view_of(self._link_sent) and replaced is not None:
+            if time.monotonic() - replaced < STALE_LINK_S:
+                # the page telling a tab switch with the field's value from before the view
+                # changed (its poll read the field just before the server's new link came):
+                # the tab is taken, the view stays, and the field is set anew
+                with self.lock:
+                    st = self.state
+                if st.run is not None:
+                    self.redraw()
+                    self.show_link(st)
+                return
+        if self._link_sent and view == _view_of(self._link_sent):
             # the link the server last showed with another tab or frame: the page telling
             # which tab is open or where a plot was clicked, not a view to open
             with self.lock:
