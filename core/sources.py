@@ -1,7 +1,10 @@
 """`load_scene(uri)`: the one entry point for every scene source.
 
-URIs: `synth:SEED`, `synth:SEED?family=NAME`, a path to a `.mcap` scene log (or
-`mcap:PATH`), `av2:DIR`, `l5kit:PATH.zarr[#SCENE]`, `scenarionet:FILE.pkl`.
+URIs: `synth:SEED`, `synth:SEED?family=NAME`, `mcap:PATH`, `av2:DIR`,
+`l5kit:PATH.zarr[#SCENE]`, `scenarionet:FILE.pkl`; or a bare path, opened by what it is
+(`open_path`): an MCAP scene log (by its magic bytes), a ScenarioNet pickle (a pickle's
+first byte, or `.pkl`), an Argoverse 2 log or scenario folder (its `annotations.feather` or
+`scenario_*.parquet`), an L5Kit `.zarr` folder (its `scenes` array; `#SCENE` picks one).
 """
 
 from __future__ import annotations
@@ -77,6 +80,42 @@ SOURCES: dict[str, Callable[[str, str], Scene]] = {
 """Scheme -> loader(rest of the URI, whole URI)."""
 
 
+MCAP_MAGIC = b"\x89MCAP"
+KNOWN_FILES = (
+    "an MCAP scene log (.mcap), a ScenarioNet pickle (.pkl), an Argoverse 2 log or scenario "
+    "folder, an L5Kit .zarr folder (PATH.zarr#SCENE)"
+)
+
+
+def scene_kind(path: str) -> str:
+    """The source a bare path is (`mcap`, `scenarionet`, `av2`, `l5kit`), by what it holds;
+    `SceneError` naming the forms known where it is none of them."""
+    base = path.partition("#")[0] if ".zarr#" in path else path
+    p = Path(base)
+    if p.is_dir():
+        if (p / "scenes" / ".zarray").exists() or p.suffix == ".zarr":
+            return "l5kit"
+        if (p / "annotations.feather").exists() or any(p.glob("scenario_*.parquet")):
+            return "av2"
+        raise SceneError(
+            f"{path}: a folder of no scene format spn-viz knows (known: {KNOWN_FILES})"
+        )
+    if not p.exists():
+        raise SceneError(f"{path}: no such file")
+    from core import limits
+    from core.fileio import open_input
+
+    with open_input(p, limits.MAX_SCENE_LOG_BYTES, "a scene file", SceneError) as f:
+        head = f.read(8)
+    if head.startswith(MCAP_MAGIC):
+        return "mcap"
+    if head[:1] == b"\x80" or p.suffix == ".pkl":  # a pickle's protocol opcode (2 and up)
+        return "scenarionet"
+    if p.suffix == ".mcap":
+        return "mcap"  # its reader says what is wrong with it
+    raise SceneError(f"{path}: not a scene file spn-viz knows (known: {KNOWN_FILES})")
+
+
 def load_scene(uri: str) -> Scene:
     """Load and validate the scene at `uri`; raises `SceneError` with a one-line message."""
     uri = str(uri)
@@ -85,5 +124,7 @@ def load_scene(uri: str) -> Scene:
         return SOURCES[scheme](rest, uri)
     if sep and len(scheme) > 1 and "/" not in scheme and not Path(uri).exists():
         known = ", ".join(f"{k}:" for k in SOURCES)
-        raise SceneError(f"{uri}: unknown scene source {scheme!r} (known: {known} or a .mcap path)")
-    return _mcap(uri, uri)
+        raise SceneError(
+            f"{uri}: unknown scene source {scheme!r} (known: {known} or a path to {KNOWN_FILES})"
+        )
+    return SOURCES[scene_kind(uri)](uri, uri)

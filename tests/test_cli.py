@@ -355,3 +355,21 @@ def test_model_export_drops_the_optimizer_state(tmp_path, capsys):
     assert main(["model", "export", "pretrained", "--out", str(out)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 2 and all(e.startswith("error:") for e in err)
+
+
+def test_an_unknown_file_or_folder_says_which_forms_are_known(tmp_path, capsys):
+    from spn_viz.cli import main
+
+    junk = tmp_path / "notes.txt"
+    junk.write_text("hello")
+    empty = tmp_path / "folder"
+    empty.mkdir()
+    for path, what in (
+        (junk, "not a scene file spn-viz knows"),
+        (empty, "a folder of no scene format"),
+    ):
+        assert main(["scenes", "inspect", str(path)]) == 1
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"error: {path}: {what}") and "Traceback" not in err
+        assert "ScenarioNet pickle (.pkl)" in err and "Argoverse 2" in err and "L5Kit" in err
+        assert len(err.splitlines()) == 1

@@ -246,7 +246,8 @@ def test_an_open_loop_frames_input_is_the_logs_and_predicts_as_the_run_did(plann
     inp = run_input(run, 30, planner.features.sdv_history)
     assert inp.state is None and np.array_equal(inp.sdv, run.sdv[30])
     pred = planner.decide(inp.observed, inp.predict(planner))
-    np.testing.assert_allclose(pred.plan_probs, run.predictions[30].plan_probs, atol=1e-9)
+    # (the run predicted its frames in batches: padding moves the floats at 1e-7)
+    np.testing.assert_allclose(pred.plan_probs, run.predictions[30].plan_probs, atol=1e-5)
     assert pred.selected == run.predictions[30].selected
     ghost = resimulate(planner, inp, 2.0)  # from the log's state there, closed loop
     assert ghost.mode == "closed_loop" and len(ghost.frames) == 21

@@ -255,3 +255,37 @@ def test_derived_speeds_are_smooth_and_bounded(uri):
     a_sdv = np.array([sdv_state_at(s, f)[4] for f in range(1, s.num_frames)])
     assert np.abs(a_sdv).max() <= MAX_TRACK_ACCEL + 1e-6  # the model's acceleration input
     assert np.mean(np.abs(a_sdv) > 6.0) <= 0.03  # was 7-16 % of nuScenes frames
+
+
+@pytest.mark.parametrize(
+    "name,kind,prefix",
+    [
+        ("SN_SAMPLE", "scenarionet", "scenarionet:"),
+        ("AV2_F", "av2", "av2:"),
+        ("AV2_S", "av2", "av2:"),
+        ("L5", "l5kit", "l5kit:"),
+    ],
+)
+def test_a_bare_path_opens_by_what_it_is(name, kind, prefix, tmp_path):
+    """A ScenarioNet pickle, an AV2 log or scenario folder and an L5Kit zarr open from their
+    bare paths as from their prefixed URIs (a pickle renamed without `.pkl` by its first
+    byte; the zarr by its `scenes` array even without `.zarr`)."""
+    import shutil
+
+    from core import sources
+    from tests import hostile as H
+
+    path = getattr(H, name)
+    assert sources.scene_kind(str(path)) == kind
+    bare, named = load_scene(str(path)), load_scene(prefix + str(path))
+    assert bare.id == named.id and bare.num_frames == named.num_frames
+    assert np.array_equal(bare.sdv.xy, named.sdv.xy)
+    if kind == "scenarionet":
+        renamed = tmp_path / "scene-without-suffix"
+        shutil.copy(path, renamed)
+        assert sources.scene_kind(str(renamed)) == "scenarionet"
+    if kind == "l5kit":
+        assert load_scene(f"{path}#0").num_frames == named.num_frames
+        plain = tmp_path / "no-suffix"
+        shutil.copytree(path, plain)
+        assert sources.scene_kind(str(plain)) == "l5kit"

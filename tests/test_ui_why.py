@@ -79,6 +79,10 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
     pred = s.state.prediction()
     view = explain.input_view(p, inp, pred)
     assert view.summary() in s.why.input_md.content
+    from spn_viz.debugger.panels.why import history_text
+
+    assert history_text(view, s.state.run.scene.dt) in s.why.input_md.content
+    assert history_text(view, 0.1).startswith("history: 10 steps (1.0 s) each")
     page.get_by_text("What the network saw").first.wait_for(timeout=10000)
     att = explain.attribute(p, inp)  # the same numbers as the tab's
     np.testing.assert_allclose(att.probs, s.why.att.probs, atol=1e-6)

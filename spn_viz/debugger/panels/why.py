@@ -167,6 +167,7 @@ class WhyPanel(Panel):
             )
         text = (
             f"**What the network saw** (frame {st.frame}): {view.summary()}{warn}\n\n"
+            f"{history_text(view, st.run.scene.dt)}\n\n"
             "drawn: the input's two radii around the SDV, the agents it cut in grey, the map "
             "pieces its cap cut dashed"
         )
@@ -368,6 +369,28 @@ class WhyPanel(Panel):
         path = record(g, output_file(self.s.shared.out_dir, name, ".rrd"))
         self.s.export._send(path)
         self.resim_md.content += f"\n\nwrote {look.md_code(path.name)}"
+
+
+def history_text(view: explain.InputView, dt: float) -> str:
+    """The history each input agent carried: `history: 10 steps (1.0 s) each` or, for
+    those with less (just appeared, or occluded), `..., agent 7: 3 steps`."""
+    full = view.config.agent_history
+    if not len(view.agent_ids):
+        return "history: no agent in the input"
+    short = [
+        f"agent {int(a)}: {int(h)} step{'' if h == 1 else 's'}"
+        for a, h in zip(view.agent_ids, view.agent_history)
+        if h < full
+    ]
+    head = f"history: {full} steps ({full * dt:.1f} s) each"
+    return (
+        head
+        if not short
+        else head
+        + " but "
+        + ", ".join(short[:6])
+        + (f" and {len(short) - 6} more" if len(short) > 6 else "")
+    )
 
 
 def _step_text(step: int, t: int, dt: float) -> str:
