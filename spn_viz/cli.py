@@ -12,11 +12,14 @@ import typer
 
 from core.errors import SceneError, SpnVizError
 
+# click's own help (rich_markup_mode=None): paragraphs rewrapped to the terminal, flags
+# without a value placeholder; each command's short help a whole sentence of its own
 app = typer.Typer(
     help="spn-viz: see why SafePathNet planned what it did.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,
+    rich_markup_mode=None,
 )
 CheckpointOpt = Annotated[
     str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
@@ -36,7 +39,9 @@ PolicyOpt = Annotated[
     str, typer.Option("--policy", help="mincostcc[:ALPHA[:MARGIN]] | mincost | fixed:K")
 ]
 
-scenes_app = typer.Typer(help="Inspect, export and generate scenes.", no_args_is_help=True)
+scenes_app = typer.Typer(
+    help="Inspect, export and generate scenes.", no_args_is_help=True, rich_markup_mode=None
+)
 
 try:  # typer >= 0.22 carries its own click
     from typer._click.exceptions import ClickException, NoArgsIsHelpError
@@ -187,7 +192,7 @@ def scenes_generate(
     print(f"wrote {len(todo)} scenes to {out}")
 
 
-@scenes_app.command("families")
+@scenes_app.command("families", short_help="List the synthetic scene families.")
 def scenes_families() -> None:
     """List the synthetic scene families (synth:SEED uses family SEED % 8)."""
     from core.synth import DESCRIPTIONS
@@ -211,14 +216,14 @@ def parse_synth_range(spec: str, limit: int | None = None) -> tuple[int, int]:
     return r.start, r.stop
 
 
-@app.command("train")
+@app.command("train", short_help="Train SafePathNet on synthetic scenes.")
 def train_cmd(
     out: Annotated[Path, typer.Option("--out", help="directory for checkpoints")],
     scenes: Annotated[
-        str, typer.Option("--scenes", help="synth:A..B training seeds")
+        str, typer.Option("--scenes", help="synth:A..B (B excluded) training seeds")
     ] = "synth:0..800",
     val_scenes: Annotated[
-        str, typer.Option("--val-scenes", help="synth:A..B validation seeds")
+        str, typer.Option("--val-scenes", help="synth:A..B (B excluded) validation seeds")
     ] = "synth:100000..100040",
     config: Annotated[
         str, typer.Option("--config", help="model config: small, paper, ...")
@@ -278,7 +283,10 @@ def train_cmd(
         ),
     ] = None,
     dagger_scenes: Annotated[
-        str, typer.Option("--dagger-scenes", help="synth:A..B scenes for the --dagger rollouts")
+        str,
+        typer.Option(
+            "--dagger-scenes", help="synth:A..B (B excluded) scenes for the --dagger rollouts"
+        ),
     ] = "synth:0..300",
     dagger_policy: Annotated[
         str | None,
@@ -393,7 +401,7 @@ def train_cmd(
     train(cfg, out, resume=not fresh)
 
 
-@app.command("study")
+@app.command("study", short_help="Train and evaluate a study's variants (Table 2, Fig. 3b).")
 def study_cmd(
     name: Annotated[str, typer.Argument(help="ablations (Table 2) or scaling (Fig. 3b)")],
     out: Annotated[
@@ -405,16 +413,19 @@ def study_cmd(
     seeds: Annotated[int, typer.Option("--seeds", help="training seeds per variant")] = 1,
     jobs: Annotated[int, typer.Option("--jobs", help="processes for the closed loop")] = 2,
     train_scenes: Annotated[
-        str | None, typer.Option("--train-scenes", help="synth:A..B (100 % of the data)")
+        str | None,
+        typer.Option("--train-scenes", help="synth:A..B, B excluded (100 % of the data)"),
     ] = None,
     epochs: Annotated[
         int | None, typer.Option("--epochs", help="epochs at 100 % of the data")
     ] = None,
     eval_scenes: Annotated[
-        str | None, typer.Option("--eval-scenes", help="synth:A..B for the closed loop")
+        str | None,
+        typer.Option("--eval-scenes", help="synth:A..B (B excluded) for the closed loop"),
     ] = None,
     open_loop_scenes: Annotated[
-        str | None, typer.Option("--open-loop-scenes", help="synth:A..B for the open loop")
+        str | None,
+        typer.Option("--open-loop-scenes", help="synth:A..B (B excluded) for the open loop"),
     ] = None,
     backend: BackendOpt = None,
 ) -> None:
@@ -487,11 +498,13 @@ def _dagger_states(
     return path
 
 
-model_app = typer.Typer(help="Model and checkpoint information.", no_args_is_help=True)
+model_app = typer.Typer(
+    help="Model and checkpoint information.", no_args_is_help=True, rich_markup_mode=None
+)
 app.add_typer(model_app, name="model")
 
 
-@model_app.command("info")
+@model_app.command("info", short_help="A checkpoint's parameters, config and provenance.")
 def model_info(
     checkpoint: CheckpointOpt = None,
     config: Annotated[
@@ -527,7 +540,7 @@ def model_info(
             print(f"{k:<11} {''.join(c if c.isprintable() else '?' for c in str(v))}")
 
 
-@model_app.command("export")
+@model_app.command("export", short_help="A checkpoint without its optimizer state.")
 def model_export(
     checkpoint: Annotated[str, typer.Argument(help="a training checkpoint (.safetensors)")],
     out: Annotated[Path, typer.Option("--out", help="where to write the weights")],
@@ -590,9 +603,11 @@ def _num_plans(checkpoint: str | None) -> int:
 DEFAULT_GATE = "estimated_contacts>1.1"
 
 
-@app.command("eval")
+@app.command("eval", short_help="Closed-loop evaluation: Table 1's rates, events, a report.")
 def eval_cmd(
-    scenes: Annotated[str, typer.Option("--scenes", help="synth:A..B, or comma-separated URIs")],
+    scenes: Annotated[
+        str, typer.Option("--scenes", help="synth:A..B (B excluded), or comma-separated URIs")
+    ],
     policies: Annotated[
         str, typer.Option("--policies", help="mincost,mincostcc[:ALPHA[:MARGIN]],fixed:K,...,log")
     ] = "mincost,mincostcc,log",
@@ -848,14 +863,14 @@ def _simulate(scene, planner, mode: str, desc: str):
     return replace(run, events=evaluate_run(run).events)
 
 
-@app.command("record")
+@app.command("record", short_help="Simulate scenes and write rerun recordings.")
 def record_cmd(
     scene: Annotated[str | None, typer.Option("--scene", help="scene URI")] = None,
     scenes: Annotated[
         str | None,
         typer.Option(
             "--scenes",
-            help="many scenes (synth:A..B, or comma-separated URIs) into --out-dir, with "
+            help="many scenes (synth:A..B, B excluded, or comma-separated URIs) into --out-dir, with "
             "index.json and index.html",
         ),
     ] = None,
@@ -996,7 +1011,10 @@ def _record_many(
 @app.command("import")
 def import_cmd(
     src: Annotated[
-        str, typer.Argument(help="av2:DIR, l5kit:PATH.zarr[#SCENE], scenarionet:FILE.pkl, ...")
+        str,
+        typer.Argument(
+            help="av2:DIR, l5kit:PATH.zarr[#SCENE], scenarionet:FILE.pkl, or a bare path to one"
+        ),
     ],
     out: Annotated[Path, typer.Option("--out", help="FILE.mcap to write")],
 ) -> None:
@@ -1011,7 +1029,7 @@ def import_cmd(
     print(f"wrote {path}: {scene.id}, {scene.num_frames} frames, {scene.agents.num_objects} agents")
 
 
-@app.command("export-run")
+@app.command("export-run", short_help="Simulate a scene and write the run for Foxglove.")
 def export_run_cmd(
     scene: Annotated[str, typer.Option("--scene", help="scene URI")],
     out: Annotated[
@@ -1127,7 +1145,7 @@ def serve_cmd(
     )  # fmt: skip
 
 
-@app.command("demo")
+@app.command("demo", short_help="The main job: the web debugger on built-in scenes.")
 def demo_cmd() -> None:
     """The main job: synthetic scenes of every family, the shipped checkpoint, served on 127.0.0.1."""
     from spn_viz.debugger import default_scenes, serve

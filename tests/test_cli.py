@@ -373,3 +373,39 @@ def test_an_unknown_file_or_folder_says_which_forms_are_known(tmp_path, capsys):
         assert err.startswith(f"error: {path}: {what}") and "Traceback" not in err
         assert "ScenarioNet pickle (.pkl)" in err and "Argoverse 2" in err and "L5Kit" in err
         assert len(err.splitlines()) == 1
+
+
+def _commands(group, path=()):
+    """Every command path of the CLI, groups included (typer's own click, duck-typed)."""
+    yield path
+    if hasattr(group, "list_commands"):
+        ctx = group.context_class(group)
+        for name in group.list_commands(ctx):
+            yield from _commands(group.get_command(ctx, name), (*path, name))
+
+
+@pytest.mark.parametrize("width", [80, 120])
+def test_every_help_reads_whole_at_80_and_120_columns(width):
+    """`spn-viz --help` and each command's: no line beyond the terminal's width, no short
+    help cut off with "...", no value placeholder on a flag (`<bool>`), and the seed ranges
+    say that B is excluded."""
+    from typer.main import get_command
+    from typer.testing import CliRunner
+
+    from spn_viz.cli import app
+
+    root = get_command(app)
+    runner = CliRunner()
+    seen = 0
+    for path in _commands(root):
+        r = runner.invoke(app, [*path, "--help"], env={"COLUMNS": str(width)}, terminal_width=width)
+        assert r.exit_code == 0, (path, r.output)
+        lines = r.output.splitlines()
+        assert all(len(line) <= width for line in lines), (path, max(lines, key=len))
+        cut = [ln for ln in lines if ln.rstrip().endswith("...") and "Usage:" not in ln]
+        assert not cut, (path, cut)
+        assert "<bool>" not in r.output and "…" not in r.output, (path, r.output)
+        if "A..B" in r.output:
+            assert "excluded" in r.output or "B-1" in r.output, (path, r.output)
+        seen += 1
+    assert seen >= 16
