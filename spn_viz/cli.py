@@ -1146,11 +1146,14 @@ def serve_cmd(
 
 
 @app.command("demo", short_help="The main job: the web debugger on built-in scenes.")
-def demo_cmd() -> None:
+def demo_cmd(
+    port: Annotated[int, typer.Option("--port", help="port (the next free one if taken)")] = 8080,
+) -> None:
     """The main job: synthetic scenes of every family, the shipped checkpoint, served on 127.0.0.1."""
     from spn_viz.debugger import default_scenes, serve
 
-    serve(default_scenes(), None, host="127.0.0.1", port=8080)
+    check_port(port, "--port")
+    serve(default_scenes(), None, host="127.0.0.1", port=port)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -409,3 +409,24 @@ def test_every_help_reads_whole_at_80_and_120_columns(width):
             assert "excluded" in r.output or "B-1" in r.output, (path, r.output)
         seen += 1
     assert seen >= 16
+
+
+def test_demo_takes_a_port_and_prints_its_url_once():
+    """`spn-viz demo --port P`: one line naming the URL (viser's own banner kept out)."""
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "spn_viz.cli", "demo", "--port", "8897"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    try:
+        t0 = time.time()
+        line = proc.stdout.readline()
+        assert time.time() - t0 < 120
+        assert line.strip().startswith("spn-viz debugger: http://127.0.0.1:88"), line
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=30)
+    assert "viser" not in out and "Websocket" not in out and "http" not in out, out

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import threading
 import time
 from pathlib import Path
@@ -104,7 +106,9 @@ def serve(
     shared = Shared(
         scenes, planner_for, checkpoint or "pretrained", out_dir, start, triage, tuple(ghosts or {})
     )
-    server = viser.ViserServer(host=host, port=port, label="spn-viz", verbose=False)
+    # viser prints its own banner with the URL whatever `verbose` says; ours is the one line
+    with contextlib.redirect_stdout(io.StringIO()):
+        server = viser.ViserServer(host=host, port=port, label="spn-viz", verbose=False)
     app = DebuggerApp(server, shared)
     print(f"spn-viz debugger: http://{host}:{server.get_port()}", flush=True)
     if block:
