@@ -525,19 +525,36 @@ def model_info(
     else:
         ck = PRETRAINED if checkpoint in (None, "pretrained") else Path(checkpoint)
         model, meta = load_model(ck, get_config(config) if config else None)
+    from core.checkpoint import PRETRAINED_VERSION, provenance
+
+    history = meta.get("history")
+    last = history[-1] if isinstance(history, list) and history else None
+    shipped = ck is not None and Path(ck) == PRETRAINED
     info = {
         "parameters": num_parameters(model),
         "config": model.cfg.to_dict(),
         "checkpoint": None if ck is None else str(ck),
+        "version": PRETRAINED_VERSION if shipped else None,
+        "sha256": None if ck is None else provenance(ck)["sha256"],
         "trained_on": meta.get("trained_on"),
         "epoch": meta.get("epoch"),
-        "validation": (meta.get("history") or [{}])[-1] or None,
+        "validation": last if isinstance(last, dict) and last else None,
     }
     if as_json:
         print(json.dumps(info))
-    else:
-        for k, v in info.items():  # the file's text, without control characters
-            print(f"{k:<11} {''.join(c if c.isprintable() else '?' for c in str(v))}")
+    else:  # the file's text as text, without control characters
+        import shutil
+        import textwrap
+
+        from spn_viz.tables import model_lines
+
+        width = max(60, min(120, shutil.get_terminal_size().columns))
+        for label, line in model_lines(info, meta, info["version"]):
+            print(
+                textwrap.fill(
+                    line, width, initial_indent=f"{label:<11} ", subsequent_indent=" " * 12
+                )
+            )
 
 
 @model_app.command("export", short_help="A checkpoint without its optimizer state.")

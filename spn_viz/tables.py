@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 from core.metrics import EVENT_METRICS
 from core.results import Report, Totals
 
@@ -107,3 +109,71 @@ def format_gate(report: Report) -> str:
             f"(limit {r.limit:g}x) {'FAIL' if r.failed else 'ok'}"
         )
     return "\n".join(lines)
+
+
+def _text(v, limit: int = 200) -> str:
+    """A value from a file as one printable line (control characters as `?`), cut at `limit`."""
+    t = "".join(c if c.isprintable() else "?" for c in str(v))
+    return t if len(t) <= limit else t[: limit - 1] + "…"
+
+
+def _num(v, spec: str) -> str:
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return format(v, spec) if ok else _text(v, 40)
+
+
+def model_lines(info: dict, meta: dict, version: str | None) -> list[tuple[str, str]]:
+    """`spn-viz model info`'s summary, a (label, line) each: what checkpoint (the shipped
+    one by its version name), the network, its input, what it was trained on and its last
+    validation. Every value from the file is shown as text, whatever its type."""
+    cfg = info.get("config") or {}
+    get = lambda d, k: d.get(k) if isinstance(d, dict) else None  # noqa: E731
+    ck = info.get("checkpoint")
+    head = "none (an untrained network of the config)" if ck is None else _text(ck)
+    if version:
+        head = f"the shipped one, {version} ({head})"
+    if info.get("sha256"):
+        head += f", sha256 {_text(info['sha256'])[:12]}"
+    out = [("checkpoint", head)]
+    out.append(
+        (
+            "network",
+            f"{_text(get(cfg, 'name'))}: {_num(info.get('parameters'), ',')} parameters; "
+            f"{_num(get(cfg, 'num_plans'), 'd')} plans, {_num(get(cfg, 'num_modes'), 'd')} modes "
+            f"an agent; width {_num(get(cfg, 'd_model'), 'd')}, {_num(get(cfg, 'heads'), 'd')} "
+            f"heads, {_num(get(cfg, 'enc_layers'), 'd')} encoder and "
+            f"{_num(get(cfg, 'dec_layers'), 'd')} decoder layers",
+        )
+    )
+    f = meta.get("features") if isinstance(meta.get("features"), dict) else {}
+    if f:
+        out.append(
+            (
+                "input",
+                f"{_num(f.get('max_agents'), 'd')} agents within {_num(f.get('agent_radius'), 'g')} m, "
+                f"{_num(f.get('max_map'), 'd')} map pieces within {_num(f.get('map_radius'), 'g')} m; "
+                f"history {_num(f.get('agent_history'), 'd')} steps an agent, "
+                f"{_num(f.get('sdv_history'), 'd')} the SDV's",
+            )
+        )
+    if meta.get("trained_on") is not None:
+        line = f"{_text(meta.get('trained_on'))}, {_num(meta.get('epoch'), 'd')} epochs"
+        if meta.get("val_on") is not None:
+            line += f"; validated on {_text(meta.get('val_on'))}"
+        if meta.get("recipe") is not None:
+            line += f"; recipe {_text(meta.get('recipe'))}"
+        out.append(("trained on", line))
+    v = info.get("validation")
+    if isinstance(v, dict) and v:
+        out.append(
+            (
+                "validation",
+                f"epoch {_num(v.get('epoch'), 'd')}: loss {_num(v.get('loss'), '.3f')}; SDV "
+                f"minADE 3 s {_num(v.get('sdv_min_ade_3s'), '.3f')} m, most probable plan "
+                f"{_num(v.get('sdv_top_ade_3s'), '.3f')} m (constant velocity "
+                f"{_num(v.get('sdv_cv_ade_3s'), '.3f')} m); agents minADE "
+                f"{_num(v.get('agent_min_ade_3s'), '.3f')} m; p_max "
+                f"{_num(v.get('plan_p_max'), '.2f')}",
+            )
+        )
+    return out

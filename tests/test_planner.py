@@ -213,3 +213,23 @@ def test_the_check_margin_catches_a_plan_that_grazes():
     for bad in ("mincostcc:0.05:-1", "mincostcc:0.05:3", "mincostcc:0.05:x", "mincostcc:0.05:nan"):
         with pytest.raises(PolicyError, match="MARGIN"):
             parse_policy(bad)
+
+
+def test_model_info_reads_as_a_summary_and_names_the_shipped_version(capsys):
+    """`model info`: the shipped checkpoint by the name the README and its model card give
+    it, the network, its input, what it was trained on and its validation, each a labelled
+    line within the terminal's width; `--json` for machines."""
+    from core.checkpoint import PRETRAINED, PRETRAINED_VERSION
+    from spn_viz.cli import main
+
+    assert main(["model", "info"]) == 0
+    out = capsys.readouterr().out
+    labels = [ln.split()[0] for ln in out.splitlines() if not ln.startswith(" ")]
+    assert labels == ["checkpoint", "network", "input", "trained", "validation"]
+    assert f"the shipped one, {PRETRAINED_VERSION}" in out and "parameters" in out
+    assert all(len(ln) <= 120 for ln in out.splitlines()) and "{" not in out
+    card = (PRETRAINED.parent / "MODEL_CARD.md").read_text().splitlines()[0]
+    assert f"({PRETRAINED_VERSION})" in card
+    assert main(["model", "info", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["version"] == PRETRAINED_VERSION and len(info["sha256"]) == 64
