@@ -8,26 +8,56 @@ import math
 from core.metrics import EVENT_METRICS
 from core.results import Report, Totals
 
+SHORT = {  # the key under the table names them in full
+    "estimated_contacts": "contacts",
+    "close_calls": "close calls",
+    "discomfort_brakes": "brakes",
+    "passiveness": "passive",
+    "aggressiveness": "aggressive",
+}
+CELL = 12  # characters a metric's column takes
+
+
+def _k(x: float) -> str:
+    """A bound of an interval, short: 70, 9,800 as 9.8k, 15,370 as 15k."""
+    if x < 1000:
+        return f"{x:.0f}"
+    return f"{x / 1000:.1f}k" if x < 10_000 else f"{x / 1000:.0f}k"
+
 
 def format_table(
-    report: Report, rows: dict[str, Totals] | None = None, label: str = "policy"
+    report: Report, rows: dict[str, Totals] | None = None, label: str = "policy", key: bool = True
 ) -> str:
-    """Table 1 layout: a row per policy (or per entry of `rows`), events per 1k miles with
-    the 95 % CI and the raw count."""
+    """Table 1 layout within 100 columns: a row per policy (or per entry of `rows`) with
+    the miles driven, each event metric per 1,000 miles and its raw count, and the mean
+    progress against the log's; under each row the 95 % intervals; a key below."""
     cols = list(EVENT_METRICS)
     rows = report.policies if rows is None else rows
-    width = max([12] + [len(k) for k in rows])
-    head = f"{label:<{width}} {'miles':>7}  " + "  ".join(
-        f"{c.replace('_', ' '):>30}" for c in cols
-    )
+    width = max([10] + [min(len(k), 23) for k in rows])
+    head = f"{label:<{width}} {'miles':>6} " + "".join(f"{SHORT[c]:>{CELL}}" for c in cols)
+    head += f"{'progress':>9}"
     lines = [head, "-" * len(head)]
     for name, e in rows.items():
-        cells = []
+        cells, cis = [], []
         for c in cols:
             r = e.rate(c)
-            cell = f"{r.per_1k_miles:7.0f} ({r.ci95[0]:5.0f}, {r.ci95[1]:5.0f}) n={r.count:<3d}"
-            cells.append(cell.rjust(30))
-        lines.append(f"{name:<{width}} {e.miles:7.1f}  " + "  ".join(cells))
+            rate = r.per_1k_miles
+            shown_rate = f"{rate:.0f}" if rate < 100_000 else _k(rate)
+            cells.append(f"{shown_rate} ({r.count})".rjust(CELL))
+            cis.append(f"{_k(r.ci95[0])}–{_k(r.ci95[1])}".rjust(CELL))
+        prog = "" if e.progress is None else f"{e.progress:.2f}"
+        shown = name if len(name) <= width else name[: width - 1] + "…"
+        lines.append(f"{shown:<{width}} {e.miles:6.1f} " + "".join(cells) + f"{prog:>9}")
+        lines.append(" " * (width + 8) + "".join(cis))
+    lines += (
+        []
+        if not key
+        else [
+            "estimated contacts, close calls, discomfort brakes, passiveness, aggressiveness: events",
+            "per 1,000 miles (the count in brackets), under each its 95 % interval; progress: the",
+            "distance driven as a share of the log's",
+        ]
+    )
     return "\n".join(lines)
 
 
@@ -36,7 +66,7 @@ def format_families(report: Report) -> str:
     out = []
     for name, e in report.policies.items():
         out.append(f"{name}:")
-        out.append(format_table(report, e.families, label="family"))
+        out.append(format_table(report, e.families, label="family", key=False))
         out.append("")
     return "\n".join(out).rstrip()
 

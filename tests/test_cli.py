@@ -1,6 +1,7 @@
 """The spn-viz command line: outputs, and one-line errors without tracebacks."""
 
 import json
+import re
 import subprocess
 import sys
 
@@ -136,7 +137,9 @@ def test_eval_json_layout(tmp_path, capsys):
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "estimated contacts" in printed and "fixed:3" in printed
-    assert "family" in printed and "signalised_intersection" in printed and " n=" in printed
+    assert "family" in printed and "signalised_intersection" in printed
+    fam = next(ln for ln in printed.splitlines() if ln.startswith("signalised_intersection"))
+    assert re.search(r"\d+ \(\d+\)", fam)  # a rate with its count
     rep = json.loads(out.read_text())
     assert rep["format"] == "spn-viz-eval" and rep["version"] == 3
     assert rep["miles"] > 0 and set(rep["policies"]) == {"mincost", "fixed:3", "log"}

@@ -200,3 +200,21 @@ def test_eval_against_a_baseline_writes_the_diff_and_the_report_shows_it(tmp_pat
     assert "What changed, scene by scene" in page and "Failures grouped" in page
     assert "--frame" in page
     assert {e.status for e in triage_events(got)} == {"newly failing"}
+
+
+def test_the_printed_table_fits_100_columns_with_its_key():
+    """`eval`'s table: within 100 columns (names over 23 characters cut), each rate with its
+    count and its interval under it, the progress, and a key naming the units."""
+    from spn_viz.tables import format_table
+
+    rep = _report({
+        "mincostcc:0.05:0.1 (24 chars)"[:24]: _entry(40, 0.93, miles=0.01),
+        "mincost": _entry(3, 1.0),
+        "log": _entry(0, 1.0),
+    })  # fmt: skip
+    text = format_table(rep)
+    lines = text.splitlines()
+    assert all(len(ln) <= 100 for ln in lines), max(lines, key=len)
+    assert "per 1,000 miles" in text and "95 % interval" in text and "progress" in lines[0]
+    assert len(lines) == 2 + 2 * 3 + 3  # head, rule, a row and its intervals each, the key
+    assert "(3)" in lines[4] and "1.00" in lines[4]  # mincost's count and progress
