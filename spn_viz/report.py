@@ -566,7 +566,7 @@ def render(report: Report, title: str = "spn-viz evaluation") -> str:
     parts.append(
         f"<h1>{_e(title)}</h1><p class='muted'>scenes <code>"
         f"{_e(report.scenes or '')}</code>, mode {_e(report.mode or '')}, "
-        f"checkpoint {_e(', '.join(f'{k}: {v}' for k, v in cks.items()))}, up to {report.miles:.1f} miles a "
+        f"{_e(checkpoints_text(cks))}, up to {report.miles:.1f} miles a "
         "policy; events per 1,000 miles with exact (Garwood) 95 % intervals and raw counts; one event "
         "per metric per scene at most.</p>"
     )
@@ -639,3 +639,16 @@ def write_report(report: Report, out: str | Path, title: str = "spn-viz evaluati
     with atomic_path(out) as tmp:
         tmp.write_text(text, encoding="utf-8")
     return Path(out)
+
+
+def checkpoints_text(cks: dict[str, str]) -> str:
+    """The checkpoints a report ran, e.g. `checkpoint: the shipped one (v4)` or
+    `checkpoints: new: runs/x.safetensors, old: the shipped one (v4)` (a label that only
+    repeats its checkpoint is left out)."""
+    from core.checkpoint import PRETRAINED_VERSION
+
+    def name(path: str) -> str:
+        return f"the shipped one ({PRETRAINED_VERSION})" if path == "pretrained" else path
+
+    parts = [name(v) if k in ("", v) else f"{k}: {name(v)}" for k, v in cks.items()]
+    return ("checkpoints: " if len(parts) > 1 else "checkpoint: ") + ", ".join(parts)

@@ -218,3 +218,14 @@ def test_the_printed_table_fits_100_columns_with_its_key():
     assert "per 1,000 miles" in text and "95 % interval" in text and "progress" in lines[0]
     assert len(lines) == 2 + 2 * 3 + 3  # head, rule, a row and its intervals each, the key
     assert "(3)" in lines[4] and "1.00" in lines[4]  # mincost's count and progress
+
+
+def test_the_reports_header_names_its_checkpoints_once():
+    from core.checkpoint import PRETRAINED_VERSION
+    from spn_viz.report import checkpoints_text
+
+    shipped = f"the shipped one ({PRETRAINED_VERSION})"
+    assert checkpoints_text({"pretrained": "pretrained"}) == f"checkpoint: {shipped}"
+    assert checkpoints_text({"": "runs/x.safetensors"}) == "checkpoint: runs/x.safetensors"
+    two = checkpoints_text({"x": "runs/x.safetensors", "pretrained": "pretrained"})
+    assert two == f"checkpoints: x: runs/x.safetensors, {shipped}"
