@@ -46,7 +46,25 @@ def _explained(page, s):
     time.sleep(0.5)
 
 
+def _camera_settled(s, rest_s=0.6, timeout=20.0):
+    """Wait until the camera the browser reports has held still for `rest_s` (a frame change
+    moves the follow camera; the page reports where it went a moment later)."""
+    t0 = time.time()
+    last, since = None, time.time()
+    while time.time() - t0 < timeout:
+        cam = s.client.camera
+        now = (tuple(np.round(cam.look_at, 3)), tuple(np.round(cam.position, 3)))
+        if now != last:
+            last, since = now, time.time()
+        elif time.time() - since >= rest_s:
+            return
+        time.sleep(0.05)
+    raise AssertionError("the camera did not settle")
+
+
 def _click_world(s, page, xy):
+    """Click the scene where world point `xy` is drawn, once the view holds still."""
+    _camera_settled(s)
     sx, sy = _to_screen(s, page, s.renderer.to_scene(np.asarray(xy, np.float64)[None]))
     page.mouse.click(float(sx[0]), float(sy[0]))
 

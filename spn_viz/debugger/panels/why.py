@@ -79,6 +79,8 @@ class WhyPanel(Panel):
         self._picked: int | None = None  # the element picked in the list
         self._add_cb = None
         self._syncing = False
+        self._speed_for: tuple = ()  # (run, frame) the speed slider was last set for
+        self._resync = False
         self._busy = threading.Lock()
         self.resim = None  # the last re-simulation (a Run)
         self.margins: list[explain.Margin] = []  # the last margin search's
@@ -110,6 +112,13 @@ class WhyPanel(Panel):
         self.resim_export.visible = False
 
     def on_frame(self, st: State, pred: FramePrediction) -> None:
+        """The SDV speed slider to the SDV's speed, when the frame or run changes or the
+        edits are reset (never while the user's own edits are being made: a redraw of an
+        earlier slider step would pull the slider back under their keys)."""
+        key = (id(st.run), st.frame)
+        if key == self._speed_for and not self._resync:
+            return
+        self._speed_for, self._resync = key, False
         sdv = st.shown_sdv()
         if sdv is not None and abs(float(self.speed.value) - float(sdv[3])) > 0.25:
             self._syncing = True
@@ -305,6 +314,8 @@ class WhyPanel(Panel):
         self.s.spawn(self.s.add_edit, SetSdvSpeed(float(self.speed.value)))
 
     def show_edits(self, edits: tuple) -> None:
+        if not edits:
+            self._resync = True  # Reset: the slider back to the run's speed
         self.edits_md.content = (
             "edits at this frame: " + "; ".join(look.md_text(describe(e)) for e in edits)
             if edits
