@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from core.collision import first_collision
+from core.collision import boxes_overlap
 from core.edits import (
     Edit,
     RemoveAgent,
@@ -37,7 +37,15 @@ from core.edits import (
     ShiftAgent,
     edit_scene,
 )
-from core.features import NUM_POLY_KINDS, OBSTACLE, ROUTE, FeatureConfig, Features, featurize
+from core.features import (
+    NUM_POLY_KINDS,
+    OBSTACLE,
+    ROUTE,
+    FeatureConfig,
+    Features,
+    featurize,
+    to_frame,
+)
 from core.policy import FixedExpert, apply_policy, plan_boxes
 from core.prediction import FramePrediction
 from core.scene import AgentKind, LightState, PolylineKind, Scene
@@ -59,7 +67,8 @@ class InputView:
     cut_cap:        (C2,) ids within the radius but beyond the `max_agents` nearest.
     pieces:         (E,) rows of the scene's `MapPieces` in the input, nearest first.
     pieces_far:     how many map pieces lie beyond `map_radius`.
-    pieces_cap:     (C3,) rows within the radius but beyond the `max_map` nearest.
+    pieces_cap:     (C3,) rows within the radius but beyond the `max_map` nearest;
+                    capped_xy (C3, P, 2) their world points.
     cut_in_path:    ids of cut agents the chosen plan would meet on their logged futures
                     (boxes overlapping, SAT): what the network could not have seen coming.
     config:         the `FeatureConfig` the caps are from.
@@ -72,6 +81,7 @@ class InputView:
     pieces: np.ndarray
     pieces_far: int
     pieces_cap: np.ndarray
+    capped_xy: np.ndarray
     cut_in_path: np.ndarray
     config: FeatureConfig
 
@@ -125,31 +135,27 @@ def input_view(planner, inp: FrameInput, pred: FramePrediction | None = None) ->
         pieces=feats.map_index.astype(np.int64),
         pieces_far=int((local >= cfg.map_radius).sum()),
         pieces_cap=p_cap.astype(np.int64),
+        capped_xy=pieces.xy[p_cap],
         cut_in_path=np.asarray(in_path, np.int64),
         config=cfg,
     )
 
 
 def _local(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    from core.features import to_frame
-
     return to_frame(xy, pose) if len(xy) else np.zeros((0, 1, 2))
 
 
 def _met_on_log(scene: Scene, frame: int, pred: FramePrediction, rows: np.ndarray) -> np.ndarray:
     """(len(rows),) bool: whether the chosen plan's box meets each agent's logged box over
     the plan's horizon."""
-    boxes = plan_boxes(scene, pred)[pred.selected][None]  # (1, T, 5)
-    t = boxes.shape[1]
-    fut = np.clip(frame + 1 + np.arange(t), 0, scene.num_frames - 1)
-    ok = (frame + 1 + np.arange(t)) < scene.num_frames
+    plan = plan_boxes(scene, pred)[pred.selected]  # (T, 5)
+    t = plan.shape[0]
+    steps = frame + 1 + np.arange(t)
+    fut = np.clip(steps, 0, scene.num_frames - 1)
     ag = scene.agents
-    hit = np.zeros(len(rows), bool)
-    for j, r in enumerate(rows):
-        box = ag.boxes()[r, fut][None]
-        step, _ = first_collision(boxes, box, (ag.valid[r, fut] & ok)[None])
-        hit[j] = step[0] < t
-    return hit
+    logged = ag.boxes()[rows][:, fut]  # (K, T, 5)
+    valid = ag.valid[rows][:, fut] & (steps < scene.num_frames)[None]
+    return (boxes_overlap(plan[None], logged) & valid).any(axis=1)
 
 
 def _featurize(planner, inp: FrameInput, cfg: FeatureConfig) -> Features:
@@ -371,15 +377,16 @@ def attribute(planner, inp: FrameInput) -> Attribution:
             c = colliders[k]
             later = c <= -2 - e.ref
             c[later] -= 1
-    stack = (
-        (lambda get: np.stack([get(p) for p in rest])) if rest else (lambda get: np.zeros((0, n)))
-    )
+
+    def stack(rows: list, dtype=np.float64) -> np.ndarray:  # (K, N), also for K = 0
+        return np.stack(rows).astype(dtype) if rows else np.zeros((0, n), dtype)
+
     return Attribution(
         elements=tuple(elements),
-        probs=stack(lambda p: p.plan_probs),
-        steps=stack(lambda p: p.first_collision_step).astype(np.int64),
-        colliders=np.stack(colliders).astype(np.int64) if rest else np.zeros((0, n), np.int64),
-        costs=stack(lambda p: p.costs),
+        probs=stack([p.plan_probs for p in rest]),
+        steps=stack([p.first_collision_step for p in rest], np.int64),
+        colliders=stack(colliders, np.int64),
+        costs=stack([p.costs for p in rest]),
         selected=np.array([p.selected for p in rest], np.int64),
         base_probs=b.plan_probs,
         base_steps=b.first_collision_step,

@@ -214,12 +214,11 @@ class WhyPanel(Panel):
         sdv = st.shown_sdv()
         influence = att.agent_influence(self.plan(pred)) if self.colour_cb.value else None
         show = bool(self.show_input.value)
-        pieces = self.s.shared.planner_for(st.run.policy or "mincost")._pieces(scene)
-        capped = pieces.xy[view.pieces_cap] if show and len(view.pieces_cap) else None
+        capped = view.capped_xy if show and len(view.capped_xy) else None
         hl, name = None, ""
         if self._picked is not None:
             e = att.elements[self._picked]
-            hl, name = element_points(scene, pieces, e), e.label
+            hl, name = element_points(scene, e), e.label
         cfg = view.config
         return WhyView(
             influence=influence,
@@ -424,7 +423,7 @@ def row_text(att: explain.Attribution, k: int, plan: int, t: int) -> str:
     return f"{e.label} out: " + ", ".join(parts)
 
 
-def element_points(scene, pieces, e: explain.Element) -> np.ndarray | None:
+def element_points(scene, e: explain.Element) -> np.ndarray | None:
     """(K, 2) world points of a map element to highlight (a light: its lane's)."""
     m = scene.map
     if e.kind == "route":
