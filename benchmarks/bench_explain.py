@@ -40,7 +40,7 @@ def main() -> None:
         scene = generate(930_000 + k, fam)
         run = simulate(scene, planner)
         for i in np.linspace(5, len(run.frames) - 60, args.frames).astype(int):
-            inp = run_input(run, int(i), planner.features.sdv_history)
+            inp = run_input(run, int(i), planner.sdv_history)
             explain.attribute(planner, inp)  # warm
             t = time.perf_counter()
             att = explain.attribute(planner, inp)

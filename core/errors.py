@@ -11,3 +11,8 @@ class SceneError(SpnVizError):
 
 class CheckpointError(SpnVizError):
     """A checkpoint file is missing, corrupt, a pickle, or does not match its config."""
+
+
+class PlannerError(SpnVizError):
+    """A planner that cannot be loaded, or whose output breaks the contract of
+    `core.planning` (one line: which planner, what is wrong)."""

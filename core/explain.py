@@ -16,6 +16,12 @@ inputs a decision depends on, and how far the scene is from another choice.
   rank correlation with removal.
 - `decision_margin`: for one agent, the smallest shift along its heading, sideways, or
   change of speed that changes the chosen plan (a batched search, then bisection).
+
+Every function works on any planner (`core.planning`). For SafePathNet the input is its
+own capped, vectorised one and the variants are one batch; for a planner whose input is not
+known (a plug-in, the IDM baseline) the input is the scene within the scope radii around
+the SDV (`SCOPE`) and each variant is the scene edited (`core.edits`), predicted in turn.
+Attention needs SafePathNet's decoder (`ATTENTION` in the planner's capabilities).
 """
 
 from __future__ import annotations
@@ -46,12 +52,20 @@ from core.features import (
     featurize,
     to_frame,
 )
+from core.planning import ATTENTION, NETWORK_INPUT
 from core.policy import FixedExpert, apply_policy, plan_boxes
 from core.prediction import FramePrediction
 from core.scene import AgentKind, LightState, PolylineKind, Scene
 from core.sim import FrameInput
 
 _LIGHT_COL = 6 + NUM_POLY_KINDS  # first column of a map point's light-state one-hot
+# a planner whose input is not known is attributed over the scene within these radii (and
+# no cap): SafePathNet's default radii, so that the two compare
+SCOPE = FeatureConfig(max_agents=10**6, max_map=10**6)
+
+
+def _network_input(planner) -> bool:
+    return NETWORK_INPUT in getattr(planner, "capabilities", ())
 
 
 # --- what the network saw -------------------------------------------------------------
@@ -71,7 +85,10 @@ class InputView:
                     capped_xy (C3, P, 2) their world points.
     cut_in_path:    ids of cut agents the chosen plan would meet on their logged futures
                     (boxes overlapping, SAT): what the network could not have seen coming.
-    config:         the `FeatureConfig` the caps are from.
+    config:         the `FeatureConfig` the caps are from (`SCOPE` for a planner whose
+                    input is not known).
+    network:        whether this is the planner's own input (SafePathNet) or the scene
+                    within `SCOPE`'s radii (any other planner: nothing is cut).
     """
 
     agent_ids: np.ndarray
@@ -84,12 +101,19 @@ class InputView:
     capped_xy: np.ndarray
     cut_in_path: np.ndarray
     config: FeatureConfig
+    network: bool = True
 
     def summary(self) -> str:
         """e.g. `5 agents in, 7 beyond the 32 nearest, 2 beyond 60 m; 96 map pieces in,
         12 beyond the 96 nearest, 300 beyond 70 m`."""
         c = self.config
         n = len(self.agent_ids)
+        if not self.network:
+            return (
+                f"this planner's own input is not known; the scene within "
+                f"{c.agent_radius:g} m: {n} agent{'' if n == 1 else 's'}, within "
+                f"{c.map_radius:g} m: {len(self.pieces)} polylines"
+            )
         parts = [f"{n} agent{'' if n == 1 else 's'} in"]
         if len(self.cut_cap):
             parts.append(f"{len(self.cut_cap)} beyond the {c.max_agents} nearest")
@@ -106,6 +130,8 @@ class InputView:
 def input_view(planner, inp: FrameInput, pred: FramePrediction | None = None) -> InputView:
     """What `planner` is shown at `inp` (the rows `featurize` keeps) and what is cut; with
     `pred` (decided), the cut agents its chosen plan meets on their logged futures."""
+    if not _network_input(planner):
+        return _scope_view(inp)
     cfg = planner.features
     feats = _featurize(planner, inp, cfg)
     scene, f = inp.observed, inp.frame
@@ -138,6 +164,48 @@ def input_view(planner, inp: FrameInput, pred: FramePrediction | None = None) ->
         capped_xy=pieces.xy[p_cap],
         cut_in_path=np.asarray(in_path, np.int64),
         config=cfg,
+    )
+
+
+def _scope(inp: FrameInput) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of the agents within `SCOPE`'s radius of the SDV, nearest first, and the
+    polylines with a point within its map radius."""
+    scene, f, c = inp.observed, inp.frame, SCOPE
+    ag = scene.agents
+    if ag.num_objects:
+        d = np.linalg.norm(ag.xy[:, f] - inp.sdv[:2], axis=-1)
+        rows = np.flatnonzero(ag.valid[:, f] & (d < c.agent_radius))
+        rows = rows[np.argsort(d[rows], kind="stable")]
+    else:
+        rows = np.zeros(0, np.int64)
+    mp = scene.map
+    if mp.num_polylines:
+        dm = np.minimum.reduceat(np.linalg.norm(mp.points - inp.sdv[:2], axis=-1), mp.starts[:-1])
+        polys = np.flatnonzero(dm < c.map_radius)
+        polys = polys[np.argsort(dm[polys], kind="stable")]
+    else:
+        polys = np.zeros(0, np.int64)
+    return rows, polys
+
+
+def _scope_view(inp: FrameInput) -> InputView:
+    """The input view of a planner whose input is not known: the scene within `SCOPE`."""
+    rows, polys = _scope(inp)
+    ag, f, hist = inp.observed.agents, inp.frame, SCOPE.agent_history
+    past = ag.valid[rows][:, max(0, f - hist) : f] if len(rows) else np.zeros((0, 0), bool)
+    empty = np.zeros(0, np.int64)
+    return InputView(
+        agent_ids=ag.ids[rows].astype(np.int64),
+        agent_history=past.sum(1).astype(np.int64),
+        cut_far=empty,
+        cut_cap=empty,
+        pieces=polys.astype(np.int64),
+        pieces_far=0,
+        pieces_cap=empty,
+        capped_xy=np.zeros((0, 1, 2)),
+        cut_in_path=empty,
+        config=SCOPE,
+        network=False,
     )
 
 
@@ -310,6 +378,8 @@ class Attribution:
 
 def attribute(planner, inp: FrameInput) -> Attribution:
     """Removal attribution of every input element at `inp`, in one batch (see the module)."""
+    if not _network_input(planner):
+        return _attribute_scenes(planner, inp)
     cfg = planner.features
     scene, f = inp.observed, inp.frame
     pieces = planner._pieces(scene)
@@ -369,6 +439,56 @@ def attribute(planner, inp: FrameInput) -> Attribution:
         scenes.append(scene)
     preds = planner.predict_features(scene, [f] * len(variants), variants)
     decided = [apply_policy(planner.policy, s, p) for s, p in zip(scenes, preds)]
+    return _attribution(elements, decided)
+
+
+def _attribute_scenes(planner, inp: FrameInput) -> Attribution:
+    """`attribute` for a planner whose input is not known: each element of the scene within
+    `SCOPE` (agents nearest first, then map groups, the route, static obstacles and lights
+    of lanes in scope) taken out of the scene (`core.edits`), each variant predicted."""
+    scene, f = inp.observed, inp.frame
+    rows, polys = _scope(inp)
+    ag = scene.agents
+    elements = [
+        Element(
+            "agent",
+            int(ag.ids[r]),
+            f"agent {int(ag.ids[r])} ({AgentKind(int(ag.kind[r])).name.lower()})",
+        )
+        for r in rows
+    ]
+    groups = map_groups(scene)
+    members: dict[int, list[int]] = {}
+    for e in range(scene.map.num_polylines):
+        members.setdefault(int(groups[e]), []).append(e)
+    for g in dict.fromkeys(int(groups[e]) for e in polys):
+        name = POLYLINE_NAMES[PolylineKind(int(scene.map.kind[g]))]
+        elements.append(Element(name, g, f"{name} {g}", tuple(members[g])))
+    if len(scene.route):
+        elements.append(Element("route", 0, "route"))
+    obs = scene.map.obstacles
+    near = np.linalg.norm(obs[:, :2] - inp.sdv[:2], axis=-1) < SCOPE.map_radius
+    elements += [
+        Element("obstacle", int(o), f"static obstacle {int(o)}") for o in np.flatnonzero(near)
+    ]
+    lanes = set(int(x) for x in scene.map.lane_id[polys])
+    for light, lane in enumerate(scene.lights.lane_ids):
+        if int(lane) in lanes:
+            state = LightState(int(scene.lights.state[light, f])).name.lower()
+            elements.append(Element("light", light, f"light of lane {int(lane)} ({state})"))
+    scenes = [scene] + [edit_scene(scene, f, e.edit()) for e in elements]
+    return _attribution(elements, _decide_scenes(planner, inp, scenes))
+
+
+def _decide_scenes(planner, inp: FrameInput, scenes: list[Scene]) -> list[FramePrediction]:
+    """Each scene (`inp`'s, edited) predicted at `inp`'s frame and SDV state, and decided."""
+    kw = {"sdv_states": [inp.sdv], "sdv_speeds": [inp.speeds]}
+    return [planner.decide(s, planner.predict(s, [inp.frame], **kw)[0]) for s in scenes]
+
+
+def _attribution(elements: list[Element], decided: list[FramePrediction]) -> Attribution:
+    """The attribution from the decided predictions of the input (first) and of each
+    element taken out."""
     b, rest = decided[0], decided[1:]
     n = b.num_plans
     colliders = [p.colliding_agent.copy() for p in rest]
@@ -418,8 +538,11 @@ def plan_attention(planner, inp: FrameInput) -> tuple[np.ndarray, Features]:
     """(N, 1 + A + E) the last decoder layer's cross-attention of each plan query to the
     input tokens (the SDV, the agents, the map pieces; heads averaged; rows sum to 1), and
     the input they are over. Runs the torch model (attention weights are not exported)."""
+    from core.errors import PlannerError
     from core.features import collate
 
+    if ATTENTION not in getattr(planner, "capabilities", ()):
+        raise PlannerError(f"{planner.name} has no attention to read (SafePathNet's decoder has)")
     feats = _featurize(planner, inp, planner.features)
     batch = collate([feats])
     layer = planner.model.decoder.layers[-1].multihead_attn
@@ -539,12 +662,11 @@ def _shift(kind: str, agent_id: int, x: float) -> ShiftAgent:
 def choices_with(planner, inp: FrameInput, edits: list[Edit]) -> list[FramePrediction]:
     """The decided prediction of `inp` with each edit of `edits` made alone, one batch."""
     scene, f = inp.observed, inp.frame
+    scenes = [edit_scene(scene, f, e) for e in edits]
+    if not _network_input(planner):
+        return _decide_scenes(planner, inp, scenes)
     cfg = planner.features
-    feats, scenes = [], []
-    for e in edits:
-        s = edit_scene(scene, f, e)
-        scenes.append(s)
-        feats.append(featurize(s, f, cfg, planner._pieces(s), inp.sdv, inp.speeds))
+    feats = [featurize(s, f, cfg, planner._pieces(s), inp.sdv, inp.speeds) for s in scenes]
     preds = planner.predict_features(scene, [f] * len(feats), feats)
     return [apply_policy(planner.policy, s, p) for s, p in zip(scenes, preds)]
 
@@ -651,7 +773,7 @@ def explain_run(planner, run, progress=None) -> RunExplanation:
     why, summary = [], []
     row = {int(x): r for r, x in enumerate(ids)}
     for i, pred in enumerate(run.predictions):
-        inp = run_input(run, i, planner.features.sdv_history)
+        inp = run_input(run, i, planner.sdv_history)
         att = attribute(planner, inp)
         view = input_view(planner, inp, pred)
         inf = att.influence()

@@ -87,8 +87,8 @@ def scene_samples(scene, planner, family: str = "") -> SceneSamples:
                 a_ade.append(dd.mean(-1))
                 a_fde.append(dd[..., -1])
                 a_probs.append(p.agent_probs[ok])
-    n = preds[0].num_plans if preds else planner.model.cfg.num_plans
-    m = planner.model.cfg.num_modes
+    n = preds[0].num_plans if preds else planner.num_plans
+    m = max((p.agent_probs.shape[1] for p in preds if p.agent_probs.ndim == 2), default=1)
 
     def cat(xs, shape):
         return np.concatenate(xs) if xs else np.zeros((0, *shape))

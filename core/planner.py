@@ -1,4 +1,5 @@
-"""`Planner`: the narrow seam the simulator and both front ends use."""
+"""`Planner`: SafePathNet as a planner (`core.planning`'s contract): a trained network, its
+feature config and a selection policy."""
 
 from __future__ import annotations
 
@@ -9,16 +10,19 @@ import numpy as np
 import torch
 
 from core.backend import Heads, make_heads
-from core.checkpoint import PRETRAINED, load_model
+from core.checkpoint import PRETRAINED, PRETRAINED_VERSION, load_model
 from core.features import FeatureConfig, Features, collate, featurize, from_frame, map_pieces
 from core.model import SafePathNet, decode_plans
-from core.policy import Policy, apply_policy, parse_policy
+from core.planning import AGENT_PREDICTIONS, ATTENTION, NETWORK_INPUT, PlannerBase
+from core.policy import Policy, parse_policy
 from core.prediction import FramePrediction
 from core.scene import Scene
 
 
-class Planner:
+class Planner(PlannerBase):
     """A trained SafePathNet plus its feature config. `plan` is a pure function of its input."""
+
+    capabilities = frozenset({AGENT_PREDICTIONS, ATTENTION, NETWORK_INPUT})
 
     def __init__(
         self,
@@ -35,7 +39,10 @@ class Planner:
         self.model = model.eval()
         self.meta = meta or {}
         self.features = features or FeatureConfig(**self.meta.get("features", {}))
-        self.policy: Policy = parse_policy(policy, model.cfg.num_plans)  # parsed once, here
+        self.num_plans = int(model.cfg.num_plans)
+        self.sdv_history = int(self.features.sdv_history)
+        self.name = "SafePathNet"  # `from_checkpoint` adds which one
+        self.policy: Policy = parse_policy(policy, self.num_plans)  # parsed once, here
         self._pieces_cache: tuple = ()
         self.heads: Heads = (
             make_heads(model, backend, self.features)
@@ -54,11 +61,21 @@ class Planner:
     ) -> Planner:
         """backend: None is `core.backend.default_backend()` ("auto" unless set)."""
         model, meta = load_model(path)
-        return Planner(model, meta, policy=policy, backend=backend)
+        planner = Planner(model, meta, policy=policy, backend=backend)
+        shipped = os.path.abspath(path) == os.path.abspath(PRETRAINED)
+        planner.name = f"SafePathNet {PRETRAINED_VERSION if shipped else os.path.basename(path)}"
+        return planner
 
     def with_policy(self, policy: str | Policy) -> Planner:
         """The same network, features and backend under another policy (no reload)."""
-        return Planner(self.model, self.meta, self.features, policy=policy, backend=self.heads)
+        other = Planner(self.model, self.meta, self.features, policy=policy, backend=self.heads)
+        other.name = self.name
+        return other
+
+    def shares_forward(self, other) -> bool:
+        return (
+            isinstance(other, Planner) and other.model is self.model and other.heads is self.heads
+        )
 
     @staticmethod
     def from_pretrained(policy: str = "mincostcc", backend: str | None = None) -> Planner:
@@ -138,27 +155,3 @@ class Planner:
                 )
             )
         return preds
-
-    def plan(self, scene: Scene, frame: int, **kw) -> FramePrediction:
-        return self.plan_frames(scene, [frame], **kw)[0]
-
-    def predict_frames(
-        self, scene: Scene, frames: Sequence[int], batch: int = 64, **kw
-    ) -> list[FramePrediction]:
-        """`predict` over many frames, `batch` at a time (no decision)."""
-        out: list[FramePrediction] = []
-        frames = list(frames)
-        for i in range(0, len(frames), batch):
-            sub = {k: v[i : i + batch] for k, v in kw.items() if v is not None}
-            out += self.predict(scene, frames[i : i + batch], **sub)
-        return out
-
-    def plan_frames(
-        self, scene: Scene, frames: Sequence[int], batch: int = 64, **kw
-    ) -> list[FramePrediction]:
-        """Predictions with this planner's decisions, `batch` frames at a time."""
-        return [self.decide(scene, p) for p in self.predict_frames(scene, frames, batch, **kw)]
-
-    def decide(self, scene: Scene, pred: FramePrediction) -> FramePrediction:
-        """Apply the planner's policy (see core.policy)."""
-        return apply_policy(self.policy, scene, pred)

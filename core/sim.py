@@ -332,7 +332,7 @@ def simulate_policies(
     state: SimState | None = None,
     observed: Scene | None = None,
 ) -> list[Run]:
-    """Roll K planners of one network (its policies, as `Planner.with_policy` makes them)
+    """Roll K planners of one forward (its policies, as `with_policy` makes them)
     out on one scene in lockstep: at each frame, the runs whose simulation has been the
     same so far (the same SDV state and speeds; in reactive mode the same agents too, at
     every frame) share one network forward, and each decides by its own policy. MinCost
@@ -345,12 +345,14 @@ def simulate_policies(
         raise ValueError(f"unknown mode {mode!r} (known: {', '.join(MODES)})")
     check_runnable(scene)
     first = planners[0]
-    # one planner: any object with `features`, `policy`, `plan` and `plan_frames`; several:
-    # `Planner`s of one network, sharing its forward
+    # one planner: any `core.planning.MultiPlanPlanner`; several: one planner's policies,
+    # sharing its forward (`shares_forward`)
     shared = len(planners) > 1
-    if shared and any(p.model is not first.model or p.heads is not first.heads for p in planners):
-        raise ValueError("simulate_policies: the planners must share one network and backend")
-    ks = first.features.sdv_history
+    if shared and not all(first.shares_forward(p) for p in planners):
+        raise ValueError(
+            "simulate_policies: the planners must share one forward (one planner's policies)"
+        )
+    ks = first.sdv_history
     start = min(10, scene.num_frames - 2) if start is None else start
     end = scene.num_frames - 1 if end is None else end
     if not 0 <= start < end <= scene.num_frames - 1:
@@ -510,7 +512,7 @@ def resimulate(planner, inp: FrameInput, seconds: float, mode: str | None = None
         raise ValueError(f"frame {f} is the scene's last: nothing to re-simulate")
     st = inp.state
     if st is None:  # from an open-loop frame: the log's state there, with any SDV edits
-        st = initial_state(scene, f, planner.features.sdv_history, mode)
+        st = initial_state(scene, f, planner.sdv_history, mode)
         st = SimState(f, inp.sdv.copy(), inp.speeds, st.agent_s, st.agent_v)
     elif mode == "closed_loop_reactive" and st.agent_s.size != scene.agents.num_objects:
         prog = log_progress(scene.agents)  # from a non-reactive run: agents on their logs

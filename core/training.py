@@ -322,7 +322,7 @@ def _rollout_one(args: tuple[int, int]) -> tuple[int, list[tuple[int, np.ndarray
 
     seed, stride = args
     planner = _ROLLOUT["planner"]
-    ks = planner.features.sdv_history
+    ks = planner.sdv_history
     scene = generate(seed)
     run = simulate(scene, planner, "closed_loop")
     rows = []

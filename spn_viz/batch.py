@@ -61,7 +61,7 @@ def record_one(job: RecordJob) -> dict:
         extra = {}
         if job.experts:
             mode = "closed_loop" if job.mode == "open_loop" else job.mode
-            for k in range(planner.model.cfg.num_plans):
+            for k in range(planner.num_plans):
                 extra[f"fixed:{k}"] = simulate(scene, _planner(f"fixed:{k}"), mode)
         tail = "-experts" if extra else ""
         out = output_file(

@@ -951,7 +951,7 @@ def record_cmd(
     extra = {}
     if experts == "all":
         sim_mode = "closed_loop" if mode == "open_loop" else mode
-        for k in range(planner.model.cfg.num_plans):
+        for k in range(planner.num_plans):
             expert = _planner(f"fixed:{k}", checkpoint, base=planner)
             extra[f"fixed:{k}"] = _simulate(sc, expert, sim_mode, f"fixed:{k} {sim_mode}")
     if out is None:

@@ -4,8 +4,6 @@ section as `spn-viz eval --open-loop` writes it."""
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 import pytest
 
@@ -80,7 +78,7 @@ class _Oracle:
     probabilities favouring plan `favour`, and whose agents' mode 0 is their logged future."""
 
     def __init__(self, n=4, m=3, favour=0):
-        self.model = SimpleNamespace(cfg=SimpleNamespace(num_plans=n, num_modes=m))
+        self.num_plans = n
         self.n, self.m, self.favour = n, m, favour
 
     def predict(self, sc, frames):

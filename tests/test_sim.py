@@ -4,9 +4,8 @@ import numpy as np
 import pytest
 
 from core.collision import boxes_overlap
-from core.features import FeatureConfig
 from core.planner import Planner
-from core.policy import apply_policy
+from core.planning import PlannerBase
 from core.prediction import FramePrediction
 from core.sim import Limits, sdv_step, simulate, track_plan
 from tests.conftest import scene
@@ -74,20 +73,20 @@ def test_fixed_expert_always_selects_it():
     assert (run.selected == 7).all()
 
 
-class _StandStill:
+class _StandStill(PlannerBase):
     """A planner whose every plan brakes to a stop where the SDV is."""
 
-    policy = "mincost"
-    features = FeatureConfig()
+    name, num_plans = "stand still", 2
 
-    def plan(self, scene, frame, sdv_states, sdv_speeds):
-        x, y, yaw, v, _ = sdv_states[0]
+    def __init__(self):
+        super().__init__("mincost")
+
+    def predict_frame(self, scene, frame, sdv, speeds):
+        x, y, yaw, v, _ = sdv
         n, t = 2, 45
-        c, s_ = np.cos(yaw), np.sin(yaw)
-        xy = np.broadcast_to([x, y], (n, t, 2)).copy()
-        pred = FramePrediction(
+        return FramePrediction(
             frame=frame,
-            plans_xy=xy,
+            plans_xy=np.broadcast_to([x, y], (n, t, 2)).copy(),
             plans_yaw=np.full((n, t), yaw),
             plans_speed=np.zeros((n, t)),
             plans_accel=np.full((n, t), -8.0),
@@ -98,8 +97,6 @@ class _StandStill:
             agent_yaw=np.zeros((0, 5, 30)),
             agent_probs=np.zeros((0, 5)),
         )
-        del c, s_
-        return apply_policy(self.policy, scene, pred)
 
 
 def _rear_gap(run, agent):
@@ -141,11 +138,12 @@ class _Watching(_StandStill):
     """_StandStill that keeps the agent speeds the planner was shown at each frame."""
 
     def __init__(self):
+        super().__init__()
         self.seen = {}
 
-    def plan(self, scene, frame, sdv_states, sdv_speeds):
+    def predict_frame(self, scene, frame, sdv, speeds):
         self.seen[frame] = np.linalg.norm(scene.agents.velocity[:, frame], axis=-1)
-        return super().plan(scene, frame, sdv_states, sdv_speeds)
+        return super().predict_frame(scene, frame, sdv, speeds)
 
 
 def test_reactive_agents_are_shown_to_the_planner_at_their_simulated_speed():

@@ -435,7 +435,7 @@ class Session:
             if st.editing:
                 return st.edited
             run, i = st.run, st.index()
-        ks = self.shared.planner_for(run.policy or "mincost").features.sdv_history
+        ks = self.shared.planner_for(run.policy or "mincost").sdv_history
         return run_input(run, i, ks)
 
     def add_edit(self, edit) -> FramePrediction | None:
@@ -472,7 +472,7 @@ class Session:
             return None
         planner = self.shared.planner_for(run.policy or "mincost")
         try:
-            inp = apply_edits(run_input(run, i, planner.features.sdv_history), edits)
+            inp = apply_edits(run_input(run, i, planner.sdv_history), edits)
         except EditError as e:
             self.notify(f"edit not made: {e}")
             return None

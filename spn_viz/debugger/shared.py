@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from core.metrics import evaluate_run
+from core.planning import PLAN_STEPS
 from core.results import Located
 from core.scene import Scene
 from core.sim import Run, simulate
@@ -76,8 +77,8 @@ class Shared:
         self.ghosts = tuple(ghosts)
         self.out_dir = Path(out_dir)
         base = planner_for("mincost")
-        self.num_plans = int(base.model.cfg.num_plans)  # the model's, never a literal
-        self.horizon = int(base.model.cfg.sdv_horizon)
+        self.num_plans = int(base.num_plans)  # the planner's, never a literal
+        self.horizon = PLAN_STEPS
         warm_line_colours(self.num_plans)
         self._lock = threading.Lock()
         self.scene_cache: BoundedCache[Scene] = BoundedCache(MAX_SCENES, SCENE_BYTES)

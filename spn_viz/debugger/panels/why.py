@@ -21,6 +21,7 @@ from core.edits import (
     describe,
 )
 from core.metrics import evaluate_run
+from core.planning import ATTENTION
 from core.prediction import FramePrediction
 from core.scene import LightState, PolylineKind
 from core.sim import resimulate
@@ -75,6 +76,7 @@ class WhyPanel(Panel):
         self.att: explain.Attribution | None = None
         self.view: explain.InputView | None = None
         self._for: tuple = ()  # (prediction, plan) the attribution and view are of
+        self._planner_name = ""
         self._ranked: list[int] = []
         self._picked: int | None = None  # the element picked in the list
         self._add_cb = None
@@ -153,14 +155,16 @@ class WhyPanel(Panel):
             att = explain.attribute(planner, inp)
             ms = (time.perf_counter() - t0) * 1e3
             view = explain.input_view(planner, inp, pred)
-            try:
-                rho = explain.attention_agreement(planner, inp, att, self.plan(pred))
-            except Exception:  # attention needs the torch model's decoder layers
-                rho = float("nan")
+            rho = (
+                explain.attention_agreement(planner, inp, att, self.plan(pred))
+                if ATTENTION in planner.capabilities
+                else None  # the planner has none (not SafePathNet)
+            )
         with self.s.lock:
             if self.s.state.prediction() is not pred:
                 return  # the user moved on meanwhile
             self.att, self.view, self._for, self._picked = att, view, (pred, ms, rho), None
+            self._planner_name = planner.name
         self._show(st, pred)
         self.s.redraw()
 
@@ -179,6 +183,9 @@ class WhyPanel(Panel):
             f"{history_text(view, st.run.scene.dt)}\n\n"
             "drawn: the input's two radii around the SDV, the agents it cut in grey, the map "
             "pieces its cap cut dashed"
+            if view.network
+            else f"**What was attributed** (frame {st.frame}): {view.summary()}\n\n"
+            "drawn: the two radii around the SDV"
         )
         if self.input_md.content != text:
             self.input_md.content = text
@@ -198,6 +205,9 @@ class WhyPanel(Panel):
                 b.visible = True
             else:
                 b.visible = False
+        if rho is None:
+            self.attn_md.content = f"attention: {self._planner_name} has none to read"
+            return
         self.attn_md.content = (
             "attention (last decoder layer, heads averaged) agrees with removal here: "
             + ("too few elements" if not np.isfinite(rho) else f"Spearman ρ = {rho:+.2f}")
