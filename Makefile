@@ -2,13 +2,19 @@
 # needs (a virtual environment in .venv with spn-viz and its extras; Debian's chromium for
 # the browser tests) the first time.
 #
-# torch: pyproject pins torch>=2.4,<2.14. Where pip finds no CPU wheel locally it would pull
-# the multi-GB CUDA build from PyPI; for the CPU build give its index:
-#   make test PIP_EXTRA="--extra-index-url https://download.pytorch.org/whl/cpu"
+# torch: pyproject pins torch>=2.4,<2.14. On a machine without an NVIDIA GPU (no nvidia-smi)
+# setup adds PyTorch's CPU index, so pip takes the CPU build (2.13.0+cpu sorts above PyPI's
+# multi-GB CUDA 2.13.0) instead of pulling CUDA; where that index cannot be reached (an
+# offline mirror) pip uses what it is configured with. TORCH_INDEX= turns this off, e.g.
+#   make setup TORCH_INDEX=
 
 PYTHON ?= python3
 VENV ?= .venv
 PIP_EXTRA ?=
+CPU_INDEX := https://download.pytorch.org/whl/cpu
+TORCH_INDEX ?= $(shell ! command -v nvidia-smi >/dev/null 2>&1 && \
+  $(PYTHON) -c "import socket; socket.getaddrinfo('download.pytorch.org', 443)" >/dev/null 2>&1 \
+  && echo $(CPU_INDEX))
 BIN := $(VENV)/bin
 
 .PHONY: demo test setup chromium
@@ -25,7 +31,7 @@ setup: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip >/dev/null
-	$(BIN)/pip install -e ".[dev,ray,onnx]" $(PIP_EXTRA)
+	$(BIN)/pip install -e ".[dev,ray,onnx]" $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX)) $(PIP_EXTRA)
 	-$(BIN)/rerun analytics disable >/dev/null 2>&1
 	touch $@
 

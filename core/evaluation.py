@@ -67,13 +67,10 @@ def _init(checkpoint: str | None) -> None:
 
 def _planner(policy: str):
     """This process's planner for `policy`: the checkpoint is loaded once, shared by all."""
-    from core.planner import Planner
+    from core.plugins import load_planner
 
-    if "base" not in _PLANNER:
-        ck = _PLANNER.get("checkpoint")
-        _PLANNER["base"] = (
-            Planner.from_checkpoint(ck, "mincost") if ck else Planner.from_pretrained("mincost")
-        )
+    if "base" not in _PLANNER:  # a checkpoint or another planner (`core.plugins`)
+        _PLANNER["base"] = load_planner(_PLANNER.get("checkpoint"), "mincost")
     return _PLANNER["base"].with_policy(policy)
 
 
@@ -165,16 +162,13 @@ def prepare_backend(checkpoint: str | None) -> None:
     """Make the checkpoint's inference backend once in this process (an ONNX export, when
     it is not in the cache yet, is made and checked here), so that the workers find it."""
     from core.backend import default_backend, onnx_available
+    from core.plugins import is_checkpoint, load_planner
 
-    if default_backend() == "torch" or not onnx_available():
+    if default_backend() == "torch" or not onnx_available() or not is_checkpoint(checkpoint):
         return
     from core.backend import forget_sessions
-    from core.planner import Planner
 
-    if checkpoint:
-        Planner.from_checkpoint(checkpoint, "mincost")
-    else:
-        Planner.from_pretrained("mincost")
+    load_planner(checkpoint, "mincost")
     forget_sessions()  # the workers are forked next: no session's threads in this process
 
 
@@ -272,11 +266,15 @@ def run_jobs_ray(
         from core import limits
         from core.errors import CheckpointError
         from core.fileio import read_input
+        from core.plugins import is_checkpoint
 
-        path = Path(checkpoint or PRETRAINED)
-        blob = ray.put(
-            read_input(path, limits.MAX_CHECKPOINT_BYTES, "a checkpoint", CheckpointError)
-        )
+        if is_checkpoint(checkpoint):
+            path = Path(checkpoint if checkpoint not in (None, "pretrained") else PRETRAINED)
+            blob = ray.put(
+                read_input(path, limits.MAX_CHECKPOINT_BYTES, "a checkpoint", CheckpointError)
+            )
+        else:  # another planner (`core.plugins`): its source, importable on the workers
+            blob = ray.put(checkpoint)
         n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         worker = ray.remote(num_cpus=1)(_EvalWorker)
         actors = [worker.remote(blob) for _ in range(n)]
@@ -312,14 +310,19 @@ def run_jobs_ray(
 
 
 class _EvalWorker:
-    """A Ray actor: the planner built once from the checkpoint's bytes."""
+    """A Ray actor: the planner built once from the checkpoint's bytes (or, for another
+    planner, its source)."""
 
-    def __init__(self, blob: bytes):
+    def __init__(self, blob: bytes | str):
         import tempfile
 
         import torch
 
         torch.set_num_threads(1)
+        if isinstance(blob, str):  # another planner's source
+            _init(blob)
+            _planner("mincost")
+            return
         fd, path = tempfile.mkstemp(suffix=".safetensors")
         with os.fdopen(fd, "wb") as fh:
             fh.write(blob)

@@ -221,28 +221,36 @@ def check_prediction(pred: FramePrediction, num_plans: int, where: str) -> None:
 
 
 def constant_velocity_agents(
-    scene: Scene, frame: int, centre: np.ndarray, radius: float = 60.0
+    scene: Scene, frame: int, centre: np.ndarray, radius: float = 60.0, turn: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The simplest agent prediction: each agent valid at `frame` within `radius` m of
-    `centre` (2,) keeps its current velocity and heading for AGENT_STEPS steps, one mode
-    of probability 1. Returns ids (A',), xy (A', 1, 30, 2), yaw (A', 1, 30), probs (A', 1)."""
+    `centre` (2,) keeps its speed and (`turn`) its turn rate, the mean over the last 0.5 s
+    it was observed (a vehicle in a curve stays in it), for AGENT_STEPS steps, one mode of
+    probability 1. Returns ids (A',), xy (A', 1, 30, 2), yaw (A', 1, 30), probs (A', 1)."""
     ag = scene.agents
     if not ag.num_objects:
-        return (
-            np.zeros(0, np.int64),
-            np.zeros((0, 1, AGENT_STEPS, 2)),
-            np.zeros((0, 1, AGENT_STEPS)),
-            np.zeros((0, 1)),
-        )
+        return (np.zeros(0, np.int64), np.zeros((0, 1, AGENT_STEPS, 2)),
+                np.zeros((0, 1, AGENT_STEPS)), np.zeros((0, 1)))  # fmt: skip
     ok = ag.valid[:, frame] & (np.linalg.norm(ag.xy[:, frame] - centre, axis=-1) < radius)
     rows = np.flatnonzero(ok)
-    t = np.arange(1, AGENT_STEPS + 1)[None, :, None] * scene.dt
-    xy = ag.xy[rows, frame][:, None] + ag.velocity[rows, frame][:, None] * t
-    yaw = np.repeat(ag.yaw[rows, frame][:, None], AGENT_STEPS, 1)
+    vel = ag.velocity[rows, frame]
+    speed = np.linalg.norm(vel, axis=-1)
+    heading = np.where(speed > 0.5, np.arctan2(vel[:, 1], vel[:, 0]), ag.yaw[rows, frame])
+    rate = np.zeros(len(rows))
+    back = min(5, frame)
+    if turn and back:
+        was = ag.valid[rows, frame - back]
+        dyaw = np.angle(np.exp(1j * (ag.yaw[rows, frame] - ag.yaw[rows, frame - back])))
+        rate = np.where(was & (speed > 1.0), dyaw / (back * scene.dt), 0.0)
+    t = np.arange(1, AGENT_STEPS + 1) * scene.dt
+    yaw = heading[:, None] + rate[:, None] * t[None]  # (A', T)
+    step = speed[:, None, None] * scene.dt * np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    xy = ag.xy[rows, frame][:, None] + np.cumsum(step, axis=1)
+    body = ag.yaw[rows, frame][:, None] + rate[:, None] * t[None]
     return (
         ag.ids[rows].astype(np.int64),
         xy[:, None].astype(np.float64),
-        yaw[:, None].astype(np.float64),
+        body[:, None].astype(np.float64),
         np.ones((len(rows), 1)),
     )
 

@@ -34,7 +34,7 @@ class RecordJob:
 
 def _provenance() -> dict[str, str]:
     """This process's checkpoint as the recordings name it (hashed once per process)."""
-    from core.checkpoint import provenance
+    from core.plugins import provenance
 
     if "provenance" not in _PLANNER:
         _PLANNER["provenance"] = provenance(_PLANNER.get("checkpoint"))

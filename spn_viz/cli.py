@@ -21,9 +21,11 @@ app = typer.Typer(
     add_completion=False,
     rich_markup_mode=None,
 )
-CheckpointOpt = Annotated[
-    str | None, typer.Option("--checkpoint", help="pretrained or a .safetensors path")
-]
+PLANNER_HELP = (
+    "pretrained (SafePathNet, shipped), a .safetensors checkpoint, an installed planner "
+    "(idm: the rule-based baseline) or module:factory / file.py:factory"
+)
+CheckpointOpt = Annotated[str | None, typer.Option("--planner", "--checkpoint", help=PLANNER_HELP)]
 ModeOpt = Annotated[
     str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
 ]
@@ -595,23 +597,36 @@ def _scene_uris(spec: str) -> list[str]:
 
 
 def _checkpoint_labels(given: list[str]) -> list[str]:
-    """Short names for checkpoints compared in one table: their file stems (or
-    `pretrained`), numbered where two would read the same."""
-    stems = ["pretrained" if c in (None, "pretrained") else Path(c).stem for c in given]
+    """Short names for planners compared in one table: checkpoints' file stems (or
+    `pretrained`), other planners' names, numbered where two would read the same."""
+    from core.plugins import planner_label
+
+    stems = [planner_label(c) for c in given]
     return [s if stems.count(s) == 1 else f"{s}{k}" for k, s in enumerate(stems)]
 
 
 def _checkpoint_arg(checkpoint: str | None) -> str | None:
-    if checkpoint in (None, "pretrained"):
-        return None
-    from core.checkpoint import load_model
+    """A planner source (`core.plugins`), checked once here with its one-line error; None
+    for the shipped checkpoint."""
+    from core.plugins import PRETRAINED_NAMES, is_checkpoint, load_planner
 
-    load_model(checkpoint)  # a bad checkpoint fails here, once, with its one-line error
+    if checkpoint is None or checkpoint in PRETRAINED_NAMES:
+        return None
+    if is_checkpoint(checkpoint):
+        from core.checkpoint import load_model
+
+        load_model(checkpoint)  # a bad checkpoint fails here, once, with its one-line error
+    else:
+        load_planner(checkpoint)  # a planner that cannot be loaded, likewise
     return checkpoint
 
 
 def _num_plans(checkpoint: str | None) -> int:
-    """The number of experts of `checkpoint` (None: the shipped one), read from its config."""
+    """The number of plans of a planner source (None: the shipped checkpoint)."""
+    from core.plugins import is_checkpoint, load_planner
+
+    if not is_checkpoint(checkpoint):
+        return int(load_planner(checkpoint).num_plans)
     from core.checkpoint import PRETRAINED, read_config
 
     return read_config(PRETRAINED if checkpoint is None else checkpoint).num_plans
@@ -632,9 +647,9 @@ def eval_cmd(
     checkpoint: Annotated[
         list[str] | None,
         typer.Option(
+            "--planner",
             "--checkpoint",
-            help="pretrained or a .safetensors path; repeat it to compare checkpoints on the "
-            "same scenes in one table",
+            help=PLANNER_HELP + "; repeat it to compare planners on the same scenes in one table",
         ),
     ] = None,
     jobs: Annotated[int, typer.Option("--jobs", help="parallel processes")] = 1,
@@ -848,16 +863,14 @@ def report_cmd(
 
 def _planner(policy: str, checkpoint: str | None, base=None):
     """A planner for `policy`; `base` (a Planner) shares its already loaded network."""
-    from core.planner import Planner
+    from core.plugins import load_planner
     from core.policy import PolicyError, parse_policy
 
     try:
         parse_policy(policy)
         if base is not None:
             return base.with_policy(policy)
-        if checkpoint in (None, "pretrained"):
-            return Planner.from_pretrained(policy)
-        return Planner.from_checkpoint(checkpoint, policy)  # a bad file: its one-line error
+        return load_planner(checkpoint, policy)  # a bad source: its one-line error
     except PolicyError as e:
         raise SpnVizError(f"--policy: {e}") from None
 
@@ -965,7 +978,7 @@ def record_cmd(
 
         with tqdm(total=len(run.frames), desc="explain", unit="frame") as bar:
             explanation = explain_run(planner, run, progress=bar.update)
-    from core.checkpoint import provenance
+    from core.plugins import provenance
 
     path = record(run, out, extra, checkpoint=provenance(checkpoint), explanation=explanation)
     print(
@@ -1100,8 +1113,9 @@ def serve_cmd(
     ghost_checkpoint: Annotated[
         list[str] | None,
         typer.Option(
+            "--ghost-planner",
             "--ghost-checkpoint",
-            help="another checkpoint (or pretrained) the Compare ghost can drive (repeatable)",
+            help="another planner (as --planner) the Compare ghost can drive (repeatable)",
         ),
     ] = None,
     backend: BackendOpt = None,
@@ -1165,12 +1179,16 @@ def serve_cmd(
 @app.command("demo", short_help="The main job: the web debugger on built-in scenes.")
 def demo_cmd(
     port: Annotated[int, typer.Option("--port", help="port (the next free one if taken)")] = 8080,
+    planner: Annotated[
+        str | None, typer.Option("--planner", help=PLANNER_HELP + " (default pretrained)")
+    ] = None,
 ) -> None:
-    """The main job: synthetic scenes of every family, the shipped checkpoint, served on 127.0.0.1."""
+    """The main job: synthetic scenes of every family, the shipped checkpoint (or
+    --planner), served on 127.0.0.1."""
     from spn_viz.debugger import default_scenes, serve
 
     check_port(port, "--port")
-    serve(default_scenes(), None, host="127.0.0.1", port=port)
+    serve(default_scenes(), _checkpoint_arg(planner), host="127.0.0.1", port=port)
 
 
 def main(argv: list[str] | None = None) -> int:

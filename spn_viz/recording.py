@@ -530,6 +530,8 @@ def record(
                 + (
                     f"; checkpoint {checkpoint['checkpoint']} (config {checkpoint['config']}, "
                     f"sha256 {checkpoint['sha256'][:12]})"
+                    if checkpoint and "planner" not in checkpoint
+                    else f"; planner {checkpoint['planner']} ({checkpoint['checkpoint']})"
                     if checkpoint
                     else ""
                 )

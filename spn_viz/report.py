@@ -646,9 +646,16 @@ def checkpoints_text(cks: dict[str, str]) -> str:
     `checkpoints: new: runs/x.safetensors, old: the shipped one (v4)` (a label that only
     repeats its checkpoint is left out)."""
     from core.checkpoint import PRETRAINED_VERSION
+    from core.plugins import is_checkpoint, planner_label
 
     def name(path: str) -> str:
-        return f"the shipped one ({PRETRAINED_VERSION})" if path == "pretrained" else path
+        if path == "pretrained":
+            return f"the shipped one ({PRETRAINED_VERSION})"
+        return path if is_checkpoint(path) else f"planner {path}"
 
-    parts = [name(v) if k in ("", v) else f"{k}: {name(v)}" for k, v in cks.items()]
+    parts = [
+        name(v) if k in ("", v, planner_label(v)) else f"{k}: {name(v)}" for k, v in cks.items()
+    ]
+    if not all(is_checkpoint(v) for v in cks.values()):
+        return "planners: " + ", ".join(parts)
     return ("checkpoints: " if len(parts) > 1 else "checkpoint: ") + ", ".join(parts)

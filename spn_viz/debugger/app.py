@@ -77,12 +77,13 @@ def serve(
     `triage` (`triage_events` of an evaluation) a Triage tab walks through its events;
     `ghosts` ({label: checkpoint path, None the shipped one}) are other checkpoints the
     Compare ghost can drive."""
-    from core.planner import Planner
+    from core.planning import MultiPlanPlanner as Planner
+    from core.plugins import load_planner
 
     few_heaps()  # before the server's threads allocate (spn_viz.cache)
 
-    def load(ck: str | None) -> Planner:
-        return Planner.from_checkpoint(ck, "mincost") if ck else Planner.from_pretrained("mincost")
+    def load(source: str | None) -> Planner:  # a checkpoint or another planner
+        return load_planner(source, "mincost")
 
     bases = {None: load(checkpoint)}
     for label, ck in (ghosts or {}).items():
