@@ -336,6 +336,9 @@ class Attribution:
     costs:       (K, N) each plan's cost under the decision's policy; base_costs (N,).
     selected:    (K,) the plan chosen without element k; base_selected the plan chosen.
     policy:      the decision's policy name.
+    moved_m:     (K, N) m, the mean distance plan n moves over its horizon without element
+                 k (a planner whose probabilities do not change, such as a rule-based one
+                 with a fixed prior, shows what it depends on in the plans' shapes).
     """
 
     elements: tuple[Element, ...]
@@ -350,6 +353,7 @@ class Attribution:
     base_costs: np.ndarray
     base_selected: int
     policy: str
+    moved_m: np.ndarray | None = None
 
     @property
     def flips(self) -> np.ndarray:
@@ -368,7 +372,9 @@ class Attribution:
         """(K,) element indices, what the decision depends on most first: those whose
         removal changes the choice, then by influence on `plan`."""
         inf = self.influence(plan)
-        return np.lexsort((np.arange(len(inf)), -inf, ~self.flips))
+        k = self.base_selected if plan is None else plan
+        moved = np.zeros(len(inf)) if self.moved_m is None else self.moved_m[:, k]
+        return np.lexsort((np.arange(len(inf)), -moved, -inf, ~self.flips))
 
     def agent_influence(self, plan: int | None = None) -> dict[int, float]:
         """{agent id: influence} for the agents in the input."""
@@ -514,6 +520,7 @@ def _attribution(elements: list[Element], decided: list[FramePrediction]) -> Att
         base_costs=b.costs,
         base_selected=b.selected,
         policy=b.policy,
+        moved_m=stack([np.linalg.norm(p.plans_xy - b.plans_xy, axis=-1).mean(-1) for p in rest]),
     )
 
 

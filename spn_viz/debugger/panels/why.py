@@ -46,7 +46,7 @@ class WhyPanel(Panel):
         g = self.gui
         n = session.shared.num_plans
         self.input_md = g.add_markdown("")
-        self.show_input = g.add_checkbox("Show what the network saw", True)
+        self.show_input = g.add_checkbox("Show the input (radii, cuts)", True)
         self.colour_cb = g.add_checkbox("Colour agents by influence", True)
         self.plan_dd = g.add_dropdown(
             "Attribute plan", ("chosen", *(str(k) for k in range(n))), initial_value="chosen"
@@ -419,7 +419,8 @@ def _step_text(step: int, t: int, dt: float) -> str:
 
 def row_text(att: explain.Attribution, k: int, plan: int, t: int) -> str:
     """One element of the list: what taking it out does to plan `plan` and to the choice,
-    e.g. `agent 12 (vehicle): p 0.41→0.22, collides 1.8 s→clear, choice → plan 3`."""
+    e.g. `agent 12 (vehicle): p 0.41→0.22, collides 1.8 s→clear, plan moves 1.2 m,
+    choice → plan 3` (the move: the plan's mean displacement over its horizon)."""
     e = att.elements[k]
     p0, p1 = att.base_probs[plan], att.probs[k, plan]
     s0, s1 = int(att.base_steps[plan]), int(att.steps[k, plan])
@@ -428,6 +429,8 @@ def row_text(att: explain.Attribution, k: int, plan: int, t: int) -> str:
         a = "clear" if s0 >= t else f"{(s0 + 1) / 10:.1f} s"
         b = "clear" if s1 >= t else f"{(s1 + 1) / 10:.1f} s"
         parts.append(f"collision {a}→{b}")
+    if att.moved_m is not None and att.moved_m[k, plan] >= 0.05:
+        parts.append(f"plan moves {att.moved_m[k, plan]:.1f} m")
     if att.flips[k]:
         parts.append(f"choice → plan {int(att.selected[k])}")
     return f"{e.label} out: " + ", ".join(parts)
