@@ -1084,6 +1084,60 @@ def export_run_cmd(
     print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {len(run.frames)} frames)")
 
 
+@app.command("video", short_help="Simulate a scene and write it as an MP4 or GIF video.")
+def video_cmd(
+    scene: Annotated[str, typer.Option("--scene", help="scene URI")],
+    out: Annotated[Path, typer.Option("--out", help="run.mp4 (H.264) or run.gif to write")],
+    policy: PolicyOpt = "mincostcc",
+    mode: ModeOpt = "closed_loop",
+    checkpoint: CheckpointOpt = None,
+    size: Annotated[
+        str, typer.Option("--size", help="WIDTHxHEIGHT in pixels, even numbers")
+    ] = "960x720",
+    speed: Annotated[
+        float, typer.Option("--speed", help="playback speed: 1 real time, 2 twice as fast")
+    ] = 1.0,
+    predictions: Annotated[
+        bool,
+        typer.Option("--predictions/--no-predictions", help="draw the agents' predictions"),
+    ] = True,
+    backend: BackendOpt = None,
+) -> None:
+    """Simulate a scene and write the top-down view with the debugger's look (plans by
+    probability, the chosen plan, predictions, lights, collisions, a caption of frame,
+    time and choice) as an MP4 or GIF, for a pull request or a bug report."""
+    use_backend(backend)
+    from tqdm import tqdm
+
+    from core.fileio import check_writable
+    from core.sim import check_runnable
+    from core.sources import load_scene
+    from spn_viz.video import FORMATS, VideoOptions, write_video
+
+    if out.suffix.lower() not in FORMATS:
+        raise SpnVizError(f"--out {out}: the file must end in .mp4 or .gif")
+    try:
+        width, height = (int(x) for x in size.lower().split("x"))
+    except ValueError:
+        raise SpnVizError(f"--size {size!r}: give WIDTHxHEIGHT, e.g. 960x720") from None
+    options = VideoOptions(width, height, speed=speed, predictions=predictions)
+    if width % 2 or height % 2 or not 64 <= min(width, height) <= max(width, height) <= 3840:
+        raise SpnVizError(f"--size {size}: need even sizes from 64 to 3840 px")
+    if not 0.1 <= speed <= 10:
+        raise SpnVizError(f"--speed {speed}: must be in 0.1..10")
+    check_writable(out)
+    sc = check_runnable(load_scene(scene))
+    if mode not in ("closed_loop", "closed_loop_reactive", "open_loop"):
+        raise SpnVizError(f"--mode {mode}: unknown mode")
+    run = _simulate(sc, _planner(policy, checkpoint), mode, f"{policy} {mode}")
+    with tqdm(total=len(run.frames), desc="video", unit="frame") as bar:
+        path = write_video(run, out, options, progress=bar.update)
+    print(
+        f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {len(run.frames)} frames, "
+        f"{len(run.frames) * sc.dt / speed:.1f} s)"
+    )
+
+
 @app.command("serve")
 def serve_cmd(
     scene: Annotated[

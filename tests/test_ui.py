@@ -849,8 +849,9 @@ def test_export_buttons_download_and_write_under_the_output_folder(app, browser,
     for button, suffix in (
         ("Scene as MCAP scene log", ".mcap"),
         ("Run as rerun recording (.rrd)", ".rrd"),
+        ("Run as video (.mp4)", ".mp4"),
     ):
-        with page.expect_download(timeout=60000) as d:
+        with page.expect_download(timeout=120000) as d:
             page.get_by_role("button", name=button).click()
         name = d.value.suggested_filename
         assert name.endswith(suffix) and (tmp_path / "out" / name).stat().st_size > 0

@@ -47,16 +47,19 @@ class EventsPanel(Panel):
 
 
 class ExportPanel(Panel):
-    """The run as a rerun recording and the scene as an MCAP scene log: written under the
-    server's output folder and sent to the browser as a download."""
+    """The run as a rerun recording or an MP4 video (`spn_viz.video`) and the scene as an
+    MCAP scene log: written under the server's output folder and sent to the browser as a
+    download."""
 
     def __init__(self, session: Session, container=None):
         super().__init__(session, container)
         g = self.gui
         self.rrd_btn = g.add_button("Run as rerun recording (.rrd)", icon=viser.Icon.DOWNLOAD)
+        self.video_btn = g.add_button("Run as video (.mp4)", icon=viser.Icon.DOWNLOAD)
         self.mcap_btn = g.add_button("Scene as MCAP scene log", icon=viser.Icon.DOWNLOAD)
         self.md = g.add_markdown("")
         self.rrd_btn.on_click(lambda _: session.spawn(self.export_recording))
+        self.video_btn.on_click(lambda _: session.spawn(self.export_video))
         self.mcap_btn.on_click(lambda _: session.spawn(self.export_scene))
 
     def _send(self, path: Path) -> Path:
@@ -70,6 +73,15 @@ class ExportPanel(Panel):
         run = self.s.state.run
         name = f"{run.scene.id}-{run.mode}-{entity_name(run.policy)}"
         return self._send(record(run, output_file(self.s.shared.out_dir, name, ".rrd")))
+
+    def export_video(self) -> Path:
+        from spn_viz.recording import entity_name
+        from spn_viz.video import write_video
+
+        run = self.s.state.run
+        name = f"{run.scene.id}-{run.mode}-{entity_name(run.policy)}"
+        self.md.content = f"rendering {len(run.frames)} frames..."
+        return self._send(write_video(run, output_file(self.s.shared.out_dir, name, ".mp4")))
 
     def export_scene(self) -> Path:
         from core.scene_log import write_scene
