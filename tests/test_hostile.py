@@ -675,135 +675,136 @@ for cmd in ("export", "import", "record", "eval", "generate", "train"):
             continue  # their --out is a folder
         CASES[f"{cmd} --out {where}"] = (args, msg)
 
-if SHARED_DATA.is_dir():
-    CASES.update(
-        {
-            "zarr chunks [0]": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"l5kit:{_zarr_case('frames', _zarray(lambda m: {**m, 'chunks': [0]}))(t)}",
-                ],
-                "chunks",
-            ),
-            "zarr missing shape": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"l5kit:{_zarr_case('frames', _zarray(_without('shape')))(t)}",
-                ],
-                "malformed",
-            ),
-            "zarr unknown codec": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"l5kit:{_zarr_case('frames', _zarray(lambda m: {**m, 'compressor': {'id': 'nope'}}))(t)}",
-                ],
-                "compressor",
-            ),
-            "zarr missing field": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"l5kit:{_zarr_case('agents', _zarray(_missing_field))(t)}",
-                ],
-                r"missing fields \['centroid'\]",
-            ),
-            "zarr chunk is a directory": (
-                lambda t: ["scenes", "inspect", f"l5kit:{_zarr_case('frames', _chunk_dir)(t)}"],
-                "a directory",
-            ),
-            "zarr header claims twice the rows": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"l5kit:{_zarr_case('agents', _zarray(lambda m: {**m, 'shape': [m['shape'][0] * 2]}))(t)}",
-                ],
-                "missing chunk|holds",
-            ),
-            "av2 lane without id": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"av2:{_av2_case(H.AV2_F, _av2_map(_no_lane_id))(t)}",
-                ],
-                "KeyError: 'id'",
-            ),
-            "av2 map a list": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"av2:{_av2_case(H.AV2_F, _av2_map(lambda m: list(m)))(t)}",
-                ],
-                "not an object",
-            ),
-            "av2 NaN AV positions": (
-                lambda t: ["scenes", "inspect", f"av2:{_av2_case(H.AV2_F, _av_nan)(t)}"],
-                "the SDV's track: non-finite positions",
-            ),
-            "av2 sensor missing column": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"av2:{_av2_case(H.AV2_S, _sensor_missing_column)(t)}",
-                ],
-                "missing columns",
-            ),
-            "scenarionet tracks a list": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"scenarionet:{_pickle_case(lambda d: d.update(tracks=list(d['tracks'])))(t)}",
-                ],
-                "tracks is a list",
-            ),
-            "scenarionet map feature a list": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"scenarionet:{_pickle_case(lambda d: d['map_features'].update(x=[1, 2]))(t)}",
-                ],
-                "map_features",
-            ),
-            "scenarionet light states a string": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"scenarionet:{_pickle_case(lambda d: d.update(dynamic_map_states='x'))(t)}",
-                ],
-                "dynamic_map_states",
-            ),
-            "scenarionet negative sample_rate": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"scenarionet:{_pickle_case(lambda d: d['metadata'].update(sample_rate=-0.1))(t)}",
-                ],
-                "sample_rate",
-            ),
-            "scenarionet huge length": (
-                lambda t: [
-                    "scenes",
-                    "inspect",
-                    f"scenarionet:{_pickle_case(lambda d: d.update(length=10**12))(t)}",
-                ],
-                "length",
-            ),
-            "scenarionet negative size": (
-                lambda t: ["scenes", "inspect", f"scenarionet:{_pickle_case(_sn_neg_size)(t)}"],
-                "must be two finite numbers >= 0",
-            ),
-            "scenarionet billion laughs": (
-                lambda t: ["scenes", "inspect", f"scenarionet:{H.billion_laughs(t / 'l.pkl')}"],
-                "elements reachable",
-            ),
-            "scenarionet code-running pickle": (
-                lambda t: ["import", f"scenarionet:{_evil_pickle(t)}", "--out", str(t / "o.mcap")],
-                "refusing to load posix.system",
-            ),
-        }
-    )
+# the real samples' cases: collected always, skipped (with why) without ../shared/data
+DATA_CASES = dict(
+    {
+        "zarr chunks [0]": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"l5kit:{_zarr_case('frames', _zarray(lambda m: {**m, 'chunks': [0]}))(t)}",
+            ],
+            "chunks",
+        ),
+        "zarr missing shape": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"l5kit:{_zarr_case('frames', _zarray(_without('shape')))(t)}",
+            ],
+            "malformed",
+        ),
+        "zarr unknown codec": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"l5kit:{_zarr_case('frames', _zarray(lambda m: {**m, 'compressor': {'id': 'nope'}}))(t)}",
+            ],
+            "compressor",
+        ),
+        "zarr missing field": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"l5kit:{_zarr_case('agents', _zarray(_missing_field))(t)}",
+            ],
+            r"missing fields \['centroid'\]",
+        ),
+        "zarr chunk is a directory": (
+            lambda t: ["scenes", "inspect", f"l5kit:{_zarr_case('frames', _chunk_dir)(t)}"],
+            "a directory",
+        ),
+        "zarr header claims twice the rows": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"l5kit:{_zarr_case('agents', _zarray(lambda m: {**m, 'shape': [m['shape'][0] * 2]}))(t)}",
+            ],
+            "missing chunk|holds",
+        ),
+        "av2 lane without id": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"av2:{_av2_case(H.AV2_F, _av2_map(_no_lane_id))(t)}",
+            ],
+            "KeyError: 'id'",
+        ),
+        "av2 map a list": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"av2:{_av2_case(H.AV2_F, _av2_map(lambda m: list(m)))(t)}",
+            ],
+            "not an object",
+        ),
+        "av2 NaN AV positions": (
+            lambda t: ["scenes", "inspect", f"av2:{_av2_case(H.AV2_F, _av_nan)(t)}"],
+            "the SDV's track: non-finite positions",
+        ),
+        "av2 sensor missing column": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"av2:{_av2_case(H.AV2_S, _sensor_missing_column)(t)}",
+            ],
+            "missing columns",
+        ),
+        "scenarionet tracks a list": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"scenarionet:{_pickle_case(lambda d: d.update(tracks=list(d['tracks'])))(t)}",
+            ],
+            "tracks is a list",
+        ),
+        "scenarionet map feature a list": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"scenarionet:{_pickle_case(lambda d: d['map_features'].update(x=[1, 2]))(t)}",
+            ],
+            "map_features",
+        ),
+        "scenarionet light states a string": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"scenarionet:{_pickle_case(lambda d: d.update(dynamic_map_states='x'))(t)}",
+            ],
+            "dynamic_map_states",
+        ),
+        "scenarionet negative sample_rate": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"scenarionet:{_pickle_case(lambda d: d['metadata'].update(sample_rate=-0.1))(t)}",
+            ],
+            "sample_rate",
+        ),
+        "scenarionet huge length": (
+            lambda t: [
+                "scenes",
+                "inspect",
+                f"scenarionet:{_pickle_case(lambda d: d.update(length=10**12))(t)}",
+            ],
+            "length",
+        ),
+        "scenarionet negative size": (
+            lambda t: ["scenes", "inspect", f"scenarionet:{_pickle_case(_sn_neg_size)(t)}"],
+            "must be two finite numbers >= 0",
+        ),
+        "scenarionet billion laughs": (
+            lambda t: ["scenes", "inspect", f"scenarionet:{H.billion_laughs(t / 'l.pkl')}"],
+            "elements reachable",
+        ),
+        "scenarionet code-running pickle": (
+            lambda t: ["import", f"scenarionet:{_evil_pickle(t)}", "--out", str(t / "o.mcap")],
+            "refusing to load posix.system",
+        ),
+    }
+)
+CASES.update(DATA_CASES)
 
 
 def _tree(root: Path) -> dict[str, str]:
@@ -814,7 +815,9 @@ def _tree(root: Path) -> dict[str, str]:
     return out
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=needs_data) if n in DATA_CASES else n for n in sorted(CASES)]
+)
 def test_bad_input_through_the_cli(name, tmp_path, monkeypatch, capsys):
     make_args, message = CASES[name]
     work = tmp_path / "work"

@@ -271,3 +271,33 @@ def test_planner_base_gives_a_prediction_half_its_policies():
     assert [g.selected for g in got] == [1, 1] and isinstance(got[0], FramePrediction)
     q = p.with_policy("mincost")
     assert q.shares_forward(p) and q.plan(scene(0), 10).selected == 0 and str(p.policy) == "fixed:1"
+
+
+def test_the_compare_ghost_and_batch_recording_take_planners(tmp_path):
+    import json
+
+    from spn_viz.cli import main
+    from spn_viz.debugger import serve
+
+    a = serve({"s": "synth:3"}, None, port=8809, block=False, ghosts={"idm": "idm"})
+    try:
+        assert isinstance(a.shared.planner_for("mincostcc", "idm"), IdmPlanner)
+        assert a.shared.planner_for("mincost").name.startswith("SafePathNet")
+    finally:
+        a.server.stop()
+    out = tmp_path / "recs"
+    args = [
+        "record",
+        "--scenes",
+        "synth:0..2",
+        "--planner",
+        "idm",
+        "--out-dir",
+        str(out),
+        "--jobs",
+        "2",
+    ]
+    assert main(args) == 0
+    index = json.loads((out / "index.json").read_text())
+    assert len(index["recordings"] if isinstance(index, dict) else index) == 2
+    assert all(b"planner IDM (idm)" in p.read_bytes() for p in out.glob("*.rrd"))

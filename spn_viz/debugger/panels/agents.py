@@ -8,6 +8,7 @@ import numpy as np
 import viser
 
 from core.edits import PlaceAgent, PlaceSdv
+from core.planning import AGENT_PREDICTIONS
 from core.prediction import FramePrediction
 from core.scene import AgentKind
 from core.sim import Run
@@ -32,6 +33,11 @@ class AgentsPanel(Panel):
         self.floor = g.add_slider(
             "Probability floor", min=0.0, max=1.0, step=0.05, initial_value=0.05
         )
+        base = session.shared.planner_for("mincost")
+        if AGENT_PREDICTIONS not in base.capabilities:  # a plug-in that predicts no agents
+            for h in (self.pred_cb, self.pred_dd, self.floor):
+                h.disabled = True
+            g.add_markdown(f"{look.md_text(base.name)} predicts no agents: nothing to show")
         ghosts = [f"{c}: {p}" for c in session.shared.ghosts for p in ("MinCost", "MinCostCC")]
         self.compare_dd = g.add_dropdown(
             "Ghost", ("none", "MinCost", "MinCostCC", *ghosts), initial_value="none"
