@@ -25,7 +25,9 @@ PLANNER_HELP = (
     "pretrained (SafePathNet, shipped), a .safetensors checkpoint, an installed planner "
     "(idm: the rule-based baseline) or module:factory / file.py:factory"
 )
-CheckpointOpt = Annotated[str | None, typer.Option("--planner", "--checkpoint", help=PLANNER_HELP)]
+CheckpointOpt = Annotated[
+    str | None, typer.Option("--planner", "--checkpoint", metavar="PLANNER", help=PLANNER_HELP)
+]
 ModeOpt = Annotated[
     str, typer.Option("--mode", help="closed_loop | closed_loop_reactive | open_loop")
 ]
@@ -641,7 +643,11 @@ def eval_cmd(
         str, typer.Option("--scenes", help="synth:A..B (B excluded), or comma-separated URIs")
     ],
     policies: Annotated[
-        str, typer.Option("--policies", help="mincost,mincostcc[:ALPHA[:MARGIN]],fixed:K,...,log")
+        str,
+        typer.Option(
+            "--policies",
+            help="comma-separated: mincost, mincostcc[:ALPHA[:MARGIN]], fixed:K, log",
+        ),
     ] = "mincost,mincostcc,log",
     mode: ModeOpt = "closed_loop",
     checkpoint: Annotated[
@@ -649,6 +655,7 @@ def eval_cmd(
         typer.Option(
             "--planner",
             "--checkpoint",
+            metavar="PLANNER",
             help=PLANNER_HELP + "; repeat it to compare planners on the same scenes in one table",
         ),
     ] = None,
@@ -1169,6 +1176,7 @@ def serve_cmd(
         typer.Option(
             "--ghost-planner",
             "--ghost-checkpoint",
+            metavar="PLANNER",
             help="another planner (as --planner) the Compare ghost can drive (repeatable)",
         ),
     ] = None,
@@ -1234,7 +1242,8 @@ def serve_cmd(
 def demo_cmd(
     port: Annotated[int, typer.Option("--port", help="port (the next free one if taken)")] = 8080,
     planner: Annotated[
-        str | None, typer.Option("--planner", help=PLANNER_HELP + " (default pretrained)")
+        str | None,
+        typer.Option("--planner", metavar="PLANNER", help=PLANNER_HELP + " (default pretrained)"),
     ] = None,
 ) -> None:
     """The main job: synthetic scenes of every family, the shipped checkpoint (or
