@@ -220,6 +220,12 @@ def check_prediction(pred: FramePrediction, num_plans: int, where: str) -> None:
         raise PlannerError(f"{where}: agent predictions do not match agent_ids ({a})")
 
 
+def no_agents() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """No agent predictions: ids (0,), xy (0, 1, 30, 2), yaw (0, 1, 30), probs (0, 1)."""
+    return (np.zeros(0, np.int64), np.zeros((0, 1, AGENT_STEPS, 2)),
+            np.zeros((0, 1, AGENT_STEPS)), np.zeros((0, 1)))  # fmt: skip
+
+
 def constant_velocity_agents(
     scene: Scene, frame: int, centre: np.ndarray, radius: float = 60.0, turn: bool = True
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -229,8 +235,7 @@ def constant_velocity_agents(
     probability 1. Returns ids (A',), xy (A', 1, 30, 2), yaw (A', 1, 30), probs (A', 1)."""
     ag = scene.agents
     if not ag.num_objects:
-        return (np.zeros(0, np.int64), np.zeros((0, 1, AGENT_STEPS, 2)),
-                np.zeros((0, 1, AGENT_STEPS)), np.zeros((0, 1)))  # fmt: skip
+        return no_agents()
     ok = ag.valid[:, frame] & (np.linalg.norm(ag.xy[:, frame] - centre, axis=-1) < radius)
     rows = np.flatnonzero(ok)
     vel = ag.velocity[rows, frame]
@@ -281,10 +286,7 @@ def prediction_from_plans(
     yaw = sdv[2] + np.angle(np.exp(1j * (yaw - sdv[2])))
     speed = step / dt
     accel = np.diff(np.concatenate([np.full((n, 1), sdv[3]), speed], 1), axis=1) / dt
-    if agents is None:
-        agents = (np.zeros(0, np.int64), np.zeros((0, 1, AGENT_STEPS, 2)),
-                  np.zeros((0, 1, AGENT_STEPS)), np.zeros((0, 1)))  # fmt: skip
-    ids, axy, ayaw, ap = agents
+    ids, axy, ayaw, ap = no_agents() if agents is None else agents
     return FramePrediction(
         frame=int(frame),
         plans_xy=xy,

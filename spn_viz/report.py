@@ -654,7 +654,10 @@ def checkpoints_text(cks: dict[str, str]) -> str:
         return path if is_checkpoint(path) else f"planner {path}"
 
     parts = [
-        name(v) if k in ("", v, planner_label(v)) else f"{k}: {name(v)}" for k, v in cks.items()
+        name(v)
+        if k in ("", v) or (k == planner_label(v) and not is_checkpoint(v))
+        else f"{k}: {name(v)}"
+        for k, v in cks.items()
     ]
     if not all(is_checkpoint(v) for v in cks.values()):
         return "planners: " + ", ".join(parts)

@@ -84,7 +84,7 @@ def test_policies_in_lockstep_are_each_run_alone(planners, mode):
                 assert np.array_equal(a.plans_xy, b.plans_xy)
                 assert np.array_equal(a.costs, b.costs)
     other = Planner.from_pretrained("mincost", backend="torch")
-    with pytest.raises(ValueError, match="share one network"):
+    with pytest.raises(ValueError, match="share one forward"):
         simulate_policies(load_scene("synth:3"), [ps[0], other])
 
 

@@ -229,3 +229,5 @@ def test_the_reports_header_names_its_checkpoints_once():
     assert checkpoints_text({"": "runs/x.safetensors"}) == "checkpoint: runs/x.safetensors"
     two = checkpoints_text({"x": "runs/x.safetensors", "pretrained": "pretrained"})
     assert two == f"checkpoints: x: runs/x.safetensors, {shipped}"
+    mixed = checkpoints_text({"pretrained": "pretrained", "idm": "idm"})
+    assert mixed == f"planners: {shipped}, planner idm"

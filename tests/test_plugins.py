@@ -225,14 +225,17 @@ def test_record_names_the_planner(tmp_path):
 
 
 @needs_browser
-def test_serve_drives_a_plug_in_in_the_browser(browser, tmp_path):
-    """`spn-viz serve --planner file.py:factory` as a user runs it: the page shows the
-    plug-in's five plans, and the Why tab attributes its choice and says it has no attention."""
+@pytest.mark.parametrize(
+    "source, name, plans", [(EXAMPLE, "five speeds", 5), ("idm", "IDM", 9)], ids=["plug-in", "idm"]
+)
+def test_serve_drives_a_plug_in_in_the_browser(browser, tmp_path, source, name, plans):
+    """`spn-viz serve --planner SOURCE` as a user runs it: the page shows the planner's
+    plans as experts, and the Why tab attributes its choice and says it has no attention."""
     from tests.test_ui import VIEW, wait_for
 
-    port = 8808
+    port = 8808 if plans == 5 else 8810
     proc = subprocess.Popen(
-        [sys.executable, "-m", "spn_viz.cli", "serve", "--scene", "synth:2", "--planner", EXAMPLE,
+        [sys.executable, "-m", "spn_viz.cli", "serve", "--scene", "synth:2", "--planner", source,
          "--port", str(port), "--out-dir", str(tmp_path)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
@@ -245,13 +248,14 @@ def test_serve_drives_a_plug_in_in_the_browser(browser, tmp_path):
         page.goto(f"http://127.0.0.1:{port}")
         page.wait_for_selector("text=Frame", timeout=60000)
         page.get_by_role("tab", name="Plans").click()
-        wait_for(lambda: page.get_by_text("expert 4", exact=True).count() >= 1, 60, "5 experts")
-        assert page.get_by_text("expert 5", exact=True).count() == 0
+        last = f"expert {plans - 1}"
+        wait_for(lambda: page.get_by_text(last, exact=True).count() >= 1, 60, f"{plans} experts")
+        assert page.get_by_text(f"expert {plans}", exact=True).count() == 0
         page.get_by_role("tab", name="Why").click()
-        wait_for(lambda: page.get_by_text("five speeds has none to read").count() >= 1, 90, "why")
+        wait_for(lambda: page.get_by_text(f"{name} has none to read").count() >= 1, 90, "why")
         assert page.get_by_text("this planner's own input is not known", exact=False).count() >= 1
         time.sleep(0.5)
-        page.screenshot(path=str(tmp_path / "plugin-why.png"))
+        page.screenshot(path=str(tmp_path / f"why-{plans}.png"))
         page.close()
     finally:
         proc.terminate()
