@@ -235,13 +235,47 @@ def run_jobs_ray(
     progress: Callable[[], None] | None = None,
     workers: int | None = None,
 ) -> tuple[list[tuple[Job, RunMetrics]], list[tuple[Job, str]]]:
-    """The jobs as Ray tasks on `address` (None: a local Ray started here, stopped after).
+    """The jobs as Ray tasks (`ray_map`), a scene's jobs in one task so that its policies
+    step in lockstep there as in a process pool (`run_scene_jobs`). Returns (results,
+    failures); `progress` is called once a job."""
+    out = ray_map(
+        _try_scene,
+        by_scene(jobs),
+        checkpoint,
+        address,
+        (lambda group, _: [progress() for _ in group]) if progress else None,
+        workers,
+    )
+    results, failures = [], []
+    for group, got in out:
+        if isinstance(got, str):  # the task or its worker failed: each of its jobs
+            failures += [(j, got) for j in group]
+            continue
+        for j, m in got:
+            (failures if isinstance(m, str) else results).append((j, m))
+    return results, failures
 
-    One actor per CPU of the cluster (or `workers`) holds the planner: the checkpoint's
-    bytes go into Ray's object store once and each actor reads them once, not once per
-    task. Scenes are generated or read on the workers. Results stream back as they finish;
-    a task or worker that fails marks its job failed, with the reason, and the rest go on.
-    Returns (results, failures)."""
+
+def ray_map(
+    fn: Callable,
+    items: Sequence,
+    checkpoint: str | None = None,
+    address: str | None = None,
+    progress: Callable | None = None,
+    workers: int | None = None,
+    state: dict | None = None,
+) -> list[tuple]:
+    """`fn(item)` for every item as Ray tasks on `address` (None: a local Ray started here,
+    stopped after), as (item, result) in the items' order; a task or worker that fails gives
+    (item, its reason) and the rest go on. `fn` must be a module-level function (Ray sends it
+    by reference) and may use this process's planner (`_planner`).
+
+    One actor per CPU of the cluster (or `workers`) holds the planner: a checkpoint's bytes
+    go into Ray's object store once and each actor reads them once, not once per task
+    (another planner goes as its source, `core.plugins`). Scenes are generated or read on
+    the workers. Results stream back as they finish (`progress(item, result)` for each). `state`:
+    entries each actor puts in its process's `_PLANNER` (e.g. the planner's provenance, which
+    a worker that has no copy of the file cannot hash)."""
     try:
         import ray
     except ImportError:
@@ -251,6 +285,7 @@ def run_jobs_ray(
             '--executor ray: Ray is not installed (pip install -e ".[ray]")'
         ) from None
     from core.checkpoint import PRETRAINED
+    from core.plugins import is_checkpoint
 
     prepare_backend(checkpoint)  # an ONNX export made once here, not by every actor
     started = not ray.is_initialized()
@@ -266,7 +301,6 @@ def run_jobs_ray(
         from core import limits
         from core.errors import CheckpointError
         from core.fileio import read_input
-        from core.plugins import is_checkpoint
 
         if is_checkpoint(checkpoint):
             path = Path(checkpoint if checkpoint not in (None, "pretrained") else PRETRAINED)
@@ -277,33 +311,29 @@ def run_jobs_ray(
             blob = ray.put(checkpoint)
         n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         worker = ray.remote(num_cpus=1)(_EvalWorker)
-        actors = [worker.remote(blob) for _ in range(n)]
-        pending, results, failures = {}, [], []
-        queue = list(jobs)
+        actors = [worker.remote(blob, state) for _ in range(n)]
+        pending, done_items = {}, {}
+        queue = list(enumerate(items))
         for actor in actors:  # one task in flight per actor; refill as they finish
             if queue:
-                job = queue.pop(0)
-                pending[actor.run.remote(job)] = (job, actor)
+                k, item = queue.pop(0)
+                pending[actor.call.remote(fn, item)] = (k, item, actor)
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1)
             ref = done[0]
-            job, actor = pending.pop(ref)
+            k, item, actor = pending.pop(ref)
             try:
-                job, got = ray.get(ref)
-                if isinstance(got, str):  # the scene could not be read or run
-                    failures.append((job, got))
-                else:
-                    results.append((job, got))
+                done_items[k] = (item, ray.get(ref))
             except Exception as e:  # a task that raised, or a worker that died
-                failures.append((job, f"{type(e).__name__}: {' '.join(str(e).split())[:300]}"))
+                done_items[k] = (item, f"{type(e).__name__}: {' '.join(str(e).split())[:300]}")
                 if isinstance(e, ray.exceptions.RayActorError):  # replace the dead worker
-                    actor = worker.remote(blob)
+                    actor = worker.remote(blob, state)
             if progress:
-                progress()
+                progress(*done_items[k])
             if queue:
-                nxt = queue.pop(0)
-                pending[actor.run.remote(nxt)] = (nxt, actor)
-        return results, failures
+                k2, nxt = queue.pop(0)
+                pending[actor.call.remote(fn, nxt)] = (k2, nxt, actor)
+        return [done_items[k] for k in range(len(items))]
     finally:
         if started:
             ray.shutdown()
@@ -311,9 +341,9 @@ def run_jobs_ray(
 
 class _EvalWorker:
     """A Ray actor: the planner built once from the checkpoint's bytes (or, for another
-    planner, its source)."""
+    planner, its source); `call` runs a function of `ray_map` on it."""
 
-    def __init__(self, blob: bytes | str):
+    def __init__(self, blob: bytes | str, state: dict | None = None):
         import tempfile
 
         import torch
@@ -322,16 +352,17 @@ class _EvalWorker:
         if isinstance(blob, str):  # another planner's source
             _init(blob)
             _planner("mincost")
-            return
-        fd, path = tempfile.mkstemp(suffix=".safetensors")
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(blob)
-        _init(path)
-        _planner("mincost")  # load now, once
-        os.unlink(path)
+        else:
+            fd, path = tempfile.mkstemp(suffix=".safetensors")
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(blob)
+            _init(path)
+            _planner("mincost")  # load now, once
+            os.unlink(path)
+        _PLANNER.update(state or {})
 
-    def run(self, job: Job) -> tuple[Job, RunMetrics | str]:
-        return _try_job(job)
+    def call(self, fn: Callable, item):
+        return fn(item)
 
 
 def aggregate(

@@ -188,15 +188,25 @@ def _write_json(path: Path, obj: dict) -> None:
 STUDY_POLICY = {"mincost": "mincost", "mincostcc": "mincostcc:0.05:0"}
 
 
-def _closed_loop(checkpoint: str | None, policies, recipe: Recipe, jobs: int) -> dict[str, Totals]:
-    from core.evaluation import Job, aggregate, run_jobs
+def _closed_loop(
+    checkpoint: str | None,
+    policies,
+    recipe: Recipe,
+    jobs: int,
+    executor: str = "processes",
+    address: str | None = None,
+) -> dict[str, Totals]:
+    from core.evaluation import Job, aggregate, run_jobs, run_jobs_ray
 
     uris = [f"synth:{s}" for s in range(*recipe.eval_scenes)]
     named = {STUDY_POLICY.get(p, p): p for p in policies}
     todo = [Job(u, run, "closed_loop") for run in named for u in uris]
     # always a pool: run in this process, the workers' one-thread torch setting would stay
     # and slow the next variant's training
-    results, failures = run_jobs(todo, checkpoint, processes=max(2, jobs))
+    if executor == "ray":
+        results, failures = run_jobs_ray(todo, checkpoint, address)
+    else:
+        results, failures = run_jobs(todo, checkpoint, processes=max(2, jobs))
     if failures:
         j, why = failures[0]
         raise SpnVizError(f"study: {j.policy} on {j.uri} failed: {why}")
@@ -219,9 +229,13 @@ def run_study(
     seeds: int = 1,
     jobs: int = 2,
     log: Callable[[str], None] = print,
+    executor: str = "processes",
+    address: str | None = None,
 ) -> dict:
     """Train and evaluate every variant of study `name` for `seeds` seeds under `out`,
-    skipping what earlier runs finished; returns the study's results (`STUDY_FORMAT`)."""
+    skipping what earlier runs finished; returns the study's results (`STUDY_FORMAT`). The
+    closed loop runs on `executor` (processes: a pool of `jobs`; ray: Ray at `address`);
+    training here."""
     from tqdm import tqdm
 
     from core.training import build_samples, train
@@ -235,7 +249,7 @@ def run_study(
     log_key = {"log": True, "eval_scenes": recipe_json["eval_scenes"]}
     log_res = _read_result(out / "log.json", log_key, ("log",))
     if log_res is None:
-        log_t = _closed_loop(None, ["log"], recipe, jobs)
+        log_t = _closed_loop(None, ["log"], recipe, jobs, executor, address)
         _write_json(out / "log.json", {"key": log_key, **{k: asdict(t) for k, t in log_t.items()}})
         log_res = _read_result(out / "log.json", log_key, ("log",))
     for v in variants:  # a folder of another recipe is refused before anything runs
@@ -276,7 +290,7 @@ def run_study(
             closed = _read_result(run / "closed_loop.json", key, tuple(recipe.policies))
             if closed is None:
                 log(f"{v.key} seed {seed}: closed loop on {len(range(*recipe.eval_scenes))} scenes")
-                closed_t = _closed_loop(str(ck), recipe.policies, recipe, jobs)
+                closed_t = _closed_loop(str(ck), recipe.policies, recipe, jobs, executor, address)
                 closed = {"key": key, **{k: asdict(t) for k, t in closed_t.items()}}
                 _write_json(run / "closed_loop.json", closed)
                 closed = _read_result(run / "closed_loop.json", key, tuple(recipe.policies))

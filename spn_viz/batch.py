@@ -93,10 +93,15 @@ def record_many(
     checkpoint: str | None,
     processes: int = 1,
     progress: Callable[[dict], None] | None = None,
+    executor: str = "processes",
+    address: str | None = None,
 ) -> list[dict]:
     """Every job's index entry, in the jobs' order (processes > 1: a pool, the checkpoint
-    loaded once per process)."""
+    loaded once per process; executor "ray": Ray tasks at `address`, `core.evaluation.
+    ray_map`, each recording sent back and written here)."""
     out: dict[int, dict] = {}
+    if executor == "ray":
+        return _record_ray(jobs, checkpoint, address, progress)
     if processes <= 1:
         _init(checkpoint)
         for i, j in enumerate(jobs):
@@ -118,6 +123,45 @@ def record_many(
 
 def _indexed(arg: tuple[int, RecordJob]) -> tuple[int, dict]:
     return arg[0], record_one(arg[1])
+
+
+def record_returned(job: RecordJob) -> tuple[dict, bytes | None]:
+    """`record_one` into a folder of the worker's own; the entry and the recording's bytes
+    (a Ray worker may be another machine)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        entry = record_one(replace(job, out_dir=tmp))
+        data = (Path(tmp) / entry["file"]).read_bytes() if entry.get("file") else None
+    return entry, data
+
+
+def _record_ray(jobs, checkpoint, address, progress) -> list[dict]:
+    """`record_many` on Ray: each recording comes back and is written into its job's folder
+    here, under a temporary name and renamed, as it finishes."""
+    from core.evaluation import ray_map
+    from core.fileio import atomic_path, output_file
+    from core.plugins import provenance
+
+    written: dict[int, dict] = {}
+
+    def write(job: RecordJob, got) -> None:
+        if isinstance(got, str):  # the task or its worker failed
+            entry = {"scene": job.uri, "policy": job.policy, "mode": job.mode, "file": None,
+                     "error": got}  # fmt: skip
+        else:
+            entry, data = got
+            if data is not None:
+                out = output_file(job.out_dir, Path(entry["file"]).stem, ".rrd")
+                with atomic_path(out) as tmp:
+                    tmp.write_bytes(data)
+        written[id(job)] = entry
+        if progress:
+            progress(entry)
+
+    state = {"provenance": provenance(checkpoint)}  # hashed here, where the file is
+    ray_map(record_returned, list(jobs), checkpoint, address, write, state=state)
+    return [written[id(j)] for j in jobs]
 
 
 def index_html(index: dict) -> str:

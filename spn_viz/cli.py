@@ -39,6 +39,27 @@ BackendOpt = Annotated[
         "torch (default $SPN_VIZ_BACKEND or auto)",
     ),
 ]
+ExecutorOpt = Annotated[
+    str,
+    typer.Option(
+        "--executor", help="processes (--jobs on this machine) or ray (pip install -e .[ray])"
+    ),
+]
+AddressOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--address", help="with --executor ray: a cluster's address (default: a local Ray)"
+    ),
+]
+
+
+def _check_executor(executor: str, address: str | None) -> None:
+    if executor not in ("processes", "ray"):
+        raise SpnVizError(f"--executor {executor}: unknown (known: processes, ray)")
+    if address is not None and executor != "ray":
+        raise SpnVizError("--address: only with --executor ray")
+
+
 PolicyOpt = Annotated[
     str, typer.Option("--policy", help="mincostcc[:ALPHA[:MARGIN]] | mincost | fixed:K")
 ]
@@ -416,6 +437,15 @@ def study_cmd(
     ] = Path("docs/studies"),
     seeds: Annotated[int, typer.Option("--seeds", help="training seeds per variant")] = 1,
     jobs: Annotated[int, typer.Option("--jobs", help="processes for the closed loop")] = 2,
+    executor: Annotated[
+        str,
+        typer.Option(
+            "--executor",
+            help="the closed loop on: processes (--jobs) or ray (pip install -e .[ray]); "
+            "training runs here",
+        ),
+    ] = "processes",
+    address: AddressOpt = None,
     train_scenes: Annotated[
         str | None,
         typer.Option("--train-scenes", help="synth:A..B, B excluded (100 % of the data)"),
@@ -452,6 +482,7 @@ def study_cmd(
         raise SpnVizError(f"--jobs {jobs}: must be in 1..{MAX_JOBS}")
     if epochs is not None and not 1 <= epochs <= 1000:
         raise SpnVizError(f"--epochs {epochs}: must be in 1..1000")
+    _check_executor(executor, address)
 
     def scenes_of(option: str, spec: str | None) -> tuple[int, int] | None:
         try:
@@ -468,7 +499,10 @@ def study_cmd(
     recipe = replace(Recipe(), **{k: v for k, v in changes.items() if v is not None})
     output_dir(out)
     output_dir(docs)
-    result = run_study(name, out, recipe, seeds=seeds, jobs=jobs, log=typer.echo)
+    result = run_study(
+        name, out, recipe, seeds=seeds, jobs=jobs, log=typer.echo, executor=executor,
+        address=address,
+    )  # fmt: skip
     rng = "synth:{0}..{1}".format  # the exact command, every recipe value spelled out
     args = ["study", name, "--out", str(out), "--docs", str(docs), "--seeds", str(seeds),
             "--train-scenes", rng(*recipe.train_scenes), "--epochs", str(recipe.epochs),
@@ -660,18 +694,8 @@ def eval_cmd(
         ),
     ] = None,
     jobs: Annotated[int, typer.Option("--jobs", help="parallel processes")] = 1,
-    executor: Annotated[
-        str,
-        typer.Option(
-            "--executor", help="processes (--jobs on this machine) or ray (pip install -e .[ray])"
-        ),
-    ] = "processes",
-    address: Annotated[
-        str | None,
-        typer.Option(
-            "--address", help="with --executor ray: a cluster's address (default: a local Ray)"
-        ),
-    ] = None,
+    executor: ExecutorOpt = "processes",
+    address: AddressOpt = None,
     json_out: Annotated[
         Path | None, typer.Option("--json", help="write the report as JSON here")
     ] = None,
@@ -784,10 +808,7 @@ def eval_cmd(
     for out in (json_out, report_out):
         if out is not None:
             check_writable(out)
-    if executor not in ("processes", "ray"):
-        raise SpnVizError(f"--executor {executor}: unknown (known: processes, ray)")
-    if address is not None and executor != "ray":
-        raise SpnVizError("--address: only with --executor ray")
+    _check_executor(executor, address)
     uris = _scene_uris(scenes)
     spec = EvalSpec(
         tuple(uris), tuple(names), tuple(zip(labels, given, cks, strict=True)), mode, scenes,
@@ -915,6 +936,14 @@ def record_cmd(
         Path, typer.Option("--out-dir", help="with --scenes: the folder to write")
     ] = Path("recordings"),
     jobs: Annotated[int, typer.Option("--jobs", help="with --scenes: parallel processes")] = 1,
+    executor: Annotated[
+        str,
+        typer.Option(
+            "--executor",
+            help="with --scenes: processes (--jobs) or ray (pip install -e .[ray])",
+        ),
+    ] = "processes",
+    address: AddressOpt = None,
     policy: PolicyOpt = "mincostcc",
     mode: ModeOpt = "closed_loop",
     experts: Annotated[
@@ -955,9 +984,15 @@ def record_cmd(
         raise SpnVizError(f"--experts {experts}: only 'all' is known")
     if (scene is None) == (scenes is None):
         raise SpnVizError("record: give --scene URI or --scenes LIST (one of the two)")
+    _check_executor(executor, address)
     if scenes is not None:
-        _record_many(scenes, out_dir, jobs, policy, mode, experts == "all", checkpoint, explain)
+        _record_many(
+            scenes, out_dir, jobs, policy, mode, experts == "all", checkpoint, explain,
+            executor, address,
+        )  # fmt: skip
         return
+    if executor != "processes":
+        raise SpnVizError("--executor: only with --scenes")
     if serve:
         check_port(port, "--port")
         check_port(grpc_port, "--grpc-port")
@@ -1007,6 +1042,8 @@ def _record_many(
     experts: bool,
     checkpoint,
     explain: bool = False,
+    executor: str = "processes",
+    address: str | None = None,
 ) -> None:
     from tqdm import tqdm
 
@@ -1036,7 +1073,7 @@ def _record_many(
             if entry.get("error"):
                 tqdm.write(f"failed: {entry['error']}")
 
-        entries = record_many(todo, ck, processes=jobs, progress=tick)
+        entries = record_many(todo, ck, jobs, tick, executor, address)
     js, page = write_index(entries, folder)
     failed = [e for e in entries if e.get("error")]
     print(f"wrote {len(entries) - len(failed)} recordings, {js} and {page}")

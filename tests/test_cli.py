@@ -293,6 +293,33 @@ def test_ray_executor_gives_the_process_executors_json(tmp_path, capsys):
     assert json.loads((tmp_path / "g.json").read_text()) == f
 
 
+def test_ray_executor_records_and_studies_as_the_process_executor(tmp_path):
+    """`record --scenes --executor ray` writes the same recordings' index as `--jobs 2`
+    (each recording sent back and written here), and a study's closed loop on Ray gives the
+    same totals as on a process pool."""
+    pytest.importorskip("ray", reason="the ray extra is not installed (CI installs it)")
+    from core.study import Recipe, _closed_loop
+
+    args = ["record", "--scenes", "synth:300005,synth:300006", "--policy", "mincostcc"]
+    assert main([*args, "--jobs", "2", "--out-dir", str(tmp_path / "p")]) == 0
+    assert main([*args, "--executor", "ray", "--out-dir", str(tmp_path / "r")]) == 0
+    p, r = (json.loads((tmp_path / d / "index.json").read_text()) for d in ("p", "r"))
+
+    def same(entries):  # a recording's size varies by a few bytes from run to run (its ids)
+        return [{k: v for k, v in e.items() if k != "bytes"} for e in entries]
+
+    assert same(p["recordings"]) == same(r["recordings"]) and len(p["recordings"]) == 2
+    for e in r["recordings"]:
+        assert (tmp_path / "r" / e["file"]).stat().st_size == e["bytes"] > 0
+    assert not list((tmp_path / "r").glob(".*tmp"))
+    recipe = Recipe(eval_scenes=(300005, 300007))
+    on_pool = _closed_loop(None, ["mincost", "log"], recipe, 2)
+    on_ray = _closed_loop(None, ["mincost", "log"], recipe, 2, "ray")
+    assert on_pool == on_ray and set(on_ray) == {"mincost", "log"}
+    one = ["record", "--scene", "synth:300005", "--out", str(tmp_path / "one.rrd")]
+    assert main([*one, "--executor", "ray"]) == 1  # --executor only with --scenes
+
+
 def test_eval_compares_checkpoints_on_the_same_scenes(tmp_path, capsys):
     import shutil
 
