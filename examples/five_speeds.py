@@ -1,7 +1,7 @@
 """An example planner plug-in: five speeds along the route (the README's guide).
 
-    spn-viz serve --planner examples/five_speeds.py:make
-    spn-viz eval --scenes synth:0..8 --planner examples/five_speeds.py:make --planner pretrained
+spn-viz serve --planner examples/five_speeds.py:make
+spn-viz eval --scenes synth:0..8 --planner examples/five_speeds.py:make --planner pretrained
 """
 
 import numpy as np
