@@ -35,6 +35,8 @@ def is_checkpoint(source: str | None) -> bool:
     """Whether `source` names SafePathNet weights (the shipped ones or a file)."""
     if source is None or source in PRETRAINED_NAMES:
         return True
+    if source.endswith(".py"):
+        return False
     return source.endswith(".safetensors") or (Path(source).is_file() and ":" not in source)
 
 
@@ -43,6 +45,8 @@ def _factory(source: str):
     installed = installed_planners()
     if source in installed:
         source = installed[source]
+    if ":" not in source and source.endswith(".py"):
+        raise PlannerError(f"planner {source!r}: name its factory too, e.g. {source}:make")
     if ":" not in source:
         known = ", ".join(sorted(installed)) or "none"
         raise PlannerError(

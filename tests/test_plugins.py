@@ -50,6 +50,7 @@ def test_every_form_of_a_planner_source_loads():
         ("core.idm:nope", "has no 'nope'"),
         ("core.idm:IdmConfig", "is not a planner (missing: name"),
         ("/no/such/file.py:make", "no file"),
+        ("examples/five_speeds.py", "name its factory too"),
     ],
 )
 def test_a_source_that_names_no_planner_says_why_in_one_line(source, says):
