@@ -14,6 +14,7 @@ or `python -m` do); a checkpoint is never unpickled (safetensors).
 
 from __future__ import annotations
 
+import functools
 import importlib
 import importlib.util
 import sys
@@ -59,10 +60,7 @@ def _factory(source: str):
             path = Path(mod_name)
             if not path.is_file():
                 raise PlannerError(f"planner {source!r}: no file {path}")
-            spec = importlib.util.spec_from_file_location(f"spn_viz_plugin_{path.stem}", path)
-            module = importlib.util.module_from_spec(spec)
-            sys.modules[spec.name] = module  # dataclasses and pickling look it up
-            spec.loader.exec_module(module)
+            module = _file_module(path.resolve())
         else:
             module = importlib.import_module(mod_name)
     except PlannerError:
@@ -75,6 +73,21 @@ def _factory(source: str):
         return getattr(module, attr)
     except AttributeError:
         raise PlannerError(f"planner {source!r}: {mod_name} has no {attr!r}") from None
+
+
+@functools.cache
+def _file_module(path: Path):
+    """A plug-in file imported once a process (a command checks, counts and loads its
+    planner: the file runs once), as `import` does for a module name."""
+    spec = importlib.util.spec_from_file_location(f"spn_viz_plugin_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses and pickling look it up
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[spec.name]
+        raise
+    return module
 
 
 def load_planner(source: str | None, policy: str = "mincost", backend: str | None = None):
@@ -119,10 +132,10 @@ def planner_label(source: str | None) -> str:
     return source.rpartition(":")[2] if ":" in source else source
 
 
-def provenance(source: str | None) -> dict[str, str]:
+def provenance(source: str | None, planner=None) -> dict[str, str]:
     """What names a planner in a recording or report: a checkpoint's
     `core.checkpoint.provenance`; another planner's source and name (`sha256` of its module
-    file where it has one)."""
+    file where it has one; `planner` the one already loaded from `source`, else loaded)."""
     if is_checkpoint(source):
         from core.checkpoint import provenance as checkpoint_provenance
 
@@ -130,7 +143,7 @@ def provenance(source: str | None) -> dict[str, str]:
     import hashlib
     import inspect
 
-    planner = load_planner(source)
+    planner = planner or load_planner(source)
     try:
         digest = hashlib.sha256(Path(inspect.getfile(type(planner))).read_bytes()).hexdigest()
     except (OSError, TypeError):

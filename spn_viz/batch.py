@@ -37,7 +37,7 @@ def _provenance() -> dict[str, str]:
     from core.plugins import provenance
 
     if "provenance" not in _PLANNER:
-        _PLANNER["provenance"] = provenance(_PLANNER.get("checkpoint"))
+        _PLANNER["provenance"] = provenance(_PLANNER.get("checkpoint"), _PLANNER.get("base"))
     return _PLANNER["provenance"]
 
 

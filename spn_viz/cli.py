@@ -1022,7 +1022,9 @@ def record_cmd(
             explanation = explain_run(planner, run, progress=bar.update)
     from core.plugins import provenance
 
-    path = record(run, out, extra, checkpoint=provenance(checkpoint), explanation=explanation)
+    path = record(
+        run, out, extra, checkpoint=provenance(checkpoint, planner), explanation=explanation
+    )
     print(
         f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB, {len(run.frames)} frames, "
         f"{len(run.events)} events)"

@@ -34,13 +34,12 @@ EASE = 0.15  # per frame, how far the camera's zoom and turn move towards the fo
 
 @dataclass(frozen=True)
 class VideoOptions:
-    """width, height: pixels (even, for H.264); fps: frames a second (None: the scene's
-    rate times `speed`); speed: playback speed (1 real time, 2 twice as fast); predictions:
-    draw the agents' predicted trajectories. Every frame of the run is drawn."""
+    """width, height: pixels (even, for H.264); speed: playback speed (1 real time, 2 twice
+    as fast: every frame of the run, at the scene's rate times `speed`); predictions: draw
+    the agents' predicted trajectories."""
 
     width: int = 960
     height: int = 720
-    fps: float | None = None
     speed: float = 1.0
     predictions: bool = True
 
@@ -217,11 +216,9 @@ def write_video(
         raise SpnVizError(
             f"video: {options.width}x{options.height}: need even sizes of 64 px or more"
         )
-    if not options.speed > 0 or (options.fps is not None and not 1 <= options.fps <= 60):
-        raise SpnVizError(
-            f"video: speed {options.speed}, fps {options.fps}: need speed > 0, fps in 1..60"
-        )
-    fps = options.fps or options.speed / run.scene.dt  # every frame, `speed` times real time
+    if not options.speed > 0:
+        raise SpnVizError(f"video: speed {options.speed}: must be above 0")
+    fps = options.speed / run.scene.dt  # every frame, `speed` times real time
     frames = render_frames(run, options, progress)
     with atomic_path(out) as tmp:
         if suffix == ".mp4":

@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -232,19 +230,10 @@ def test_record_names_the_planner(tmp_path):
 def test_serve_drives_a_plug_in_in_the_browser(browser, tmp_path, source, name, plans):
     """`spn-viz serve --planner SOURCE` as a user runs it: the page shows the planner's
     plans as experts, and the Why tab attributes its choice and says it has no attention."""
-    from tests.test_ui import VIEW, wait_for
+    from tests.test_ui import VIEW, serve_cli, wait_for
 
     port = 8808 if plans == 5 else 8810
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "spn_viz.cli", "serve", "--scene", "synth:2", "--planner", source,
-         "--port", str(port), "--out-dir", str(tmp_path)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
-    try:
-        lines = []
-        while not any(f"spn-viz debugger: http://127.0.0.1:{port}" in ln for ln in lines):
-            lines.append(proc.stdout.readline())
-            assert lines[-1] and len(lines) < 100, lines
+    with serve_cli(["--scene", "synth:2", "--planner", source], port, tmp_path):
         page = browser.new_page(viewport=VIEW)
         page.goto(f"http://127.0.0.1:{port}")
         page.wait_for_selector("text=Frame", timeout=60000)
@@ -258,9 +247,6 @@ def test_serve_drives_a_plug_in_in_the_browser(browser, tmp_path, source, name, 
         time.sleep(0.5)
         page.screenshot(path=str(tmp_path / f"why-{plans}.png"))
         page.close()
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
 
 
 def test_planner_base_gives_a_prediction_half_its_policies():

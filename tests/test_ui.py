@@ -5,6 +5,7 @@ state on the server."""
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 
@@ -861,17 +862,16 @@ def test_export_buttons_download_and_write_under_the_output_folder(app, browser,
     page.close()
 
 
-@needs_browser
-def test_serve_opens_a_scene_at_a_frame_under_a_policy(browser, tmp_path):
-    """What the report and triage links run: `spn-viz serve --scene URI --frame F --policy P`
-    opens every new tab there."""
+@contextlib.contextmanager
+def serve_cli(args: list[str], port: int, out_dir):
+    """`spn-viz serve ARGS --port PORT --out-dir OUT` in a process of its own, as a user
+    runs it, once it has said where it serves; stopped after."""
     import subprocess
     import sys
 
-    port = 8806
     proc = subprocess.Popen(
-        [sys.executable, "-m", "spn_viz.cli", "serve", "--scene", "synth:4", "--frame", "80",
-         "--policy", "mincost", "--port", str(port), "--out-dir", str(tmp_path)],
+        [sys.executable, "-m", "spn_viz.cli", "serve", *args, "--port", str(port),
+         "--out-dir", str(out_dir)],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     try:
@@ -879,6 +879,19 @@ def test_serve_opens_a_scene_at_a_frame_under_a_policy(browser, tmp_path):
         while not any(f"spn-viz debugger: http://127.0.0.1:{port}" in ln for ln in lines):
             lines.append(proc.stdout.readline())
             assert lines[-1] and len(lines) < 100, lines  # it said where it serves
+        yield proc
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+@needs_browser
+def test_serve_opens_a_scene_at_a_frame_under_a_policy(browser, tmp_path):
+    """What the report and triage links run: `spn-viz serve --scene URI --frame F --policy P`
+    opens every new tab there."""
+    port = 8806
+    args = ["--scene", "synth:4", "--frame", "80", "--policy", "mincost"]
+    with serve_cli(args, port, tmp_path):
         page = browser.new_page(viewport=VIEW)
         page.goto(f"http://127.0.0.1:{port}")
         slider = page.get_by_role("slider").first
@@ -889,9 +902,6 @@ def test_serve_opens_a_scene_at_a_frame_under_a_policy(browser, tmp_path):
             or not page.get_by_text("MinCostCC α").first.is_visible()
         )  # MinCost has no α to show
         page.close()
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
 
 
 @needs_browser
