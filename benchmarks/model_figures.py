@@ -84,16 +84,19 @@ def lateral_spread(checkpoint: str, scenes: int = 10) -> float:
     return float(np.mean(spreads)) if spreads else float("nan")
 
 
-def closed_loop(checkpoint: str, jobs: int):
+def closed_loop(
+    checkpoint: str, jobs: int, seeds: tuple[int, int] = CLOSED_SEEDS, fixed: bool = True
+):
     """The report, per policy the runs below half the log's progress, and the seconds taken."""
-    uris = [f"synth:{s}" for s in range(*CLOSED_SEEDS)]
+    uris = [f"synth:{s}" for s in range(*seeds)]
     # MinCostCC as shipped (static obstacles, a 0.1 m margin), without the margin, and the
     # paper's exact agents-only check
     policies = ["mincost", "mincostcc", "mincostcc:0.05:0", "mincostcc-agents:0.05:0", "log"]
     job_list = [Job(u, p, "closed_loop") for p in policies for u in uris]
-    job_list += [
-        Job(u, f"fixed:{k}", "closed_loop") for k in range(10) for u in uris[:FIXED_SCENES]
-    ]
+    if fixed:
+        job_list += [
+            Job(u, f"fixed:{k}", "closed_loop") for k in range(10) for u in uris[:FIXED_SCENES]
+        ]
     t0 = time.perf_counter()
     res, failed = run_jobs(job_list, checkpoint, processes=jobs)
     assert not failed, failed
@@ -117,6 +120,10 @@ def real(checkpoint: str) -> dict:
     uris += [f"l5kit:{p}" for p in sorted((SHARED / "l5kit").glob("*.zarr"))]
     uris += [f"scenarionet:{p}" for p in sorted((SHARED / "scenarionet").glob("*/*.pkl"))]
     planner = Planner.from_checkpoint(checkpoint, "mincostcc")
+    # the real scenes the checkpoint was trained on (`spn-viz train --real-scene`)
+    _, meta = load_model(checkpoint)
+    names = {u.split(":", 1)[1] for u in meta.get("train", {}).get("real_scenes", [])}
+    trained = {u for u in uris if any(Path(u.split(":", 1)[1]).samefile(n) for n in names)}
     out = {}
     for uri in uris:
         s = load_scene(uri)
@@ -124,6 +131,7 @@ def real(checkpoint: str) -> dict:
         m, log = evaluate_run(run), evaluate_run(log_run(s))
         out[uri.split("/")[-1][:40]] = {
             "source": uri.split(":")[0],
+            "trained_on": uri in trained,
             "progress": m.values["progress"],
             "max_plan_speed": float(max(p.plans_speed.max() for p in run.predictions)),
             "contacts": sum(e.kind == "estimated_contacts" for e in m.events),
@@ -142,34 +150,42 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--skip-closed", action="store_true")
+    ap.add_argument("--skip-open", action="store_true")
+    ap.add_argument("--skip-real", action="store_true")
+    ap.add_argument("--no-fixed", action="store_true", help="no fixed-expert runs")
+    ap.add_argument(
+        "--closed-seeds", default=f"{CLOSED_SEEDS[0]}..{CLOSED_SEEDS[1]}", help="A..B, B excluded"
+    )
     args = ap.parse_args()
     torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "2")))
     out = {"checkpoint": args.checkpoint}
-    ol = out["open_loop"] = open_loop(args.checkpoint)
-    print(f"open loop on synth:{OPEN_SEEDS[0]}..{OPEN_SEEDS[1]} ({ol['samples']} samples):")
-    print(
-        f"  top-probability plan ADE@3s {ol['top_vs_cv']:.2f} x const. vel. (bar <= 0.6): {_bar(ol['top_vs_cv'] <= 0.6)}"
-    )
-    print(
-        f"  mean p_max {ol['plan_p_max']:.3f} (bar >= 0.25): {_bar(ol['plan_p_max'] >= 0.25)}; entropy {ol['plan_entropy']:.3f} (uniform {np.log(len(ol['winner_share'])):.3f})"
-    )
-    print(
-        f"  SDV minADE@3s {ol['sdv_min_vs_cv']:.2f} x (bar <= 0.3): {_bar(ol['sdv_min_vs_cv'] <= 0.3)}"
-    )
-    print(
-        f"  agent minADE@3s {ol['agent_min_vs_cv']:.2f} x (bar <= 0.5): {_bar(ol['agent_min_vs_cv'] <= 0.5)}"
-    )
-    w = ol["winner_share"]
-    print(f"  WTA winner share per expert {w} (bar: each >= 0.02): {_bar(min(w) >= 0.02)}")
-    wp = ol["perturbed_winner_share"]
-    print(f"  ... on the same seeds perturbed as in training {wp}: {_bar(min(wp) >= 0.02)}")
-    print(f"  mean p per expert {ol['mean_plan_prob']}")
-    ol["parked_truck_lateral_spread_3s_m"] = lateral_spread(args.checkpoint)
-    print(
-        f"  lateral spread of the plans at 3 s behind a parked truck: {ol['parked_truck_lateral_spread_3s_m']:.2f} m"
-    )
+    if not args.skip_open:
+        ol = out["open_loop"] = open_loop(args.checkpoint)
+        print(f"open loop on synth:{OPEN_SEEDS[0]}..{OPEN_SEEDS[1]} ({ol['samples']} samples):")
+        print(
+            f"  top-probability plan ADE@3s {ol['top_vs_cv']:.2f} x const. vel. (bar <= 0.6): {_bar(ol['top_vs_cv'] <= 0.6)}"
+        )
+        print(
+            f"  mean p_max {ol['plan_p_max']:.3f} (bar >= 0.25): {_bar(ol['plan_p_max'] >= 0.25)}; entropy {ol['plan_entropy']:.3f} (uniform {np.log(len(ol['winner_share'])):.3f})"
+        )
+        print(
+            f"  SDV minADE@3s {ol['sdv_min_vs_cv']:.2f} x (bar <= 0.3): {_bar(ol['sdv_min_vs_cv'] <= 0.3)}"
+        )
+        print(
+            f"  agent minADE@3s {ol['agent_min_vs_cv']:.2f} x (bar <= 0.5): {_bar(ol['agent_min_vs_cv'] <= 0.5)}"
+        )
+        w = ol["winner_share"]
+        print(f"  WTA winner share per expert {w} (bar: each >= 0.02): {_bar(min(w) >= 0.02)}")
+        wp = ol["perturbed_winner_share"]
+        print(f"  ... on the same seeds perturbed as in training {wp}: {_bar(min(wp) >= 0.02)}")
+        print(f"  mean p per expert {ol['mean_plan_prob']}")
+        ol["parked_truck_lateral_spread_3s_m"] = lateral_spread(args.checkpoint)
+        print(
+            f"  lateral spread of the plans at 3 s behind a parked truck: {ol['parked_truck_lateral_spread_3s_m']:.2f} m"
+        )
     if not args.skip_closed:
-        cl, below, secs = closed_loop(args.checkpoint, args.jobs)
+        lo, hi = (int(x) for x in args.closed_seeds.split(".."))
+        cl, below, secs = closed_loop(args.checkpoint, args.jobs, (lo, hi), not args.no_fixed)
         out["closed_loop"] = {**cl.to_json(), "below_half_log_progress": below, "time_s": secs}
         p = cl.policies
         cc, mc, lg = p["mincostcc"], p["mincost"], p["log"]
@@ -177,7 +193,7 @@ def main() -> None:
         def r(e, k):
             return e.rate(k).per_1k_miles
 
-        print(f"closed loop on synth:{CLOSED_SEEDS[0]}..{CLOSED_SEEDS[1]} ({secs:.0f} s):")
+        print(f"closed loop on synth:{lo}..{hi} ({secs:.0f} s):")
         for name, e in p.items():
             if name.startswith("fixed:"):
                 continue
@@ -187,36 +203,47 @@ def main() -> None:
                 f"  passive {r(e, 'passiveness'):6.0f}  aggressive {r(e, 'aggressiveness'):6.0f}"
                 f"  below half progress {below[name]}"
             )
-        print(f"  MinCostCC progress {cc.progress:.3f} (bar >= 0.9): {_bar(cc.progress >= 0.9)}")
+        # the bars of #27 (learned behaviour v3)
+        print(f"  MinCostCC progress {cc.progress:.3f} (bar >= 0.95): {_bar(cc.progress >= 0.95)}")
         print(
-            f"  passiveness {r(cc, 'passiveness'):.0f} (bar <= 2100): {_bar(r(cc, 'passiveness') <= 2100)}"
+            f"  passiveness {r(cc, 'passiveness'):.0f} (bar <= 1200): {_bar(r(cc, 'passiveness') <= 1200)}"
         )
-        ok = r(cc, "estimated_contacts") <= min(800, 0.6 * r(mc, "estimated_contacts"))
+        ok = r(cc, "estimated_contacts") <= min(250, 0.3 * r(mc, "estimated_contacts"))
         print(
-            f"  contacts {r(cc, 'estimated_contacts'):.0f} vs MinCost {r(mc, 'estimated_contacts'):.0f} (bar <= 800 and <= 0.6x): {_bar(ok)}"
+            f"  contacts {r(cc, 'estimated_contacts'):.0f} vs MinCost {r(mc, 'estimated_contacts'):.0f} (bar <= 250 and <= 0.3x): {_bar(ok)}"
         )
         ok = r(cc, "discomfort_brakes") <= 1.5 * max(r(lg, "discomfort_brakes"), 1e-9)
         print(
             f"  discomfort {r(cc, 'discomfort_brakes'):.0f} vs log {r(lg, 'discomfort_brakes'):.0f} (bar <= 1.5x): {_bar(ok)}"
         )
         print("  fixed experts: expert, aggressiveness, passiveness, progress")
-        for k in range(10):
+        for k in range(10 if not args.no_fixed else 0):
             e = p[f"fixed:{k}"]
             print(
                 f"    {k}  {r(e, 'aggressiveness'):6.0f}  {r(e, 'passiveness'):6.0f}  {e.progress:.2f}"
             )
-    if SHARED.is_dir():
+    if SHARED.is_dir() and not args.skip_real:
         rl = out["real"] = real(args.checkpoint)
-        print("real samples (MinCostCC closed loop):")
+        print("real samples (MinCostCC closed loop, log-replay agents; * trained on):")
         for name, e in rl.items():
             print(
-                f"  {e['source']:<12} {name:<40} progress {e['progress']:.2f}  max plan speed"
+                f"  {e['source']:<12} {name:<40}{'*' if e['trained_on'] else ' '} progress {e['progress']:.2f}  max plan speed"
                 f" {e['max_plan_speed']:5.1f} m/s  contacts {e['contacts']}  log contacts {e['log_contacts']}"
             )
         fast = max(e["max_plan_speed"] for e in rl.values())
         print(f"  plan speeds <= 40 m/s: {_bar(fast <= 40.0 + 1e-6)}")
-        prog = [e["progress"] for e in rl.values() if e["source"] in ("av2", "l5kit")]
-        print(f"  AV2/L5Kit progress >= 0.8: {_bar(min(prog) >= 0.8)} (lowest {min(prog):.2f})")
+        for group, rows in (
+            ("every sample", list(rl.values())),
+            ("held out", [e for e in rl.values() if not e["trained_on"]]),
+        ):
+            if not rows:
+                continue
+            low = min(e["progress"] for e in rows)
+            hits = sum(e["contacts"] for e in rows)
+            ok = low >= 0.8 and hits == 0
+            print(
+                f"  {group}: progress >= 0.8 and 0 contacts: {_bar(ok)} (lowest {low:.2f}, {hits} contacts)"
+            )
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
 

@@ -1,6 +1,7 @@
 """What differs between real and synthetic inputs (#27's first step, measured, not assumed):
 the samples in ../shared/data (read in place) beside synthetic scenes of every family, on
-the statistics the network's input depends on. Prints one table, a column a source.
+the statistics the network's input depends on. Prints one table, a column a source; the
+last column is the synthetic scenes as `spn-viz train --realism` draws them (`core.augment`).
 
 - agents: observed per frame; the share of tracks with a gap (occlusion: an agent that
   vanishes and comes back) and tracks per agent-second (appearing and vanishing);
@@ -24,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from core.augment import RealismConfig, realistic
 from core.scene import AgentKind, PolylineKind, Scene
 from core.sources import load_scene
 
@@ -134,7 +136,12 @@ def main() -> None:
     if not DATA.is_dir():
         raise SystemExit(f"no real data at {DATA}")
     groups = {name: [stats(load_scene(u)) for u in uris] for name, uris in real_uris().items()}
-    groups["synthetic"] = [stats(load_scene(f"synth:{950000 + i}")) for i in range(args.synth)]
+    synth = [load_scene(f"synth:{950000 + i}") for i in range(args.synth)]
+    groups["synthetic"] = [stats(s) for s in synth]
+    # as training's domain randomisation draws them (`spn-viz train --realism`)
+    groups["realistic"] = [
+        stats(realistic(s, np.random.default_rng(i), RealismConfig())) for i, s in enumerate(synth)
+    ]
     keys = list(groups["synthetic"][0])
     counts = {g: len(v) for g, v in groups.items()}
     head = f"{'statistic':34s}" + "".join(f"{g + f' ({counts[g]})':>16s}" for g in groups)

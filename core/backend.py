@@ -45,6 +45,9 @@ OUTPUTS = ("controls", "plan_logits", "agents", "agent_logits")
 # agreement with torch on the check batch (network units: m, rad, jerk, curvature, logits);
 # measured 2e-5 at most on the shipped weights
 ATOL, RTOL = 1e-3, 1e-4
+CHECK = (
+    2  # what `check` covers (2: the batch and its first frame alone); a record of less is redone
+)
 
 Heads = Callable[[dict[str, torch.Tensor]], dict[str, torch.Tensor]]
 
@@ -184,15 +187,30 @@ class _quiet:
         return False
 
 
+# batches this small run on one thread: a lone frame's forward is too short for a thread
+# pool to pay for waking its workers (`benchmarks/bench_batch.py`, 2026-12-18, this 2-core
+# machine: one frame 2.6 ms on one thread against 3.4 ms on two; two frames 5.3 against
+# 6.1 ms; from four frames on the two threads are as fast or faster)
+SINGLE_THREAD_BATCH = 3
+
+
 class OnnxHeads:
     """`model.heads` run by ONNX Runtime (CPU provider, every graph optimisation), with as
-    many threads as torch has in this process."""
+    many threads as torch has in this process; batches of up to `SINGLE_THREAD_BATCH`
+    frames on a one-thread session of the same file."""
 
     def __init__(self, path: Path, threads: int | None = None):
+        threads = int(threads or torch.get_num_threads())
+        self.path = path
+        self.session = self._session(path, threads)
+        self.single = self._session(path, 1) if threads > 1 else self.session
+
+    @staticmethod
+    def _session(path: Path, threads: int):
         import onnxruntime as ort
 
         so = ort.SessionOptions()
-        so.intra_op_num_threads = int(threads or torch.get_num_threads())
+        so.intra_op_num_threads = threads
         so.inter_op_num_threads = 1
         # no spinning between runs: the simulator's own work runs between two forwards, and
         # threads spinning for the next one take its cores (measured: with 2 threads a
@@ -200,30 +218,34 @@ class OnnxHeads:
         so.add_session_config_entry("session.intra_op.allow_spinning", "0")
         so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         so.log_severity_level = 3
-        self.path = path
-        self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
     def __call__(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         feed = {k: np.ascontiguousarray(batch[k].numpy()) for k in INPUTS}
-        out = self.session.run(None, feed)
+        small = batch["sdv"].shape[0] <= SINGLE_THREAD_BATCH
+        out = (self.single if small else self.session).run(None, feed)
         return {k: torch.from_numpy(v) for k, v in zip(OUTPUTS, out)}
 
 
 def check(model: torch.nn.Module, heads: Heads, batch: dict[str, torch.Tensor]) -> float:
     """The largest disagreement of `heads` with torch's on `batch`; raises `BackendError`
     beyond `ATOL` + `RTOL` * |torch|."""
-    with torch.no_grad():
-        want = model.heads(batch)
-    got = heads(batch)
     worst = 0.0
-    for k in OUTPUTS:
-        w, g = want[k].numpy(), got[k].numpy()
-        if w.shape != g.shape:
-            raise BackendError(f"output {k} has shape {g.shape}, torch's {w.shape}")
-        err = np.abs(w.astype(np.float64) - g)
-        if not np.isfinite(g).all() or (err > ATOL + RTOL * np.abs(w)).any():
-            raise BackendError(f"output {k} differs from torch's by {float(np.nanmax(err)):.2g}")
-        worst = max(worst, float(err.max()) if err.size else 0.0)
+    # the whole batch, and its first frame alone (the one-thread session's size)
+    for b in (batch, {k: v[:1] for k, v in batch.items()}):
+        with torch.no_grad():
+            want = model.heads(b)
+        got = heads(b)
+        for k in OUTPUTS:
+            w, g = want[k].numpy(), got[k].numpy()
+            if w.shape != g.shape:
+                raise BackendError(f"output {k} has shape {g.shape}, torch's {w.shape}")
+            err = np.abs(w.astype(np.float64) - g)
+            if not np.isfinite(g).all() or (err > ATOL + RTOL * np.abs(w)).any():
+                raise BackendError(
+                    f"output {k} differs from torch's by {float(np.nanmax(err)):.2g}"
+                )
+            worst = max(worst, float(err.max()) if err.size else 0.0)
     return worst
 
 
@@ -261,14 +283,24 @@ def onnx_heads(model: torch.nn.Module, features=None, threads: int | None = None
     # checked again
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
     try:
-        done = json.loads(checked.read_text()).get("sha256") == digest
+        record = json.loads(checked.read_text())
+        done = record.get("sha256") == digest and record.get("check") == CHECK
     except (OSError, ValueError, AttributeError):
         done = False
     if not done:
         worst = check(model, heads, batch if batch is not None else check_batch(features))
         fd, tmp = tempfile.mkstemp(prefix=checked.name + ".", dir=path.parent)
         with os.fdopen(fd, "w") as f:
-            json.dump({"sha256": digest, "max_abs_error": worst, "atol": ATOL, "rtol": RTOL}, f)
+            json.dump(
+                {
+                    "sha256": digest,
+                    "check": CHECK,
+                    "max_abs_error": worst,
+                    "atol": ATOL,
+                    "rtol": RTOL,
+                },
+                f,
+            )
         os.replace(tmp, checked)
     _SESSIONS[(path, threads)] = heads
     return heads

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from core.augment import RealismConfig, realistic
 from core.checkpoint import (
     load_optimizer_state,
     read_checkpoint,
@@ -78,6 +79,14 @@ class TrainConfig:
     # (`rollout_states`), labelled with the log's future, added to every epoch's samples
     dagger: str | None = None  # an .npz written by `rollout_states`
     dagger_retime: bool = False  # label far-behind states by `retimed_target`
+    # domain randomisation toward real logs (`core.augment`): every synthetic scene drawn
+    # afresh each epoch, warped, cluttered and tracker-noised by these levels (None: off)
+    realism: RealismConfig | None = None
+    # real scenes (URIs) trained on beside the synthetic ones: each gives a sample every
+    # `real_stride` frames, `real_repeat` times an epoch (each with its own perturbation)
+    real_scenes: tuple[str, ...] = ()
+    real_repeat: int = 10
+    real_stride: int = 2
     val_every: int = 1  # validate every this many epochs (and after the last)
 
 
@@ -254,13 +263,16 @@ def retimed_sample(
 class SceneSamples:
     """A training scene, its map pieces and the frames it gives samples at."""
 
-    seed: int
+    seed: int  # the synth seed; real scenes count down from -1
     scene: Scene
     pieces: object
     frames: tuple[int, ...]
+    repeat: int = 1  # samples per frame an epoch
 
 
 def load_scenes(seeds: range, cfg: TrainConfig, progress=None) -> list[SceneSamples]:
+    """The synthetic scenes `seeds`, then `cfg.real_scenes` (seeds -1, -2, ...)."""
+    from core.sources import load_scene
     from core.synth import generate
 
     out = []
@@ -270,29 +282,46 @@ def load_scenes(seeds: range, cfg: TrainConfig, progress=None) -> list[SceneSamp
         out.append(SceneSamples(seed, scene, pieces, tuple(sample_frames(scene, cfg.frame_stride))))
         if progress is not None:
             progress.update(1)
+    for k, uri in enumerate(cfg.real_scenes):
+        scene = load_scene(uri)
+        frames = tuple(sample_frames(scene, cfg.real_stride))
+        if not frames:
+            raise SpnVizError(f"{uri}: too short to train on (needs 1 s of history and 4.5 s)")
+        out.append(
+            SceneSamples(-1 - k, scene, map_pieces(scene, cfg.features), frames, cfg.real_repeat)
+        )
     return out
 
 
 def epoch_samples(
     scenes: list[SceneSamples], cfg: TrainConfig, rng: np.random.Generator | None
 ) -> list[tuple[Features, Targets]]:
-    """One epoch's samples: perturbed afresh with `rng` (None: the log, unperturbed)."""
+    """One epoch's samples: perturbed afresh with `rng` (None: the log, unperturbed), each
+    synthetic scene made realistic afresh where `cfg.realism` says (`core.augment`)."""
     out: list[tuple[Features, Targets]] = []
     for sc in scenes:
+        scene = sc.scene
+        if rng is not None and cfg.realism is not None and sc.seed >= 0:
+            scene = realistic(scene, rng, cfg.realism)  # the map is untouched: same pieces
         for fr in sc.frames:
-            if rng is not None and cfg.perturb is not None:
-                pose = bool(rng.uniform() < cfg.perturb.probability)
-                out.append(
-                    perturbed_sample(sc.scene, fr, cfg.features, sc.pieces, cfg.perturb, rng, pose)
-                )
-            else:
-                f = featurize(sc.scene, fr, cfg.features, sc.pieces)
-                out.append((f, targets(sc.scene, fr, f)))
+            for _ in range(sc.repeat if rng is not None else 1):
+                if rng is not None and cfg.perturb is not None:
+                    pose = bool(rng.uniform() < cfg.perturb.probability)
+                    out.append(
+                        perturbed_sample(scene, fr, cfg.features, sc.pieces, cfg.perturb, rng, pose)
+                    )
+                else:
+                    f = featurize(scene, fr, cfg.features, sc.pieces)
+                    out.append((f, targets(scene, fr, f)))
     return out
 
 
 def build_samples(seeds: range, cfg: TrainConfig, rng: np.random.Generator | None, progress=None):
-    """Samples of the synthetic scenes `seeds` (perturbed with `rng`, None: the log)."""
+    """Samples of the synthetic scenes `seeds` (perturbed with `rng`, None: the log); the
+    real scenes of `cfg` are not among them."""
+    from dataclasses import replace
+
+    cfg = replace(cfg, real_scenes=())
     return epoch_samples(load_scenes(seeds, cfg, progress), cfg, rng)
 
 
@@ -654,7 +683,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
     if cfg.dagger is not None:
         dagger = dagger_samples(read_states(cfg.dagger), {s.seed: s for s in scenes}, cfg)
     val = build_samples(range(*cfg.val_seeds), cfg, None)
-    n_samples = sum(len(s.frames) for s in scenes) + len(dagger)
+    n_samples = sum(len(s.frames) * s.repeat for s in scenes) + len(dagger)
     log(
         f"{n_samples} training samples a epoch ({len(dagger)} DAgger), "
         f"{len(val)} validation samples ({time.time() - t0:.0f} s)"
@@ -749,7 +778,8 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
                 "train": _cfg_json(cfg),
                 "world_size": world,
                 "features": asdict(cfg.features),
-                "trained_on": f"synth:{lo}..{hi}",
+                "trained_on": f"synth:{lo}..{hi}"
+                + "".join(f" + {u} x{cfg.real_repeat}" for u in cfg.real_scenes),
                 "dagger_samples": len(dagger),
                 "val_on": f"synth:{cfg.val_seeds[0]}..{cfg.val_seeds[1]}",
             }

@@ -329,6 +329,25 @@ def train_cmd(
             "along it toward the log's speeds (acceleration bounded), where that is safe now",
         ),
     ] = False,
+    realism: Annotated[
+        bool,
+        typer.Option(
+            "--realism",
+            help="domain randomisation toward real logs: every synthetic scene slowed, "
+            "cluttered with standing objects of every kind and tracker-noised afresh each "
+            "epoch (core.augment)",
+        ),
+    ] = False,
+    real_scenes: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--real-scene",
+            help="a real scene URI to train on beside the synthetic ones (repeatable)",
+        ),
+    ] = None,
+    real_repeat: Annotated[
+        int, typer.Option("--real-repeat", help="samples per frame of each --real-scene an epoch")
+    ] = 10,
 ) -> None:
     """Train SafePathNet on synthetic scenes (resumes from --out/last.safetensors)."""
     import math
@@ -362,6 +381,14 @@ def train_cmd(
         )
     if not (math.isfinite(lateral_weight) and 0 < lateral_weight <= 10):
         raise SpnVizError(f"--lateral-weight {lateral_weight}: must be a finite number in (0, 10]")
+    if not 1 <= real_repeat <= 100:
+        raise SpnVizError(f"--real-repeat {real_repeat}: must be in 1..100")
+    real_scenes = list(real_scenes or [])
+    if real_scenes:
+        from core.sources import load_scene
+
+        for uri in real_scenes:  # a bad file fails here, before anything is written
+            load_scene(uri)
     from core.policy import parse_policy
     from core.training import DEFAULT_DAGGER_POLICY
 
@@ -381,6 +408,7 @@ def train_cmd(
         raise SpnVizError(f"--config {config}: {e}") from None
     from dataclasses import replace
 
+    from core.augment import RealismConfig
     from core.loss import LossConfig
     from core.training import PerturbConfig
 
@@ -416,6 +444,9 @@ def train_cmd(
         perturb=perturb,
         dagger=None if states is None else str(states),
         dagger_retime=dagger_retime,
+        realism=RealismConfig() if realism else None,
+        real_scenes=tuple(real_scenes),
+        real_repeat=real_repeat,
         loss=replace(
             LossConfig(),
             relax_sdv=relax_wta,

@@ -192,3 +192,26 @@ def test_workers_forked_while_this_process_holds_a_session(planners):
     t.join(240)
     assert not t.is_alive(), "forked workers hung"
     assert len(out["fork"]) == 2 and len(out["eval"][0]) == 1
+
+
+@onnx
+def test_small_batches_run_on_one_thread_and_agree_with_the_pool(planners):
+    """A lone frame is run on the one-thread session, a larger batch on the thread pool;
+    both are the same export and agree with torch (and with each other)."""
+    import torch
+
+    from core.features import collate, featurize
+
+    t, _ = planners
+    heads = B.onnx_heads(t.model, t.features, threads=2)
+    assert heads.single.get_session_options().intra_op_num_threads == 1
+    assert heads.session.get_session_options().intra_op_num_threads == 2
+    feats = [featurize(load_scene("synth:7"), f, t.features) for f in (20, 60, 100, 140)]
+    big, one = collate(feats), collate(feats[:1])
+    assert big["sdv"].shape[0] > B.SINGLE_THREAD_BATCH >= one["sdv"].shape[0]
+    a, b = heads(big), heads(one)
+    for k in B.OUTPUTS:  # the first frame of the batch, on the pool, is the lone frame's
+        n = b[k].shape[1] if b[k].ndim > 1 else None
+        got = a[k][:1] if k in ("controls", "plan_logits") else a[k][:1, :n]
+        assert torch.allclose(got, b[k], atol=B.ATOL)
+    assert B.check(t.model, heads, big) < B.ATOL

@@ -245,3 +245,38 @@ def test_dagger_retime_labels_far_states_that_were_dropped(tmp_path):
     assert not t.on_log and t.sdv_mask.all() and np.isfinite(t.sdv).all()
     assert abs(t.sdv[0, 0]) < 0.1 and abs(t.sdv[0, 1]) < 0.1  # starts where the SDV is
     assert t.sdv[-1, 0] > 10  # and drives on ahead of it
+
+
+def test_realism_draws_each_scene_afresh_and_real_scenes_train_beside_the_synthetic(tmp_path):
+    from dataclasses import replace
+
+    from core.augment import RealismConfig
+    from core.training import build_samples
+    from tests.conftest import SHARED_DATA
+
+    if not SHARED_DATA.is_dir():
+        pytest.skip(f"no real data at {SHARED_DATA}")
+    real = f"av2:{SHARED_DATA / 'av2/forecasting/0a1e6f0a-1817-4a98-b02e-db8c9327d151'}"
+    cfg = replace(
+        TrainConfig(**TINY), realism=RealismConfig(), real_scenes=(real,), real_repeat=3
+    )
+    scenes = load_scenes(range(0, 2), cfg)
+    assert [s.seed for s in scenes] == [0, 1, -1] and scenes[-1].repeat == 3
+    plain = epoch_samples(scenes, replace(cfg, realism=None), np.random.default_rng([0, 0]))
+    a = epoch_samples(scenes, cfg, np.random.default_rng([0, 0]))
+    b = epoch_samples(scenes, cfg, np.random.default_rng([0, 1]))
+    n_synth = sum(len(s.frames) for s in scenes[:2])
+    assert len(a) == len(b) == len(plain) == n_synth + 3 * len(scenes[-1].frames)
+    # the realistic scenes hold more agents than the generated ones (the clutter)
+    count = [sum(f.agents.shape[0] for f, _ in x[:n_synth]) for x in (plain, a)]
+    assert count[1] > count[0]
+    # every repeat of a real frame is its own draw of the perturbation
+    reps = np.stack([f.sdv_state for f, _ in a[n_synth : n_synth + 3]])
+    assert len(np.unique(reps[:, 4])) == 3
+    # validation stays on the synthetic seeds, unperturbed and as generated
+    val = build_samples(range(0, 2), cfg, None)
+    assert len(val) == n_synth
+    train(replace(cfg, seeds=(0, 1)), tmp_path / "r", log=lambda *_: None)
+    _, meta = load_model(tmp_path / "r" / "last.safetensors")
+    assert meta["trained_on"] == f"synth:0..1 + {real} x3"
+    assert meta["train"]["realism"]["clutter_max"] == RealismConfig().clutter_max
