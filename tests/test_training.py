@@ -257,9 +257,7 @@ def test_realism_draws_each_scene_afresh_and_real_scenes_train_beside_the_synthe
     if not SHARED_DATA.is_dir():
         pytest.skip(f"no real data at {SHARED_DATA}")
     real = f"av2:{SHARED_DATA / 'av2/forecasting/0a1e6f0a-1817-4a98-b02e-db8c9327d151'}"
-    cfg = replace(
-        TrainConfig(**TINY), realism=RealismConfig(), real_scenes=(real,), real_repeat=3
-    )
+    cfg = replace(TrainConfig(**TINY), realism=RealismConfig(), real_scenes=(real,), real_repeat=3)
     scenes = load_scenes(range(0, 2), cfg)
     assert [s.seed for s in scenes] == [0, 1, -1] and scenes[-1].repeat == 3
     plain = epoch_samples(scenes, replace(cfg, realism=None), np.random.default_rng([0, 0]))
