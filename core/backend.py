@@ -187,23 +187,25 @@ class _quiet:
         return False
 
 
-# batches this small run on one thread: a lone frame's forward is too short for a thread
-# pool to pay for waking its workers (`benchmarks/bench_batch.py`, 2026-12-18, this 2-core
-# machine: one frame 2.6 ms on one thread against 3.4 ms on two; two frames 5.3 against
-# 6.1 ms; from four frames on the two threads are as fast or faster)
+# batches this small may run on one thread: for a small model a lone frame's forward is
+# too short for a thread pool to pay for waking its workers (`benchmarks/bench_batch.py`,
+# 2026-12-18, this 2-core machine, the shipped model: one frame 2.6 ms on one thread
+# against 3.4 ms on two; two frames 5.3 against 6.1 ms; from four frames on the two threads
+# are as fast or faster); for the `paper` model the pool pays even for one frame. Which is
+# faster is measured once per export and thread count (`one_thread_is_faster`)
 SINGLE_THREAD_BATCH = 3
 
 
 class OnnxHeads:
     """`model.heads` run by ONNX Runtime (CPU provider, every graph optimisation), with as
-    many threads as torch has in this process; batches of up to `SINGLE_THREAD_BATCH`
-    frames on a one-thread session of the same file."""
+    many threads as torch has in this process; with `one_thread_small`, batches of up to
+    `SINGLE_THREAD_BATCH` frames on a one-thread session of the same file."""
 
-    def __init__(self, path: Path, threads: int | None = None):
+    def __init__(self, path: Path, threads: int | None = None, one_thread_small: bool = False):
         threads = int(threads or torch.get_num_threads())
         self.path = path
         self.session = self._session(path, threads)
-        self.single = self._session(path, 1) if threads > 1 else self.session
+        self.single = self._session(path, 1) if one_thread_small and threads > 1 else self.session
 
     @staticmethod
     def _session(path: Path, threads: int):
@@ -249,6 +251,32 @@ def check(model: torch.nn.Module, heads: Heads, batch: dict[str, torch.Tensor]) 
     return worst
 
 
+def one_thread_is_faster(path: Path, threads: int, batch: dict[str, torch.Tensor]) -> bool:
+    """Whether the first frame of `batch` alone runs faster on one thread than on `threads`
+    (medians of 7 interleaved runs each, after one warm-up)."""
+    import statistics
+    import time
+
+    one = {k: v[:1] for k, v in batch.items()}
+    runs = {False: OnnxHeads(path, threads), True: OnnxHeads(path, 1)}
+    ts: dict[bool, list[float]] = {False: [], True: []}
+    for h in runs.values():
+        h(one)
+    for _ in range(7):
+        for k, h in runs.items():
+            t = time.perf_counter()
+            h(one)
+            ts[k].append(time.perf_counter() - t)
+    return statistics.median(ts[True]) < statistics.median(ts[False])
+
+
+def _write_record(checked: Path, record: dict) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=checked.name + ".", dir=checked.parent)
+    with os.fdopen(fd, "w") as f:
+        json.dump(record, f)
+    os.replace(tmp, checked)
+
+
 def onnx_heads(model: torch.nn.Module, features=None, threads: int | None = None) -> OnnxHeads:
     """ONNX Runtime heads for `model` (fed by `features`, a `FeatureConfig`): the cached
     export (made now when missing), checked against torch on `check_batch`. Raises
@@ -288,20 +316,23 @@ def onnx_heads(model: torch.nn.Module, features=None, threads: int | None = None
     except (OSError, ValueError, AttributeError):
         done = False
     if not done:
-        worst = check(model, heads, batch if batch is not None else check_batch(features))
-        fd, tmp = tempfile.mkstemp(prefix=checked.name + ".", dir=path.parent)
-        with os.fdopen(fd, "w") as f:
-            json.dump(
-                {
-                    "sha256": digest,
-                    "check": CHECK,
-                    "max_abs_error": worst,
-                    "atol": ATOL,
-                    "rtol": RTOL,
-                },
-                f,
-            )
-        os.replace(tmp, checked)
+        batch = batch if batch is not None else check_batch(features)
+        worst = check(model, heads, batch)
+        record = {"sha256": digest, "check": CHECK, "max_abs_error": worst, "atol": ATOL, "rtol": RTOL}  # fmt: skip
+        _write_record(checked, record)
+    # lone frames on one thread where that is measured faster (once per thread count)
+    fast = record.get("one_thread_small")
+    if not isinstance(fast, dict):
+        fast = record["one_thread_small"] = {}
+    if threads > 1 and not isinstance(fast.get(str(threads)), bool):
+        batch = batch if batch is not None else check_batch(features)
+        faster = one_thread_is_faster(path, threads, batch)
+        if faster:  # the one-thread session checked too before it is used
+            check(model, OnnxHeads(path, threads, one_thread_small=True), batch)
+        fast[str(threads)] = faster
+        _write_record(checked, record)
+    if threads > 1 and fast[str(threads)]:
+        heads = OnnxHeads(path, threads, one_thread_small=True)
     _SESSIONS[(path, threads)] = heads
     return heads
 

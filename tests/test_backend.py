@@ -203,7 +203,8 @@ def test_small_batches_run_on_one_thread_and_agree_with_the_pool(planners):
     from core.features import collate, featurize
 
     t, _ = planners
-    heads = B.onnx_heads(t.model, t.features, threads=2)
+    path = B.onnx_heads(t.model, t.features, threads=2).path
+    heads = B.OnnxHeads(path, 2, one_thread_small=True)
     assert heads.single.get_session_options().intra_op_num_threads == 1
     assert heads.session.get_session_options().intra_op_num_threads == 2
     feats = [featurize(load_scene("synth:7"), f, t.features) for f in (20, 60, 100, 140)]
@@ -215,3 +216,39 @@ def test_small_batches_run_on_one_thread_and_agree_with_the_pool(planners):
         got = a[k][:1] if k in ("controls", "plan_logits") else a[k][:1, :n]
         assert torch.allclose(got, b[k], atol=B.ATOL)
     assert B.check(t.model, heads, big) < B.ATOL
+
+
+@onnx
+def test_which_session_runs_lone_frames_is_measured_once_and_recorded(
+    planners, tmp_path, monkeypatch
+):
+    """The choice of one thread for lone frames is measured once per export and thread
+    count, recorded beside the export's check, and read back (not measured) next time; a
+    record without it, or with a broken one, is measured again."""
+    import json
+
+    t, _ = planners
+    monkeypatch.setenv("SPN_VIZ_CACHE", str(tmp_path))
+    B._SESSIONS.clear()
+    calls = []
+    real = B.one_thread_is_faster
+
+    def counted(*a):
+        calls.append(a[1])
+        return real(*a)
+
+    monkeypatch.setattr(B, "one_thread_is_faster", counted)
+    h = B.onnx_heads(t.model, t.features, threads=2)
+    rec_path = h.path.with_suffix(".checked.json")
+    rec = json.loads(rec_path.read_text())
+    assert calls == [2] and isinstance(rec["one_thread_small"]["2"], bool)
+    assert (h.single is not h.session) == rec["one_thread_small"]["2"]
+    B._SESSIONS.clear()
+    B.onnx_heads(t.model, t.features, threads=2)
+    assert calls == [2]  # read back
+    rec["one_thread_small"] = "broken"
+    rec_path.write_text(json.dumps(rec))
+    B._SESSIONS.clear()
+    B.onnx_heads(t.model, t.features, threads=2)
+    assert calls == [2, 2]
+    B._SESSIONS.clear()

@@ -578,6 +578,14 @@ CASES.update(
             ],
             "unknown policy ''",
         ),
+        "train --real-repeat 0": (
+            lambda t: ["train", "--out", str(t / "r"), "--real-repeat", "0"],
+            "--real-repeat 0",
+        ),
+        "train --real-scene of a file that is not there": (
+            lambda t: ["train", "--out", str(t / "r"), "--real-scene", f"av2:{t / 'nothing'}"],
+            "nothing",
+        ),
         "train --dagger-retime without --dagger": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-retime"],
             "needs --dagger",
