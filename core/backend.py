@@ -45,9 +45,8 @@ OUTPUTS = ("controls", "plan_logits", "agents", "agent_logits")
 # agreement with torch on the check batch (network units: m, rad, jerk, curvature, logits);
 # measured 2e-5 at most on the shipped weights
 ATOL, RTOL = 1e-3, 1e-4
-CHECK = (
-    2  # what `check` covers (2: the batch and its first frame alone); a record of less is redone
-)
+# what `check` covers (2: the batch and its first frame alone); a record of less is redone
+CHECK = 2
 
 Heads = Callable[[dict[str, torch.Tensor]], dict[str, torch.Tensor]]
 
@@ -253,7 +252,8 @@ def check(model: torch.nn.Module, heads: Heads, batch: dict[str, torch.Tensor]) 
 
 def one_thread_is_faster(path: Path, threads: int, batch: dict[str, torch.Tensor]) -> bool:
     """Whether the first frame of `batch` alone runs faster on one thread than on `threads`
-    (medians of 7 interleaved runs each, after one warm-up)."""
+    (medians of 7 interleaved runs each, after one warm-up). `onnx_heads` records the answer
+    beside the export's check; deleting that `.checked.json` measures it again."""
     import statistics
     import time
 
