@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from core.checkpoint import PRETRAINED, load_model
+from core.checkpoint import PRETRAINED, load_model, read_metadata
 from core.evaluation import Job, aggregate, run_jobs
 from core.features import FeatureConfig
 from core.training import TrainConfig, build_samples, evaluate
@@ -121,7 +121,7 @@ def real(checkpoint: str) -> dict:
     uris += [f"scenarionet:{p}" for p in sorted((SHARED / "scenarionet").glob("*/*.pkl"))]
     planner = Planner.from_checkpoint(checkpoint, "mincostcc")
     # the real scenes the checkpoint was trained on (`spn-viz train --real-scene`)
-    _, meta = load_model(checkpoint)
+    meta = read_metadata(checkpoint)
     names = {u.split(":", 1)[1] for u in meta.get("train", {}).get("real_scenes", [])}
     trained = {u for u in uris if any(Path(u.split(":", 1)[1]).samefile(n) for n in names)}
     out = {}

@@ -102,10 +102,11 @@ def time_warp(scene: Scene, k: float) -> Scene:
 def _smooth_noise(rng: np.random.Generator, shape: tuple, sigma: float, corr: int = 3):
     """Noise of standard deviation `sigma` along axis 1, correlated over about `corr`
     frames (a tracker's error wanders; white noise would overstate the jitter)."""
+    from scipy.ndimage import convolve1d
+
     n = rng.normal(0.0, 1.0, shape)
     if corr > 1 and shape[1] > corr:
-        kernel = np.ones(corr) / np.sqrt(corr)
-        n = np.apply_along_axis(lambda x: np.convolve(x, kernel, mode="same"), 1, n)
+        n = convolve1d(n, np.ones(corr) / np.sqrt(corr), axis=1, mode="constant")
     return n * sigma
 
 

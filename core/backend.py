@@ -250,15 +250,16 @@ def check(model: torch.nn.Module, heads: Heads, batch: dict[str, torch.Tensor]) 
     return worst
 
 
-def one_thread_is_faster(path: Path, threads: int, batch: dict[str, torch.Tensor]) -> bool:
-    """Whether the first frame of `batch` alone runs faster on one thread than on `threads`
-    (medians of 7 interleaved runs each, after one warm-up). `onnx_heads` records the answer
-    beside the export's check; deleting that `.checked.json` measures it again."""
+def one_thread_is_faster(heads: OnnxHeads, batch: dict[str, torch.Tensor]) -> bool:
+    """Whether the first frame of `batch` alone runs faster on one thread than on the
+    thread pool of `heads` (medians of 7 interleaved runs each, after one warm-up).
+    `onnx_heads` records the answer beside the export's check; deleting that
+    `.checked.json` measures it again."""
     import statistics
     import time
 
     one = {k: v[:1] for k, v in batch.items()}
-    runs = {False: OnnxHeads(path, threads), True: OnnxHeads(path, 1)}
+    runs = {False: heads, True: OnnxHeads(heads.path, 1)}
     ts: dict[bool, list[float]] = {False: [], True: []}
     for h in runs.values():
         h(one)
@@ -326,12 +327,13 @@ def onnx_heads(model: torch.nn.Module, features=None, threads: int | None = None
         fast = record["one_thread_small"] = {}
     if threads > 1 and not isinstance(fast.get(str(threads)), bool):
         batch = batch if batch is not None else check_batch(features)
-        faster = one_thread_is_faster(path, threads, batch)
+        faster = one_thread_is_faster(heads, batch)
         if faster:  # the one-thread session checked too before it is used
-            check(model, OnnxHeads(path, threads, one_thread_small=True), batch)
+            heads = OnnxHeads(path, threads, one_thread_small=True)
+            check(model, heads, batch)
         fast[str(threads)] = faster
         _write_record(checked, record)
-    if threads > 1 and fast[str(threads)]:
+    elif threads > 1 and fast[str(threads)]:
         heads = OnnxHeads(path, threads, one_thread_small=True)
     _SESSIONS[(path, threads)] = heads
     return heads

@@ -234,7 +234,7 @@ def test_which_session_runs_lone_frames_is_measured_once_and_recorded(
     real = B.one_thread_is_faster
 
     def counted(*a):
-        calls.append(a[1])
+        calls.append(a[0].session.get_session_options().intra_op_num_threads)
         return real(*a)
 
     monkeypatch.setattr(B, "one_thread_is_faster", counted)
