@@ -189,16 +189,15 @@ def clutter(scene: Scene, rng: np.random.Generator, cfg: RealismConfig) -> Scene
     size[:, 0] = np.maximum(size[:, 0], size[:, 1])
     # keep off every logged road user's path (the SDV's included), boxes by their circles
     # with half a metre to spare
-    pts, radius = [], []
-    for tr in (scene.sdv, scene.agents):
-        r = 0.5 * np.hypot(tr.size[:, 0], tr.size[:, 1])
-        for i in range(tr.num_objects):
-            p = tr.xy[i][tr.valid[i]]
-            pts.append(p)
-            radius.append(np.full(len(p), r[i]))
-    pts, radius = np.concatenate(pts), np.concatenate(radius)
+    pts = np.concatenate([tr.xy[tr.valid] for tr in (scene.sdv, scene.agents)])  # (P, 2)
+    radius = np.concatenate(
+        [
+            np.broadcast_to(0.5 * np.hypot(*tr.size.T)[:, None], tr.valid.shape)[tr.valid]
+            for tr in (scene.sdv, scene.agents)
+        ]
+    )
     own = 0.5 * np.hypot(size[:, 0], size[:, 1])
-    gap = np.array([np.min(np.linalg.norm(pts - p, axis=1) - radius) for p in xy]) - own
+    gap = (np.linalg.norm(pts[None] - xy[:, None], axis=-1) - radius).min(1) - own  # (n,)
     keep = gap > 0.5
     if not keep.any():
         return scene

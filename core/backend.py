@@ -48,7 +48,9 @@ ATOL, RTOL = 1e-3, 1e-4
 # what `check` covers (2: the batch and its first frame alone); a record of less is redone
 CHECK = 2
 
-Heads = Callable[[dict[str, torch.Tensor]], dict[str, torch.Tensor]]
+# a batch of `collate`'s tensors -> the OUTPUTS, as torch tensors (`model.heads`) or numpy
+# arrays (ONNX Runtime's, handed on without a conversion); readers take `np.asarray` of them
+Heads = Callable[[dict[str, torch.Tensor]], dict[str, "torch.Tensor | np.ndarray"]]
 
 
 class BackendError(SpnVizError):
@@ -221,11 +223,13 @@ class OnnxHeads:
         so.log_severity_level = 3
         return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
-    def __call__(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def __call__(self, batch: dict[str, torch.Tensor]) -> dict[str, np.ndarray]:
+        """`collate`'s batch -> the OUTPUTS as float32 numpy arrays (no torch op on the way:
+        a torch op on tiny tensors can wake torch's thread pool)."""
         feed = {k: np.ascontiguousarray(batch[k].numpy()) for k in INPUTS}
         small = batch["sdv"].shape[0] <= SINGLE_THREAD_BATCH
         out = (self.single if small else self.session).run(None, feed)
-        return {k: torch.from_numpy(v) for k, v in zip(OUTPUTS, out)}
+        return dict(zip(OUTPUTS, out))
 
 
 def check(model: torch.nn.Module, heads: Heads, batch: dict[str, torch.Tensor]) -> float:
@@ -238,7 +242,7 @@ def check(model: torch.nn.Module, heads: Heads, batch: dict[str, torch.Tensor]) 
             want = model.heads(b)
         got = heads(b)
         for k in OUTPUTS:
-            w, g = want[k].numpy(), got[k].numpy()
+            w, g = want[k].numpy(), np.asarray(got[k])
             if w.shape != g.shape:
                 raise BackendError(f"output {k} has shape {g.shape}, torch's {w.shape}")
             err = np.abs(w.astype(np.float64) - g)

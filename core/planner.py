@@ -8,6 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import torch
+from scipy.special import softmax
 
 from core.backend import Heads, make_heads
 from core.checkpoint import PRETRAINED, PRETRAINED_VERSION, load_model
@@ -125,16 +126,16 @@ class Planner(PlannerBase):
         """`predict` from inputs already made (one `Features` per frame, of `scene`; e.g.
         the input with an element taken out, `core.explain`), in one batch."""
         batch = collate(list(feats))
-        out = self.heads(batch)
+        out = {k: np.asarray(v) for k, v in self.heads(batch).items()}  # torch's or ORT's
         # the kinematic decoder in float32 as the network's forward has it, in numpy (no
         # gradient here; per-step tensor ops cost more than the arithmetic)
-        controls = out["controls"].numpy()
+        controls = out["controls"]
         plans = decode_plans(batch["sdv_state"].numpy(), controls, self.model.cfg.max_speed)
         plans = plans.astype(np.float64)  # (B, N, T, 5)
-        pp = torch.softmax(out["plan_logits"].double(), -1).numpy()
+        pp = softmax(out["plan_logits"].astype(np.float64), -1)
         ctrl = controls.astype(np.float64)  # (B, N, T, 2)
-        ag = out["agents"].double().numpy()  # (B, A, M, T, 3)
-        ap = torch.softmax(out["agent_logits"].double(), -1).numpy()
+        ag = out["agents"].astype(np.float64)  # (B, A, M, T, 3)
+        ap = softmax(out["agent_logits"].astype(np.float64), -1)
         preds = []
         for k, f in enumerate(feats):
             pose = f.pose

@@ -198,7 +198,6 @@ def test_workers_forked_while_this_process_holds_a_session(planners):
 def test_small_batches_run_on_one_thread_and_agree_with_the_pool(planners):
     """A lone frame is run on the one-thread session, a larger batch on the thread pool;
     both are the same export and agree with torch (and with each other)."""
-    import torch
 
     from core.features import collate, featurize
 
@@ -214,7 +213,7 @@ def test_small_batches_run_on_one_thread_and_agree_with_the_pool(planners):
     for k in B.OUTPUTS:  # the first frame of the batch, on the pool, is the lone frame's
         n = b[k].shape[1] if b[k].ndim > 1 else None
         got = a[k][:1] if k in ("controls", "plan_logits") else a[k][:1, :n]
-        assert torch.allclose(got, b[k], atol=B.ATOL)
+        assert np.allclose(got, b[k], atol=B.ATOL)
     assert B.check(t.model, heads, big) < B.ATOL
 
 
