@@ -200,10 +200,10 @@ def scenes_generate(
 
     from core.fileio import output_dir, output_file
     from core.scene_log import write_scene
-    from core.synth import FAMILIES, generate
+    from core.synth import ALL_FAMILIES, generate
 
-    if family is not None and family not in FAMILIES:
-        raise SceneError(f"--family {family}: unknown family (known: {', '.join(FAMILIES)})")
+    if family is not None and family not in ALL_FAMILIES:
+        raise SceneError(f"--family {family}: unknown family (known: {', '.join(ALL_FAMILIES)})")
     from core.limits import MAX_GENERATE_SCENES
 
     try:

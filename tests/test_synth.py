@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from core.collision import boxes_overlap
-from core.scene import AgentKind, LightState
-from core.synth import FAMILIES, family_of, generate
+from core.scene import AgentKind, LightState, PolylineKind
+from core.synth import ALL_FAMILIES, EXTRA_FAMILIES, FAMILIES, family_of, generate
 from tests.conftest import scene
 
 SEEDS = range(20)
@@ -37,6 +37,9 @@ def test_different_seeds_differ():
 def test_seed_cycles_families_and_family_override():
     assert [family_of(i) for i in range(8)] == list(FAMILIES)
     assert generate(3, "crosswalk").id == "synth-000003-crosswalk"
+    # the families outside the cycle are reached by name only
+    assert not set(EXTRA_FAMILIES) & {family_of(i) for i in range(64)}
+    assert generate(3, "parking_lot").id == "synth-000003-parking_lot"
 
 
 def _log_collisions(s):
@@ -54,7 +57,7 @@ def _log_collisions(s):
     return [(int(i[p]) - 1, int(j[p]) - 1, int(f)) for p, f in zip(*np.nonzero(hit))]
 
 
-@pytest.mark.parametrize("family", list(FAMILIES))
+@pytest.mark.parametrize("family", list(ALL_FAMILIES))
 def test_family_over_20_seeds(family):
     for seed in SEEDS:
         s = scene(seed, family)
@@ -103,6 +106,27 @@ def test_families_have_their_features():
     parked = scene(0, "curved_road")
     still = (parked.agents.speed.max(1) == 0) & parked.agents.valid.all(1)
     assert still.sum() >= 3
+
+
+def test_parking_lot_is_an_aisle_between_rows_of_parked_cars():
+    """The parking lot: no lane boundary or road edge (as nuScenes 0916), standing vehicles
+    in rows on both sides of the SDV's route, people walking, everyone slow."""
+    for seed in range(5):
+        s = scene(seed, "parking_lot")
+        kinds = set(s.map.kind.tolist())
+        assert not kinds & {PolylineKind.LANE_BOUNDARY, PolylineKind.ROAD_EDGE}, s.id
+        ag = s.agents
+        parked = (ag.kind == AgentKind.VEHICLE) & (ag.speed.max(1) == 0) & ag.valid.all(1)
+        assert parked.sum() >= 40, s.id
+        # each parked car's side of the SDV's route, in the route's frame (a straight aisle)
+        o, d = s.route[0], s.route[-1] - s.route[0]
+        d = d / np.linalg.norm(d)
+        rel = ag.xy[parked, 0] - o
+        side = d[0] * rel[:, 1] - d[1] * rel[:, 0]
+        assert (side > 3.0).sum() >= 15 and (side < -3.0).sum() >= 15, s.id
+        assert np.abs(side).min() > 3.0, s.id  # none in the aisle
+        assert (ag.kind == AgentKind.PEDESTRIAN).any(), s.id
+        assert s.sdv.speed.max() <= 8.0 and ag.speed.max() <= 8.0, s.id
 
 
 def test_sdv_driver_profiles_differ_across_scenes():

@@ -1,7 +1,8 @@
 """Built-in synthetic urban scenes: deterministic from a seed, 10 Hz, 20-25 s.
 
-`generate(seed, family=None)` builds one scene; `synth:SEED` cycles through the families
-by seed (seed % 8), `synth:SEED?family=NAME` picks one.
+`generate(seed, family=None)` builds one scene; `synth:SEED` cycles through the eight
+families of `FAMILIES` by seed (seed % 8), `synth:SEED?family=NAME` picks one of those or of
+`EXTRA_FAMILIES` (outside the cycle: the parking lot).
 """
 
 from __future__ import annotations
@@ -11,13 +12,15 @@ import numpy as np
 from core.errors import SceneError
 from core.geometry import resample, wrap_angle
 from core.scene import MapData, Scene, Tracks, TrafficLights
-from core.synth.families import DESCRIPTIONS, FAMILIES
+from core.synth.families import DESCRIPTIONS, EXTRA_FAMILIES, FAMILIES
 from core.synth.roads import STEP
 from core.synth.traffic import colliding_agents, simulate
 
 DT = 0.1  # s
 
-__all__ = ["DESCRIPTIONS", "FAMILIES", "family_of", "generate"]
+__all__ = ["ALL_FAMILIES", "DESCRIPTIONS", "EXTRA_FAMILIES", "FAMILIES", "family_of", "generate"]
+
+ALL_FAMILIES = {**FAMILIES, **EXTRA_FAMILIES}  # the cycle's first, in its order
 
 
 def family_of(seed: int) -> str:
@@ -29,16 +32,16 @@ def generate(seed: int, family: str | None = None) -> Scene:
     """The synthetic scene for `seed` (and `family`, default `family_of(seed)`)."""
     if family is None:
         family = family_of(seed)
-    if family not in FAMILIES:
+    if family not in ALL_FAMILIES:
         raise SceneError(
-            f"synth:{seed}?family={family}: unknown family (known: {', '.join(FAMILIES)})"
+            f"synth:{seed}?family={family}: unknown family (known: {', '.join(ALL_FAMILIES)})"
         )
     if seed < 0:
         raise SceneError(f"synth:{seed}: the seed must be >= 0")
-    fam_idx = list(FAMILIES).index(family)
+    fam_idx = list(ALL_FAMILIES).index(family)
     rng = np.random.default_rng([seed, fam_idx, 7])
     frames = int(rng.integers(201, 252))  # 20-25 s at 10 Hz
-    layout = FAMILIES[family](rng, frames)
+    layout = ALL_FAMILIES[family](rng, frames)
     light_states = (
         layout.light_states if layout.light_states is not None else np.zeros((0, frames), np.int8)
     )

@@ -1,4 +1,4 @@
-"""The eight synthetic scene families: road layout, agents and scripts from a seeded RNG.
+"""The synthetic scene families: road layout, agents and scripts from a seeded RNG.
 
 Every family returns a `Layout`: the road net, the moving agents (the SDV first), parked
 objects, and the light schedule. Geometry is built with the SDV driving towards +x or +y
@@ -503,6 +503,53 @@ def curved_road(rng, frames):
     return Layout(net, agents, parked=parked)
 
 
+def parking_lot(rng, frames):
+    """An aisle between two rows of cars parked nose-in or nose-out, as nuScenes 0916: no
+    lane boundary or road edge, slow two-way traffic in the aisle, people walking across
+    it and along its edges."""
+    limit = rng.uniform(3.5, 7.0)
+    aisle = rng.uniform(6.4, 7.6)  # m between the two rows' car ends
+    length = max(limit * 1.2 * frames * 0.1 + 120.0, 200.0)
+    x0, x1 = -60.0, length - 60.0
+    lane_y = aisle / 2 - 2.1  # two cars pass each other in the aisle's middle
+    net = RoadNet()
+    fwd = net.add_lane(line([x0, -lane_y], [x1, -lane_y]), width=aisle / 2)
+    back = net.add_lane(line([x1, lane_y], [x0, lane_y]), width=aisle / 2)
+    parked = []
+    stall = rng.uniform(2.5, 2.9)
+    for side in (-1.0, 1.0):
+        occupancy = rng.uniform(0.5, 0.95)
+        x = x0 + rng.uniform(0.0, stall)
+        while x < x1:
+            if rng.uniform() < occupancy:
+                length_c, width_c = rng.uniform(4.0, 5.2), rng.uniform(1.75, 2.0)
+                y = side * (aisle / 2 + rng.uniform(0.3, 0.9) + length_c / 2)
+                yaw = side * np.pi / 2 + (np.pi if rng.uniform() < 0.3 else 0.0)
+                yaw += rng.normal(0.0, 0.04)
+                parked.append(Parked(AgentKind.VEHICLE, x, y, yaw, length_c, width_c))
+            x += stall
+    sdv = _sdv(rng, [fwd], limit, s0=rng.uniform(20.0, 40.0))
+    density = rng.uniform(0.1, 0.5)
+    agents = [sdv]
+    agents += _fill(rng, net, fwd, limit, frames, density, keep_out=(sdv.s0 - 15, sdv.s0 + 15))
+    agents += _fill(rng, net, back, limit, frames, density)
+    edge = aisle / 2 - 0.45
+    for _ in range(int(rng.integers(2, 8))):  # across the aisle, between two parked cars
+        xj = sdv.s0 + x0 + rng.uniform(10.0, min(length - 80.0, 120.0))
+        a, b = np.array([xj, -edge]), np.array([xj + rng.uniform(-3.0, 3.0), edge])
+        if rng.uniform() < 0.5:
+            a, b = b, a
+        agents += _walkers(rng, net, a, b, frames, 1, crossing=False)
+    for _ in range(int(rng.integers(0, 4))):  # along its edges, alone or in groups
+        y = edge * rng.choice([-1.0, 1.0])
+        xa = x0 + rng.uniform(0.0, length * 0.6)
+        a, b = np.array([xa, y]), np.array([xa + rng.uniform(30.0, 80.0), y])
+        if rng.uniform() < 0.5:
+            a, b = b, a
+        agents += _walkers(rng, net, a, b, frames, int(rng.integers(1, 4)), crossing=False)
+    return Layout(net, agents, parked=parked)
+
+
 FAMILIES: dict[str, Callable[[np.random.Generator, int], Layout]] = {
     "signalised_intersection": signalised_intersection,
     "stop_intersection": stop_intersection,
@@ -515,6 +562,12 @@ FAMILIES: dict[str, Callable[[np.random.Generator, int], Layout]] = {
 }
 """Family name -> layout builder, in the order `synth:SEED` cycles through them."""
 
+EXTRA_FAMILIES: dict[str, Callable[[np.random.Generator, int], Layout]] = {
+    "parking_lot": parking_lot,
+}
+"""Families outside the cycle (`synth:SEED?family=NAME` only), so that every `synth:SEED`
+stays the scene it was when they were added."""
+
 DESCRIPTIONS: dict[str, str] = {
     "signalised_intersection": "4-way with light cycles; the SDV goes straight or turns, oncoming traffic on left turns",
     "stop_intersection": "all-way stop with cyclists and pedestrians crossing; the SDV must yield",
@@ -524,4 +577,5 @@ DESCRIPTIONS: dict[str, str] = {
     "crosswalk": "mid-block crosswalk with pedestrians; some jaywalk",
     "stop_and_go": "dense stop-and-go traffic",
     "curved_road": "curved road with cars parked on the shoulder",
+    "parking_lot": "an aisle between rows of parked cars, no lane markings; people walking across",
 }

@@ -392,11 +392,19 @@ def colliding_agents(boxes: np.ndarray, valid: np.ndarray, keep: int = 0) -> lis
     the highest index) until none is left.
     """
     a = boxes.shape[0]
-    d = np.linalg.norm(boxes[:, None, :, :2] - boxes[None, :, :, :2], axis=-1)  # (A, A, T)
-    r = 0.5 * np.hypot(boxes[..., 3], boxes[..., 4])
-    near = (d <= r[:, None] + r[None]) & valid[:, None] & valid[None]
-    near &= np.triu(np.ones((a, a), bool), 1)[..., None]
-    ii, jj, tt = np.nonzero(near)
+    r = 0.5 * np.hypot(boxes[..., 3], boxes[..., 4])  # (A, T) bounding circles
+    # broad phase: only pairs whose swept extents (every valid centre, grown by the largest
+    # circle) overlap can ever touch; parked objects far apart never get a per-frame check
+    grow = np.where(valid, r, 0.0).max(1)[:, None]
+    xy = boxes[..., :2]
+    lo = np.where(valid[..., None], xy, np.inf).min(1) - grow  # (A, 2)
+    hi = np.where(valid[..., None], xy, -np.inf).max(1) + grow
+    cand = ((lo[:, None] <= hi[None]) & (lo[None] <= hi[:, None])).all(-1)
+    pi, pj = np.nonzero(cand & np.triu(np.ones((a, a), bool), 1))
+    d = np.linalg.norm(xy[pi] - xy[pj], axis=-1)  # (P, T)
+    near = (d <= r[pi] + r[pj]) & valid[pi] & valid[pj]
+    k, tt = np.nonzero(near)
+    ii, jj = pi[k], pj[k]
     hit = boxes_overlap(boxes[ii, tt], boxes[jj, tt])
     pairs = {(int(i), int(j)) for i, j in zip(ii[hit], jj[hit])}
     dropped: list[int] = []

@@ -6,9 +6,12 @@ from pathlib import Path
 
 
 def default_scenes() -> dict[str, str]:
-    from core.synth import FAMILIES
+    from core.synth import EXTRA_FAMILIES, FAMILIES
 
-    return {f"synth:{i} ({name})": f"synth:{i}" for i, name in enumerate(FAMILIES)}
+    out = {f"synth:{i} ({name})": f"synth:{i}" for i, name in enumerate(FAMILIES)}
+    for k, name in enumerate(EXTRA_FAMILIES, len(FAMILIES)):  # outside the seed cycle
+        out[f"synth:{k} ({name})"] = f"synth:{k}?family={name}"
+    return out
 
 
 def scene_label(uri: str) -> str:
