@@ -85,6 +85,10 @@ class TrainConfig:
     # real scenes (URIs) trained on beside the synthetic ones: each gives a sample every
     # `real_stride` frames, `real_repeat` times an epoch (each with its own perturbation)
     real_scenes: tuple[str, ...] = ()
+    # synthetic scenes of a family by name, beside the seed range: (family, lo, hi) for
+    # `synth:SEED?family=NAME`, SEED in [lo, hi) (the families outside the seed cycle, e.g.
+    # the parking lot); sampled and made realistic as the others
+    family_scenes: tuple[tuple[str, int, int], ...] = ()
     real_repeat: int = 10
     real_stride: int = 2
     val_every: int = 1  # validate every this many epochs (and after the last)
@@ -268,18 +272,22 @@ class SceneSamples:
     pieces: object
     frames: tuple[int, ...]
     repeat: int = 1  # samples per frame an epoch
+    family: str | None = None  # a family given by name (`TrainConfig.family_scenes`)
 
 
 def load_scenes(seeds: range, cfg: TrainConfig, progress=None) -> list[SceneSamples]:
-    """The synthetic scenes `seeds`, then `cfg.real_scenes` (seeds -1, -2, ...)."""
+    """The synthetic scenes `seeds`, then `cfg.family_scenes`, then `cfg.real_scenes`
+    (seeds -1, -2, ...)."""
     from core.sources import load_scene
     from core.synth import generate
 
     out = []
-    for seed in seeds:
-        scene = generate(seed)
+    named = [(s, fam) for fam, lo, hi in cfg.family_scenes for s in range(lo, hi)]
+    for seed, fam in [(s, None) for s in seeds] + named:
+        scene = generate(seed, fam)
         pieces = map_pieces(scene, cfg.features)
-        out.append(SceneSamples(seed, scene, pieces, tuple(sample_frames(scene, cfg.frame_stride))))
+        frames = tuple(sample_frames(scene, cfg.frame_stride))
+        out.append(SceneSamples(seed, scene, pieces, frames, family=fam))
         if progress is not None:
             progress.update(1)
     for k, uri in enumerate(cfg.real_scenes):
@@ -291,6 +299,12 @@ def load_scenes(seeds: range, cfg: TrainConfig, progress=None) -> list[SceneSamp
             SceneSamples(-1 - k, scene, map_pieces(scene, cfg.features), frames, cfg.real_repeat)
         )
     return out
+
+
+def cycle_scenes(scenes: list[SceneSamples]) -> dict[int, SceneSamples]:
+    """The scenes that are `synth:SEED`, by seed: what a DAgger state's seed names (never a
+    family scene of the same seed, nor a real one)."""
+    return {s.seed: s for s in scenes if s.family is None and s.seed >= 0}
 
 
 def epoch_samples(
@@ -318,10 +332,10 @@ def epoch_samples(
 
 def build_samples(seeds: range, cfg: TrainConfig, rng: np.random.Generator | None, progress=None):
     """Samples of the synthetic scenes `seeds` (perturbed with `rng`, None: the log); the
-    real scenes of `cfg` are not among them."""
+    family and real scenes of `cfg` are not among them."""
     from dataclasses import replace
 
-    cfg = replace(cfg, real_scenes=())
+    cfg = replace(cfg, real_scenes=(), family_scenes=())
     return epoch_samples(load_scenes(seeds, cfg, progress), cfg, rng)
 
 
@@ -676,12 +690,13 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
         log(f"resumed from {last} at epoch {start_epoch}")
     t0 = time.time()
     lo, hi = cfg.seeds
-    bar = tqdm(total=hi - lo, desc="scenes", disable=rank != 0)
+    named = sum(b - a for _, a, b in cfg.family_scenes)
+    bar = tqdm(total=hi - lo + named, desc="scenes", disable=rank != 0)
     scenes = load_scenes(range(lo, hi), cfg, progress=bar)
     bar.close()
     dagger = []
     if cfg.dagger is not None:
-        dagger = dagger_samples(read_states(cfg.dagger), {s.seed: s for s in scenes}, cfg)
+        dagger = dagger_samples(read_states(cfg.dagger), cycle_scenes(scenes), cfg)
     val = build_samples(range(*cfg.val_seeds), cfg, None)
     n_samples = sum(len(s.frames) * s.repeat for s in scenes) + len(dagger)
     log(
@@ -779,6 +794,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
                 "world_size": world,
                 "features": asdict(cfg.features),
                 "trained_on": f"synth:{lo}..{hi}"
+                + "".join(f" + synth:{a}..{b}?family={f}" for f, a, b in cfg.family_scenes)
                 + "".join(f" + {u} x{cfg.real_repeat}" for u in cfg.real_scenes),
                 "dagger_samples": len(dagger),
                 "val_on": f"synth:{cfg.val_seeds[0]}..{cfg.val_seeds[1]}",

@@ -348,6 +348,15 @@ def train_cmd(
     real_repeat: Annotated[
         int, typer.Option("--real-repeat", help="samples per frame of each --real-scene an epoch")
     ] = 10,
+    family_scenes: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--family-scenes",
+            metavar="NAME:A..B",
+            help="also train on synth:SEED?family=NAME for SEED in A..B (B excluded), e.g. "
+            "parking_lot:0..100 (repeatable)",
+        ),
+    ] = None,
 ) -> None:
     """Train SafePathNet on synthetic scenes (resumes from --out/last.safetensors)."""
     import math
@@ -398,6 +407,7 @@ def train_cmd(
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
     seeds_r, val_r = parse_synth_range(scenes), parse_synth_range(val_scenes)
     dagger_r = parse_synth_range(dagger_scenes)
+    named = tuple(_family_range(spec) for spec in family_scenes or [])
     from core.training import check_run_folder
 
     check_run_folder(out)
@@ -447,6 +457,7 @@ def train_cmd(
         realism=RealismConfig() if realism else None,
         real_scenes=tuple(real_scenes),
         real_repeat=real_repeat,
+        family_scenes=named,
         loss=replace(
             LossConfig(),
             relax_sdv=relax_wta,
@@ -455,6 +466,23 @@ def train_cmd(
         ),
     )
     train(cfg, out, resume=not fresh)
+
+
+def _family_range(spec: str) -> tuple[str, int, int]:
+    """`NAME:A..B` -> (NAME, A, B) for `--family-scenes`, or a one-line error."""
+    from core.limits import MAX_GENERATE_SCENES
+    from core.synth import ALL_FAMILIES
+
+    name, sep, seeds = spec.partition(":")
+    if not sep or name not in ALL_FAMILIES:
+        raise SpnVizError(
+            f"--family-scenes {spec}: expected NAME:A..B with NAME one of {', '.join(ALL_FAMILIES)}"
+        )
+    try:
+        r = parse_seeds(seeds, MAX_GENERATE_SCENES)
+    except SceneError as e:
+        raise SpnVizError(f"--family-scenes {e}") from None
+    return name, r.start, r.stop
 
 
 @app.command("study", short_help="Train and evaluate a study's variants (Table 2, Fig. 3b).")

@@ -586,6 +586,14 @@ CASES.update(
             lambda t: ["train", "--out", str(t / "r"), "--real-scene", f"av2:{t / 'nothing'}"],
             "nothing",
         ),
+        "train --family-scenes of an unknown family": (
+            lambda t: ["train", "--out", str(t / "r"), "--family-scenes", "car_park:0..10"],
+            "--family-scenes car_park:0..10: expected NAME:A..B",
+        ),
+        "train --family-scenes with seeds backwards": (
+            lambda t: ["train", "--out", str(t / "r"), "--family-scenes", "parking_lot:10..2"],
+            "--family-scenes 10..2: need 0 <= A < B",
+        ),
         "train --dagger-retime without --dagger": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-retime"],
             "needs --dagger",

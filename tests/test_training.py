@@ -9,9 +9,11 @@ import pytest
 import torch
 
 from core.checkpoint import load_model, read_checkpoint
-from core.features import FeatureConfig
+from core.features import FeatureConfig, featurize
 from core.training import (
     TrainConfig,
+    cycle_scenes,
+    dagger_samples,
     epoch_samples,
     load_scenes,
     perturbed_sample,
@@ -245,6 +247,48 @@ def test_dagger_retime_labels_far_states_that_were_dropped(tmp_path):
     assert not t.on_log and t.sdv_mask.all() and np.isfinite(t.sdv).all()
     assert abs(t.sdv[0, 0]) < 0.1 and abs(t.sdv[0, 1]) < 0.1  # starts where the SDV is
     assert t.sdv[-1, 0] > 10  # and drives on ahead of it
+
+
+def test_family_scenes_train_beside_the_seed_range_and_stay_out_of_dagger(tmp_path):
+    """`family_scenes`: the parking lots are loaded after the seed range, made realistic as
+    the synthetic scenes are, never matched to a DAgger state of the same seed, and named in
+    the checkpoint's record."""
+    from dataclasses import replace
+
+    from core.augment import RealismConfig
+    from core.synth import generate
+
+    cfg = replace(TrainConfig(**TINY), family_scenes=(("parking_lot", 5, 7),))
+    scenes = load_scenes(range(0, 2), cfg)
+    assert [(s.seed, s.family) for s in scenes] == [
+        (0, None), (1, None), (5, "parking_lot"), (6, "parking_lot")
+    ]  # fmt: skip
+    assert scenes[2].scene.id == generate(5, "parking_lot").id
+    real = epoch_samples(scenes, replace(cfg, realism=RealismConfig()), np.random.default_rng(0))
+    plain = epoch_samples(scenes, cfg, np.random.default_rng(0))
+    n_cycle = sum(len(s.frames) for s in scenes[:2])
+    assert len(real) == len(plain) == sum(len(s.frames) for s in scenes)
+    lots = [sum(f.agents.shape[0] for f, _ in x[n_cycle:]) for x in (plain, real)]
+    assert lots[1] >= lots[0]  # clutter added (the input's cap may already be full)
+    changed = [not np.array_equal(a.agents, b.agents) for (a, _), (b, _) in zip(plain, real)]
+    assert any(changed[n_cycle:])  # the parking lots are made realistic too
+    # a DAgger state names `synth:SEED`: with synth:5 and its parking lot both loaded, the
+    # state is labelled by synth:5's log
+    both = load_scenes(range(5, 6), cfg)
+    assert [s.family for s in both] == [None, "parking_lot", "parking_lot"]
+    assert cycle_scenes(both) == {5: both[0]}
+    sc5 = both[0].scene
+    on_log = np.array([*sc5.sdv.xy[0, 20], sc5.sdv.yaw[0, 20], sc5.sdv.speed[0, 20], 0.0])
+    st = {"seed": np.array([5]), "frame": np.array([20]), "sdv": on_log[None],
+          "speeds": np.full((1, 30), sc5.sdv.speed[0, 20])}  # fmt: skip
+    ((f, t),) = dagger_samples(st, cycle_scenes(both), cfg)
+    want = featurize(sc5, 20, cfg.features, both[0].pieces, on_log)
+    assert np.array_equal(f.map, want.map) and np.array_equal(f.agents, want.agents)
+    train(replace(cfg, seeds=(0, 1), family_scenes=(("parking_lot", 5, 6),)), tmp_path / "r",
+          log=lambda *_: None)  # fmt: skip
+    _, meta = load_model(tmp_path / "r" / "last.safetensors")
+    assert meta["trained_on"] == "synth:0..1 + synth:5..6?family=parking_lot"
+    assert meta["train"]["family_scenes"] == [["parking_lot", 5, 6]]
 
 
 def test_realism_draws_each_scene_afresh_and_real_scenes_train_beside_the_synthetic(tmp_path):
