@@ -1,7 +1,8 @@
 """What differs between real and synthetic inputs (#27's first step, measured, not assumed):
 the samples in ../shared/data (read in place) beside synthetic scenes of every family, on
 the statistics the network's input depends on. Prints one table, a column a source; the
-last column is the synthetic scenes as `spn-viz train --realism` draws them (`core.augment`).
+column "realistic" is the synthetic scenes as `spn-viz train --realism` draws them
+(`core.augment`); the last two are the synthetic parking lot and nuScenes 0916, a parking lot.
 
 - agents: observed per frame; the share of tracks with a gap (occlusion: an agent that
   vanishes and comes back) and tracks per agent-second (appearing and vanishing);
@@ -132,6 +133,7 @@ def stats(scene: Scene) -> dict[str, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--synth", type=int, default=40, help="synthetic scenes (every family)")
+    ap.add_argument("--lots", type=int, default=10, help="synthetic parking lots")
     args = ap.parse_args()
     if not DATA.is_dir():
         raise SystemExit(f"no real data at {DATA}")
@@ -142,6 +144,11 @@ def main() -> None:
     groups["realistic"] = [
         stats(realistic(s, np.random.default_rng(i), RealismConfig())) for i, s in enumerate(synth)
     ]
+    # the parking lot (a family outside the seed cycle), beside nuScenes 0916's
+    groups["parking lot"] = [
+        stats(load_scene(f"synth:{950000 + i}?family=parking_lot")) for i in range(args.lots)
+    ]
+    groups["0916"] = [stats(load_scene(u)) for u in real_uris()["nuScenes"] if "0916" in u]
     keys = list(groups["synthetic"][0])
     counts = {g: len(v) for g, v in groups.items()}
     head = f"{'statistic':34s}" + "".join(f"{g + f' ({counts[g]})':>16s}" for g in groups)

@@ -110,23 +110,32 @@ def test_families_have_their_features():
 
 def test_parking_lot_is_an_aisle_between_rows_of_parked_cars():
     """The parking lot: no lane boundary or road edge (as nuScenes 0916), standing vehicles
-    in rows on both sides of the SDV's route, people walking, everyone slow."""
-    for seed in range(5):
+    in rows on both sides of the SDV's route, people walking, everyone slow; some aisles
+    turn."""
+    turns = 0
+    for seed in range(8):
         s = scene(seed, "parking_lot")
         kinds = set(s.map.kind.tolist())
         assert not kinds & {PolylineKind.LANE_BOUNDARY, PolylineKind.ROAD_EDGE}, s.id
         ag = s.agents
         parked = (ag.kind == AgentKind.VEHICLE) & (ag.speed.max(1) == 0) & ag.valid.all(1)
         assert parked.sum() >= 40, s.id
-        # each parked car's side of the SDV's route, in the route's frame (a straight aisle)
-        o, d = s.route[0], s.route[-1] - s.route[0]
-        d = d / np.linalg.norm(d)
-        rel = ag.xy[parked, 0] - o
-        side = d[0] * rel[:, 1] - d[1] * rel[:, 0]
+        # each parked car's signed distance from the SDV's route (left > 0), at the route's
+        # point nearest to it (the aisle may turn)
+        car = ag.xy[parked, 0]
+        r = s.route
+        near = np.linalg.norm(car[:, None] - r[None], axis=-1).argmin(1)
+        d = r[np.minimum(near + 1, len(r) - 1)] - r[np.maximum(near - 1, 0)]
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        rel = car - r[near]
+        side = d[:, 0] * rel[:, 1] - d[:, 1] * rel[:, 0]
         assert (side > 3.0).sum() >= 15 and (side < -3.0).sum() >= 15, s.id
         assert np.abs(side).min() > 3.0, s.id  # none in the aisle
         assert (ag.kind == AgentKind.PEDESTRIAN).any(), s.id
         assert s.sdv.speed.max() <= 8.0 and ag.speed.max() <= 8.0, s.id
+        yaw = np.unwrap(s.sdv.yaw[0])
+        turns += abs(yaw[-1] - yaw[0]) > 1.2  # the SDV's logged drive took the turn
+    assert 2 <= turns <= 7
 
 
 def test_sdv_driver_profiles_differ_across_scenes():

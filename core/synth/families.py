@@ -15,7 +15,7 @@ import numpy as np
 
 from core.geometry import offset_polyline
 from core.scene import AgentKind, LightState, PolylineKind
-from core.synth.roads import LANE_WIDTH, RoadNet, bezier, integrate_curvature, line
+from core.synth.roads import LANE_WIDTH, STEP, RoadNet, bezier, integrate_curvature, line
 from core.synth.traffic import AgentSpec, Driver, Parked
 
 W = LANE_WIDTH
@@ -504,46 +504,80 @@ def curved_road(rng, frames):
 
 
 def parking_lot(rng, frames):
-    """An aisle between two rows of cars parked nose-in or nose-out, as nuScenes 0916: no
-    lane boundary or road edge, slow two-way traffic in the aisle, people walking across
-    it and along its edges."""
+    """Aisles between rows of cars parked nose-in or nose-out, as nuScenes 0916: no lane
+    boundary or road edge; the SDV's aisle runs straight or turns 90 degrees into the next;
+    slow two-way traffic; people walking across the aisle and along its edges."""
     limit = rng.uniform(3.5, 7.0)
     aisle = rng.uniform(6.4, 7.6)  # m between the two rows' car ends
-    length = max(limit * 1.2 * frames * 0.1 + 120.0, 200.0)
-    x0, x1 = -60.0, length - 60.0
+    total = max(limit * 1.2 * frames * 0.1 + 120.0, 200.0)
+    n = int(total / STEP)
+    kappa = np.zeros(n)
+    first = int(rng.uniform(50.0, 110.0) / STEP)  # the turn, 20-80 m ahead of the SDV's start
+    turn = rng.choice([-1.0, 0.0, 1.0], p=[0.35, 0.3, 0.35])  # right, straight on, left
+    radius = rng.uniform(8.0, 11.0)
+    arc = int(np.pi / 2 * radius / STEP)
+    kappa[first : first + arc] = turn / radius
+    centre = integrate_curvature([-60.0, 0.0], 0.0, kappa)
+    heading = np.unwrap(np.arctan2(*np.gradient(centre, axis=0).T[::-1]))
+    normal = np.stack([-np.sin(heading), np.cos(heading)], -1)  # left of the aisle
     lane_y = aisle / 2 - 2.1  # two cars pass each other in the aisle's middle
     net = RoadNet()
-    fwd = net.add_lane(line([x0, -lane_y], [x1, -lane_y]), width=aisle / 2)
-    back = net.add_lane(line([x1, lane_y], [x0, lane_y]), width=aisle / 2)
+    fwd = net.add_lane(offset_polyline(centre, -lane_y), width=aisle / 2)
+    back = net.add_lane(offset_polyline(centre, lane_y)[::-1], width=aisle / 2)
+    sdv = _sdv(rng, [fwd], limit, s0=rng.uniform(20.0, 40.0))
+    # the rows, where the aisle is straight and the SDV may drive by in the scene
+    s_lo, s_hi = sdv.s0 - 30.0, sdv.s0 + limit * 1.2 * frames * 0.1 + 40.0
+    corner = (first * STEP - aisle / 2 - 6.0, (first + arc) * STEP + aisle / 2 + 6.0)
     parked = []
     stall = rng.uniform(2.5, 2.9)
     for side in (-1.0, 1.0):
-        occupancy = rng.uniform(0.5, 0.95)
-        x = x0 + rng.uniform(0.0, stall)
-        while x < x1:
+        occupancy = rng.uniform(0.35, 0.9)
+        s = max(s_lo, 0.0) + rng.uniform(0.0, stall)
+        while s < min(s_hi, (n - 1) * STEP):
+            if turn and corner[0] < s < corner[1]:
+                s = corner[1]
+                continue
+            if rng.uniform() < 0.04:  # a gap where a cross aisle or a footpath meets this one
+                s += rng.uniform(6.0, 9.0)
+                continue
             if rng.uniform() < occupancy:
+                i = int(round(s / STEP))
                 length_c, width_c = rng.uniform(4.0, 5.2), rng.uniform(1.75, 2.0)
-                y = side * (aisle / 2 + rng.uniform(0.3, 0.9) + length_c / 2)
-                yaw = side * np.pi / 2 + (np.pi if rng.uniform() < 0.3 else 0.0)
+                c = centre[i] + normal[i] * side * (
+                    aisle / 2 + rng.uniform(0.3, 0.9) + length_c / 2
+                )
+                yaw = heading[i] + side * np.pi / 2 + (np.pi if rng.uniform() < 0.3 else 0.0)
                 yaw += rng.normal(0.0, 0.04)
-                parked.append(Parked(AgentKind.VEHICLE, x, y, yaw, length_c, width_c))
-            x += stall
-    sdv = _sdv(rng, [fwd], limit, s0=rng.uniform(20.0, 40.0))
+                parked.append(Parked(AgentKind.VEHICLE, c[0], c[1], yaw, length_c, width_c))
+            s += stall
     density = rng.uniform(0.1, 0.5)
     agents = [sdv]
     agents += _fill(rng, net, fwd, limit, frames, density, keep_out=(sdv.s0 - 15, sdv.s0 + 15))
     agents += _fill(rng, net, back, limit, frames, density)
     edge = aisle / 2 - 0.45
-    for _ in range(int(rng.integers(2, 8))):  # across the aisle, between two parked cars
-        xj = sdv.s0 + x0 + rng.uniform(10.0, min(length - 80.0, 120.0))
-        a, b = np.array([xj, -edge]), np.array([xj + rng.uniform(-3.0, 3.0), edge])
+
+    def straight_s(lo: float, hi: float) -> float:  # an arc length off the turn
+        for _ in range(20):
+            s = rng.uniform(lo, hi)
+            if not (turn and corner[0] - 5.0 < s < corner[1] + 5.0):
+                return s
+        return lo
+
+    for _ in range(int(rng.integers(3, 12))):  # across the aisle, between two parked cars
+        i = int(straight_s(sdv.s0 + 10.0, min(s_hi, (n - 1) * STEP)) / STEP)
+        a, b = centre[i] - normal[i] * edge, centre[i] + normal[i] * edge
+        b = b + rng.uniform(-3.0, 3.0) * np.array([np.cos(heading[i]), np.sin(heading[i])])
         if rng.uniform() < 0.5:
             a, b = b, a
         agents += _walkers(rng, net, a, b, frames, 1, crossing=False)
-    for _ in range(int(rng.integers(0, 4))):  # along its edges, alone or in groups
-        y = edge * rng.choice([-1.0, 1.0])
-        xa = x0 + rng.uniform(0.0, length * 0.6)
-        a, b = np.array([xa, y]), np.array([xa + rng.uniform(30.0, 80.0), y])
+    for _ in range(int(rng.integers(1, 5))):  # along its edges, alone or in groups
+        sa = straight_s(max(s_lo, 0.0), s_hi)
+        ia = int(sa / STEP)
+        ib = min(ia + int(rng.uniform(20.0, 50.0) / STEP), n - 1)
+        if turn and ia < corner[1] / STEP and ib > corner[0] / STEP:  # stop before the turn
+            ib = max(ia + 1, int(corner[0] / STEP))
+        side = rng.choice([-1.0, 1.0])
+        a, b = centre[ia] + normal[ia] * side * edge, centre[ib] + normal[ib] * side * edge
         if rng.uniform() < 0.5:
             a, b = b, a
         agents += _walkers(rng, net, a, b, frames, int(rng.integers(1, 4)), crossing=False)
