@@ -1,7 +1,7 @@
 """The learned behaviour's figures for one checkpoint (the model card's and the README's),
 each printed with its bar: open loop on unseen synthetic seeds, closed loop on 100 unseen
 scenes (MinCost, MinCostCC with and without static obstacles, log replay, the fixed
-experts), and the real samples in ../shared/data.
+experts), unseen synthetic parking lots, and the real samples in ../shared/data.
 
     python benchmarks/model_figures.py [--checkpoint PATH] [--json OUT.json] [--jobs 2]
 
@@ -27,6 +27,7 @@ from core.training import TrainConfig, build_samples, evaluate
 OPEN_SEEDS = (300_000, 300_040)
 CLOSED_SEEDS = (300_000, 300_100)
 FIXED_SCENES = 20  # the first of the closed-loop scenes, per fixed expert
+LOT_SEEDS = (990_000, 990_020)  # unseen parking lots (`synth:SEED?family=parking_lot`)
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 
 
@@ -108,6 +109,21 @@ def closed_loop(
     return report, below, time.perf_counter() - t0
 
 
+def parking_lots(checkpoint: str, jobs: int, seeds: tuple[int, int] = LOT_SEEDS) -> dict:
+    """MinCostCC closed loop on unseen synthetic parking lots (a family outside the seed
+    cycle): each scene's progress against the log's and its estimated contacts."""
+    uris = [f"synth:{s}?family=parking_lot" for s in range(*seeds)]
+    res, failed = run_jobs([Job(u, "mincostcc", "closed_loop") for u in uris], checkpoint, jobs)
+    assert not failed, failed
+    return {
+        m.scene: {
+            "progress": m.values["progress"],
+            "contacts": sum(e.kind == "estimated_contacts" for e in m.events),
+        }
+        for _, m in sorted(res, key=lambda r: r[0].uri)
+    }
+
+
 def real(checkpoint: str) -> dict:
     from core.evaluation import log_run
     from core.metrics import evaluate_run
@@ -152,6 +168,7 @@ def main() -> None:
     ap.add_argument("--skip-closed", action="store_true")
     ap.add_argument("--skip-open", action="store_true")
     ap.add_argument("--skip-real", action="store_true")
+    ap.add_argument("--skip-lots", action="store_true", help="no parking lots")
     ap.add_argument("--no-fixed", action="store_true", help="no fixed-expert runs")
     ap.add_argument(
         "--closed-seeds", default=f"{CLOSED_SEEDS[0]}..{CLOSED_SEEDS[1]}", help="A..B, B excluded"
@@ -222,6 +239,16 @@ def main() -> None:
             print(
                 f"    {k}  {r(e, 'aggressiveness'):6.0f}  {r(e, 'passiveness'):6.0f}  {e.progress:.2f}"
             )
+    if not args.skip_lots:
+        lots = out["parking_lots"] = parking_lots(args.checkpoint, args.jobs)
+        prog = np.array([e["progress"] for e in lots.values()])
+        hits = sum(e["contacts"] for e in lots.values())
+        print(
+            f"parking lots synth:{LOT_SEEDS[0]}..{LOT_SEEDS[1]} (MinCostCC closed loop): progress"
+            f" median {np.median(prog):.2f}, {int((prog < 0.8).sum())} below 0.8,"
+            f" {int((prog > 1.5).sum())} above 1.5; {hits} estimated contacts in"
+            f" {sum(e['contacts'] > 0 for e in lots.values())} of {len(lots)}"
+        )
     if SHARED.is_dir() and not args.skip_real:
         rl = out["real"] = real(args.checkpoint)
         print("real samples (MinCostCC closed loop, log-replay agents; * trained on):")
