@@ -175,6 +175,30 @@ def test_switching_scenes_quickly_ends_on_the_second(app, browser):
 
 
 @needs_browser
+def test_the_default_list_offers_the_parking_lot_and_picking_it_runs_it(browser):
+    """`spn-viz demo`'s scene list: the eight families by seed, then the parking lot (a
+    family outside the seed cycle), which the Scene dropdown opens."""
+    from spn_viz.debugger import default_scenes
+
+    scenes = default_scenes()
+    assert list(scenes)[-1] == "synth:8 (parking_lot)"
+    assert scenes["synth:8 (parking_lot)"] == "synth:8?family=parking_lot"
+    a = serve(scenes, None, port=8809, block=False)
+    try:
+        page, s = open_page(a, browser)
+        page.get_by_role("combobox", name="Scene").click()
+        page.get_by_role("option", name="synth:8 (parking_lot)", exact=True).click()
+        wait_for(lambda: s.state.run is not None and s.state.label == "synth:8 (parking_lot)",
+                 120, "the parking lot's run")  # fmt: skip
+        assert s.state.run.scene.id == "synth-000008-parking_lot"
+        box = page.get_by_role("combobox", name="Scene")
+        assert box.input_value() == "synth:8 (parking_lot)"
+        page.close()
+    finally:
+        a.server.stop()
+
+
+@needs_browser
 def test_plots_show_data(app, browser):
     page, s = open_page(app, browser)
     tab(page, "Plots")
