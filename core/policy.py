@@ -232,11 +232,31 @@ def _parse(name: str) -> Policy:
     )
 
 
+# the last prediction's collision check, by identity (strong references, so no other object
+# takes its id): the policies of one lockstep (`core.sim.simulate_policies`) decide on one
+# prediction, and MinCost's check is the shipped MinCostCC's, so it is made once
+_LAST_CHECK: tuple = ()
+
+
+def _collision_steps_once(scene: Scene, pred: FramePrediction, obstacles: bool, margin: float):
+    """`collision_steps`, reusing the last result for the same scene, prediction and check
+    (read-only arrays, shared by the decisions that read them)."""
+    global _LAST_CHECK
+    hit, key = _LAST_CHECK, (obstacles, margin)
+    if hit and hit[0] is scene and hit[1] is pred and hit[2] == key:
+        return hit[3]
+    out = collision_steps(scene, pred, obstacles, margin)
+    for a in out:
+        a.setflags(write=False)
+    _LAST_CHECK = (scene, pred, key, out)
+    return out
+
+
 def apply_policy(policy: Policy | str, scene: Scene, pred: FramePrediction) -> FramePrediction:
     """The prediction with its `Decision`: costs, selected plan, collision steps, policy."""
     policy = parse_policy(policy, pred.num_plans)
     cc = isinstance(policy, MinCostCC)
-    step, agent = collision_steps(
+    step, agent = _collision_steps_once(
         scene, pred, policy.obstacles if cc else True, policy.margin if cc else DEFAULT_MARGIN
     )
     p = pred.plan_probs

@@ -410,6 +410,9 @@ def simulate_policies(
             kw = {"sdv_states": [st.sdv], "sdv_speeds": [st.speeds]}
             if shared:
                 raw = first.predict(o, [int(f)], **kw)[0]
+            # the members share this frame's state and, sharing the forward, its plans: those
+            # choosing the same plan step to the same next state (computed once)
+            stepped: dict[int, SimState] = {}
             for k in members:
                 pred = planners[k].decide(o, raw) if shared else first.plan(o, int(f), **kw)
                 sdv, axy, ayaw, preds, a_s, a_v = out[k]
@@ -423,7 +426,9 @@ def simulate_policies(
                 if progress is not None:
                     progress(1)
                 if f < end:
-                    states[k] = step(scene, st, pred, mode, prog)
+                    if pred.selected not in stepped:
+                        stepped[pred.selected] = step(scene, st, pred, mode, prog)
+                    states[k] = stepped[pred.selected]
     return [
         Run(
             scene,

@@ -203,6 +203,12 @@ def test_the_check_margin_catches_a_plan_that_grazes():
     assert exact.first_collision_step.tolist() == [t, t] and exact.selected == 0
     wide = apply_policy("mincostcc:0.05:0.2", s, pred)
     assert wide.first_collision_step.tolist() == [0, t] and wide.selected == 1
+    # the check is made once per prediction and margin: the same again after the wide one,
+    # MinCost's (the default margin) its own, and the arrays the decisions share read-only
+    assert apply_policy("mincostcc:0.05:0", s, pred).first_collision_step.tolist() == [t, t]
+    assert apply_policy("mincost", s, pred).first_collision_step.tolist() == [t, t]
+    assert apply_policy("mincostcc:0.05:0.2", s, pred).first_collision_step.tolist() == [0, t]
+    assert not wide.first_collision_step.flags.writeable
     grown = plan_boxes(s, wide)[0, 0]  # the decision's own margin
     assert grown[3:].tolist() == pytest.approx((s.sdv.size[0] + 0.4).tolist())
     assert parse_policy("mincostcc:0.05:0.2") == MinCostCC(0.05, True, 0.2)
