@@ -219,11 +219,12 @@ def scenes_generate(
 
 @scenes_app.command("families", short_help="List the synthetic scene families.")
 def scenes_families() -> None:
-    """List the synthetic scene families (synth:SEED uses family SEED % 8)."""
-    from core.synth import DESCRIPTIONS
+    """List the synthetic scene families (synth:SEED uses family SEED % 8; the others by
+    name only: synth:SEED?family=NAME)."""
+    from core.synth import DESCRIPTIONS, FAMILIES
 
     for i, (name, text) in enumerate(DESCRIPTIONS.items()):
-        print(f"{i}  {name:<25} {text}")
+        print(f"{i if name in FAMILIES else '-'}  {name:<25} {text}")
 
 
 def parse_synth_range(spec: str, limit: int | None = None) -> tuple[int, int]:

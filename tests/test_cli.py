@@ -70,9 +70,11 @@ def test_generate_writes_one_file_per_seed(tmp_path, capsys):
     assert names == [f"synth-{i:06d}-cut_in.mcap" for i in (3, 4, 5)]
 
 
-def test_families_lists_eight(capsys):
+def test_families_lists_the_eight_of_the_cycle_then_those_by_name(capsys):
     assert main(["scenes", "families"]) == 0
-    assert len(capsys.readouterr().out.strip().splitlines()) == 8
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert [ln.split()[0] for ln in lines] == [str(i) for i in range(8)] + ["-"]
+    assert lines[-1].split()[1] == "parking_lot"
 
 
 @pytest.mark.parametrize(
