@@ -148,7 +148,8 @@ def main() -> None:
     groups["parking lot"] = [
         stats(load_scene(f"synth:{950000 + i}?family=parking_lot")) for i in range(args.lots)
     ]
-    groups["0916"] = [stats(load_scene(u)) for u in real_uris()["nuScenes"] if "0916" in u]
+    nu = real_uris()["nuScenes"]  # 0916's statistics, already taken among nuScenes'
+    groups["0916"] = [r for u, r in zip(nu, groups["nuScenes"]) if "0916" in u]
     keys = list(groups["synthetic"][0])
     counts = {g: len(v) for g, v in groups.items()}
     head = f"{'statistic':34s}" + "".join(f"{g + f' ({counts[g]})':>16s}" for g in groups)
