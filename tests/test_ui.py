@@ -1081,6 +1081,31 @@ def test_the_inspectors_boxes_show_only_under_its_tab_and_a_link_keeps_the_tab(a
 
 
 @needs_browser
+def test_a_drawing_asked_for_before_a_run_loaded_does_not_move_its_frame(app, browser):
+    """A redraw requested while one run is shown, reached by the render thread only after
+    another run was loaded at a given frame (a link opened on a busy machine), is dropped:
+    the new run stays at its frame (it used to be moved to the old request's frame)."""
+    from dataclasses import replace
+
+    page, s = open_page(app, browser)
+    run = s.state.run
+    target = int(run.frames[len(run.frames) // 2])
+    assert s.state.frame != target
+    with s.lock:  # the render thread takes the request and waits for the lock
+        s.redraw()
+        time.sleep(0.5)
+        assert s._want is None, "the render thread took the request"
+        s.state = replace(
+            s.state, run=replace(run), frame=target, generation=s.state.generation + 1
+        )
+    time.sleep(1.0)
+    assert s.state.frame == target
+    s.redraw()
+    wait_for(lambda: s.rendered[0] == target, 20, "the new run drawn at its frame")
+    page.close()
+
+
+@needs_browser
 def test_clicking_a_plot_seeks_to_its_frame(app, browser):
     """In the Plots tab, a click on the SDV speed curve at a frame goes to that frame (the
     slider, the scene and the URL follow); so does a click on the plan probability plot."""

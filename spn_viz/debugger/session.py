@@ -58,7 +58,7 @@ class Session:
         self.measure_points: list[np.ndarray] = []  # world xy of the points clicked
         self.render_started = 0.0
         self.alive = True
-        self._want: int | None = None
+        self._want: tuple | None = None  # (state, run, frame) of the drawing asked for
         self._wake = threading.Condition()
         self.playing = False
         gui = client.gui
@@ -296,8 +296,13 @@ class Session:
         self.top.frame_slider.value = frame  # fires the slider's callback, which redraws
 
     def redraw(self, frame: int | None = None) -> None:
+        """Draw scene frame `frame` (None: the frame shown when the drawing starts) of the
+        run shown now, on the render thread. The request names that run: one that the
+        render thread reaches after another run is shown is dropped, so a request made while
+        a run was loading never moves the new run's frame (the new run draws itself)."""
         with self._wake:
-            self._want = self.state.frame if frame is None else frame
+            st = self.state
+            self._want = (st, st.run, frame)
             self._wake.notify()
 
     def _render_loop(self) -> None:
@@ -315,7 +320,7 @@ class Session:
                 want, self._want = self._want, None
             if want is None:
                 continue
-            self._safely(self.render, want)
+            self._safely(self.render, want[2], want[:2])
             rested = False
 
     def _safely(self, fn, *args) -> None:
@@ -342,13 +347,18 @@ class Session:
         self.inspect.on_rest(st, pred)
         self.agents.on_rest(st)
 
-    def render(self, frame: int) -> float:
-        """Draw scene frame `frame`; returns the server-side time taken (ms)."""
+    def render(self, frame: int | None = None, shown: tuple | None = None) -> float:
+        """Draw scene frame `frame` (None: the frame shown) and make it the frame shown;
+        nothing when `shown`, the (state, run) the drawing was asked for, is no longer
+        what is shown. Returns the server-side time taken (ms)."""
         t0 = self.render_started = time.perf_counter()
         with self.lock:
             st = self.state
             if st.run is None or not self.alive:
                 return 0.0
+            if shown is not None and (shown[0] is not st or shown[1] is not st.run):
+                return 0.0  # asked for before another scene or run was loaded
+            frame = st.frame if frame is None else frame
             st.frame = int(np.clip(frame, st.run.frames[0], st.run.frames[-1]))
             pred = st.prediction()
         if pred is not None:
