@@ -79,6 +79,8 @@ class TrainConfig:
     # (`rollout_states`), labelled with the log's future, added to every epoch's samples
     dagger: str | None = None  # an .npz written by `rollout_states`
     dagger_retime: bool = False  # label far-behind states by `retimed_target`
+    # label near states only by drives that are safe in the world as logged (`dagger_label`)
+    dagger_safe: bool = False
     # domain randomisation toward real logs (`core.augment`): every synthetic scene drawn
     # afresh each epoch, warped, cluttered and tracker-noised by these levels (None: off)
     realism: RealismConfig | None = None
@@ -175,9 +177,7 @@ def retimed_target(scene: Scene, frame: int, sdv_now: np.ndarray) -> np.ndarray 
     joining the path from the SDV's pose over 2 s. None where the state is not behind the
     log on its path, the path runs out, or the drive would hit something or cross a stop
     line on a light that is not green."""
-    from core.collision import boxes_overlap
     from core.geometry import arc_length
-    from core.scene import LightState
 
     xy, yaw, v_log = scene.sdv.xy[0], scene.sdv.yaw[0], scene.sdv.speed[0]
     ok = scene.sdv.valid[0].copy()
@@ -206,19 +206,33 @@ def retimed_target(scene: Scene, frame: int, sdv_now: np.ndarray) -> np.ndarray 
     # from where the SDV is onto the path over 2 s, as `rejoining_sample` does
     start = np.array([*(sdv_now[:2] - xy[j]), wrap_angle(sdv_now[2] - yaw[j])])
     target = np.stack([px, py, heading], -1) + fade_out(horizon, 20) * start
-    # safe in the world as it is from `frame` on: the logged agents and static obstacles
-    fut = frame + 1 + np.arange(horizon)
-    if fut[-1] >= scene.num_frames:
+    if not drive_is_safe(scene, frame, sdv_now, target):
         return None
+    return target
+
+
+def drive_is_safe(scene: Scene, frame: int, sdv_now: np.ndarray, target: np.ndarray) -> bool:
+    """Whether the SDV driving `target` ((45, 3) world x, y, yaw at frames frame+1.., from
+    `sdv_now`) is safe in the world as logged from `frame` on: no logged agent's box and
+    no static obstacle hit, no stop line crossed on a light that is not green at the step
+    it is crossed. False where the scene ends before the drive does. `target` may be
+    shorter than 45 steps."""
+    from core.collision import boxes_overlap
+    from core.scene import LightState
+
+    horizon = len(target)
+    fut = frame + 1 + np.arange(horizon)
+    if horizon == 0 or fut[-1] >= scene.num_frames:
+        return False
     sdv_boxes = np.concatenate(
         [target, np.broadcast_to(scene.sdv.size[0], (horizon, 2))], -1
-    )  # (45, 5)
-    agents = scene.agents.boxes()[:, fut]  # (A, 45, 5)
+    )  # (K, 5)
+    agents = scene.agents.boxes()[:, fut]  # (A, K, 5)
     if (boxes_overlap(sdv_boxes[None], agents) & scene.agents.valid[:, fut]).any():
-        return None
+        return False
     obs = scene.map.obstacles
     if len(obs) and boxes_overlap(sdv_boxes[:, None], obs[None]).any():
-        return None
+        return False
     # no stop line crossed on a light that is not green at the step it is crossed (a light's
     # stop line is at the end of the lane it controls, `TrafficLights`)
     m = scene.map
@@ -235,8 +249,56 @@ def retimed_target(scene: Scene, frame: int, sdv_now: np.ndarray) -> np.ndarray 
             lat = np.abs(d[:, 0] * u[1] - d[:, 1] * u[0])
             crossed = np.flatnonzero((lon[:-1] < 0) & (lon[1:] >= 0) & (lat[1:] < 2.5))
             if any(scene.lights.state[row, fut[k]] != LightState.GREEN for k in crossed):
-                return None
-    return target
+                return False
+    return True
+
+
+def rejoining_target(scene: Scene, frame: int, sdv_now: np.ndarray, steps: int) -> np.ndarray:
+    """The label `rejoining_sample` gives, in the world: (K, 3) x, y, yaw at frames
+    frame+1..frame+K (K ≤ 45, as far as the scene runs), the log's future shifted by the
+    SDV's offset from the log now, the shift easing to nothing over `steps`."""
+    fut = frame + 1 + np.arange(min(45, scene.num_frames - 1 - frame))
+    now = sdv_state_at(scene, frame)
+    w = fade_out(45, steps)[: len(fut)]
+    xy = scene.sdv.xy[0, fut] - w * (now[:2] - sdv_now[:2])[None]
+    yaw = np.unwrap(scene.sdv.yaw[0, fut]) - w[:, 0] * wrap_angle(now[2] - sdv_now[2])
+    return np.concatenate([xy, yaw[:, None]], -1)
+
+
+STOP_DECEL = 4.0  # m/s^2, how hard a stopping label brakes (the discomfort threshold)
+
+
+def stopping_target(scene: Scene, sdv_now: np.ndarray) -> np.ndarray:
+    """(45, 3) world x, y, yaw: the SDV braking at STOP_DECEL on its heading to a standstill
+    (where any drive on would hit something)."""
+    dt = scene.dt
+    v = np.maximum(0.0, sdv_now[3] - STOP_DECEL * dt * np.arange(1, 46))
+    s = np.cumsum(v * dt)
+    c, sn = np.cos(sdv_now[2]), np.sin(sdv_now[2])
+    xy = sdv_now[:2] + s[:, None] * np.array([c, sn])
+    return np.concatenate([xy, np.full((45, 1), sdv_now[2])], -1)
+
+
+def world_sample(
+    scene: Scene,
+    frame: int,
+    fcfg: FeatureConfig,
+    pieces,
+    sdv_now: np.ndarray,
+    sdv_speeds: np.ndarray | None,
+    target: np.ndarray,
+) -> tuple[Features, Targets]:
+    """The sample at an SDV state off the log labelled by `target` ((45, 3) world x, y,
+    yaw)."""
+    from core.features import to_frame
+
+    f = featurize(scene, frame, fcfg, pieces, sdv_now=sdv_now, sdv_speeds=sdv_speeds)
+    t = targets(scene, frame, f)
+    sdv = np.concatenate(
+        [to_frame(target[:, :2], f.pose), np.unwrap(wrap_angle(target[:, 2] - f.pose[2]))[:, None]],
+        -1,
+    ).astype(np.float32)
+    return f, Targets(sdv, np.ones(len(sdv), bool), t.agents, t.agents_mask, False)
 
 
 def retimed_sample(
@@ -249,18 +311,10 @@ def retimed_sample(
 ) -> tuple[Features, Targets] | None:
     """The sample at an SDV state far behind the log on its path, labelled by
     `retimed_target`, or None."""
-    from core.features import to_frame
-
     target = retimed_target(scene, frame, sdv_now)
     if target is None:
         return None
-    f = featurize(scene, frame, fcfg, pieces, sdv_now=sdv_now, sdv_speeds=sdv_speeds)
-    t = targets(scene, frame, f)
-    sdv = np.concatenate(
-        [to_frame(target[:, :2], f.pose), np.unwrap(wrap_angle(target[:, 2] - f.pose[2]))[:, None]],
-        -1,
-    ).astype(np.float32)
-    return f, Targets(sdv, np.ones(len(sdv), bool), t.agents, t.agents_mask, False)
+    return world_sample(scene, frame, fcfg, pieces, sdv_now, sdv_speeds, target)
 
 
 @dataclass(frozen=True, eq=False)
@@ -451,18 +505,49 @@ def dagger_samples(
         sc = scenes.get(int(seed))
         if sc is None:
             continue
-        off = float(np.linalg.norm(sdv[:2] - sc.scene.sdv.xy[0, int(frame)]))
-        if off > DAGGER_MAX_OFFSET_M:
-            if cfg.dagger_retime:
-                s = retimed_sample(sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds)
-                if s is not None:
-                    out.append(s)
-            continue
-        steps = int(np.clip(20 * max(1.0, off / 3.0), 20, 45))
-        out.append(
-            rejoining_sample(sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds, steps)
-        )
+        kind, target = dagger_label(sc.scene, int(frame), sdv, cfg)
+        if kind == "rejoin":
+            off = float(np.linalg.norm(sdv[:2] - sc.scene.sdv.xy[0, int(frame)]))
+            steps = int(np.clip(20 * max(1.0, off / 3.0), 20, 45))
+            out.append(
+                rejoining_sample(sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds, steps)
+            )
+        elif target is not None:
+            out.append(
+                world_sample(sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds, target)
+            )
     return out
+
+
+DAGGER_LABELS = ("rejoin", "retimed", "stop", "dropped")
+
+
+def dagger_label(
+    scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig
+) -> tuple[str, np.ndarray | None]:
+    """How a DAgger state (SDV x, y, yaw, v, a off the log at `frame`) is labelled: one of
+    DAGGER_LABELS and the (45, 3) world target for "retimed" and "stop" (None otherwise;
+    "rejoin" is `rejoining_sample`'s). Within DAGGER_MAX_OFFSET_M of the log the label
+    rejoins the log's future; with `cfg.dagger_safe` only where that drive is safe
+    (`drive_is_safe`), else the log's path at the SDV's own pace (`retimed_target`), else
+    braking to a standstill where that is safe, else none. Further off, with
+    `cfg.dagger_retime`, `retimed_target` or none."""
+    off = float(np.linalg.norm(sdv[:2] - scene.sdv.xy[0, frame]))
+    if off > DAGGER_MAX_OFFSET_M:
+        target = retimed_target(scene, frame, sdv) if cfg.dagger_retime else None
+        return ("dropped", None) if target is None else ("retimed", target)
+    if not cfg.dagger_safe:
+        return "rejoin", None
+    steps = int(np.clip(20 * max(1.0, off / 3.0), 20, 45))
+    if drive_is_safe(scene, frame, sdv, rejoining_target(scene, frame, sdv, steps)):
+        return "rejoin", None
+    target = retimed_target(scene, frame, sdv)
+    if target is not None:
+        return "retimed", target
+    stop = stopping_target(scene, sdv)
+    if drive_is_safe(scene, frame, sdv, stop[: max(0, min(45, scene.num_frames - 1 - frame))]):
+        return "stop", stop
+    return "dropped", None
 
 
 MAX_STATES_BYTES = 2 * 2**30

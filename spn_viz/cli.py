@@ -330,6 +330,15 @@ def train_cmd(
             "along it toward the log's speeds (acceleration bounded), where that is safe now",
         ),
     ] = False,
+    dagger_safe: Annotated[
+        bool,
+        typer.Option(
+            "--dagger-safe",
+            help="label the --dagger states near the log only by drives that are safe in the "
+            "log's world: rejoining it, else along its path at the SDV's pace, else braking "
+            "to a stop, else no sample",
+        ),
+    ] = False,
     realism: Annotated[
         bool,
         typer.Option(
@@ -403,8 +412,9 @@ def train_cmd(
     from core.training import DEFAULT_DAGGER_POLICY
 
     dagger_policy = DEFAULT_DAGGER_POLICY if dagger_policy is None else dagger_policy
-    if dagger_retime and dagger is None:
-        raise SpnVizError("--dagger-retime labels DAgger states: it needs --dagger CHECKPOINT")
+    for flag, on in (("--dagger-retime", dagger_retime), ("--dagger-safe", dagger_safe)):
+        if on and dagger is None:
+            raise SpnVizError(f"{flag} labels DAgger states: it needs --dagger CHECKPOINT")
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
     seeds_r, val_r = parse_synth_range(scenes), parse_synth_range(val_scenes)
     dagger_r = parse_synth_range(dagger_scenes)
@@ -455,6 +465,7 @@ def train_cmd(
         perturb=perturb,
         dagger=None if states is None else str(states),
         dagger_retime=dagger_retime,
+        dagger_safe=dagger_safe,
         realism=RealismConfig() if realism else None,
         real_scenes=tuple(real_scenes),
         real_repeat=real_repeat,

@@ -598,6 +598,10 @@ CASES.update(
             lambda t: ["train", "--out", str(t / "r"), "--dagger-retime"],
             "needs --dagger",
         ),
+        "train --dagger-safe without --dagger": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-safe"],
+            "--dagger-safe labels DAgger states: it needs --dagger",
+        ),
         "mincostcc margin 5 m": (
             lambda t: ["eval", "--scenes", "synth:1", "--policies", "mincostcc:0.05:5"],
             "MARGIN must be",

@@ -249,6 +249,100 @@ def test_dagger_retime_labels_far_states_that_were_dropped(tmp_path):
     assert t.sdv[-1, 0] > 10  # and drives on ahead of it
 
 
+def _aside(sc, frame: int, lateral: float) -> np.ndarray:
+    """The SDV where the log is at `frame`, `lateral` metres to its left."""
+    from core.features import sdv_state_at
+
+    st = sdv_state_at(sc, frame)
+    st[:2] += lateral * np.array([-np.sin(st[2]), np.cos(st[2])])
+    return st
+
+
+def test_rejoining_target_is_the_rejoining_sample_label_in_the_world():
+    from core.features import from_frame
+    from core.training import rejoining_sample, rejoining_target
+
+    cfg = TrainConfig(**TINY)
+    sc = load_scenes(range(4, 5), cfg)[0]
+    now = _aside(sc.scene, 100, 1.5)
+    now[2] += 0.1
+    f, t = rejoining_sample(sc.scene, 100, cfg.features, sc.pieces, now, None, 30)
+    world = rejoining_target(sc.scene, 100, now, 30)
+    assert world.shape == (45, 3)
+    np.testing.assert_allclose(
+        from_frame(t.sdv[:, :2].astype(float), f.pose), world[:, :2], atol=1e-3
+    )
+    np.testing.assert_allclose(t.sdv[:, 2] + f.pose[2], world[:, 2], atol=1e-4)
+    # it starts where the SDV is and ends on the log
+    assert np.linalg.norm(world[0, :2] - now[:2]) < 2.0
+    np.testing.assert_allclose(world[-1, :2], sc.scene.sdv.xy[0, 145], atol=1e-6)
+
+
+def test_safe_dagger_labels_never_drive_into_what_the_log_shows():
+    """With `dagger_safe`, a state whose rejoining drive hits a logged agent is labelled by
+    the log's path at its own pace where that is safe, else by braking to a stop, else not
+    at all; the labels kept are safe by the same check, and without the flag nothing
+    changes."""
+    import dataclasses
+
+    from core.training import (
+        dagger_label,
+        drive_is_safe,
+        rejoining_target,
+        retimed_target,
+        stopping_target,
+    )
+
+    sc = scene(4)
+    frame = 120
+    safe, plain = TrainConfig(dagger_safe=True), TrainConfig()
+    near = _aside(sc, frame, 0.8)
+    assert dagger_label(sc, frame, near, safe) == ("rejoin", None)
+    rejoin = rejoining_target(sc, frame, near, 20)
+    assert drive_is_safe(sc, frame, near, rejoin)
+
+    def with_agent_at(scene_, xy_, frames):
+        ag = scene_.agents
+        xy, valid = ag.xy.copy(), ag.valid.copy()
+        xy[0, frames], valid[0, frames] = xy_, True
+        return scene_.replace(agents=dataclasses.replace(ag, xy=xy, valid=valid))
+
+    # an agent standing on the rejoining drive at step 25 (where the log passes): no rejoin
+    blocked = with_agent_at(sc, rejoin[25, :2], slice(frame, None))
+    assert not drive_is_safe(blocked, frame, near, rejoin)
+    assert dagger_label(blocked, frame, near, plain) == ("rejoin", None)  # as before
+    kind, target = dagger_label(blocked, frame, near, safe)
+    assert kind in ("retimed", "stop", "dropped")
+    if target is not None:
+        assert drive_is_safe(blocked, frame, near, target)
+    # behind the log on its path, slower: the log's path at its own pace, which stops
+    # short of an agent far ahead that the log's own timing would reach
+    slow = _behind(sc, frame, 8, 2.0)
+    fast_path = rejoining_target(sc, frame, slow, 20)
+    ahead = with_agent_at(sc, fast_path[40, :2], slice(frame + 30, None))
+    kind, target = dagger_label(ahead, frame, slow, safe)
+    assert kind == "retimed" and drive_is_safe(ahead, frame, slow, target)
+    # ahead of the log (no path it passed to follow) with the rejoining drive blocked 28 m
+    # on: braking to a standstill on its heading, 9 m on, is the label
+    from core.features import sdv_state_at
+
+    early = sdv_state_at(sc, frame + 8)
+    assert retimed_target(sc, frame, early) is None
+    cut = rejoining_target(sc, frame, early, 20)
+    wall = with_agent_at(sc, cut[40, :2], slice(frame, None))
+    stop = stopping_target(sc, early)
+    kind, target = dagger_label(wall, frame, early, safe)
+    assert kind == "stop" and np.array_equal(target, stop)
+    v = np.linalg.norm(np.diff(np.concatenate([early[None, :2], stop[:, :2]]), axis=0), axis=1)
+    assert v[-1] == 0 and (np.diff(v) <= 1e-9).all() and v[0] > 0.8 * early[3] * sc.dt
+    # the wall closer than the stop reaches: no sample
+    close = with_agent_at(sc, stop[-1, :2], slice(frame, None))
+    assert dagger_label(close, frame, early, safe) == ("dropped", None)
+    # and an agent sitting on the SDV itself: nothing is safe, no sample
+    sat = with_agent_at(sc, near[:2], slice(frame, None))
+    assert dagger_label(sat, frame, near, safe) == ("dropped", None)
+
+
 def test_family_scenes_train_beside_the_seed_range_and_stay_out_of_dagger(tmp_path):
     """`family_scenes`: the parking lots are loaded after the seed range, made realistic as
     the synthetic scenes are, never matched to a DAgger state of the same seed, and named in
