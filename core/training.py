@@ -301,22 +301,6 @@ def world_sample(
     return f, Targets(sdv, np.ones(len(sdv), bool), t.agents, t.agents_mask, False)
 
 
-def retimed_sample(
-    scene: Scene,
-    frame: int,
-    fcfg: FeatureConfig,
-    pieces,
-    sdv_now: np.ndarray,
-    sdv_speeds: np.ndarray | None,
-) -> tuple[Features, Targets] | None:
-    """The sample at an SDV state far behind the log on its path, labelled by
-    `retimed_target`, or None."""
-    target = retimed_target(scene, frame, sdv_now)
-    if target is None:
-        return None
-    return world_sample(scene, frame, fcfg, pieces, sdv_now, sdv_speeds, target)
-
-
 @dataclass(frozen=True, eq=False)
 class SceneSamples:
     """A training scene, its map pieces and the frames it gives samples at."""
@@ -508,7 +492,7 @@ def dagger_samples(
         kind, target = dagger_label(sc.scene, int(frame), sdv, cfg)
         if kind == "rejoin":
             off = float(np.linalg.norm(sdv[:2] - sc.scene.sdv.xy[0, int(frame)]))
-            steps = int(np.clip(20 * max(1.0, off / 3.0), 20, 45))
+            steps = rejoin_steps(off)
             out.append(
                 rejoining_sample(sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds, steps)
             )
@@ -520,6 +504,12 @@ def dagger_samples(
 
 
 DAGGER_LABELS = ("rejoin", "retimed", "stop", "dropped")
+
+
+def rejoin_steps(off: float) -> int:
+    """Steps a DAgger state `off` metres from the log rejoins it over: 2 s, up to 4.5 s the
+    further off it is."""
+    return int(np.clip(20 * max(1.0, off / 3.0), 20, 45))
 
 
 def dagger_label(
@@ -538,8 +528,7 @@ def dagger_label(
         return ("dropped", None) if target is None else ("retimed", target)
     if not cfg.dagger_safe:
         return "rejoin", None
-    steps = int(np.clip(20 * max(1.0, off / 3.0), 20, 45))
-    if drive_is_safe(scene, frame, sdv, rejoining_target(scene, frame, sdv, steps)):
+    if drive_is_safe(scene, frame, sdv, rejoining_target(scene, frame, sdv, rejoin_steps(off))):
         return "rejoin", None
     target = retimed_target(scene, frame, sdv)
     if target is not None:
