@@ -1,13 +1,19 @@
-"""Where the estimated contacts at parked trucks come from (#27): for each parked-truck
-scene, MinCostCC closed loop (log-replay agents), the SDV's least lateral clearance to the
-parked vehicle while beside it (centre offset less both half widths, in the vehicle's
-frame: a yawed SDV's corner can touch at a small positive figure), the log's own clearance
-there, the SDV's speed, and whether the run has an estimated contact with that vehicle.
+"""Where the estimated contacts at parked trucks come from (#27).
+
+Closed loop: for each parked-truck scene, MinCostCC (log-replay agents), the SDV's least
+lateral clearance to the parked vehicle while beside it (centre offset less both half
+widths, in the vehicle's frame: a yawed SDV's corner can touch at a small positive figure),
+the log's own clearance there, the SDV's speed, and whether the run has an estimated
+contact with that vehicle.
+
+Open loop: at the log's own states 8-30 m behind each parked vehicle (every 0.5 s), the
+clearance the most probable plan and the best of the plans would leave beside it, against
+the log's; and how the most probable plan's move away from the vehicle scales with the
+log's (a least-squares slope: 1 is a nudge sized to the vehicle, 0 one that ignores it).
 
     python benchmarks/parked_clearance.py [--checkpoint C] [--scenes synth:600000..600500]
 
-Of `--scenes`, only the parked-truck family's are driven. Prints a line a scene and, at the
-end, the contacts and the median clearances (SDV against the log's).
+Of `--scenes`, only the parked-truck family's are driven.
 """
 
 from __future__ import annotations
@@ -48,18 +54,53 @@ def passes(scene, run) -> list[tuple[int, float, float, float]]:
     return out
 
 
+def open_loop(scene, planner) -> list[tuple[float, float, float, float, float]]:
+    """Per log state 8-30 m behind a parked vehicle on the SDV's way: (distance m, the most
+    probable plan's clearance beside it, the best plan's, the log's, the log's move away
+    from it from now to beside it), m."""
+    ag, sdv_len, sdv_w = scene.agents, scene.sdv.size[0, 0], scene.sdv.size[0, 1]
+    out = []
+    for a in np.flatnonzero((ag.speed.max(1) < 0.05) & (ag.size[:, 0] > 6.5) & ag.valid[:, 0]):
+        pose = np.array([*ag.xy[a, 0], ag.yaw[a, 0]])
+        length, width = ag.size[a]
+        log = to_frame(scene.sdv.xy[0], pose)
+        if np.abs(log[:, 1]).min() > 6:
+            continue
+        ahead = -log[:, 0] * np.sign(log[-1, 0] - log[0, 0]) - length / 2 - sdv_len / 2
+        frames = [f for f in range(10, scene.num_frames - 46, 5) if 8 < ahead[f] < 30]
+        gap, reach = width / 2 + sdv_w / 2, length / 2 + sdv_len / 2
+        for f, p in zip(frames, planner.predict(scene, frames) if frames else [], strict=True):
+            fut = log[f + 1 : f + 46]
+            log_beside = np.abs(fut[:, 0]) < reach
+            plans = to_frame(p.plans_xy, pose)  # (N, 45, 2)
+            beside = np.abs(plans[..., 0]) < reach
+            if not log_beside.any() or not beside.any(1).all():
+                continue  # the log, or a plan, does not reach it within 4.5 s
+            clear = np.where(beside, np.abs(plans[..., 1]) - gap, np.inf).min(1)  # (N,)
+            log_side = np.abs(fut[log_beside, 1]).min()
+            out.append((
+                float(ahead[f]),
+                float(clear[int(np.argmax(p.plan_probs))]),
+                float(clear.max()),
+                float(log_side - gap),
+                float(log_side - abs(log[f, 1])),
+            ))  # fmt: skip
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
     ap.add_argument("--scenes", default="synth:600000..600500")
     args = ap.parse_args()
     planner = load_planner(args.checkpoint, "mincost").with_policy("mincostcc")
-    rows, contacts, scenes = [], 0, 0
+    rows, contacts, scenes, ol = [], 0, 0, []
     for uri in _scene_uris(args.scenes):
         scene = load_scene(uri)
         if family_of(scene) != "parked_truck":
             continue
         scenes += 1
+        ol += open_loop(scene, planner)
         run = simulate(scene, planner, "closed_loop")
         hit = {e.agent for e in evaluate_run(run).events if e.kind == "estimated_contacts"}
         for aid, clear, log_clear, speed in passes(scene, run):
@@ -76,6 +117,20 @@ def main() -> None:
         f" parked vehicle; median clearance SDV {np.median(c[:, 0]):+.2f} m, log"
         f" {np.median(c[:, 1]):+.2f} m; passes under 0.1 m: {int((c[:, 0] < 0.1).sum())}"
     )
+    o = np.array(ol, float).reshape(-1, 5)
+    print(f"open loop, {len(o)} log states 8-30 m behind a parked vehicle (clearance beside it):")
+    for lo, hi in ((8, 15), (15, 22), (22, 30)):
+        m = o[(o[:, 0] >= lo) & (o[:, 0] < hi)]
+        if len(m):
+            print(
+                f"  {lo}-{hi} m: most probable plan {np.median(m[:, 1]):+.2f} m (under 0 in"
+                f" {np.mean(m[:, 1] < 0):.0%}), best plan {np.median(m[:, 2]):+.2f} m, log"
+                f" {np.median(m[:, 3]):+.2f} m"
+            )
+    if len(o) > 1:
+        plan_move = o[:, 4] - (o[:, 3] - o[:, 1])
+        k, b = np.linalg.lstsq(np.stack([o[:, 4], np.ones(len(o))], 1), plan_move, rcond=None)[0]
+        print(f"  the most probable plan's move away = {k:.2f} x the log's {b:+.2f} m")
 
 
 if __name__ == "__main__":
