@@ -23,7 +23,12 @@ from core.scene import AgentKind, LightState, PolylineKind, Scene
 # --- palette ---------------------------------------------------------------------------------
 
 EXPERT_RGB = np.array(
-    [  # Tableau 10: ten hues a person can tell apart, none of them red (red means collision)
+    # Tableau 10 without its red (red means a collision) and grey (the log's ghost): eight
+    # hues; the last two chosen to lie furthest (CIEDE2000) from those eight, from each other
+    # and from the roles' colours (white, red, yellow, cyan, magenta, violet, grey) at a
+    # contrast of 3:1 or more on the dark background (Tableau 20's peach and light blue, there
+    # before, were 15.5 and 19.8 from orange and cyan: a dot of plan 8 read as plan 1's)
+    [
         (31, 119, 180),
         (255, 127, 14),
         (44, 160, 44),
@@ -32,8 +37,8 @@ EXPERT_RGB = np.array(
         (227, 119, 194),
         (188, 189, 34),
         (23, 190, 207),
-        (255, 187, 120),
-        (174, 199, 232),
+        (136, 255, 153),  # mint
+        (153, 119, 34),  # ochre
     ],
     np.uint8,
 )

@@ -60,6 +60,39 @@ def test_every_expert_has_its_own_colour_and_opacity_follows_probability(frames)
     assert pl.xy.shape == (preds[0].num_plans, 46, 2) and pl.dots.shape[1] == 4
 
 
+def test_the_expert_colours_are_told_apart_from_each_other_and_the_roles():
+    """CIEDE2000 (coloraide, an independent implementation): no two of the ten plan colours
+    closer than Tableau 10's own closest pair (purple and pink, 17.3), the two that are not
+    Tableau's at least 23 from every other plan colour and role colour, and every plan
+    colour but Tableau's brown at a 3:1 contrast or more on the dark background."""
+    import itertools
+
+    from coloraide import Color
+
+    def lab(rgb):
+        return Color("srgb", [int(c) / 255 for c in rgb]).convert("lab")
+
+    def de(a, b):
+        return lab(a).delta_e(lab(b), method="2000")
+
+    def lum(rgb):
+        c = np.asarray(rgb, float) / 255
+        c = np.where(c <= 0.03928, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+        return 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
+
+    rgb = look.expert_rgb(10)
+    pairs = {(i, j): de(rgb[i], rgb[j]) for i, j in itertools.combinations(range(10), 2)}
+    assert min(pairs.values()) >= 17.0, min(pairs.items(), key=lambda kv: kv[1])
+    roles = [look.ROLE_RGB[k] for k in ("sdv", "collision", "selected_agent", "inspect_sdv",
+                                        "compare_ghost", "prediction", "log_ghost")]  # fmt: skip
+    for k in (8, 9):
+        others = [rgb[j] for j in range(10) if j != k] + roles
+        assert min(de(rgb[k], o) for o in others) >= 23.0, k
+    bg = lum((33, 33, 33))
+    low = [k for k in range(10) if (lum(rgb[k]) + 0.05) / (bg + 0.05) < 3.0]
+    assert low == [4], low  # Tableau's brown, 2.7
+
+
 def test_alpha_window_matches_a_brute_force_sweep(frames):
     s, preds = frames
     for p in preds:
