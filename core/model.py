@@ -43,6 +43,10 @@ class ModelConfig:
     max_jerk: float = 10.0  # m/s^3, the SDV head's output bound
     max_curvature: float = 0.25  # 1/m
     max_speed: float = 40.0  # m/s, the kinematic decoder's speed bound
+    # each agent point also carries its box's lateral extent in the SDV frame (`agent_extent`):
+    # how far a parked truck reaches into the lane, stated in metres rather than left to the
+    # network to compute from the centre (scaled by 1/20), heading and width
+    agent_extent: bool = False
 
     def __post_init__(self):
         """Every field typed and bounded (`core.limits`), so a config read from a file cannot
@@ -75,7 +79,7 @@ class ModelConfig:
                     f"ModelConfig {self.name}: {key} must be {want} (the features'), "
                     f"got {getattr(self, key)!r}"
                 )
-        for key in ("prob_head", "separate_prob_head"):
+        for key in ("prob_head", "separate_prob_head", "agent_extent"):
             if type(getattr(self, key)) is not bool:
                 raise ValueError(f"ModelConfig {self.name}: {key} must be true or false")
         for key in ("max_jerk", "max_curvature", "max_speed"):
@@ -120,12 +124,33 @@ CONFIGS["small-no-prob"] = dataclasses.replace(
 )
 CONFIGS["small-n1"] = dataclasses.replace(CONFIGS["small"], name="small-n1", num_plans=1)
 CONFIGS["small-m1"] = dataclasses.replace(CONFIGS["small"], name="small-m1", num_modes=1)
+CONFIGS["small-extent"] = dataclasses.replace(
+    CONFIGS["small"], name="small-extent", agent_extent=True
+)
 
 
 def get_config(name: str) -> ModelConfig:
     if name not in CONFIGS:
         raise ValueError(f"unknown model config {name!r} (known: {', '.join(CONFIGS)})")
     return CONFIGS[name]
+
+
+EXTENT_CLIP = 6.0  # m, lateral edges beyond this are as far as it
+F_EXTENT = 2  # the box's right and left edge (min and max y), metres / 2
+
+
+def agent_extent(agents: torch.Tensor) -> torch.Tensor:
+    """(..., F_AGENT) agent points -> (..., 2) the box's lateral edges in the SDV frame: the
+    least and greatest y of its four corners, clipped to +-`EXTENT_CLIP` m and halved. A padded
+    point (all zeros) gives zeros."""
+    from core.features import XY_SCALE
+
+    y = agents[..., 1] / XY_SCALE
+    half = 0.5 * (
+        agents[..., 3].abs() * agents[..., 5] * 5.0 + agents[..., 2].abs() * agents[..., 6] * 2.0
+    )
+    edges = torch.stack([y - half, y + half], -1).clamp(-EXTENT_CLIP, EXTENT_CLIP)
+    return edges / 2.0
 
 
 class PointNet(nn.Module):
@@ -162,7 +187,8 @@ class SafePathNet(nn.Module):
         c = cfg
         # two PointNets as the paper: one for road actors (the SDV's features in slots of
         # their own after the agents'), one for map elements
-        self.enc_actor = PointNet(F_AGENT + F_SDV, c.point_dim, c.point_layers)
+        self.extra = F_EXTENT if c.agent_extent else 0  # inputs after the SDV's slots
+        self.enc_actor = PointNet(F_AGENT + F_SDV + self.extra, c.point_dim, c.point_layers)
         self.enc_map = PointNet(F_MAP, c.point_dim, c.point_layers)
         self.proj = nn.Linear(c.point_dim, c.d_model)
         self.type_emb = nn.Embedding(3, c.d_model)  # sdv, agent, map
@@ -199,8 +225,12 @@ class SafePathNet(nn.Module):
         so it exports to ONNX with dynamic batch, agent and map sizes (`core.backend`)."""
         c = self.cfg
         pad = torch.nn.functional.pad
-        sdv = self.enc_actor(pad(batch["sdv"], (F_AGENT, 0)), batch["sdv_mask"])  # (B, 1, P)
-        ag = self.enc_actor(pad(batch["agents"], (0, F_SDV)), batch["agents_mask"])  # (B, A, P)
+        sdv_in = pad(batch["sdv"], (F_AGENT, self.extra))
+        ag_in = pad(batch["agents"], (0, F_SDV))
+        if c.agent_extent:
+            ag_in = torch.cat([ag_in, agent_extent(batch["agents"])], -1)
+        sdv = self.enc_actor(sdv_in, batch["sdv_mask"])  # (B, 1, P)
+        ag = self.enc_actor(ag_in, batch["agents_mask"])  # (B, A, P)
         mp = self.enc_map(batch["map"], batch["map_mask"])  # (B, E, P)
         b, a = ag.shape[:2]
         tokens = self.proj(torch.cat([sdv, ag, mp], 1))  # (B, 1 + A + E, D)
@@ -277,3 +307,18 @@ def decode_plans(sdv_state, controls, max_speed: float):
 
 def num_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+def widened_state(model: SafePathNet, cfg: ModelConfig) -> dict[str, torch.Tensor]:
+    """`model`'s weights for a network of `cfg`, which differs from `model.cfg` only in adding
+    the agent-extent inputs: the first actor layer's new input columns start at zero, so the
+    wider network computes exactly what `model` does until training moves them (a fine-tune
+    from a checkpoint without the inputs)."""
+    src = model.cfg
+    same = dataclasses.replace(src, name=cfg.name, agent_extent=cfg.agent_extent)
+    if same != cfg or src.agent_extent or not cfg.agent_extent:
+        raise ValueError(f"config {src.name!r} cannot be widened to {cfg.name!r}")
+    state = {k: v.clone() for k, v in model.state_dict().items()}
+    w = state["enc_actor.mlp.0.weight"]  # (P, F_AGENT + F_SDV)
+    state["enc_actor.mlp.0.weight"] = torch.cat([w, w.new_zeros(w.shape[0], F_EXTENT)], 1)
+    return state

@@ -738,11 +738,21 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     start_epoch, history = 0, []
     if cfg.init is not None:
-        from core.checkpoint import load_model
+        from core.checkpoint import load_model, read_config
+        from core.model import widened_state
 
-        init_model, _ = load_model(cfg.init, model.cfg)
-        model.load_state_dict(init_model.state_dict())
-        log(f"initialised from {cfg.init}")
+        init_cfg = read_config(cfg.init)
+        if model.cfg.agent_extent and not init_cfg.agent_extent:
+            init_model, _ = load_model(cfg.init, init_cfg)
+            try:
+                model.load_state_dict(widened_state(init_model, model.cfg))
+            except ValueError as e:
+                raise SpnVizError(f"--init {cfg.init}: {e}") from None
+            log(f"initialised from {cfg.init} (agent-extent inputs added at zero)")
+        else:
+            init_model, _ = load_model(cfg.init, model.cfg)
+            model.load_state_dict(init_model.state_dict())
+            log(f"initialised from {cfg.init}")
     last = out / "last.safetensors"
     if resume and last.exists():
         from core.checkpoint import load_model

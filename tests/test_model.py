@@ -314,3 +314,61 @@ def test_tracks_select_keeps_shapes():
     tr: Tracks = scene(1).agents
     sub = tr.select(np.array([2, 0]))
     assert sub.xy.shape == (2, tr.num_frames, 2) and list(sub.ids) == [tr.ids[2], tr.ids[0]]
+
+
+def test_agent_extent_is_the_boxes_lateral_bounds():
+    """`agent_extent` from the features against shapely's bounds of each agent's box, built
+    from the scene in the SDV's frame at that frame (an independent path: the scene's poses
+    and sizes, not the feature columns)."""
+    from shapely import affinity
+    from shapely.geometry import box
+
+    from core.model import EXTENT_CLIP, agent_extent
+
+    checked = 0
+    for seed, frame in ((4, 40), (1, 90), (7, 20)):
+        s = scene(seed)
+        f, _ = _feats(s, frame)
+        got = agent_extent(torch.from_numpy(f.agents))[:, 0].numpy() * 2.0  # metres
+        x0, y0, yaw0 = f.pose
+        c, sn = math.cos(-yaw0), math.sin(-yaw0)
+        for i, j in enumerate(f.agent_index):
+            if not f.agents_mask[i, 0]:
+                np.testing.assert_array_equal(got[i], 0.0)
+                continue
+            length, width = s.agents.size[j]
+            (x, y), yaw = s.agents.xy[j, frame], s.agents.yaw[j, frame]
+            poly = box(-length / 2, -width / 2, length / 2, width / 2)
+            poly = affinity.rotate(poly, yaw - yaw0, use_radians=True)
+            poly = affinity.translate(
+                poly, c * (x - x0) - sn * (y - y0), sn * (x - x0) + c * (y - y0)
+            )
+            want = np.clip([poly.bounds[1], poly.bounds[3]], -EXTENT_CLIP, EXTENT_CLIP)
+            np.testing.assert_allclose(got[i], want, atol=2e-3)
+            checked += 1
+    assert checked >= 5
+
+
+def test_a_network_widened_with_the_extent_inputs_computes_what_it_did():
+    from core.model import widened_state
+
+    torch.manual_seed(1)
+    small = SafePathNet(get_config("small")).eval()
+    for p in small.parameters():
+        p.data.add_(0.02 * torch.randn_like(p))
+    wide = SafePathNet(get_config("small-extent")).eval()
+    wide.load_state_dict(widened_state(small, wide.cfg))
+    batch = collate([_feats(scene(4), 40)[0], _feats(scene(3), 60)[0]])
+    with torch.no_grad():
+        a, b = small(batch), wide(batch)
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], atol=0, rtol=0)
+    # once the new columns move, the extent reaches the plans
+    with torch.no_grad():
+        wide.enc_actor.mlp[0].weight[:, -2:].normal_(0, 0.5)
+        assert (wide(batch)["plans"] - a["plans"]).abs().max() > 1e-4
+    for bad in (get_config("paper"), dataclasses.replace(get_config("small-extent"), heads=2)):
+        with pytest.raises(ValueError, match="cannot be widened"):
+            widened_state(small, bad)
+    with pytest.raises(ValueError, match="cannot be widened"):
+        widened_state(wide, wide.cfg)

@@ -55,6 +55,33 @@ def test_training_is_deterministic_and_resumable(tmp_path):
     assert not all(torch.equal(wa[k], model.state_dict()[k]) for k in wa)
 
 
+def test_a_fine_tune_adds_the_extent_inputs_to_a_checkpoint_without_them(tmp_path):
+    """`--config small-extent --init` a `small` checkpoint: the first epoch starts from the
+    checkpoint's network with the new input columns at zero, and training moves them."""
+    from core.errors import SpnVizError
+
+    train(TrainConfig(**TINY), tmp_path / "base", log=lambda *_: None)
+    base = tmp_path / "base" / "last.safetensors"
+    logged = []
+    train(
+        TrainConfig(**TINY, config="small-extent", init=str(base)),
+        tmp_path / "wide",
+        log=logged.append,
+    )
+    assert any("agent-extent inputs added at zero" in str(m) for m in logged)
+    wide, meta = load_model(tmp_path / "wide" / "last.safetensors")
+    assert wide.cfg.agent_extent and meta["config"]["name"] == "small-extent"
+    w0, w = _weights(base)["enc_actor.mlp.0.weight"], wide.state_dict()["enc_actor.mlp.0.weight"]
+    assert w.shape[1] == w0.shape[1] + 2 and w[:, -2:].abs().max() > 0
+    # the other way (dropping inputs) is a one-line error, not a silent reshape
+    with pytest.raises(SpnVizError, match="does not match"):
+        train(
+            TrainConfig(**TINY, init=str(tmp_path / "wide" / "last.safetensors")),
+            tmp_path / "c",
+            log=lambda *_: None,
+        )
+
+
 def test_perturbed_target_rejoins_the_log():
     s = scene(2)
     cfg = TrainConfig()
