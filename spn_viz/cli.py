@@ -689,14 +689,16 @@ def model_export(
 
 
 def _scene_uris(spec: str) -> list[str]:
-    """`synth:A..B` -> one URI per seed; anything else (comma separated) as given."""
+    """`synth:A..B` -> one URI per seed (`synth:A..B?family=F`: of family F, as training's
+    `--family-scenes F:A..B`); anything else (comma separated) as given."""
     from core.limits import MAX_EVAL_SCENES
 
     if spec.startswith("synth:") and ".." in spec:
-        lo, hi = parse_synth_range(spec, MAX_EVAL_SCENES)
+        spec_range, q, query = spec.partition("?")
+        lo, hi = parse_synth_range(spec_range, MAX_EVAL_SCENES)
         if hi - lo > MAX_EVAL_SCENES:
             raise SpnVizError(f"--scenes {spec}: {hi - lo} scenes, more than {MAX_EVAL_SCENES}")
-        return [f"synth:{i}" for i in range(lo, hi)]
+        return [f"synth:{i}{q}{query}" for i in range(lo, hi)]
     uris = [u.strip() for u in spec.split(",") if u.strip()]
     if not uris:
         raise SpnVizError(f"--scenes {spec!r}: names no scene")

@@ -207,6 +207,21 @@ def test_eval_json_layout(tmp_path, capsys):
     )
 
 
+def test_eval_takes_a_seed_range_of_one_family(tmp_path, capsys):
+    """`synth:A..B?family=F`, the range a training run's `--family-scenes F:A..B` names."""
+    import json
+
+    out = tmp_path / "eval.json"
+    spec = "synth:2000000..2000002?family=parked_truck"
+    assert main(["eval", "--scenes", spec, "--policies", "log", "--json", str(out)]) == 0
+    ids = [s["scene"] for s in json.loads(out.read_text())["policies"]["log"]["scenes"]]
+    assert ids == ["synth-2000000-parked_truck", "synth-2000001-parked_truck"], ids
+    capsys.readouterr()
+    assert main(["eval", "--scenes", "synth:0..2?family=nope", "--policies", "log"]) == 1
+    err = capsys.readouterr().err
+    assert "synth:0?family=nope: unknown family" in err and "Traceback" not in err
+
+
 def test_eval_rejects_bad_policy_and_mode(capsys):
     assert main(["eval", "--scenes", "synth:0..1", "--policies", "maxprob"]) == 1
     assert "unknown policy 'maxprob'" in capsys.readouterr().err
