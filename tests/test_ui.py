@@ -114,6 +114,39 @@ def test_two_tabs_keep_their_own_frame(app, browser):
 
 
 @needs_browser
+def test_a_frame_set_while_the_slider_is_rebuilt_lands_on_the_new_slider(app, browser):
+    """A run's load rebuilds the frame slider on the loader's thread; a frame set meanwhile
+    (a test, a link, the keyboard) waits for the new slider instead of writing to the
+    removed one (which viser refuses with a RuntimeError)."""
+    import threading
+
+    page, s = open_page(app, browser)
+    run = s.state.run
+    lo, hi = int(run.frames[0]), int(run.frames[-1])
+    errors, stop = [], threading.Event()
+
+    def rebuild():
+        while not stop.is_set():
+            s.top._slider(lo, hi, s.state.frame, None)
+
+    t = threading.Thread(target=rebuild)
+    t.start()
+    try:
+        for k in range(200):
+            try:
+                s.set_frame(lo + k % (hi - lo))
+            except RuntimeError as e:
+                errors.append(e)
+    finally:
+        stop.set()
+        t.join()
+    assert not errors, errors[:1]
+    s.set_frame(lo + 7)
+    assert int(s.top.frame_slider.value) == lo + 7
+    wait_for(lambda: s.state.frame == lo + 7, 10, "the frame set")
+    page.close()
+
+
 def test_keyboard_shortcuts_step_and_play(app, browser):
     page, s = open_page(app, browser)
     f0 = s.state.frame

@@ -293,7 +293,7 @@ class Session:
         if run is None:
             return
         frame = int(np.clip(frame, run.frames[0], run.frames[-1]))
-        self.top.frame_slider.value = frame  # fires the slider's callback, which redraws
+        self.top.set_frame(frame)  # fires the slider's callback, which redraws
 
     def redraw(self, frame: int | None = None) -> None:
         """Draw scene frame `frame` (None: the frame shown when the drawing starts) of the

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import TYPE_CHECKING
 
@@ -67,7 +68,10 @@ class TopPanel(Panel):
                 "come back here",
             )
         self.playback = g.add_folder("Playback")
-        self.frame_slider = self._slider(0, 1, 0, None)
+        # the slider is rebuilt (on the loader's thread) for each run: a frame set meanwhile
+        # from another thread waits for the new one rather than writing to the removed one
+        self._slider_lock = threading.RLock()
+        self._slider(0, 1, 0, None)
         with self.playback:
             self.time_md = g.add_markdown("")  # the frame and its time, under the slider
             self.play_btns = g.add_button_group("Play", PLAY_BUTTONS)
@@ -99,18 +103,25 @@ class TopPanel(Panel):
         self.find_btns.on_click(lambda e: self._go(e.target.value == FIND_BUTTONS[1]))
         self.follow_cb.on_update(lambda _: s.redraw())
 
-    def _slider(self, lo: int, hi: int, value: int, marks):
-        """The frame slider (scene frames), with the run's events as marks on the timeline."""
-        old = getattr(self, "frame_slider", None)
-        order = old.order if old is not None else None
-        if old is not None:
-            old.remove()
-        with self.playback:
-            h = self.gui.add_slider(
-                "Frame", min=lo, max=hi, step=1, initial_value=value, marks=marks, order=order
-            )
-        h.on_update(lambda _: self._slid())
-        return h
+    def _slider(self, lo: int, hi: int, value: int, marks) -> None:
+        """(Re)build the frame slider (scene frames), with the run's events as marks on the
+        timeline, in the old one's place."""
+        with self._slider_lock:
+            old = getattr(self, "frame_slider", None)
+            order = old.order if old is not None else None
+            if old is not None:
+                old.remove()
+            with self.playback:
+                h = self.gui.add_slider(
+                    "Frame", min=lo, max=hi, step=1, initial_value=value, marks=marks, order=order
+                )
+            h.on_update(lambda _: self._slid())
+            self.frame_slider = h
+
+    def set_frame(self, frame: int) -> None:
+        """Move the slider to `frame`, which fires its callback (the redraw)."""
+        with self._slider_lock:
+            self.frame_slider.value = frame
 
     def _policy_fields(self) -> None:
         self.alpha_num.visible = self.policy_dd.value.startswith("MinCostCC")
@@ -208,7 +219,7 @@ class TopPanel(Panel):
             (lo, str(lo)),
             (hi, str(hi)),
         )
-        self.frame_slider = self._slider(lo, hi, self.s.state.frame, marks)
+        self._slider(lo, hi, self.s.state.frame, marks)
         self.run_md.content = (
             f"{look.md_text(run.mode)}, {look.md_code(run.policy)}: frames {lo}–{hi}, "
             f"{len(run.events)} events "
