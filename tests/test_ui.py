@@ -1096,17 +1096,30 @@ def test_the_inspectors_boxes_show_only_under_its_tab_and_a_link_keeps_the_tab(a
     tab(page, "Inspect")
     wait_for(lambda: outlined(s, box), 20, "the outline back")
 
-    def url_tab():
-        return parse_qs(urlparse(page.evaluate("() => location.href")).query).get("tab")
+    def url_view():
+        q = parse_qs(urlparse(page.evaluate("() => location.href")).query)
+        return q.get("tab"), q.get("frame")
 
-    wait_for(lambda: url_tab() == ["Inspect"], 20, f"the tab in the URL ({s.top.link.value})")
+    want = (["Inspect"], [str(int(run.frames[i]))])
+    wait_for(lambda: url_view() == want, 20, f"the tab and frame in the URL ({s.top.link.value})")
+    # the other tests' pages closed first: a page of theirs reconnecting after a dropped
+    # websocket would be a new session too, and taken for the reloaded one
+    for other in [p for c in browser.contexts for p in c.pages if p is not page]:
+        other.close()
+    wait_for(lambda: len(app.sessions) == 1, 30, "one session left")
     before = set(app.sessions)
     page.reload()
     wait_for(lambda: set(app.sessions) - before, what="a session after the reload")
     (cid,) = set(app.sessions) - before
     s = app.sessions[cid]
-    wait_for(lambda: s.state.run is not None and s.state.frame == int(run.frames[i]), 90,
-             "the frame after the reload")  # fmt: skip
+    try:
+        wait_for(lambda: s.state.run is not None and s.state.frame == int(run.frames[i]), 90,
+                 "the frame after the reload")  # fmt: skip
+    except AssertionError as e:
+        raise AssertionError(
+            f"{e}: the session shows frame {s.state.frame} (run loaded: {s.state.run is not None}"
+            f"), its link {s.top.link.value!r}, the page's URL {page.url!r}"
+        ) from None
     selected = page.get_by_role("tab", name="Inspect")
     wait_for(lambda: selected.get_attribute("aria-selected") == "true", 30, "the Inspect tab open")
     wait_for(lambda: s.tab == "Inspect" and outlined(s, box), 30, "its boxes drawn")
