@@ -139,10 +139,11 @@ class WhyPanel(Panel):
 
     def refresh(self) -> None:
         """The input view and the attribution of the frame shown (once per prediction)."""
-        with self.s.lock:
+        with self.s.lock:  # the prediction and the input it is of, read at one instant
             st = self.s.state
             pred = st.prediction()
             run = st.run
+            inp = self.s.frame_input() if pred is not None and run is not None else None
         if pred is None or run is None:
             return
         if self._for and self._for[0] is pred:
@@ -150,7 +151,6 @@ class WhyPanel(Panel):
             return
         with self._busy:
             planner = self.s.shared.planner_for(run.policy or "mincost")
-            inp = self.s.frame_input()
             t0 = time.perf_counter()
             att = explain.attribute(planner, inp)
             ms = (time.perf_counter() - t0) * 1e3
