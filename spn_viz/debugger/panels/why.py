@@ -143,10 +143,12 @@ class WhyPanel(Panel):
             st = self.s.state
             pred = st.prediction()
             run = st.run
-            inp = self.s.frame_input() if pred is not None and run is not None else None
+            shown = bool(self._for) and self._for[0] is pred
+            fresh = pred is not None and run is not None and not shown
+            inp = self.s.frame_input() if fresh else None  # only for a new attribution
         if pred is None or run is None:
             return
-        if self._for and self._for[0] is pred:
+        if shown:
             self._show(st, pred)
             return
         with self._busy:
