@@ -304,23 +304,53 @@ def test_resimulate_from_an_edited_frame_draws_a_ghost_with_its_events(app, brow
 
 @needs_browser
 def test_a_tab_opened_right_after_a_scene_switch_stays_on_the_new_scene(app, browser):
-    """The page tells the server which tab opened by typing the Link field's value with the
-    tab: read just before the server's new link arrived, that value names the scene shown
-    before. The server takes the tab and keeps the scene (the Why tab's screenshot once
-    came out of the old scene this way)."""
+    """The page tells the server which tab the user opened through the Link field. Once it
+    typed the field's whole value with the new tab, and read just before the server's new
+    link arrived, that value named the scene shown before, which came back (the Why tab's
+    screenshot once came out of the old scene this way). The notice now names the tab
+    alone: the tab opened while the new scene loads is taken, and the scene stays."""
     page, s = open_page(app, browser)
     wait_for(lambda: s._link_sent, 30, "the first link")
-    old = s._link_sent
     page.get_by_role("combobox", name="Scene").click()
     page.get_by_role("option", name="stop", exact=True).click()
+    tab(page, "Why")  # at once, while the field still names the old scene
     wait_for(lambda: s.state.run is not None and s.state.label == "stop", 120, "the new run")
+    wait_for(lambda: s.tab == "Why", 20, "the tab taken")
     field = (  # as the page's own script finds it
         page.locator("label", has_text="Link").locator("xpath=ancestor::div[1]/..").locator("input")
     )
-    field.fill(old.replace("tab=Plans", "tab=Why"))  # what the page's poll types
-    field.press("Enter")
-    wait_for(lambda: s.tab == "Why", 20, "the tab taken")
-    time.sleep(2.0)
+    wait_for(
+        lambda: "synth%3A1" in field.input_value() and "tab=Why" in page.url, 20,
+        "the field and the URL naming the new scene and the tab",
+    )
+    time.sleep(2.0)  # what a late notice would have brought back by now
     assert s.state.label == "stop" and s.state.run.scene.id.endswith("stop_intersection")
-    wait_for(lambda: "synth%3A1" in field.input_value(), 20, "the field naming the new scene")
+    # a plot click's notice, typed as the page types it: a seek in the view shown
+    target = int(s.state.run.frames[0]) + 7
+    field.fill(f"frame={target}")
+    field.press("Enter")
+    wait_for(lambda: s.state.frame == target, 20, "the frame sought")
+    wait_for(lambda: f"frame={target}" in field.input_value(), 20, "the whole link back")
+    assert s.state.label == "stop" and "synth%3A1" in field.input_value()
+    page.close()
+
+
+@needs_browser
+def test_a_tab_opened_while_playing_keeps_the_frame(app, browser):
+    """While the player runs, the Link field names the frame where scrubbing last rested.
+    A tab opened then is told to the server by a notice that names the tab alone, so
+    playing goes on from where it is (the whole old link once carried that old frame with
+    the tab, and the server sought back to it)."""
+    page, s = open_page(app, browser)
+    wait_for(lambda: s._link_sent, 30, "the first link")
+    start = s.state.frame
+    page.get_by_role("button", name="play/pause", exact=True).click()
+    for name in ("Why", "Agents", "Plots"):
+        wait_for(lambda start=start: s.state.frame >= start + 5, 20, "playing")
+        start = s.state.frame
+        tab(page, name)
+        wait_for(lambda name=name: s.tab == name, 20, f"the {name} tab taken")
+        time.sleep(0.6)
+        assert s.state.frame >= start, (name, start, s.state.frame)
+    page.get_by_role("button", name="play/pause", exact=True).click()
     page.close()

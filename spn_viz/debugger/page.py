@@ -24,10 +24,11 @@ if (!window.__spnKeys) { window.__spnKeys = true;
 }">"""
 # The page's URL and the Link field carry the view (scene, mode, policy, frame, agent,
 # plan, tab): once the field exists, a URL query is typed into it (the server restores that
-# view) and its tab is clicked; after that the field follows the tab the user opens (the
-# server, told, redraws what the tab shows), a click on a plot over frames (layout meta
-# `spn-seek`) puts its frame into the field (the server seeks there), and the URL follows
-# the field, which the server keeps current.
+# view) and its tab is clicked; after that the page tells the server, through the field,
+# the tab the user opens (`tab=NAME`: the server redraws what the tab shows) and the frame
+# of a click on a plot over frames (layout meta `spn-seek`; `frame=N`: the server seeks
+# there). A notice names no view, so one sent as the view changes cannot bring the old view
+# back. The server answers each with the whole link, and the URL follows the field.
 LINK_JS = """<img src="data:," style="display:none" onerror="
 if (!window.__spnLink) { window.__spnLink = true;
   const want = location.search.slice(1);
@@ -51,8 +52,7 @@ if (!window.__spnLink) { window.__spnLink = true;
       p.__spnSeek = true;
       p.on('plotly_click', (ev) => { const f = field(); const pt = ev && ev.points && ev.points[0];
         if (!f || !f.value || !pt) return;
-        const q = new URLSearchParams(f.value); q.set('frame', String(Math.round(pt.x)));
-        type(f, q.toString()); });
+        type(f, 'frame=' + String(Math.round(pt.x))); });
     }
     const el = field();
     if (!el || !el.value) return;
@@ -67,9 +67,9 @@ if (!window.__spnLink) { window.__spnLink = true;
         t.dispatchEvent(new KeyboardEvent('keydown', {key: 'Enter', bubbles: true})); return; } }
     const tab = active();
     if (tab && tabOf(el.value) !== tab && document.activeElement !== el) {
-      const q = new URLSearchParams(el.value); q.set('tab', tab); type(el, q.toString());
-      return; }
-    if (el.value !== shown && document.activeElement !== el) {
+      type(el, 'tab=' + encodeURIComponent(tab)); return; }
+    if (el.value !== shown && new URLSearchParams(el.value).has('scene')
+        && document.activeElement !== el) {
       shown = el.value; history.replaceState(null, '', '?' + el.value); }
   }, 300);
 }">"""

@@ -30,8 +30,6 @@ from spn_viz.debugger.renderer import Renderer
 from spn_viz.debugger.shared import Shared
 from spn_viz.debugger.state import State, ViewOptions
 
-STALE_LINK_S = 2.0  # a link naming the view shown until this long ago is the page's echo
-
 
 def _view_of(query: str) -> tuple:
     """A link's view without its tab and frame (what a tab switch or a seek leaves as is)."""
@@ -52,8 +50,6 @@ class Session:
         self.slid_at = 0.0  # when the frame slider's last change reached the server
         self._rested: tuple | None = None
         self._link_sent = ""  # the Link field's value as the server last set it
-        # views the Link field showed before (without tab and frame), when each was replaced
-        self._links_before: dict[tuple, float] = {}
         self._measure_cb = None  # the scene click callback while measuring
         self.measure_points: list[np.ndarray] = []  # world xy of the points clicked
         self.render_started = 0.0
@@ -220,68 +216,57 @@ class Session:
     def show_link(self, st: State) -> None:
         """The Link field (which the page's URL follows) to the view shown."""
         link = self.view_link(st)
-        if self._link_sent and _view_of(self._link_sent) != _view_of(link):
-            self._links_before[_view_of(self._link_sent)] = time.monotonic()
-            if len(self._links_before) > 16:
-                self._links_before.pop(next(iter(self._links_before)))
         self._link_sent = link
         if self.top.link.value != link:
             self.top.link.value = link
 
     def open_link(self, query: str) -> None:
-        """Open the view a link names: one of this server's scenes (never another file),
-        a mode, a policy, a frame, the selected agent, the inspected plan and the tab open. A
-        link that names anything else is refused with one line. A link that differs from
-        the one last shown only in its tab and frame (the page saying which tab the user
-        opened, or which frame a plot was clicked at) switches the tab and seeks to the
-        frame, nothing else."""
+        """Open what the Link field was given.
+
+        A query of only `tab` and `frame` is the page's notice (which tab the user opened,
+        which frame a plot was clicked at): the tab is taken and the frame sought in the view
+        shown, whatever it is by the time the notice arrives. Any other query is a link: one
+        of this server's scenes (never another file), a mode, a policy, a frame, the selected
+        agent, the inspected plan and the tab open; a link that names anything else is
+        refused with one line. A link to the view shown, differing in its tab and frame,
+        seeks and switches the tab without loading anything."""
         try:
             q = parse_qs(query, strict_parsing=True, max_num_fields=9)
             q = {k: v[-1] for k, v in q.items()}
-            label = next((lb for lb, u in self.shared.scenes.items() if u == q.get("scene")), None)
-            if label is None:
-                raise ValueError(f"scene {q.get('scene')!r} is not one of this server's scenes")
-            mode = q.get("mode", "closed_loop")
-            if mode not in MODE_LABELS.values():
-                raise ValueError(f"unknown mode {mode!r}")
-            policy = str(parse_policy(q.get("policy", "mincostcc")))
-            frame, agent = int(q.get("frame", 0)), int(q.get("agent", -1))
-            plan = int(q.get("plan", 0))
-            if not 0 <= plan < self.shared.num_plans:
-                raise ValueError(f"plan {plan} is not one of 0..{self.shared.num_plans - 1}")
             tab = q.get("tab", self.tab)
             if tab not in self.tab_names:
                 raise ValueError(f"tab {tab!r} is not one of {', '.join(self.tab_names)}")
+            frame = int(q["frame"]) if "frame" in q else None
+            notice = set(q) <= {"tab", "frame"}
+            if not notice:
+                label = next(
+                    (lb for lb, u in self.shared.scenes.items() if u == q.get("scene")), None
+                )
+                if label is None:
+                    raise ValueError(f"scene {q.get('scene')!r} is not one of this server's scenes")
+                mode = q.get("mode", "closed_loop")
+                if mode not in MODE_LABELS.values():
+                    raise ValueError(f"unknown mode {mode!r}")
+                policy = str(parse_policy(q.get("policy", "mincostcc")))
+                agent, plan = int(q.get("agent", -1)), int(q.get("plan", 0))
+                if not 0 <= plan < self.shared.num_plans:
+                    raise ValueError(f"plan {plan} is not one of 0..{self.shared.num_plans - 1}")
         except Exception as e:
             self.notify(f"link not opened: {_plain(str(e))}")
             return
         self.tab = tab
-        view = _view_of(query)
-        replaced = self._links_before.get(view)
-        if view != _view_of(self._link_sent) and replaced is not None:
-            if time.monotonic() - replaced < STALE_LINK_S:
-                # the page telling a tab switch with the field's value from before the view
-                # changed (its poll read the field just before the server's new link came):
-                # the tab is taken, the view stays, and the field is set anew
-                with self.lock:
-                    st = self.state
-                if st.run is not None:
-                    self.redraw()
-                    self.show_link(st)
-                return
-        if self._link_sent and view == _view_of(self._link_sent):
-            # the link the server last showed with another tab or frame: the page telling
-            # which tab is open or where a plot was clicked, not a view to open
+        if notice or (self._link_sent and _view_of(query) == _view_of(self._link_sent)):
             with self.lock:
                 st = self.state
             if st.run is None:
-                return
-            if frame != st.frame:
+                return  # the run being loaded shows this tab, and its link says so
+            if frame is not None and frame != st.frame:
                 self.set_frame(frame)  # the slider's callback redraws
             else:
                 self.redraw()
             self.show_link(st)
             return
+        frame = 0 if frame is None else frame
         self.inspect.plan_dd.value = str(plan)
         self.open_at(label, mode, policy, frame, agent)
 
