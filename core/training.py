@@ -7,6 +7,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -339,10 +340,19 @@ def load_scenes(seeds: range, cfg: TrainConfig, progress=None) -> list[SceneSamp
     return out
 
 
-def cycle_scenes(scenes: list[SceneSamples]) -> dict[int, SceneSamples]:
-    """The scenes that are `synth:SEED`, by seed: what a DAgger state's seed names (never a
-    family scene of the same seed, nor a real one)."""
-    return {s.seed: s for s in scenes if s.family is None and s.seed >= 0}
+def family_code(seed: int, family: str | None) -> int:
+    """The family of `synth:SEED` (None) or `synth:SEED?family=NAME` as its index in
+    `ALL_FAMILIES` (the generator's own order): what a DAgger states file records, so that a
+    seed's cycle scene and its scene of a family by name stay apart."""
+    from core.synth import ALL_FAMILIES, family_of
+
+    return list(ALL_FAMILIES).index(family_of(seed) if family is None else family)
+
+
+def synth_scenes(scenes: list[SceneSamples]) -> dict[tuple[int, int], SceneSamples]:
+    """The synthetic scenes by (seed, `family_code`): what a DAgger state names (a real scene
+    never; `synth:5` and `synth:5?family=parking_lot` two keys)."""
+    return {(s.seed, family_code(s.seed, s.family)): s for s in scenes if s.seed >= 0}
 
 
 def epoch_samples(
@@ -396,15 +406,16 @@ def _rollout_init(checkpoint: str, policy: str) -> None:
     _ROLLOUT["planner"] = Planner.from_checkpoint(checkpoint, policy, backend="torch")
 
 
-def _rollout_one(args: tuple[int, int]) -> tuple[int, list[tuple[int, np.ndarray, np.ndarray]]]:
-    """One scene's closed-loop states every `stride` frames: (frame, sdv (5,), speeds (Ks,))."""
+def _rollout_one(args: tuple[int, str | None, int]) -> tuple[tuple[int, int], list]:
+    """One scene's closed-loop states every `stride` frames: its (seed, family code) and
+    rows (frame, sdv (5,), speeds (Ks,), metres off the log)."""
     from core.sim import simulate
     from core.synth import generate
 
-    seed, stride = args
+    seed, family, stride = args
     planner = _ROLLOUT["planner"]
     ks = planner.sdv_history
-    scene = generate(seed)
+    scene = generate(seed, family)
     run = simulate(scene, planner, "closed_loop")
     rows = []
     for i, f in enumerate(run.frames):
@@ -421,12 +432,12 @@ def _rollout_one(args: tuple[int, int]) -> tuple[int, list[tuple[int, np.ndarray
                 float(np.linalg.norm(run.sdv[i, :2] - scene.sdv.xy[0, f])),
             )
         )
-    return seed, rows
+    return (seed, family_code(seed, family)), rows
 
 
 def rollout_states(
     checkpoint: str | os.PathLike,
-    seeds: range,
+    seeds: range | Sequence[tuple[int, str | None]],
     out_path: str | os.PathLike,
     policy: str = DEFAULT_DAGGER_POLICY,
     stride: int = 5,
@@ -434,14 +445,16 @@ def rollout_states(
     progress=None,
 ) -> dict:
     """Roll `checkpoint` out closed loop (log-replay agents) on the synthetic scenes `seeds`
-    and keep, every `stride` frames where the log has 4.5 s of future, the SDV state it
-    reached and its past speeds: the states of a DAgger round. Written to `out_path` (.npz,
-    atomically); returns summary figures."""
+    (a range of `synth:SEED`, or (seed, family name or None) pairs) and keep, every `stride`
+    frames where the log has 4.5 s of future, the SDV state it reached and its past speeds:
+    the states of a DAgger round. Written to `out_path` (.npz, atomically); returns summary
+    figures."""
     import multiprocessing as mp
 
     from core.fileio import atomic_path
 
-    work = [(s, stride) for s in seeds]
+    pairs = [(s, None) for s in seeds] if isinstance(seeds, range) else list(seeds)
+    work = [(int(s), fam, stride) for s, fam in pairs]
     results = []
     if processes <= 1:
         _rollout_init(str(checkpoint), policy)
@@ -457,17 +470,18 @@ def rollout_states(
                 if progress is not None:
                     progress.update(1)
     results.sort(key=lambda r: r[0])
-    rows = [(seed, *row) for seed, rs in results for row in rs]
-    ks = len(rows[0][3]) if rows else 0
+    rows = [(*key, *row) for key, rs in results for row in rs]
+    ks = len(rows[0][4]) if rows else 0
     arrays = {
         "seed": np.array([r[0] for r in rows], np.int64),
-        "frame": np.array([r[1] for r in rows], np.int64),
-        "sdv": np.array([r[2] for r in rows], np.float64).reshape(-1, 5),
-        "speeds": np.array([r[3] for r in rows], np.float64).reshape(-1, ks),
+        "family": np.array([r[1] for r in rows], np.int64),
+        "frame": np.array([r[2] for r in rows], np.int64),
+        "sdv": np.array([r[3] for r in rows], np.float64).reshape(-1, 5),
+        "speeds": np.array([r[4] for r in rows], np.float64).reshape(-1, ks),
     }
     with atomic_path(out_path) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
-    off = np.array([r[4] for r in rows])
+    off = np.array([r[5] for r in rows])
     return {
         "states": len(off),
         "median_offset_m": float(np.median(off)) if len(off) else 0.0,
@@ -476,17 +490,19 @@ def rollout_states(
 
 
 def dagger_samples(
-    states: dict, scenes: dict[int, SceneSamples], cfg: TrainConfig
+    states: dict, scenes: dict[tuple[int, int], SceneSamples], cfg: TrainConfig
 ) -> list[tuple[Features, Targets]]:
     """Samples at the states a planner reached (`rollout_states`), labelled by the log's
     future: rejoining it over 2 s, or up to 4.5 s the further off the SDV is; with
     `cfg.dagger_retime`, states further off than DAGGER_MAX_OFFSET_M but behind the log on
-    its path are labelled by `retimed_target` where that drive is safe (else dropped)."""
+    its path are labelled by `retimed_target` where that drive is safe (else dropped).
+    `scenes` by (seed, family code) (`synth_scenes`): a state of another scene is skipped."""
     out = []
-    for seed, frame, sdv, speeds in zip(
-        states["seed"], states["frame"], states["sdv"], states["speeds"], strict=True
+    for seed, fam, frame, sdv, speeds in zip(
+        states["seed"], states["family"], states["frame"], states["sdv"], states["speeds"],
+        strict=True,
     ):
-        sc = scenes.get(int(seed))
+        sc = scenes.get((int(seed), int(fam)))
         if sc is None:
             continue
         kind, target = dagger_label(sc.scene, int(frame), sdv, cfg)
@@ -542,7 +558,8 @@ def dagger_label(
 MAX_STATES_BYTES = 2 * 2**30
 """Size of a DAgger states file, and what its arrays may decode to (a round on 500 scenes
 writes about 1 MB)."""
-_STATES = {"seed": "i", "frame": "i", "sdv": "f", "speeds": "f"}
+_STATES = {"seed": "i", "frame": "i", "sdv": "f", "speeds": "f", "family": "i"}
+_STATES_OPTIONAL = ("family",)  # files written before it hold `synth:SEED` states only
 
 
 RUN_FILES = ("last.safetensors", "last.json", "dagger_states.npz")
@@ -589,12 +606,15 @@ def read_states(path: str | os.PathLike) -> dict:
         try:
             with zipfile.ZipFile(f) as zf:
                 infos = {i.filename: i for i in zf.infolist()}
-                missing = [k for k in _STATES if f"{k}.npy" not in infos]
+                missing = [
+                    k for k in _STATES if f"{k}.npy" not in infos and k not in _STATES_OPTIONAL
+                ]
                 if missing:
                     raise SpnVizError(f"{path}: not a DAgger states file (no {', '.join(missing)})")
-                if sum(infos[f"{k}.npy"].file_size for k in _STATES) > MAX_STATES_BYTES:
+                held = {k: kind for k, kind in _STATES.items() if f"{k}.npy" in infos}
+                if sum(infos[f"{k}.npy"].file_size for k in held) > MAX_STATES_BYTES:
                     raise SpnVizError(f"{path}: its arrays decode to more than {MAX_STATES_BYTES}")
-                for k, kind in _STATES.items():
+                for k, kind in held.items():
                     with zf.open(f"{k}.npy") as m:
                         version = fmt.read_magic(m)
                         read = (
@@ -620,7 +640,8 @@ def read_states(path: str | os.PathLike) -> dict:
             raise SpnVizError(f"{path}: not a readable DAgger states file ({e})") from None
     n = len(out["seed"])
     if (
-        out["frame"].shape != (n,)
+        out["seed"].ndim != 1
+        or out["frame"].shape != (n,)
         or out["sdv"].shape != (n, 5)
         or out["speeds"].ndim != 2
         or len(out["speeds"]) != n
@@ -631,6 +652,14 @@ def read_states(path: str | os.PathLike) -> dict:
         )
     if not (np.isfinite(out["sdv"]).all() and np.isfinite(out["speeds"]).all()):
         raise SpnVizError(f"{path}: NaN or inf in the states")
+    from core.synth import ALL_FAMILIES
+
+    if "family" not in out:
+        out["family"] = np.array([family_code(int(s), None) for s in out["seed"]], np.int64)
+    if out["family"].shape != (n,) or not np.isin(out["family"], range(len(ALL_FAMILIES))).all():
+        raise SpnVizError(
+            f"{path}: its family column is not {n} codes of 0..{len(ALL_FAMILIES) - 1}"
+        )
     return out
 
 
@@ -780,7 +809,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
     bar.close()
     dagger = []
     if cfg.dagger is not None:
-        dagger = dagger_samples(read_states(cfg.dagger), cycle_scenes(scenes), cfg)
+        dagger = dagger_samples(read_states(cfg.dagger), synth_scenes(scenes), cfg)
     val = build_samples(range(*cfg.val_seeds), cfg, None)
     n_samples = sum(len(s.frames) * s.repeat for s in scenes) + len(dagger)
     log(

@@ -311,7 +311,9 @@ def train_cmd(
     dagger_scenes: Annotated[
         str,
         typer.Option(
-            "--dagger-scenes", help="synth:A..B (B excluded) scenes for the --dagger rollouts"
+            "--dagger-scenes",
+            help="synth:A..B (B excluded) scenes for the --dagger rollouts; comma separated, "
+            "synth:A..B?family=F for scenes of --family-scenes F:...",
         ),
     ] = "synth:0..300",
     dagger_policy: Annotated[
@@ -417,8 +419,8 @@ def train_cmd(
             raise SpnVizError(f"{flag} labels DAgger states: it needs --dagger CHECKPOINT")
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
     seeds_r, val_r = parse_synth_range(scenes), parse_synth_range(val_scenes)
-    dagger_r = parse_synth_range(dagger_scenes)
     named = tuple(_family_range(spec) for spec in family_scenes or [])
+    dagger_pairs = [] if dagger is None else _dagger_scenes(dagger_scenes, seeds_r, named)
     from core.training import check_run_folder
 
     check_run_folder(out)
@@ -441,7 +443,7 @@ def train_cmd(
 
         ck = _checkpoint_arg(dagger) or str(PRETRAINED)
         policy = str(parse_policy(dagger_policy, _num_plans(ck)))
-        states = _dagger_states(ck, dagger_r, policy, out, fresh)
+        states = _dagger_states(ck, dagger_pairs, policy, out, fresh)
     perturb = (
         None
         if no_perturb
@@ -478,6 +480,39 @@ def train_cmd(
         ),
     )
     train(cfg, out, resume=not fresh)
+
+
+def _dagger_scenes(
+    spec: str, seeds: tuple[int, int], named: tuple[tuple[str, int, int], ...]
+) -> list[tuple[int, str | None]]:
+    """`--dagger-scenes` (comma separated `synth:A..B` and `synth:A..B?family=F`) as (seed,
+    family) pairs, each a training scene: `--scenes` holds the first kind, a `--family-scenes
+    F:...` range the second (the states of a scene not trained on would have no label)."""
+    from core.limits import MAX_TRAIN_SCENES
+
+    pairs: list[tuple[int, str | None]] = []
+    for part in (p.strip() for p in spec.split(",")):
+        rng, _, query = part.partition("?")
+        lo, hi = parse_synth_range(rng)
+        fam = None
+        if query:
+            key, eq, fam = query.partition("=")
+            if key != "family" or not eq or not fam:
+                raise SpnVizError(f"--dagger-scenes {part}: expected synth:A..B?family=NAME")
+            if not any(f == fam and a <= lo and hi <= b for f, a, b in named):
+                raise SpnVizError(
+                    f"--dagger-scenes {part}: not among the training scenes (give "
+                    f"--family-scenes {fam}:A..B holding {lo}..{hi})"
+                )
+        elif not (seeds[0] <= lo and hi <= seeds[1]):
+            raise SpnVizError(
+                f"--dagger-scenes {part}: not among the training scenes (--scenes "
+                f"synth:{seeds[0]}..{seeds[1]})"
+            )
+        pairs += [(s, fam) for s in range(lo, hi)]
+    if len(pairs) > MAX_TRAIN_SCENES:
+        raise SpnVizError(f"--dagger-scenes {spec}: {len(pairs)} scenes, more than {MAX_TRAIN_SCENES}")
+    return pairs
 
 
 def _family_range(spec: str) -> tuple[str, int, int]:
@@ -585,10 +620,10 @@ def study_cmd(
 
 
 def _dagger_states(
-    checkpoint: str, seeds: tuple[int, int], policy: str, out: Path, fresh: bool
+    checkpoint: str, scenes: list[tuple[int, str | None]], policy: str, out: Path, fresh: bool
 ) -> Path:
     """`out`/dagger_states.npz: the closed-loop states of `checkpoint` driving `policy` on
-    `seeds` (kept across resumes unless --fresh)."""
+    `scenes`, (seed, family) pairs (kept across resumes unless --fresh)."""
     import json
 
     from tqdm import tqdm
@@ -599,10 +634,8 @@ def _dagger_states(
     if path.exists() and not fresh:
         typer.echo(f"DAgger states: {path} (kept from an earlier run)")
         return path
-    with tqdm(total=seeds[1] - seeds[0], desc="DAgger rollouts") as bar:
-        info = rollout_states(
-            checkpoint, range(*seeds), path, policy=policy, processes=2, progress=bar
-        )
+    with tqdm(total=len(scenes), desc="DAgger rollouts") as bar:
+        info = rollout_states(checkpoint, scenes, path, policy=policy, processes=2, progress=bar)
     typer.echo(f"DAgger states: {path}: {json.dumps(info)}")
     return path
 

@@ -222,6 +222,15 @@ def test_eval_takes_a_seed_range_of_one_family(tmp_path, capsys):
     assert "synth:0?family=nope: unknown family" in err and "Traceback" not in err
 
 
+def test_dagger_scenes_name_training_scenes_of_the_cycle_and_of_families():
+    from spn_viz.cli import _dagger_scenes
+
+    named = (("parked_truck", 2000000, 2000300),)
+    got = _dagger_scenes("synth:0..3, synth:2000010..2000012?family=parked_truck", (0, 800), named)
+    assert got == [(0, None), (1, None), (2, None), (2000010, "parked_truck"),
+                   (2000011, "parked_truck")]  # fmt: skip
+
+
 def test_eval_rejects_bad_policy_and_mode(capsys):
     assert main(["eval", "--scenes", "synth:0..1", "--policies", "maxprob"]) == 1
     assert "unknown policy 'maxprob'" in capsys.readouterr().err

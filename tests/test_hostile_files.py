@@ -457,6 +457,12 @@ def test_rates_and_tests_of_huge_counts_take_constant_time():
         (["train", "--scenes", "synth:0..100000000", "--out", "{t}/r"], "more than 20000"),
         (["train", "--dagger-scenes", "synth:0..100000000", "--dagger", "pretrained", "--out", "{t}/r"],
          "more than 20000"),
+        (["train", "--scenes", "synth:0..10", "--dagger-scenes", "synth:0..20", "--dagger",
+          "pretrained", "--out", "{t}/r"], r"synth:0..20: not among the training scenes"),
+        (["train", "--dagger-scenes", "synth:0..5?family=parked_truck", "--dagger", "pretrained",
+          "--out", "{t}/r"], "give --family-scenes parked_truck:A..B holding 0..5"),
+        (["train", "--dagger-scenes", "synth:0..5?fam=x", "--dagger", "pretrained", "--out",
+          "{t}/r"], r"expected synth:A..B\?family=NAME"),
         (["study", "ablations", "--train-scenes", "synth:0..100000000", "--out", "{t}/s",
           "--docs", "{t}/d"], "more than 20000"),
         (["study", "scaling", "--eval-scenes", "synth:0..100000000", "--out", "{t}/s",
@@ -727,6 +733,10 @@ def test_a_dagger_file_without_its_arrays(tmp_path):
     np.savez(tmp_path / "d.npz", seed=np.zeros(3), frame=np.zeros(3, np.int64),
              sdv=np.zeros((3, 5)), speeds=np.zeros((3, 4)))  # fmt: skip
     with pytest.raises(SpnVizError, match="seed is float64, not integer"):
+        read_states(tmp_path / "d.npz")
+    np.savez(tmp_path / "d.npz", seed=np.zeros(3, np.int64), frame=np.zeros(3, np.int64),
+             sdv=np.zeros((3, 5)), speeds=np.zeros((3, 4)), family=np.array([0, 1, 99]))  # fmt: skip
+    with pytest.raises(SpnVizError, match="family column is not 3 codes of 0..8"):
         read_states(tmp_path / "d.npz")
 
 

@@ -12,13 +12,14 @@ from core.checkpoint import load_model, read_checkpoint
 from core.features import FeatureConfig, featurize
 from core.training import (
     TrainConfig,
-    cycle_scenes,
     dagger_samples,
     epoch_samples,
+    family_code,
     load_scenes,
     perturbed_sample,
     read_states,
     rollout_states,
+    synth_scenes,
     train,
 )
 from tests.conftest import scene
@@ -165,19 +166,33 @@ def test_speed_history_feature_carries_past_speeds():
 
 
 def test_dagger_round_trip(tmp_path):
+    from dataclasses import replace
+
     from core.checkpoint import PRETRAINED
     from core.training import dagger_samples
 
     info = rollout_states(PRETRAINED, range(3, 4), tmp_path / "states.npz")
     st = read_states(tmp_path / "states.npz")
     assert info["states"] == len(st["seed"]) > 0 and (st["seed"] == 3).all()
+    assert (st["family"] == family_code(3, None)).all()
     assert st["sdv"].shape == (len(st["seed"]), 5) and st["speeds"].shape[1] == 30
     cfg = TrainConfig(**TINY)
     sc = load_scenes(range(3, 4), cfg)
-    samples = dagger_samples(st, {3: sc[0]}, cfg)
+    samples = dagger_samples(st, synth_scenes(sc), cfg)
     assert 0 < len(samples) <= len(st["seed"])
     for f, t in samples:
         assert f.sdv_state[3] >= 0 and np.isfinite(t.sdv).all()
+    # a file written before the family column: its states are of `synth:SEED`
+    np.savez(tmp_path / "old.npz", **{k: v for k, v in st.items() if k != "family"})
+    assert np.array_equal(read_states(tmp_path / "old.npz")["family"], st["family"])
+    # a scene of a family by name: its states carry the family, and label only that scene
+    rollout_states(PRETRAINED, [(3, "parked_truck")], tmp_path / "truck.npz")
+    tr = read_states(tmp_path / "truck.npz")
+    assert (tr["seed"] == 3).all() and (tr["family"] == family_code(3, "parked_truck")).all()
+    assert not np.array_equal(tr["sdv"][:3], st["sdv"][:3])  # another scene's rollout
+    with_truck = load_scenes(range(3, 4), replace(cfg, family_scenes=(("parked_truck", 3, 4),)))
+    assert len(dagger_samples(tr, synth_scenes(with_truck), cfg)) > 0
+    assert dagger_samples(tr, synth_scenes(sc), cfg) == []
 
 
 def _behind(sc, frame: int, back: int, speed: float) -> np.ndarray:
@@ -265,12 +280,13 @@ def test_dagger_retime_labels_far_states_that_were_dropped(tmp_path):
     assert np.linalg.norm(far[:2] - sc.scene.sdv.xy[0, 120]) > DAGGER_MAX_OFFSET_M
     st = {
         "seed": np.array([4]),
+        "family": np.array([family_code(4, None)]),
         "frame": np.array([120]),
         "sdv": far[None],
         "speeds": np.zeros((1, 30)),
     }
-    assert dagger_samples(st, {4: sc}, cfg) == []
-    ((f, t),) = dagger_samples(st, {4: sc}, replace(cfg, dagger_retime=True))
+    assert dagger_samples(st, synth_scenes([sc]), cfg) == []
+    ((f, t),) = dagger_samples(st, synth_scenes([sc]), replace(cfg, dagger_retime=True))
     assert not t.on_log and t.sdv_mask.all() and np.isfinite(t.sdv).all()
     assert abs(t.sdv[0, 0]) < 0.1 and abs(t.sdv[0, 1]) < 0.1  # starts where the SDV is
     assert t.sdv[-1, 0] > 10  # and drives on ahead of it
@@ -370,10 +386,10 @@ def test_safe_dagger_labels_never_drive_into_what_the_log_shows():
     assert dagger_label(sat, frame, near, safe) == ("dropped", None)
 
 
-def test_family_scenes_train_beside_the_seed_range_and_stay_out_of_dagger(tmp_path):
+def test_family_scenes_train_beside_the_seed_range_and_keep_their_own_dagger_states(tmp_path):
     """`family_scenes`: the parking lots are loaded after the seed range, made realistic as
-    the synthetic scenes are, never matched to a DAgger state of the same seed, and named in
-    the checkpoint's record."""
+    the synthetic scenes are, matched only to DAgger states of their own scene (never to a
+    state of `synth:SEED` of the same seed), and named in the checkpoint's record."""
     from dataclasses import replace
 
     from core.augment import RealismConfig
@@ -393,18 +409,26 @@ def test_family_scenes_train_beside_the_seed_range_and_stay_out_of_dagger(tmp_pa
     assert lots[1] >= lots[0]  # clutter added (the input's cap may already be full)
     changed = [not np.array_equal(a.agents, b.agents) for (a, _), (b, _) in zip(plain, real)]
     assert any(changed[n_cycle:])  # the parking lots are made realistic too
-    # a DAgger state names `synth:SEED`: with synth:5 and its parking lot both loaded, the
-    # state is labelled by synth:5's log
+    # a DAgger state names its scene by seed and family: with synth:5 and its parking lot
+    # both loaded, each state is labelled by its own scene's log
     both = load_scenes(range(5, 6), cfg)
     assert [s.family for s in both] == [None, "parking_lot", "parking_lot"]
-    assert cycle_scenes(both) == {5: both[0]}
-    sc5 = both[0].scene
-    on_log = np.array([*sc5.sdv.xy[0, 20], sc5.sdv.yaw[0, 20], sc5.sdv.speed[0, 20], 0.0])
-    st = {"seed": np.array([5]), "frame": np.array([20]), "sdv": on_log[None],
-          "speeds": np.full((1, 30), sc5.sdv.speed[0, 20])}  # fmt: skip
-    ((f, t),) = dagger_samples(st, cycle_scenes(both), cfg)
-    want = featurize(sc5, 20, cfg.features, both[0].pieces, on_log)
-    assert np.array_equal(f.map, want.map) and np.array_equal(f.agents, want.agents)
+    keys = synth_scenes(both)
+    assert keys[(5, family_code(5, None))] is both[0]
+    assert keys[(5, family_code(5, "parking_lot"))] is both[1]
+    assert family_code(5, None) != family_code(5, "parking_lot")
+    for sc in both[:2]:
+        s5 = sc.scene
+        on_log = np.array([*s5.sdv.xy[0, 20], s5.sdv.yaw[0, 20], s5.sdv.speed[0, 20], 0.0])
+        st = {"seed": np.array([5]), "family": np.array([family_code(5, sc.family)]),
+              "frame": np.array([20]), "sdv": on_log[None],
+              "speeds": np.full((1, 30), s5.sdv.speed[0, 20])}  # fmt: skip
+        ((f, t),) = dagger_samples(st, keys, cfg)
+        want = featurize(s5, 20, cfg.features, sc.pieces, on_log)
+        assert np.array_equal(f.map, want.map) and np.array_equal(f.agents, want.agents)
+    # a state of a scene not trained on has no label
+    st["family"] = np.array([family_code(5, "parked_truck")])
+    assert dagger_samples(st, keys, cfg) == []
     train(replace(cfg, seeds=(0, 1), family_scenes=(("parking_lot", 5, 6),)), tmp_path / "r",
           log=lambda *_: None)  # fmt: skip
     _, meta = load_model(tmp_path / "r" / "last.safetensors")
