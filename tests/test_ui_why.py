@@ -4,6 +4,7 @@ and the agents coloured by it, a margin search, each edit, re-simulating with it
 from __future__ import annotations
 
 import time
+from urllib.parse import parse_qs
 
 import numpy as np
 import pytest
@@ -330,8 +331,13 @@ def test_a_tab_opened_right_after_a_scene_switch_stays_on_the_new_scene(app, bro
     field.fill(f"frame={target}")
     field.press("Enter")
     wait_for(lambda: s.state.frame == target, 20, "the frame sought")
-    wait_for(lambda: f"frame={target}" in field.input_value(), 20, "the whole link back")
-    assert s.state.label == "stop" and "synth%3A1" in field.input_value()
+
+    def answered():
+        q = parse_qs(field.input_value())
+        return q.get("scene") == ["synth:1"] and q.get("frame") == [str(target)]
+
+    wait_for(answered, 20, "the whole link back, at the frame sought")
+    assert s.state.label == "stop"
     page.close()
 
 

@@ -65,11 +65,12 @@ if (!window.__spnLink) { window.__spnLink = true;
       if (!t || active() === tabOf(want) || tabTries >= 10) tabDone = true;
       else { tabTries += 1;  // viser's dock tabs open on a pointer drag or a key, not click()
         t.dispatchEvent(new KeyboardEvent('keydown', {key: 'Enter', bubbles: true})); return; } }
+    // a notice typed is answered with the whole link: until then nothing more is typed
+    const whole = new URLSearchParams(el.value).has('scene');
     const tab = active();
-    if (tab && tabOf(el.value) !== tab && document.activeElement !== el) {
+    if (tab && whole && tabOf(el.value) !== tab && document.activeElement !== el) {
       type(el, 'tab=' + encodeURIComponent(tab)); return; }
-    if (el.value !== shown && new URLSearchParams(el.value).has('scene')
-        && document.activeElement !== el) {
+    if (el.value !== shown && whole && document.activeElement !== el) {
       shown = el.value; history.replaceState(null, '', '?' + el.value); }
   }, 300);
 }">"""
