@@ -12,6 +12,7 @@ the log's; and how the most probable plan's move away from the vehicle scales wi
 log's (a least-squares slope: 1 is a nudge sized to the vehicle, 0 one that ignores it).
 
     python benchmarks/parked_clearance.py [--checkpoint C] [--scenes synth:600000..600500]
+        [--policy mincostcc]    (the closed loop's policy; the open loop is the network's)
 
 Of `--scenes`, only the parked-truck family's are driven.
 """
@@ -92,8 +93,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
     ap.add_argument("--scenes", default="synth:600000..600500")
+    ap.add_argument("--policy", default="mincostcc", help="the closed loop's (default mincostcc)")
     args = ap.parse_args()
-    planner = load_planner(args.checkpoint, "mincost").with_policy("mincostcc")
+    planner = load_planner(args.checkpoint, "mincost").with_policy(args.policy)
     rows, contacts, scenes, ol = [], 0, 0, []
     for uri in _scene_uris(args.scenes):
         scene = load_scene(uri)
