@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+import viser
 
 from core.scene import AgentKind
 from spn_viz.debugger import scenes_from, serve
@@ -866,6 +867,40 @@ def test_a_link_opens_the_view_it_names_and_a_reload_keeps_it(app, browser):
     s = session_of(page, before)
     page.get_by_text("link not opened").wait_for(timeout=30000)
     assert s.state.uri == "synth:7"  # the first scene, as without a link
+    page.close()
+
+
+@needs_browser
+def test_a_link_the_page_types_is_opened_when_the_server_shows_a_link_meanwhile(app, browser):
+    """viser sets the Link field to what the page typed, then runs the field's callback on a
+    pool thread. The render thread coming to rest in between shows the link of the view on
+    screen in the same field: the page's link must still be opened, not the server's own (the
+    cause of a reload that came back at the run's first frame under CI's load). This plays
+    that interleaving in the order viser's handler and the render thread took it."""
+    from urllib.parse import parse_qs, urlencode
+
+    page, s = open_page(app, browser)
+    run = s.state.run
+    frame = int(run.frames[len(run.frames) // 2])
+    q = {k: v[-1] for k, v in parse_qs(s.top.link.value).items()}
+    # (in an order of the page's own, so the server's answer differs from it and reaches
+    # the page, which in this play never held the typed text)
+    want = urlencode(
+        {"plan": 3, "frame": frame, **{k: v for k, v in q.items() if k not in ("plan", "frame")}}
+    )
+    handle = s.top.link
+    handle._impl.value = want  # viser's handler for the page's message, first
+    s.show_link(s.state)  # the render thread at rest, before the callback runs
+    for cb in handle._impl.update_cb:  # then the callback, on viser's pool
+        cb(viser.GuiEvent(s.client, s.client.client_id, handle))
+
+    def opened():
+        return s.state.frame == frame and s.inspect.chosen()[0] == 3
+
+    wait_for(opened, 60, f"the typed link opened (the session at frame {s.state.frame})")
+    want_url = {"frame": [str(frame)], "plan": ["3"]}
+    wait_for(lambda: {k: v for k, v in parse_qs(page.evaluate("() => location.search.slice(1)")).items()
+                      if k in want_url} == want_url, 20, "the page's URL at the link")  # fmt: skip
     page.close()
 
 

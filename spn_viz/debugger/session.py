@@ -50,6 +50,7 @@ class Session:
         self.slid_at = 0.0  # when the frame slider's last change reached the server
         self._rested: tuple | None = None
         self._link_sent = ""  # the Link field's value as the server last set it
+        self._link_read = ""  # the value the page typed in it that the server last read
         self._measure_cb = None  # the scene click callback while measuring
         self.measure_points: list[np.ndarray] = []  # world xy of the points clicked
         self.render_started = 0.0
@@ -62,9 +63,12 @@ class Session:
         gui.add_html(KEYS_JS)
         gui.add_html(LINK_JS)
         self.top = TopPanel(self)
-        self._start_frame = shared.start.frame
-        self._start_agent = -1
-        self._start_uri: str | None = None  # the scene the start frame is for (None: the first)
+        # (scene label, frame, agent) that the next load of that scene opens at (None: the
+        # first scene, the command line's frame); the load takes it with its generation
+        self._opening: tuple[str | None, int, int] | None = (
+            None if shared.start.frame is None else (None, shared.start.frame, -1)
+        )
+        self._start: tuple[int, int, int] | None = None  # (generation, frame, agent)
         if shared.start.policy is not None:
             self.top.set_policy(shared.start.policy)
         tabs = gui.add_tab_group()
@@ -135,6 +139,9 @@ class Session:
             self.state.generation += 1
             gen = self.state.generation
             self.state = State(label=label, uri=self.shared.scenes[label], generation=gen)
+            opening, self._opening = self._opening, None
+            if opening is not None and opening[0] in (None, label):
+                self._start = (gen, opening[1], opening[2])
         self.top.loading(label)
         scene = self.shared.scene(self.shared.scenes[label])
         with self.lock:
@@ -165,11 +172,11 @@ class Session:
             self.state.whatif = self.state.whatif_scene = self.state.whatif_sdv = None
             self.state.edits, self.state.edited = (), None
             lo, hi = int(run.frames[0]), int(run.frames[-1])
-            if (
-                first and self._start_frame is not None and self._start_uri in (None, uri)
-            ):  # opened at a given frame of this scene, once
-                self.state.frame, self._start_frame = int(np.clip(self._start_frame, lo, hi)), None
-                self.state.selected_agent, self._start_agent = self._start_agent, -1
+            if first and self._start is not None and self._start[0] == gen:
+                # this load was asked to open at a frame (a link, an event, the command line)
+                _, frame, agent = self._start
+                self.state.frame, self.state.selected_agent = int(np.clip(frame, lo, hi)), agent
+                self._start = None
             else:
                 self.state.frame = lo if first else int(np.clip(self.state.frame, lo, hi))
             self.state.compare = None
@@ -197,8 +204,8 @@ class Session:
         with `agent` selected (what a triage event opens)."""
         self.top.mode_dd.value = next(k for k, v in MODE_LABELS.items() if v == mode)
         self.top.set_policy(policy)
-        self._start_frame, self._start_agent = int(frame), int(agent)
-        self._start_uri = self.shared.scenes[label]
+        with self.lock:  # the load started next takes it, never a run already under way
+            self._opening = (label, int(frame), int(agent))
         if self.top.scene_dd.value != label:
             self.top.scene_dd.value = label  # its callback loads the scene (and the run)
         else:
@@ -214,11 +221,27 @@ class Session:
         return urlencode(q)
 
     def show_link(self, st: State) -> None:
-        """The Link field (which the page's URL follows) to the view shown."""
+        """The Link field (which the page's URL follows) to the view shown; never over a
+        value the page typed there that the server has not read yet (viser sets the field
+        before its callback runs on a pool thread: writing over it would make the callback
+        read the server's own link, and what the page asked for, lost). Reading it opens it,
+        and that shows the link again."""
         link = self.view_link(st)
-        self._link_sent = link
-        if self.top.link.value != link:
-            self.top.link.value = link
+        with self.lock:
+            if self.top.link.value not in (self._link_sent, self._link_read):
+                return
+            self._link_sent = link
+            if self.top.link.value != link:
+                self.top.link.value = link
+
+    def link_typed(self) -> None:
+        """The page (or the user) typed in the Link field: open what it holds now."""
+        with self.lock:
+            query = self.top.link.value
+            if query == self._link_sent:
+                return  # the view shown: nothing to open
+            self._link_read = query
+        self.open_link(query)
 
     def open_link(self, query: str) -> None:
         """Open what the Link field was given.

@@ -91,9 +91,7 @@ class TopPanel(Panel):
             self._moments: dict[str, np.ndarray] = {}
         s = session
         self.scene_dd.on_update(lambda _: s.spawn(s.load_scene, self.scene_dd.value))
-        self.link.on_update(
-            lambda e: e.client is not None and s.spawn(s.open_link, self.link.value)
-        )
+        self.link.on_update(lambda e: e.client is not None and s.spawn(s.link_typed))
         self.run_btn.on_click(lambda _: s.spawn(s.run_selected))
         self.policy_dd.on_update(lambda _: self._policy_fields())
         self.play_btns.on_click(lambda e: self._playback(e.target.value))
