@@ -499,7 +499,11 @@ def dagger_samples(
     `scenes` by (seed, family code) (`synth_scenes`): a state of another scene is skipped."""
     out = []
     for seed, fam, frame, sdv, speeds in zip(
-        states["seed"], states["family"], states["frame"], states["sdv"], states["speeds"],
+        states["seed"],
+        states["family"],
+        states["frame"],
+        states["sdv"],
+        states["speeds"],
         strict=True,
     ):
         sc = scenes.get((int(seed), int(fam)))

@@ -511,7 +511,9 @@ def _dagger_scenes(
             )
         pairs += [(s, fam) for s in range(lo, hi)]
     if len(pairs) > MAX_TRAIN_SCENES:
-        raise SpnVizError(f"--dagger-scenes {spec}: {len(pairs)} scenes, more than {MAX_TRAIN_SCENES}")
+        raise SpnVizError(
+            f"--dagger-scenes {spec}: {len(pairs)} scenes, more than {MAX_TRAIN_SCENES}"
+        )
     return pairs
 
 

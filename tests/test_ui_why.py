@@ -321,7 +321,8 @@ def test_a_tab_opened_right_after_a_scene_switch_stays_on_the_new_scene(app, bro
         page.locator("label", has_text="Link").locator("xpath=ancestor::div[1]/..").locator("input")
     )
     wait_for(
-        lambda: "synth%3A1" in field.input_value() and "tab=Why" in page.url, 20,
+        lambda: "synth%3A1" in field.input_value() and "tab=Why" in page.url,
+        20,
         "the field and the URL naming the new scene and the tab",
     )
     time.sleep(2.0)  # what a late notice would have brought back by now
