@@ -62,9 +62,11 @@ def test_every_expert_has_its_own_colour_and_opacity_follows_probability(frames)
 
 def test_the_expert_colours_are_told_apart_from_each_other_and_the_roles():
     """CIEDE2000 (coloraide, an independent implementation): no two of the ten plan colours
-    closer than Tableau 10's own closest pair (purple and pink, 17.3), the two that are not
-    Tableau's at least 23 from every other plan colour and role colour, and every plan
-    colour but Tableau's brown at a 3:1 contrast or more on the dark background."""
+    closer than Tableau 10's own closest pair (purple and pink, 17.3), the last two at least
+    23 from every other plan colour and role colour, the sky blue in Tableau's brown's place
+    at least 20 from those and from the lights', the map's and the agent kinds' colours (the
+    brown was 18.9 from a red light's, 11.2 from a static agent's), and every plan colour at a 3:1 contrast or more on the dark
+    background."""
     import itertools
 
     from coloraide import Color
@@ -88,9 +90,12 @@ def test_the_expert_colours_are_told_apart_from_each_other_and_the_roles():
     for k in (8, 9):
         others = [rgb[j] for j in range(10) if j != k] + roles
         assert min(de(rgb[k], o) for o in others) >= 23.0, k
+    scene = [*look.LIGHT_RGB.values(), *look.MAP_RGB.values(), *look.KIND_RGB.values()]
+    others = [rgb[j] for j in range(10) if j != 4] + roles + scene
+    assert min(de(rgb[4], o) for o in others) >= 20.0
     bg = lum((33, 33, 33))
     low = [k for k in range(10) if (lum(rgb[k]) + 0.05) / (bg + 0.05) < 3.0]
-    assert low == [4], low  # Tableau's brown, 2.7
+    assert low == [], low
 
 
 def test_alpha_window_matches_a_brute_force_sweep(frames):
