@@ -26,10 +26,11 @@ EXPERT_RGB = np.array(
     # Tableau 10 without its red (red means a collision) and grey (the log's ghost), and with
     # a sky blue for its brown: the brown's dots read as red beside a red light's bar (18.9
     # from it in CIEDE2000, and 2.7:1 on the dark background). The sky blue and the last two
-    # were chosen to lie furthest from the other plans, each other, the roles' colours (white,
-    # red, yellow, cyan, magenta, violet, grey), the lights', the map's and the agents', at a contrast of
-    # 3:1 or more on the dark background (Tableau 20's peach and light blue, there before,
-    # were 15.5 and 19.8 from orange and cyan: a dot of plan 8 read as plan 1's)
+    # were chosen to lie furthest from the other plans, each other, the roles' colours
+    # (white, red, yellow, cyan, magenta, violet, grey), the lights', the map's and the
+    # agents', at a contrast of 3:1 or more on the dark background (Tableau 20's peach and
+    # light blue, there before, were 15.5 and 19.8 from orange and cyan: a dot of plan 8
+    # read as plan 1's)
     [
         (31, 119, 180),
         (255, 127, 14),
