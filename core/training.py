@@ -82,6 +82,9 @@ class TrainConfig:
     dagger_retime: bool = False  # label far-behind states by `retimed_target`
     # label near states only by drives that are safe in the world as logged (`dagger_label`)
     dagger_safe: bool = False
+    # with `dagger_safe`: a near state's label keeps this much clearance (m) to every logged
+    # agent and obstacle where the log's own drive does, rejoining sooner to keep it
+    dagger_clearance: float = 0.0
     # domain randomisation toward real logs (`core.augment`): every synthetic scene drawn
     # afresh each epoch, warped, cluttered and tracker-noised by these levels (None: off)
     realism: RealismConfig | None = None
@@ -173,11 +176,13 @@ RETIME_ACCEL = 2.0  # m/s^2, the most the label speeds up by
 RETIME_DECEL = 3.0  # m/s^2, the most it slows down by (below the 4 m/s^2 discomfort brake)
 
 
-def retimed_target(scene: Scene, frame: int, sdv_now: np.ndarray) -> np.ndarray | None:
+def retimed_target(
+    scene: Scene, frame: int, sdv_now: np.ndarray, margin: float = 0.0
+) -> np.ndarray | None:
     """The label for an SDV state far behind the log on its path: (45, 3) world x, y, yaw,
     joining the path from the SDV's pose over 2 s. None where the state is not behind the
-    log on its path, the path runs out, or the drive would hit something or cross a stop
-    line on a light that is not green."""
+    log on its path, the path runs out, or the drive would hit something (come within
+    `margin` metres of it) or cross a stop line on a light that is not green."""
     from core.geometry import arc_length
 
     xy, yaw, v_log = scene.sdv.xy[0], scene.sdv.yaw[0], scene.sdv.speed[0]
@@ -207,17 +212,20 @@ def retimed_target(scene: Scene, frame: int, sdv_now: np.ndarray) -> np.ndarray 
     # from where the SDV is onto the path over 2 s, as `rejoining_sample` does
     start = np.array([*(sdv_now[:2] - xy[j]), wrap_angle(sdv_now[2] - yaw[j])])
     target = np.stack([px, py, heading], -1) + fade_out(horizon, 20) * start
-    if not drive_is_safe(scene, frame, sdv_now, target):
+    if not drive_is_safe(scene, frame, sdv_now, target, margin):
         return None
     return target
 
 
-def drive_is_safe(scene: Scene, frame: int, sdv_now: np.ndarray, target: np.ndarray) -> bool:
+def drive_is_safe(
+    scene: Scene, frame: int, sdv_now: np.ndarray, target: np.ndarray, margin: float = 0.0
+) -> bool:
     """Whether the SDV driving `target` ((45, 3) world x, y, yaw at frames frame+1.., from
     `sdv_now`) is safe in the world as logged from `frame` on: no logged agent's box and
-    no static obstacle hit, no stop line crossed on a light that is not green at the step
-    it is crossed. False where the scene ends before the drive does. `target` may be
-    shorter than 45 steps."""
+    no static obstacle hit (nor come within `margin` metres of: the SDV's box grown by it on
+    every side), no stop line crossed on a light that is not green at the step it is
+    crossed. False where the scene ends before the drive does. `target` may be shorter than
+    45 steps."""
     from core.collision import boxes_overlap
     from core.scene import LightState
 
@@ -226,7 +234,7 @@ def drive_is_safe(scene: Scene, frame: int, sdv_now: np.ndarray, target: np.ndar
     if horizon == 0 or fut[-1] >= scene.num_frames:
         return False
     sdv_boxes = np.concatenate(
-        [target, np.broadcast_to(scene.sdv.size[0], (horizon, 2))], -1
+        [target, np.broadcast_to(scene.sdv.size[0] + 2 * margin, (horizon, 2))], -1
     )  # (K, 5)
     agents = scene.agents.boxes()[:, fut]  # (A, K, 5)
     if (boxes_overlap(sdv_boxes[None], agents) & scene.agents.valid[:, fut]).any():
@@ -509,21 +517,26 @@ def dagger_samples(
         sc = scenes.get((int(seed), int(fam)))
         if sc is None:
             continue
-        kind, target = dagger_label(sc.scene, int(frame), sdv, cfg)
-        if kind == "rejoin":
-            off = float(np.linalg.norm(sdv[:2] - sc.scene.sdv.xy[0, int(frame)]))
-            steps = rejoin_steps(off)
-            out.append(
-                rejoining_sample(sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds, steps)
-            )
-        elif target is not None:
-            out.append(
-                world_sample(sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds, target)
-            )
+        lb = dagger_label(sc.scene, int(frame), sdv, cfg)
+        args = (sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds)
+        if lb.kind == "rejoin":
+            out.append(rejoining_sample(*args, lb.steps))
+        elif lb.target is not None:
+            out.append(world_sample(*args, lb.target))
     return out
 
 
 DAGGER_LABELS = ("rejoin", "retimed", "stop", "dropped")
+REJOIN_SOONEST = 10  # steps (1 s): the quickest a label rejoins the log to keep clear
+
+
+@dataclass(frozen=True, eq=False)
+class DaggerLabel:
+    """How a DAgger state is labelled (`dagger_label`)."""
+
+    kind: str  # one of DAGGER_LABELS
+    target: np.ndarray | None = None  # (45, 3) world x, y, yaw: for "retimed" and "stop"
+    steps: int = 0  # for "rejoin": the steps the label rejoins the log's future over
 
 
 def rejoin_steps(off: float) -> int:
@@ -532,31 +545,40 @@ def rejoin_steps(off: float) -> int:
     return int(np.clip(20 * max(1.0, off / 3.0), 20, 45))
 
 
-def dagger_label(
-    scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig
-) -> tuple[str, np.ndarray | None]:
-    """How a DAgger state (SDV x, y, yaw, v, a off the log at `frame`) is labelled: one of
-    DAGGER_LABELS and the (45, 3) world target for "retimed" and "stop" (None otherwise;
-    "rejoin" is `rejoining_sample`'s). Within DAGGER_MAX_OFFSET_M of the log the label
-    rejoins the log's future; with `cfg.dagger_safe` only where that drive is safe
-    (`drive_is_safe`), else the log's path at the SDV's own pace (`retimed_target`), else
-    braking to a standstill where that is safe, else none. Further off, with
-    `cfg.dagger_retime`, `retimed_target` or none."""
+def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) -> DaggerLabel:
+    """How a DAgger state (SDV x, y, yaw, v, a off the log at `frame`) is labelled. Within
+    DAGGER_MAX_OFFSET_M of the log the label rejoins the log's future over `rejoin_steps`;
+    with `cfg.dagger_safe` only where that drive is safe (`drive_is_safe`), else the log's
+    path at the SDV's own pace (`retimed_target`), else braking to a standstill where that
+    is safe, else none. With `cfg.dagger_clearance` too, where the log's own drive keeps
+    that clearance to everything logged, the label must keep it: the rejoin is taken sooner
+    (down to REJOIN_SOONEST steps) where that keeps it, and the other labels are held to it.
+    Further off, with `cfg.dagger_retime`, `retimed_target` or none."""
     off = float(np.linalg.norm(sdv[:2] - scene.sdv.xy[0, frame]))
+    steps = rejoin_steps(off)
     if off > DAGGER_MAX_OFFSET_M:
         target = retimed_target(scene, frame, sdv) if cfg.dagger_retime else None
-        return ("dropped", None) if target is None else ("retimed", target)
+        return DaggerLabel("dropped") if target is None else DaggerLabel("retimed", target)
     if not cfg.dagger_safe:
-        return "rejoin", None
-    if drive_is_safe(scene, frame, sdv, rejoining_target(scene, frame, sdv, rejoin_steps(off))):
-        return "rejoin", None
-    target = retimed_target(scene, frame, sdv)
+        return DaggerLabel("rejoin", steps=steps)
+    margin = 0.0
+    if cfg.dagger_clearance > 0:
+        log = sdv_state_at(scene, frame)
+        if drive_is_safe(scene, frame, log, rejoining_target(scene, frame, log, steps),
+                         cfg.dagger_clearance):  # fmt: skip
+            margin = cfg.dagger_clearance
+    tries = [steps] if margin == 0 else range(steps, REJOIN_SOONEST - 1, -5)
+    for k in tries:
+        if drive_is_safe(scene, frame, sdv, rejoining_target(scene, frame, sdv, k), margin):
+            return DaggerLabel("rejoin", steps=k)
+    target = retimed_target(scene, frame, sdv, margin)
     if target is not None:
-        return "retimed", target
+        return DaggerLabel("retimed", target)
     stop = stopping_target(scene, sdv)
-    if drive_is_safe(scene, frame, sdv, stop[: max(0, min(45, scene.num_frames - 1 - frame))]):
-        return "stop", stop
-    return "dropped", None
+    horizon = max(0, min(45, scene.num_frames - 1 - frame))
+    if drive_is_safe(scene, frame, sdv, stop[:horizon], margin):
+        return DaggerLabel("stop", stop)
+    return DaggerLabel("dropped")
 
 
 MAX_STATES_BYTES = 2 * 2**30

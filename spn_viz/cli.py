@@ -341,6 +341,15 @@ def train_cmd(
             "to a stop, else no sample",
         ),
     ] = False,
+    dagger_clearance: Annotated[
+        float,
+        typer.Option(
+            "--dagger-clearance",
+            help="with --dagger-safe: where the log's own drive keeps this clearance (m) to "
+            "every logged agent and obstacle, a label must keep it too (rejoining the log "
+            "sooner, down to 1 s, to keep it); 0: off",
+        ),
+    ] = 0.0,
     realism: Annotated[
         bool,
         typer.Option(
@@ -417,6 +426,10 @@ def train_cmd(
     for flag, on in (("--dagger-retime", dagger_retime), ("--dagger-safe", dagger_safe)):
         if on and dagger is None:
             raise SpnVizError(f"{flag} labels DAgger states: it needs --dagger CHECKPOINT")
+    if not 0.0 <= dagger_clearance <= 2.0:  # (NaN fails this too)
+        raise SpnVizError(f"--dagger-clearance {dagger_clearance}: must be in 0..2 m")
+    if dagger_clearance > 0 and not dagger_safe:
+        raise SpnVizError("--dagger-clearance holds --dagger-safe's labels: it needs --dagger-safe")
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
     seeds_r, val_r = parse_synth_range(scenes), parse_synth_range(val_scenes)
     named = tuple(_family_range(spec) for spec in family_scenes or [])
@@ -468,6 +481,7 @@ def train_cmd(
         dagger=None if states is None else str(states),
         dagger_retime=dagger_retime,
         dagger_safe=dagger_safe,
+        dagger_clearance=dagger_clearance,
         realism=RealismConfig() if realism else None,
         real_scenes=tuple(real_scenes),
         real_repeat=real_repeat,

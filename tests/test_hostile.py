@@ -602,6 +602,14 @@ CASES.update(
             lambda t: ["train", "--out", str(t / "r"), "--dagger-safe"],
             "--dagger-safe labels DAgger states: it needs --dagger",
         ),
+        "train --dagger-clearance without --dagger-safe": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-clearance", "0.3"],
+            "--dagger-clearance holds --dagger-safe's labels: it needs --dagger-safe",
+        ),
+        "train --dagger-clearance nan": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-clearance", "nan"],
+            "--dagger-clearance nan: must be in 0..2 m",
+        ),
         "mincostcc margin 5 m": (
             lambda t: ["eval", "--scenes", "synth:1", "--policies", "mincostcc:0.05:5"],
             "MARGIN must be",

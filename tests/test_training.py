@@ -340,7 +340,8 @@ def test_safe_dagger_labels_never_drive_into_what_the_log_shows():
     frame = 120
     safe, plain = TrainConfig(dagger_safe=True), TrainConfig()
     near = _aside(sc, frame, 0.8)
-    assert dagger_label(sc, frame, near, safe) == ("rejoin", None)
+    lb = dagger_label(sc, frame, near, safe)
+    assert (lb.kind, lb.target, lb.steps) == ("rejoin", None, 20)
     rejoin = rejoining_target(sc, frame, near, 20)
     assert drive_is_safe(sc, frame, near, rejoin)
 
@@ -353,8 +354,9 @@ def test_safe_dagger_labels_never_drive_into_what_the_log_shows():
     # an agent standing on the rejoining drive at step 25 (where the log passes): no rejoin
     blocked = with_agent_at(sc, rejoin[25, :2], slice(frame, None))
     assert not drive_is_safe(blocked, frame, near, rejoin)
-    assert dagger_label(blocked, frame, near, plain) == ("rejoin", None)  # as before
-    kind, target = dagger_label(blocked, frame, near, safe)
+    assert dagger_label(blocked, frame, near, plain).kind == "rejoin"  # as before
+    lb = dagger_label(blocked, frame, near, safe)
+    kind, target = lb.kind, lb.target
     assert kind in ("retimed", "stop", "dropped")
     if target is not None:
         assert drive_is_safe(blocked, frame, near, target)
@@ -363,7 +365,8 @@ def test_safe_dagger_labels_never_drive_into_what_the_log_shows():
     slow = _behind(sc, frame, 8, 2.0)
     fast_path = rejoining_target(sc, frame, slow, 20)
     ahead = with_agent_at(sc, fast_path[40, :2], slice(frame + 30, None))
-    kind, target = dagger_label(ahead, frame, slow, safe)
+    lb = dagger_label(ahead, frame, slow, safe)
+    kind, target = lb.kind, lb.target
     assert kind == "retimed" and drive_is_safe(ahead, frame, slow, target)
     # ahead of the log (no path it passed to follow) with the rejoining drive blocked 28 m
     # on: braking to a standstill on its heading, 9 m on, is the label
@@ -374,16 +377,80 @@ def test_safe_dagger_labels_never_drive_into_what_the_log_shows():
     cut = rejoining_target(sc, frame, early, 20)
     wall = with_agent_at(sc, cut[40, :2], slice(frame, None))
     stop = stopping_target(sc, early)
-    kind, target = dagger_label(wall, frame, early, safe)
+    lb = dagger_label(wall, frame, early, safe)
+    kind, target = lb.kind, lb.target
     assert kind == "stop" and np.array_equal(target, stop)
     v = np.linalg.norm(np.diff(np.concatenate([early[None, :2], stop[:, :2]]), axis=0), axis=1)
     assert v[-1] == 0 and (np.diff(v) <= 1e-9).all() and v[0] > 0.8 * early[3] * sc.dt
     # the wall closer than the stop reaches: no sample
     close = with_agent_at(sc, stop[-1, :2], slice(frame, None))
-    assert dagger_label(close, frame, early, safe) == ("dropped", None)
+    assert dagger_label(close, frame, early, safe).kind == "dropped"
     # and an agent sitting on the SDV itself: nothing is safe, no sample
     sat = with_agent_at(sc, near[:2], slice(frame, None))
-    assert dagger_label(sat, frame, near, safe) == ("dropped", None)
+    assert dagger_label(sat, frame, near, safe).kind == "dropped"
+
+
+def test_clearance_labels_keep_the_logs_clearance_to_a_parked_car():
+    """With `dagger_clearance`, a state 0.5 m off the log toward a car parked beside the
+    log's path (the log passes it at 0.6 m) is labelled by a rejoin that keeps 0.3 m to it,
+    measured with shapely's polygon distance (the plain rejoin, easing the offset out over
+    2 s, passes at 0.2 m); where no rejoin keeps it, no sample; where the log itself passes
+    closer than the margin, the labels are as without it."""
+    import dataclasses
+
+    import shapely
+
+    from core.features import sdv_state_at
+    from core.training import dagger_label, rejoining_target
+
+    sc, frame = scene(4), 120
+    now = sdv_state_at(sc, frame)
+    ag = sc.agents
+
+    def parked(step, gap):  # agent 0 parked beside the log's path at its step `step`
+        xy, yaw, valid = ag.xy.copy(), ag.yaw.copy(), ag.valid.copy()
+        p, h = sc.sdv.xy[0, frame + 1 + step], sc.sdv.yaw[0, frame + 1 + step]
+        lat = sc.sdv.size[0][1] / 2 + ag.size[0][1] / 2 + gap
+        xy[0, frame:], yaw[0, frame:] = p - lat * np.array([-np.sin(h), np.cos(h)]), h
+        valid[0, frame:] = True
+        return sc.replace(agents=dataclasses.replace(ag, xy=xy, yaw=yaw, valid=valid))
+
+    def poly(x, y, h, length, width):
+        c, s = np.cos(h), np.sin(h)
+        corners = [(length / 2, width / 2), (length / 2, -width / 2),
+                   (-length / 2, -width / 2), (-length / 2, width / 2)]  # fmt: skip
+        return shapely.Polygon([(x + c * a - s * b, y + s * a + c * b) for a, b in corners])
+
+    def clearance(s_, target):
+        return min(
+            poly(
+                *s_.agents.xy[0, frame + 1 + k], s_.agents.yaw[0, frame + 1 + k], *ag.size[0]
+            ).distance(poly(*target[k], *sc.sdv.size[0]))
+            for k in range(len(target))
+        )
+
+    safe = TrainConfig(dagger_safe=True)
+    clear = TrainConfig(dagger_safe=True, dagger_clearance=0.3)
+    toward = now.copy()
+    toward[:2] -= 0.5 * np.array([-np.sin(now[2]), np.cos(now[2])])  # 0.5 m to the right
+    car = parked(10, 0.6)
+    assert clearance(car, rejoining_target(car, frame, now, 20)) == pytest.approx(0.6, abs=0.01)
+    plain = dagger_label(car, frame, toward, safe)
+    assert plain.kind == "rejoin" and plain.steps == 20
+    assert clearance(car, rejoining_target(car, frame, toward, 20)) < 0.25
+    lb = dagger_label(car, frame, toward, clear)
+    assert lb.kind == "rejoin" and lb.steps < 20
+    assert clearance(car, rejoining_target(car, frame, toward, lb.steps)) >= 0.3
+    # the car 4 steps on (3.4 m): no rejoin within 1 s keeps 0.3 m, nor braking: no sample
+    near = parked(4, 0.6)
+    assert dagger_label(near, frame, toward, safe).kind == "rejoin"
+    assert dagger_label(near, frame, toward, clear).kind == "dropped"
+    # the log itself passing at 0.2 m: the margin is not asked of the label
+    tight = parked(10, 0.2)
+    away = now.copy()
+    away[:2] += 0.1 * np.array([-np.sin(now[2]), np.cos(now[2])])
+    a, b = dagger_label(tight, frame, away, safe), dagger_label(tight, frame, away, clear)
+    assert (a.kind, a.steps) == (b.kind, b.steps) == ("rejoin", 20)
 
 
 def test_family_scenes_train_beside_the_seed_range_and_keep_their_own_dagger_states(tmp_path):
