@@ -50,6 +50,9 @@ class FeatureConfig:
     # each past SDV point carries the speed the SDV had then (else all carry the current
     # speed): the driver's recent speeds, what a per-scene driving style shows itself in
     speed_history: bool = False
+    # the route's pieces carry the light of each stop line they pass (`route_light_rows`):
+    # the SDV's own light on its own way, rather than only on the lanes it controls
+    route_lights: bool = False
 
     def __post_init__(self):
         if min(self.max_agents, self.max_map, self.points_per_piece) < 1:
@@ -62,7 +65,8 @@ class MapPieces:
 
     xy:        (E, P, 2) float64 points.
     kind:      (E,) int, PolylineKind, or -1 route, -2 obstacle.
-    light_row: (E,) int, row in scene.lights.state controlling it, -1 none.
+    light_row: (E,) int, row in scene.lights.state controlling it (for a route piece with
+               `FeatureConfig.route_lights`: the light of the stop line it passes), -1 none.
     source:    (E,) int, what the piece was cut from: the map polyline's index (kind >= 0),
                the obstacle's row in `scene.map.obstacles` (obstacle), 0 (route).
     """
@@ -74,6 +78,38 @@ class MapPieces:
 
 
 ROUTE, OBSTACLE = -1, -2
+ROUTE_LIGHT_M = 1.5  # m: a route piece passes a stop line that lies this close to it
+ROUTE_LIGHT_RAD = np.pi / 4  # and runs within this of the controlled lane's heading there
+
+
+def route_light_rows(scene: Scene, pieces: list[np.ndarray]) -> np.ndarray:
+    """(len(pieces),) int: for each piece of the route ((P, 2) world points), the row in
+    `scene.lights.state` of the light whose stop line (the end of the lane it controls) it
+    passes: within ROUTE_LIGHT_M, heading along that lane within ROUTE_LIGHT_RAD (so the
+    far side's stop lines, which an intersection's route passes too, are not taken); the
+    nearest where several; -1 none."""
+    m = scene.map
+    lines = []  # (row, stop point, lane heading there)
+    for row, lane in enumerate(scene.lights.lane_ids):
+        for e in np.flatnonzero(m.lane_id == lane):
+            pts = m.polyline(e)
+            if len(pts) >= 2:
+                d = pts[-1] - pts[-2]
+                lines.append((row, pts[-1], float(np.arctan2(d[1], d[0]))))
+    out = np.full(len(pieces), -1, np.int64)
+    for i, piece in enumerate(pieces):
+        a, b = piece[:-1], piece[1:]
+        seg = b - a
+        seg_len2 = np.maximum((seg**2).sum(-1), 1e-12)
+        best = ROUTE_LIGHT_M
+        for row, stop, heading in lines:
+            t = np.clip(((stop - a) * seg).sum(-1) / seg_len2, 0.0, 1.0)
+            dist = np.linalg.norm(a + t[:, None] * seg - stop, axis=1)
+            k = int(dist.argmin())
+            h = np.arctan2(seg[k, 1], seg[k, 0])
+            if dist[k] <= best and abs(wrap_angle(h - heading)) <= ROUTE_LIGHT_RAD:
+                best, out[i] = float(dist[k]), row
+    return out
 
 
 def _pieces(pts: np.ndarray, length: float, p: int) -> list[np.ndarray]:
@@ -99,10 +135,12 @@ def map_pieces(scene: Scene, cfg: FeatureConfig) -> MapPieces:
             light.append(light_of.get(int(m.lane_id[e]), -1))
             source.append(e)
     if len(scene.route) >= 2:
-        for piece in _pieces(scene.route, cfg.piece_length, cfg.points_per_piece):
+        route = _pieces(scene.route, cfg.piece_length, cfg.points_per_piece)
+        rows = route_light_rows(scene, route) if cfg.route_lights else np.full(len(route), -1)
+        for piece, row in zip(route, rows, strict=True):
             xy.append(piece)
             kind.append(ROUTE)
-            light.append(-1)
+            light.append(int(row))
             source.append(0)
     from core.collision import box_corners
 

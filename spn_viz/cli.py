@@ -350,6 +350,14 @@ def train_cmd(
             "sooner, down to 1 s, to keep it); 0: off",
         ),
     ] = 0.0,
+    route_lights: Annotated[
+        bool,
+        typer.Option(
+            "--route-lights",
+            help="the route's pieces carry the light of each stop line they pass, the SDV's own "
+            "light on its own way (core.features.route_light_rows; the checkpoint keeps it)",
+        ),
+    ] = False,
     realism: Annotated[
         bool,
         typer.Option(
@@ -483,6 +491,7 @@ def train_cmd(
         dagger_safe=dagger_safe,
         dagger_clearance=dagger_clearance,
         realism=RealismConfig() if realism else None,
+        features=replace(TrainConfig().features, route_lights=route_lights),
         real_scenes=tuple(real_scenes),
         real_repeat=real_repeat,
         family_scenes=named,

@@ -372,3 +372,45 @@ def test_a_network_widened_with_the_extent_inputs_computes_what_it_did():
             widened_state(small, bad)
     with pytest.raises(ValueError, match="cannot be widened"):
         widened_state(wide, wide.cfg)
+
+
+def test_route_lights_put_the_sdvs_own_light_on_its_route():
+    """With `route_lights`, the route's pieces that pass the SDV's stop line (the lit lane's
+    end the log drives through) carry that light, and no other light (the far side's stop
+    lines, which the route passes within a few metres, are not taken); the input then
+    differs between every light red and every light green on those pieces; without it the
+    route carries no light, as before."""
+    from core.features import F_MAP, ROUTE, FeatureConfig, featurize, map_pieces
+    from core.scene import LightState
+    from core.synth import generate
+
+    sc = generate(0)  # a signalised intersection
+    m, xy = sc.map, sc.sdv.xy[0]
+    ends = {row: [m.polyline(e)[-1] for e in np.flatnonzero(m.lane_id == lane)]
+            for row, lane in enumerate(sc.lights.lane_ids)}  # fmt: skip
+    near = {
+        row: min(np.linalg.norm(xy - p, axis=1).min() for p in pts) for row, pts in ends.items()
+    }
+    own = min(near, key=near.get)
+    assert near[own] < 1.0 and sorted(near.values())[1] > 2.0  # the log drives through one
+    on, off = (FeatureConfig(max_map=96, route_lights=r) for r in (True, False))
+    pieces = map_pieces(sc, on)
+    rows = pieces.light_row[pieces.kind == ROUTE]
+    assert set(rows[rows >= 0].tolist()) == {own}
+    assert (map_pieces(sc, off).light_row[map_pieces(sc, off).kind == ROUTE] == -1).all()
+
+    def lights(state):
+        st = np.full_like(sc.lights.state, int(state))
+        return sc.replace(lights=dataclasses.replace(sc.lights, state=st))
+
+    frame = 10
+    red, green = (
+        featurize(lights(s), frame, on, pieces) for s in (LightState.RED, LightState.GREEN)
+    )
+    route = pieces.kind[red.map_index] == ROUTE
+    lit_route = route & (pieces.light_row[red.map_index] == own)
+    assert lit_route.any(), "the route piece with the light is in the input"
+    col = F_MAP - len(LightState)
+    assert (red.map[lit_route, :, col + LightState.RED] == 1).all()
+    assert (green.map[lit_route, :, col + LightState.GREEN] == 1).all()
+    assert np.array_equal(red.map[route & ~lit_route], green.map[route & ~lit_route])
