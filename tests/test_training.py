@@ -534,3 +534,22 @@ def test_realism_draws_each_scene_afresh_and_real_scenes_train_beside_the_synthe
     _, meta = load_model(tmp_path / "r" / "last.safetensors")
     assert meta["trained_on"] == f"synth:0..1 + {real} x3"
     assert meta["train"]["realism"]["clutter_max"] == RealismConfig().clutter_max
+
+
+def test_a_checkpoint_trained_with_route_lights_plans_with_them(tmp_path):
+    """`route_lights` is kept in the checkpoint: the planner made from it puts the SDV's own
+    light on its route, as training did."""
+    from dataclasses import replace
+
+    from core.features import ROUTE
+    from core.planner import Planner
+    from core.sources import load_scene
+
+    feats = replace(TINY["features"], route_lights=True)
+    train(
+        TrainConfig(**dict(TINY, seeds=(0, 1), features=feats)), tmp_path / "r", log=lambda *_: None
+    )
+    planner = Planner.from_checkpoint(tmp_path / "r" / "last.safetensors")
+    assert planner.features == feats
+    pieces = planner._pieces(load_scene("synth:0"))
+    assert (pieces.light_row[pieces.kind == ROUTE] >= 0).any()
