@@ -9,7 +9,9 @@ to stop on red and to drive on on green; one that ignores it plans the same unde
 
 Beside it, the logged light: the log's own 4.5 s distance at the states where the SDV's
 light is red and where it is green (how much the light decides in the data), and the most
-probable plan's at the same states.
+probable plan's at the same states. Then the same for the states where the log stands
+(under 0.5 m/s) within 40 m before its line: there its own speed cannot tell a planner
+whether to go, only the light can.
 
     python benchmarks/light_response.py [--checkpoint C] [--scenes synth:300000..300160]
 
@@ -60,8 +62,9 @@ def distances(pred) -> tuple[float, float]:
 
 
 def states(scene, planner):
-    """Per log state 8-40 m before the stop line: (logged light, the log's 4.5 s distance,
-    top and expected distance as logged, under all red, under all green)."""
+    """Per log state 0-40 m before the stop line: (logged light, the log's 4.5 s distance,
+    top and expected distance as logged, under all red, under all green, distance to the
+    line m, the log's speed m/s)."""
     line = stop_line(scene)
     if line is None:
         return []
@@ -70,7 +73,8 @@ def states(scene, planner):
     red, green = all_lights(scene, LightState.RED), all_lights(scene, LightState.GREEN)
     out = []
     for f in range(10, min(passed, scene.num_frames - 46), 5):
-        if not 8.0 < float(np.linalg.norm(xy[f] - end)) < 40.0:
+        to_line, v = float(np.linalg.norm(xy[f] - end)), float(scene.sdv.speed[0, f])
+        if not (8.0 < to_line < 40.0 or (to_line < 40.0 and v < 0.5)):
             continue
         log = float(np.linalg.norm(xy[f + 45] - xy[f]))
         out.append((
@@ -78,8 +82,24 @@ def states(scene, planner):
             *distances(planner.plan(scene, f)),
             *distances(planner.plan(red, f)),
             *distances(planner.plan(green, f)),
+            to_line, v,
         ))  # fmt: skip
     return out
+
+
+def report(r: np.ndarray, what: str) -> None:
+    light, log, top, _, red_top, red_exp, green_top, green_exp = r[:, :8].T
+    print(f"{what}, every light red against every light green, nothing else changed:")
+    print(f"  most probable plan in 4.5 s: red {red_top.mean():.1f} m, green {green_top.mean():.1f} m"
+          f" (median |difference| {np.median(np.abs(green_top - red_top)):.2f} m;"
+          f" green 5 m or more further in {(green_top - red_top >= 5).mean():.0%})")  # fmt: skip
+    print(f"  probability-weighted: red {red_exp.mean():.1f} m, green {green_exp.mean():.1f} m")
+    print("  as logged:")
+    for name, st in (("red", LightState.RED), ("green", LightState.GREEN)):
+        m = light == int(st)
+        if m.any():
+            print(f"    the SDV's light {name} ({m.sum()} states): the log drives {log[m].mean():.1f} m"
+                  f" in 4.5 s, the most probable plan {top[m].mean():.1f} m")  # fmt: skip
 
 
 def main() -> None:
@@ -99,19 +119,12 @@ def main() -> None:
     if not rows:
         raise SystemExit(f"{a.scenes}: no signalised-intersection state before a stop line")
     r = np.array(rows)
-    light, log, top, _, red_top, red_exp, green_top, green_exp = r.T
-    print(f"{scenes} signalised scenes, {len(r)} log states 8-40 m before the SDV's stop line")
-    print("every light red against every light green, nothing else changed:")
-    print(f"  most probable plan in 4.5 s: red {red_top.mean():.1f} m, green {green_top.mean():.1f} m"
-          f" (median |difference| {np.median(np.abs(green_top - red_top)):.2f} m;"
-          f" green 5 m or more further in {(green_top - red_top >= 5).mean():.0%})")  # fmt: skip
-    print(f"  probability-weighted: red {red_exp.mean():.1f} m, green {green_exp.mean():.1f} m")
-    print("as logged:")
-    for name, st in (("red", LightState.RED), ("green", LightState.GREEN)):
-        m = light == int(st)
-        if m.any():
-            print(f"  the SDV's light {name} ({m.sum()} states): the log drives {log[m].mean():.1f} m"
-                  f" in 4.5 s, the most probable plan {top[m].mean():.1f} m")  # fmt: skip
+    approach, standing = r[r[:, 8] > 8.0], r[r[:, 9] < 0.5]
+    print(f"{scenes} signalised scenes")
+    if len(approach):
+        report(approach, f"{len(approach)} log states 8-40 m before the SDV's stop line")
+    if len(standing):
+        report(standing, f"{len(standing)} log states standing within 40 m before it")
 
 
 if __name__ == "__main__":
