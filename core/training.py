@@ -551,8 +551,9 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     with `cfg.dagger_safe` only where that drive is safe (`drive_is_safe`), else the log's
     path at the SDV's own pace (`retimed_target`), else braking to a standstill where that
     is safe, else none. With `cfg.dagger_clearance` too, where the log's own drive keeps
-    that clearance to everything logged, the label must keep it: the rejoin is taken sooner
-    (down to REJOIN_SOONEST steps) where that keeps it, and the other labels are held to it.
+    that clearance to everything logged, the label must keep it: the rejoin is taken sooner,
+    0.5 s at a time and no sooner than REJOIN_SOONEST steps, where that keeps it, and the
+    other labels are held to it.
     Further off, with `cfg.dagger_retime`, `retimed_target` or none."""
     off = float(np.linalg.norm(sdv[:2] - scene.sdv.xy[0, frame]))
     steps = rejoin_steps(off)
