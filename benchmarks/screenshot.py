@@ -39,6 +39,11 @@ def main() -> None:
         (s,) = app.wait_for_sessions(1)
         while s.state.run is None or s.last_update_ms == 0:
             time.sleep(0.1)
+        # viser's client warns that WebGL runs in software (headless Chromium here): true of
+        # this machine, not of the tool; closed so that it does not cover the scene
+        toast = page.locator(".mantine-Notification-root", has_text="Software WebGL")
+        if toast.count():
+            toast.locator("button").first.click()
         # the default view at the signalised intersection, its lights in view: the frame
         # where the SDV is nearest to 25 m before a light's bar
         from spn_viz import look

@@ -23,24 +23,25 @@ from core.scene import AgentKind, LightState, PolylineKind, Scene
 # --- palette ---------------------------------------------------------------------------------
 
 EXPERT_RGB = np.array(
-    # Tableau 10 without its red (red means a collision) and grey (the log's ghost), and with
-    # a sky blue for its brown: the brown's dots read as red beside a red light's bar (18.9
-    # from it in CIEDE2000, and 2.7:1 on the dark background). The sky blue and the last two
-    # were chosen to lie furthest from the other plans, each other, the roles' colours
+    # Tableau 10 without its red (red means a collision) and grey (the log's ghost), with a
+    # sky blue for its brown (the brown's dots read as red beside a red light's bar: 18.9 from
+    # it in CIEDE2000, and 2.7:1 on the dark background), and a dark green, a salmon and a
+    # dark teal for its green, its olive and the mint there before, whose dots past a stop
+    # line read as a green or yellow light's (13.9, 12.6 and 11.8 from those). Each
+    # replacement was searched for to lie furthest from the other plans, the roles' colours
     # (white, red, yellow, cyan, magenta, violet, grey), the lights', the map's and the
-    # agents', at a contrast of 3:1 or more on the dark background (Tableau 20's peach and
-    # light blue, there before, were 15.5 and 19.8 from orange and cyan: a dot of plan 8
-    # read as plan 1's)
+    # agents', at a contrast of 3:1 or more on the dark background; every plan is now 23.6 or
+    # more from the red, yellow and green lights (Tableau's orange the closest, to yellow)
     [
         (31, 119, 180),
         (255, 127, 14),
-        (44, 160, 44),
+        (72, 126, 0),  # dark green
         (148, 103, 189),
         (136, 187, 255),  # sky
         (227, 119, 194),
-        (188, 189, 34),
+        (248, 168, 160),  # salmon
         (23, 190, 207),
-        (136, 255, 153),  # mint
+        (0, 126, 114),  # dark teal
         (153, 119, 34),  # ochre
     ],
     np.uint8,

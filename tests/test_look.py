@@ -65,8 +65,10 @@ def test_the_expert_colours_are_told_apart_from_each_other_and_the_roles():
     closer than Tableau 10's own closest pair (purple and pink, 17.3), the last two at least
     23 from every other plan colour and role colour, the sky blue in Tableau's brown's place
     at least 20 from those and from the lights', the map's and the agent kinds' colours (the
-    brown was 18.9 from a red light's, 11.2 from a static agent's), and every plan colour at a 3:1 contrast or more on the dark
-    background."""
+    brown was 18.9 from a red light's, 11.2 from a static agent's), every plan colour at least
+    23 from the red, yellow and green lights' (a plan's dots past a stop line must not read
+    as a light: Tableau's green, olive and the mint were 13.9, 12.6 and 11.8 from them), and
+    every plan colour at a 3:1 contrast or more on the dark background."""
     import itertools
 
     from coloraide import Color
@@ -93,6 +95,9 @@ def test_the_expert_colours_are_told_apart_from_each_other_and_the_roles():
     scene = [*look.LIGHT_RGB.values(), *look.MAP_RGB.values(), *look.KIND_RGB.values()]
     others = [rgb[j] for j in range(10) if j != 4] + roles + scene
     assert min(de(rgb[4], o) for o in others) >= 20.0
+    lights = [look.LIGHT_RGB[s] for s in (LightState.RED, LightState.YELLOW, LightState.GREEN)]
+    near = {k: round(min(de(rgb[k], c) for c in lights), 1) for k in range(10)}
+    assert min(near.values()) >= 23.0, near
     bg = lum((33, 33, 33))
     low = [k for k in range(10) if (lum(rgb[k]) + 0.05) / (bg + 0.05) < 3.0]
     assert low == [], low
