@@ -25,24 +25,27 @@ from core.scene import AgentKind, LightState, PolylineKind, Scene
 EXPERT_RGB = np.array(
     # Tableau 10 without its red (red means a collision) and grey (the log's ghost), with a
     # sky blue for its brown (the brown's dots read as red beside a red light's bar: 18.9 from
-    # it in CIEDE2000, and 2.7:1 on the dark background), and a dark green, a salmon and a
-    # dark teal for its green, its olive and the mint there before, whose dots past a stop
-    # line read as a green or yellow light's (13.9, 12.6 and 11.8 from those). Each
-    # replacement was searched for to lie furthest from the other plans, the roles' colours
-    # (white, red, yellow, cyan, magenta, violet, grey), the lights', the map's and the
-    # agents', at a contrast of 3:1 or more on the dark background; every plan is now 23.6 or
-    # more from the red, yellow and green lights (Tableau's orange the closest, to yellow)
+    # it in CIEDE2000, and 2.7:1 on the dark background); its green, its olive and the mint
+    # there before read as a green or yellow light past a stop line (13.9, 12.6 and 11.8 from
+    # those), as did the ochre that followed (yellow's own hue): a lavender, a dark green, a
+    # salmon and a dark teal in their places. Each replacement was searched for to lie
+    # furthest from the other plans, the roles' colours (white, red, yellow, cyan, magenta,
+    # violet, grey), the lights', the map's and the agents', at a contrast of 3:1 or more on
+    # the dark background, and away from the lights' hues where there was room (there was
+    # not for a tenth: the dark green keeps green's hue, 25.8 from the green light). Every
+    # plan is 23.6 or more from the red, yellow and green lights (Tableau's orange the
+    # closest, to red)
     [
         (31, 119, 180),
         (255, 127, 14),
-        (72, 126, 0),  # dark green
+        (220, 200, 250),  # lavender
         (148, 103, 189),
         (136, 187, 255),  # sky
         (227, 119, 194),
-        (248, 168, 160),  # salmon
+        (72, 126, 0),  # dark green
         (23, 190, 207),
+        (255, 177, 169),  # salmon
         (0, 126, 114),  # dark teal
-        (153, 119, 34),  # ochre
     ],
     np.uint8,
 )

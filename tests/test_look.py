@@ -67,8 +67,10 @@ def test_the_expert_colours_are_told_apart_from_each_other_and_the_roles():
     at least 20 from those and from the lights', the map's and the agent kinds' colours (the
     brown was 18.9 from a red light's, 11.2 from a static agent's), every plan colour at least
     23 from the red, yellow and green lights' (a plan's dots past a stop line must not read
-    as a light: Tableau's green, olive and the mint were 13.9, 12.6 and 11.8 from them), and
-    every plan colour at a 3:1 contrast or more on the dark background."""
+    as a light: Tableau's green, olive and the mint were 13.9, 12.6 and 11.8 from them),
+    every plan colour at a 3:1 contrast or more on the dark background, and the Why tab's
+    highlighted map element 20 or more from every plan (its teal was 3.5 from plan 7's
+    cyan: a highlighted lane looked like a plan)."""
     import itertools
 
     from coloraide import Color
@@ -101,6 +103,9 @@ def test_the_expert_colours_are_told_apart_from_each_other_and_the_roles():
     bg = lum((33, 33, 33))
     low = [k for k in range(10) if (lum(rgb[k]) + 0.05) / (bg + 0.05) < 3.0]
     assert low == [], low
+    from spn_viz.debugger.drawables import WHY_RGB
+
+    assert min(de(WHY_RGB["highlight"], c) for c in rgb) >= 20.0
 
 
 def test_alpha_window_matches_a_brute_force_sweep(frames):

@@ -278,7 +278,12 @@ def _shown_plans(
 CUT_OPACITY = 0.35  # an agent cut from the network's input
 TOP_LABELS = 3  # the most influential agents labelled with their influence
 WHY_Z = 0.25
-WHY_RGB = {"radius": (110, 110, 130), "capped": (170, 120, 60), "highlight": (40, 180, 190)}
+WHY_RGB = {  # the input's radii, the map pieces the cap cut, the element picked in the list
+    "radius": (110, 110, 130),
+    "capped": (170, 120, 60),
+    # the selection's yellow: its teal before was plan 7's cyan (3.5 apart)
+    "highlight": look.ROLE_RGB["selected_agent"],
+}
 
 
 def ghost_index(st: State) -> int | None:
