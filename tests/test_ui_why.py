@@ -113,6 +113,10 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
         )
         for k in ranked
     ]
+    # a removal that changes the choice says so first (a row's button is one line, cut at
+    # its end: "..., plan moves 1.9 m, ch" hid it)
+    for k, b in zip(ranked, rows):
+        assert b.label.split(" out: ")[1].startswith("choice → plan") == bool(att.flips[k])
     for b in rows[:3]:  # the rows as the page shows them
         page.get_by_role("button", name=b.label).wait_for(timeout=10000)
     # the agents as coloured in the scene: by influence, the largest the ramp's end

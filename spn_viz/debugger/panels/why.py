@@ -420,21 +420,21 @@ def _step_text(step: int, t: int, dt: float) -> str:
 
 
 def row_text(att: explain.Attribution, k: int, plan: int, t: int) -> str:
-    """One element of the list: what taking it out does to plan `plan` and to the choice,
-    e.g. `agent 12 (vehicle): p 0.41→0.22, collides 1.8 s→clear, plan moves 1.2 m,
-    choice → plan 3` (the move: the plan's mean displacement over its horizon)."""
+    """One element of the list: what taking it out does to the choice and to plan `plan`,
+    e.g. `agent 12 (vehicle) out: choice → plan 3, p 0.41→0.22, collision 1.8 s→clear,
+    plan moves 1.2 m` (the move: the plan's mean displacement over its horizon). A changed
+    choice comes first: a row's button shows one line, and a long one is cut at its end."""
     e = att.elements[k]
     p0, p1 = att.base_probs[plan], att.probs[k, plan]
     s0, s1 = int(att.base_steps[plan]), int(att.steps[k, plan])
-    parts = [f"p {p0:.2f}→{p1:.2f}"]
+    parts = [f"choice → plan {int(att.selected[k])}"] if att.flips[k] else []
+    parts.append(f"p {p0:.2f}→{p1:.2f}")
     if s0 != s1:
         a = "clear" if s0 >= t else f"{(s0 + 1) / 10:.1f} s"
         b = "clear" if s1 >= t else f"{(s1 + 1) / 10:.1f} s"
         parts.append(f"collision {a}→{b}")
     if att.moved_m is not None and att.moved_m[k, plan] >= 0.05:
         parts.append(f"plan moves {att.moved_m[k, plan]:.1f} m")
-    if att.flips[k]:
-        parts.append(f"choice → plan {int(att.selected[k])}")
     return f"{e.label} out: " + ", ".join(parts)
 
 
