@@ -61,7 +61,11 @@ def _check_executor(executor: str, address: str | None) -> None:
 
 
 PolicyOpt = Annotated[
-    str, typer.Option("--policy", help="mincostcc[:ALPHA[:MARGIN]] | mincost | fixed:K")
+    str,
+    typer.Option(
+        "--policy",
+        help="mincostcc[:ALPHA[:MARGIN]] | mincostcc-agents[:ALPHA[:MARGIN]] (the paper's agents-only check) | mincost | fixed:K",
+    ),
 ]
 
 scenes_app = typer.Typer(
@@ -811,7 +815,7 @@ def eval_cmd(
         str,
         typer.Option(
             "--policies",
-            help="comma-separated: mincost, mincostcc[:ALPHA[:MARGIN]], fixed:K, log",
+            help="comma-separated: mincost, mincostcc[:ALPHA[:MARGIN]], mincostcc-agents[:ALPHA[:MARGIN]], fixed:K, log",
         ),
     ] = "mincost,mincostcc,log",
     mode: ModeOpt = "closed_loop",
