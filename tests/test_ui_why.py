@@ -149,36 +149,60 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
     inf_ids = [a for a in inf if a != s.state.selected_agent]
     colours = dict(zip(inf_ids, look.influence_rgb(np.array([inf[a] for a in inf]))[
         [a != s.state.selected_agent for a in inf]]))  # fmt: skip
-    img = screenshot(page)
-    h, w = img.shape[:2]
-    covered = label_rects(s, page)
-    checked = None
-    for aid in sorted(inf_ids, key=lambda a: -inf[a]):
-        r = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
-        box = np.r_[run.agents_xy[r, i], run.agents_yaw[r, i], run.scene.agents.size[r]]
-        u, v = np.meshgrid(np.linspace(-0.35, 0.35, 7), np.linspace(-0.3, 0.3, 3))
-        c, sn = np.cos(box[2]), np.sin(box[2])
-        lx, ly = u.ravel() * box[3], v.ravel() * box[4]
-        inside = box[:2] + np.c_[c * lx - sn * ly, sn * lx + c * ly]
-        sx, sy = _to_screen(s, page, s.renderer.to_scene(inside))
-        px = [
-            img[int(y), int(x)]
-            for x, y in zip(sx, sy)
-            if 0 <= x < PANEL_X and 0 <= y < h
-            and not any(x0 <= x <= x1 and y0 <= y <= y1 for x0, y0, x1, y1 in covered)
-        ]  # fmt: skip
-        if len(px) >= 5:
-            checked = (aid, np.array(px))
+
+    def read_box():
+        """The most influential agent in view and its box's pixels, on a screenshot taken
+        once the browser shows the frame and its camera holds still (the follow camera moves
+        on a frame change and the page reports it a moment later)."""
+        wait_for(lambda: s.rendered[0] == s.state.frame, 30, "the frame drawn")
+        _camera_settled(s)
+        img = screenshot(page)
+        h = img.shape[0]
+        covered = label_rects(s, page)
+        for aid in sorted(inf_ids, key=lambda a: -inf[a]):
+            r = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
+            if not run.agents_valid[r, i]:  # not drawn this frame
+                continue
+            box = np.r_[run.agents_xy[r, i], run.agents_yaw[r, i], run.scene.agents.size[r]]
+            u, v = np.meshgrid(np.linspace(-0.35, 0.35, 7), np.linspace(-0.3, 0.3, 3))
+            c, sn = np.cos(box[2]), np.sin(box[2])
+            lx, ly = u.ravel() * box[3], v.ravel() * box[4]
+            inside = box[:2] + np.c_[c * lx - sn * ly, sn * lx + c * ly]
+            sx, sy = _to_screen(s, page, s.renderer.to_scene(inside))
+            px = [
+                img[int(y), int(x)]
+                for x, y in zip(sx, sy)
+                if 0 <= x < PANEL_X and 0 <= y < h
+                and not any(x0 <= x <= x1 and y0 <= y <= y1 for x0, y0, x1, y1 in covered)
+            ]  # fmt: skip
+            if len(px) >= 5:
+                return aid, np.array(px)
+        return None
+
+    # the page draws a moment after the server sends: read again (the same check) until it
+    # does, for up to 20 s
+    t0 = time.time()
+    while True:
+        checked = read_box()
+        if checked is not None:
+            aid, px = checked
+            near = np.linalg.norm(px - colours[aid].astype(int), axis=1) <= 12
+            if near.mean() > 0.6 or time.time() - t0 > 20:
+                break
+        elif time.time() - t0 > 20:
             break
+        time.sleep(0.5)
     where = {
         a: _to_screen(s, page, s.renderer.to_scene(
             run.agents_xy[int(np.flatnonzero(run.scene.agents.ids == a)[0]), i][None]))
         for a in inf_ids
     }  # fmt: skip
-    assert checked is not None, ("an attributed agent in view", where, covered)
-    aid, px = checked
-    near = np.linalg.norm(px - colours[aid].astype(int), axis=1) <= 12
-    assert near.mean() > 0.6, (colours[aid].tolist(), px.tolist())
+    assert checked is not None, ("an attributed agent in view", where)
+    assert near.mean() > 0.6, (
+        colours[aid].tolist(),
+        px.tolist(),
+        ("frame", s.state.frame, "drawn", s.rendered[0], "camera", s.client.camera.look_at),
+    )
     # a row clicked: an agent's selects it; a map element's is drawn highlighted
     agent_row = next(r for r, k in enumerate(ranked) if att.elements[k].kind == "agent")
     page.get_by_role("button", name=rows[agent_row].label).click()
