@@ -15,7 +15,8 @@ from core.errors import SceneError, SpnVizError
 # click's own help (rich_markup_mode=None): paragraphs rewrapped to the terminal, flags
 # without a value placeholder; each command's short help a whole sentence of its own
 app = typer.Typer(
-    help="spn-viz: see why SafePathNet planned what it did.",
+    help="spn-viz: see why SafePathNet planned what it did.\n\nAn error prints one line; "
+    "add --debug anywhere on the command line for its traceback.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
     add_completion=False,

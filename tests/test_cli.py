@@ -122,6 +122,11 @@ def test_debug_shows_the_traceback(tmp_path):
     assert r.returncode != 0 and "Traceback" in r.stderr
 
 
+def test_the_help_says_how_to_see_a_traceback(capsys):
+    assert main(["--help"]) == 0
+    assert "add --debug anywhere" in " ".join(capsys.readouterr().out.split())
+
+
 def test_eval_json_layout(tmp_path, capsys):
     out = tmp_path / "eval.json"
     args = [
