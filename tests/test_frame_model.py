@@ -84,6 +84,9 @@ def test_every_label_sits_at_its_own_agent(runs, uri):
         assert d.labels[0].agent == -1 and np.allclose(
             d.labels[0].world_xy, p.plans_xy[p.selected, -1]
         )
+        # the plan's text below its end, each agent's above its box: apart where they meet
+        assert d.labels[0].anchor == "top-left"
+        assert all(lab.anchor == "bottom-left" for lab in d.labels[1:])
         named = {lab.agent: lab for lab in d.labels[1:]}
         if sel >= 0:
             assert named[sel].text == f"{sel} selected" or sel in {c.agent_id for c in d.collisions}

@@ -257,14 +257,16 @@ def test_plots_show_data(app, browser):
     page.close()
 
 
-def _to_screen(s, page, xy_scene):
-    """Where a point of the scene (scene coordinates) is drawn on the page, from the camera
-    the session set (top-down, heading up)."""
+def _to_screen(s, page, xy_scene, z=0.0):
+    """Where a point of the scene (scene coordinates, `z` metres above the ground: a scalar
+    or one a point) is drawn on the page, from the camera the session set (top-down, heading
+    up). The camera is a perspective one: what is drawn higher sits further from the
+    screen's centre (a label at 2.5 m, 230 px from the centre, 10 px further out)."""
     cam = s.client.camera
     c, p, up = np.array(cam.look_at), np.array(cam.position), np.array(cam.up_direction)
     u = up[:2] / np.linalg.norm(up[:2])
     right = np.array([u[1], -u[0]])
-    h = p[2] - c[2]
+    h = p[2] - c[2] - np.asarray(z, np.float64)
     k = VIEW["height"] / (2 * h * np.tan(cam.fov / 2))
     rel = np.asarray(xy_scene) - c[:2]
     return VIEW["width"] / 2 + (rel @ right) * k, VIEW["height"] / 2 - (rel @ u) * k
@@ -473,10 +475,11 @@ def screenshot(page) -> np.ndarray:
     return np.array(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(int)
 
 
-def along(s, page, polyline_world: np.ndarray, px: float = 6.0) -> np.ndarray:
-    """Screen points every `px` pixels along a world polyline, where the page shows it."""
+def along(s, page, polyline_world: np.ndarray, px: float = 6.0, z: float = 0.0) -> np.ndarray:
+    """Screen points every `px` pixels along a world polyline drawn `z` metres up, where the
+    page shows it."""
     xy = s.renderer.to_scene(np.asarray(polyline_world, np.float64))
-    sx, sy = _to_screen(s, page, xy)
+    sx, sy = _to_screen(s, page, xy, z)
     pts = np.c_[sx, sy]
     out = [pts[:1]]
     for a, b in zip(pts[:-1], pts[1:]):
@@ -487,12 +490,14 @@ def along(s, page, polyline_world: np.ndarray, px: float = 6.0) -> np.ndarray:
 
 def label_rects(s, page) -> list[tuple[float, float, float, float]]:
     """Screen rectangles (x0, y0, x1, y1) the scene's labels may cover: from each visible
-    label's anchor, about 170 px of text to the right, 12 px up and down."""
+    label's point, about 170 px of text to the right, 16 px up (a label hung above its
+    point, `bottom-left`) or down, and a few pixels to spare."""
     out = []
     for lab in s.renderer.labels:
         if lab.visible:
-            x, y = _to_screen(s, page, np.array(lab.position[:2]))
-            out.append((x - 4, y - 12, x + 170, y + 12))
+            x, y = _to_screen(s, page, np.array(lab.position[:2]), lab.position[2])
+            up = lab.anchor.startswith("bottom")
+            out.append((x - 4, y - (16 if up else 4), x + 170, y + (4 if up else 16)))
     return out
 
 
@@ -521,6 +526,47 @@ def box_outline(box: np.ndarray) -> np.ndarray:
 
 
 @needs_browser
+def test_a_plan_ending_at_an_agent_keeps_both_labels_readable(app, browser):
+    """Where the chosen plan ends at a labelled agent (it runs into it), the plan's label
+    and the agent's are two labels on the canvas, the agent's above: the plan's text below
+    its end, the agent's above its box (both hung below their points, they were drawn one
+    over the other: ui-inspector.png, "32 collides" over "chosen: plan 7")."""
+    from spn_viz.debugger.drawables import LABEL_Z, frame_drawables
+    from spn_viz.debugger.state import State
+
+    page, s = open_page(app, browser)
+    run = s.state.run
+    near = []  # (run index, plan label's point, agent label's) within 2 m of each other
+    for i, p in enumerate(run.predictions):  # as the page's view draws each frame
+        st = State(run=run, scene=run.scene, frame=int(run.frames[i]))
+        d = frame_drawables(st, p, s.view_options(p.num_plans), run.scene.sdv.xy[0, 0])
+        for lab in d.labels[1:]:
+            if np.linalg.norm(lab.world_xy - d.labels[0].world_xy) < 2.0:
+                near.append((i, d.labels[0].world_xy, lab.world_xy))
+    assert near, "the curved road has a chosen plan that ends at a labelled agent"
+    i, plan_xy, agent_xy = near[len(near) // 2]
+    s.set_frame(int(run.frames[i]))
+    wait_for(lambda: s.state.frame == int(run.frames[i]) and s.rendered[0] == s.state.frame)
+    time.sleep(2.0)
+    img = screenshot(page)
+    (px,), (py,) = _to_screen(s, page, s.renderer.to_scene(plan_xy[None]), LABEL_Z)
+    (qx,), (qy,) = _to_screen(s, page, s.renderer.to_scene(agent_xy[None]), LABEL_Z)
+    # a label is a light, neutral box with dark text (about 11 rows at this scale): its
+    # rows are light between the glyphs, an eighth or more of them; the scene's lines
+    # crossing the window make only a row or two of that
+    x0 = int(max(px, qx)) + 6
+    y0, y1 = int(min(py, qy)) - 30, int(max(py, qy)) + 30
+    win = img[y0:y1, x0 : x0 + 30]
+    light = (win.min(-1) >= 180) & (win.max(-1) - win.min(-1) <= 25)
+    edges = np.diff(np.r_[0, (light.mean(1) >= 0.12).astype(int), 0])
+    runs = np.c_[np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)]  # [start, end)
+    labels = runs[runs[:, 1] - runs[:, 0] >= 8]
+    assert len(labels) == 2, ("two labels, apart", np.round(light.mean(1), 2).tolist())
+    assert qy < py + 3, "the agent's label is the upper one: its point is not below the plan's"
+    page.close()
+
+
+@needs_browser
 def test_lines_show_their_colours_in_the_browser(app, browser):
     """Read the canvas's pixels in Chromium: each plan shows its expert's colour (blended
     by its probability's opacity), the agents' predictions violet, the inspector's SDV
@@ -528,6 +574,7 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
     (they once all drew white: lines created with one colour, recoloured later)."""
     from core.scene import LightState
     from spn_viz import look
+    from spn_viz.debugger.drawables import OUTLINE_Z
     from spn_viz.debugger.geometry import BACKGROUND
     from spn_viz.display import line_rgb, shown_rgb
 
@@ -560,7 +607,7 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
     ):
         want = shown_rgb(line_rgb(np.array(look.ROLE_RGB[role], np.uint8))).astype(int)
         assert want[hi].min() > want[lo].max() + 80, (role, want)
-        pts = along(s, page, box_outline(box)[:, :2])
+        pts = along(s, page, box_outline(box)[:, :2], z=OUTLINE_Z)
         share, n = colour_share(img, pts, want, 30, covered=label_rects(s, page))
         assert n >= 8 and share >= 0.6, (role, share, n)
     # predictions: violet, blended by probability; the most probable mode of each agent

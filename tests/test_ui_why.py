@@ -153,12 +153,17 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
     def read_box():
         """The most influential agent in view and its box's pixels, on a screenshot taken
         once the browser shows the frame and its camera holds still (the follow camera moves
-        on a frame change and the page reports it a moment later)."""
+        on a frame change and the page reports it a moment later). The pixels are read off
+        the box's top face: the camera is a perspective one, and a face 1.5 m up, 400 px
+        from the screen's centre, is drawn 10 px further out than its ground point (read at
+        the ground, CI found lane and crosswalk where a box should be)."""
         wait_for(lambda: s.rendered[0] == s.state.frame, 30, "the frame drawn")
         _camera_settled(s)
         img = screenshot(page)
         h = img.shape[0]
         covered = label_rects(s, page)
+        sent = s.renderer._sent[id(s.renderer.boxes)]
+        tops = sent["batched_positions"][:, 2] + sent["batched_scales"][:, 2] / 2
         for aid in sorted(inf_ids, key=lambda a: -inf[a]):
             r = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
             if not run.agents_valid[r, i]:  # not drawn this frame
@@ -168,7 +173,9 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
             c, sn = np.cos(box[2]), np.sin(box[2])
             lx, ly = u.ravel() * box[3], v.ravel() * box[4]
             inside = box[:2] + np.c_[c * lx - sn * ly, sn * lx + c * ly]
-            sx, sy = _to_screen(s, page, s.renderer.to_scene(inside))
+            # the box's top face, as the camera above sees it
+            top = float(tops[list(s.renderer._agent_ids).index(aid)])
+            sx, sy = _to_screen(s, page, s.renderer.to_scene(inside), top)
             px = [
                 img[int(y), int(x)]
                 for x, y in zip(sx, sy)
@@ -179,25 +186,15 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
                 return aid, np.array(px)
         return None
 
-    # the page draws a moment after the server sends: read again (the same check) until it
-    # does, for up to 20 s
-    t0 = time.time()
-    while True:
-        checked = read_box()
-        if checked is not None:
-            aid, px = checked
-            near = np.linalg.norm(px - colours[aid].astype(int), axis=1) <= 12
-            if near.mean() > 0.6 or time.time() - t0 > 20:
-                break
-        elif time.time() - t0 > 20:
-            break
-        time.sleep(0.5)
+    checked = read_box()
     where = {
         a: _to_screen(s, page, s.renderer.to_scene(
             run.agents_xy[int(np.flatnonzero(run.scene.agents.ids == a)[0]), i][None]))
         for a in inf_ids
     }  # fmt: skip
     assert checked is not None, ("an attributed agent in view", where)
+    aid, px = checked
+    near = np.linalg.norm(px - colours[aid].astype(int), axis=1) <= 12
     assert near.mean() > 0.6, (
         colours[aid].tolist(),
         px.tolist(),

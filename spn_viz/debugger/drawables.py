@@ -59,12 +59,16 @@ class Lines:
 
 @dataclass(frozen=True)
 class Label:
-    """A label in the scene: its text, the world point it belongs to, and the agent it
-    names (-1: the chosen plan's label, at the plan's end)."""
+    """A label in the scene: its text, the world point it belongs to, the agent it names
+    (-1: the chosen plan's label, at the plan's end), and which side of the point the text
+    lies on: below it (`"top-left"`, the text's corner at the point) for the plan, above
+    (`"bottom-left"`) for an agent, so that a plan ending at an agent's box does not print
+    its label over the agent's (viser's anchor names)."""
 
     text: str
     world_xy: np.ndarray
     agent: int
+    anchor: str = "bottom-left"
 
 
 @dataclass(frozen=True)
@@ -200,7 +204,7 @@ def _labels(
         step = int(pred.first_collision_step[k])
         hit = f", collides at {(step + 1) * dt:.1f} s" if step < t else ", clear"
         text = f"chosen: plan {k}, p {pred.plan_probs[k]:.2f}{hit}"
-        out.append(Label(text, pred.plans_xy[k, -1].copy(), -1))
+        out.append(Label(text, pred.plans_xy[k, -1].copy(), -1, "top-left"))
     for aid, why in important.items():
         j = np.flatnonzero(ids == aid)
         if j.size:

@@ -240,9 +240,12 @@ class Renderer:
             if i < len(labels):
                 xy = self.to_scene(labels[i].world_xy)
                 text, pos = labels[i].text, (float(xy[0]), float(xy[1]), LABEL_Z)
-                if self._label_state.get(i) != (text, pos):
+                state = (text, pos, labels[i].anchor)
+                if self._label_state.get(i) != state:
+                    if lab.anchor != state[2]:
+                        lab.anchor = state[2]
                     lab.text, lab.position = text, pos
-                    self._label_state[i] = (text, pos)
+                    self._label_state[i] = state
                 if not lab.visible:
                     lab.visible = True
             elif lab.visible:
