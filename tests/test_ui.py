@@ -475,6 +475,14 @@ def screenshot(page) -> np.ndarray:
     return np.array(Image.open(io.BytesIO(page.screenshot())).convert("RGB")).astype(int)
 
 
+def box_tops(s) -> dict[int, float]:
+    """Each drawn agent's box top (metres up) as the page was last sent it: where the
+    camera above sees the box, and where a click lands on it."""
+    sent = s.renderer._sent[id(s.renderer.boxes)]
+    tops = sent["batched_positions"][:, 2] + sent["batched_scales"][:, 2] / 2
+    return {int(a): float(t) for a, t in zip(s.renderer._agent_ids, tops)}
+
+
 def along(s, page, polyline_world: np.ndarray, px: float = 6.0, z: float = 0.0) -> np.ndarray:
     """Screen points every `px` pixels along a world polyline drawn `z` metres up, where the
     page shows it."""
@@ -739,7 +747,10 @@ def test_every_label_sits_at_its_own_agent(app, browser):
     time.sleep(1.0)
     ok = run.agents_valid[:, i]
     ids = run.scene.agents.ids[ok]
-    sx, sy = _to_screen(s, page, s.renderer.to_scene(run.agents_xy[ok, i]))
+    top = box_tops(s)
+    sx, sy = _to_screen(
+        s, page, s.renderer.to_scene(run.agents_xy[ok, i]), [top[int(a)] for a in ids]
+    )
     inview = [j for j in range(len(ids)) if 50 < sx[j] < PANEL_X - 50 and 50 < sy[j] < 950
               and int(ids[j]) not in colliding]  # fmt: skip
     assert inview

@@ -18,6 +18,7 @@ from spn_viz.display import line_rgb
 from tests.test_ui import (
     PANEL_X,
     _to_screen,
+    box_tops,
     label_rects,
     needs_browser,
     open_page,
@@ -162,8 +163,7 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
         img = screenshot(page)
         h = img.shape[0]
         covered = label_rects(s, page)
-        sent = s.renderer._sent[id(s.renderer.boxes)]
-        tops = sent["batched_positions"][:, 2] + sent["batched_scales"][:, 2] / 2
+        tops = box_tops(s)
         for aid in sorted(inf_ids, key=lambda a: -inf[a]):
             r = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
             if not run.agents_valid[r, i]:  # not drawn this frame
@@ -174,8 +174,7 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
             lx, ly = u.ravel() * box[3], v.ravel() * box[4]
             inside = box[:2] + np.c_[c * lx - sn * ly, sn * lx + c * ly]
             # the box's top face, as the camera above sees it
-            top = float(tops[list(s.renderer._agent_ids).index(aid)])
-            sx, sy = _to_screen(s, page, s.renderer.to_scene(inside), top)
+            sx, sy = _to_screen(s, page, s.renderer.to_scene(inside), tops[aid])
             px = [
                 img[int(y), int(x)]
                 for x, y in zip(sx, sy)
