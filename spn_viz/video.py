@@ -147,10 +147,12 @@ def render_frames(
                 draw.ellipse(
                     [p[0] - r, p[1] - r, p[0] + r, p[1] + r], fill=tuple(int(x) for x in c)
                 )
-        for lab in d.labels:
+        for lab in d.labels:  # on the side of its point the frame model gives it
             p = cam.to_px(lab.world_xy)
-            draw.text((p[0] + 6, p[1] - 6), lab.text, fill=CAPTION_RGB, font=small,
-                      stroke_width=2, stroke_fill=BACKGROUND)  # fmt: skip
+            below = lab.anchor.startswith("top")
+            draw.text((p[0] + 6, p[1] + (3 if below else -3)), lab.text, fill=CAPTION_RGB,
+                      font=small, anchor="lt" if below else "lb", stroke_width=2,
+                      stroke_fill=BACKGROUND)  # fmt: skip
         _caption(draw, run, i, pred, font)
         if progress is not None:
             progress(1)

@@ -62,6 +62,42 @@ def test_frames_show_the_sdv_the_chosen_plan_and_a_caption(run):
     assert not np.array_equal(frames[0], frames[-1])
 
 
+def test_labels_sit_on_the_side_the_frame_model_gives_them(run):
+    """The chosen plan's text below its end, an agent's above its box, as in the debugger
+    (the video once hung every label below its point, so a plan ending at an agent printed
+    the two over each other)."""
+    from spn_viz.debugger.drawables import frame_drawables
+    from spn_viz.debugger.state import State, ViewOptions
+    from spn_viz.video import CAPTION_RGB
+
+    options = VideoOptions(480, 360)
+    frames = list(render_frames(run, options))
+    view = ViewOptions(shown=(True,) * run.predictions[0].num_plans, inspecting=False)
+    seen = set()
+    for i in range(len(frames)):
+        st = State(scene=run.scene, run=run, frame=int(run.frames[i]))
+        d = frame_drawables(
+            st, run.predictions[i], view, run.scene.sdv.xy[0, 0], look.light_geometry(run.scene)
+        )
+        cam = _camera_at(run, options, i)
+        # the text's pixels (antialiased at this size: near its colour, not at it)
+        text = np.abs(frames[i].astype(int) - CAPTION_RGB).max(-1) <= 40
+        for lab in d.labels:
+            if any(np.linalg.norm(o.world_xy - lab.world_xy) < 6 for o in d.labels if o is not lab):
+                continue  # another label beside it: the rows would mix
+            x, y = np.round(cam.to_px(lab.world_xy)).astype(int)
+            if not (20 <= y < 340 and 0 <= x < 380):
+                continue
+            # clear of the lane lines through the point: from 12 px to its right
+            below = text[y + 1 : y + 18, x + 12 : x + 70].sum()
+            above = text[y - 17 : y, x + 12 : x + 70].sum()
+            want_below = lab.anchor == "top-left"
+            assert (below > 3 * above + 5) if want_below else (above > 3 * below + 5), (
+                i, lab.text, lab.anchor, int(below), int(above))  # fmt: skip
+            seen.add(lab.anchor)
+    assert seen == {"top-left", "bottom-left"}, seen
+
+
 def test_mp4_and_gif_read_back_frame_for_frame(run, tmp_path):
     import av
     from PIL import Image
