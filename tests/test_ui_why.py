@@ -151,41 +151,38 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
     colours = dict(zip(inf_ids, look.influence_rgb(np.array([inf[a] for a in inf]))[
         [a != s.state.selected_agent for a in inf]]))  # fmt: skip
 
-    def read_box():
-        """The most influential agent in view and its box's pixels, on a screenshot taken
-        once the browser shows the frame and its camera holds still (the follow camera moves
-        on a frame change and the page reports it a moment later). The pixels are read off
-        the box's top face: the camera is a perspective one, and a face 1.5 m up, 400 px
-        from the screen's centre, is drawn 10 px further out than its ground point (read at
-        the ground, CI found lane and crosswalk where a box should be)."""
-        wait_for(lambda: s.rendered[0] == s.state.frame, 30, "the frame drawn")
-        _camera_settled(s)
-        img = screenshot(page)
-        h = img.shape[0]
-        covered = label_rects(s, page)
-        tops = box_tops(s)
-        for aid in sorted(inf_ids, key=lambda a: -inf[a]):
-            r = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
-            if not run.agents_valid[r, i]:  # not drawn this frame
-                continue
-            box = np.r_[run.agents_xy[r, i], run.agents_yaw[r, i], run.scene.agents.size[r]]
-            u, v = np.meshgrid(np.linspace(-0.35, 0.35, 7), np.linspace(-0.3, 0.3, 3))
-            c, sn = np.cos(box[2]), np.sin(box[2])
-            lx, ly = u.ravel() * box[3], v.ravel() * box[4]
-            inside = box[:2] + np.c_[c * lx - sn * ly, sn * lx + c * ly]
-            # the box's top face, as the camera above sees it
-            sx, sy = _to_screen(s, page, s.renderer.to_scene(inside), tops[aid])
-            px = [
-                img[int(y), int(x)]
-                for x, y in zip(sx, sy)
-                if 0 <= x < PANEL_X and 0 <= y < h
-                and not any(x0 <= x <= x1 and y0 <= y <= y1 for x0, y0, x1, y1 in covered)
-            ]  # fmt: skip
-            if len(px) >= 5:
-                return aid, np.array(px)
-        return None
-
-    checked = read_box()
+    # the most influential agent in view, its box's pixels read off a screenshot taken once
+    # the browser shows the frame and its camera holds still (the follow camera moves on a
+    # frame change and the page reports it a moment later), and off the box's top face: the
+    # camera is a perspective one, and a face 1.5 m up, 400 px from the screen's centre, is
+    # drawn 10 px further out than its ground point (read at the ground, CI found lane and
+    # crosswalk where a box should be)
+    wait_for(lambda: s.rendered[0] == s.state.frame, 30, "the frame drawn")
+    _camera_settled(s)
+    img = screenshot(page)
+    h = img.shape[0]
+    covered = label_rects(s, page)
+    tops = box_tops(s)
+    checked = None
+    for aid in sorted(inf_ids, key=lambda a: -inf[a]):
+        r = int(np.flatnonzero(run.scene.agents.ids == aid)[0])
+        if not run.agents_valid[r, i]:  # not drawn this frame
+            continue
+        box = np.r_[run.agents_xy[r, i], run.agents_yaw[r, i], run.scene.agents.size[r]]
+        u, v = np.meshgrid(np.linspace(-0.35, 0.35, 7), np.linspace(-0.3, 0.3, 3))
+        c, sn = np.cos(box[2]), np.sin(box[2])
+        lx, ly = u.ravel() * box[3], v.ravel() * box[4]
+        inside = box[:2] + np.c_[c * lx - sn * ly, sn * lx + c * ly]
+        sx, sy = _to_screen(s, page, s.renderer.to_scene(inside), tops[aid])
+        px = [
+            img[int(y), int(x)]
+            for x, y in zip(sx, sy)
+            if 0 <= x < PANEL_X and 0 <= y < h
+            and not any(x0 <= x <= x1 and y0 <= y <= y1 for x0, y0, x1, y1 in covered)
+        ]  # fmt: skip
+        if len(px) >= 5:
+            checked = (aid, np.array(px))
+            break
     where = {
         a: _to_screen(s, page, s.renderer.to_scene(
             run.agents_xy[int(np.flatnonzero(run.scene.agents.ids == a)[0]), i][None]))
