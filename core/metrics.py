@@ -17,6 +17,10 @@ Definitions (thresholds are the module constants):
 - discomfort_brakes: SDV deceleration beyond 4 m/s^2.
 - passiveness: slower than the log by >= 5 m/s while behind the logged position.
 - aggressiveness: faster than the log by >= 5 m/s while ahead of the logged position.
+- red_light_violations: the SDV's front crossing the stop line of a light that is red at
+  that frame, heading along the lane the light controls (within 45 degrees), within 2.5 m
+  of its centre (`core.rules`); creeping over the line on red counts as well. Yellow does
+  not: entering on yellow is lawful where a stop is no longer possible.
 - progress (value): distance along the logged path reached, as a fraction of the log's
   over the same frames; not capped (the path continues straight past its logged end), so
   a planner faster than the log reads above 1.
@@ -42,6 +46,7 @@ HEADWAY_S = 1.0
 HEADWAY_MIN_SPEED = 2.0  # m/s
 DISCOMFORT_DECEL = 4.0  # m/s^2
 SPEED_GAP = 5.0  # m/s, passive / aggressive
+RED_LIGHT_HEADING_RAD = np.pi / 4
 METERS_PER_MILE = 1609.344
 
 
@@ -249,6 +254,28 @@ def aggressiveness(run: Run) -> MetricResult:
     return _speed_vs_log(run, "aggressiveness", +1)
 
 
+def red_light_violations(run: Run) -> MetricResult:
+    """The first frame the SDV's front crosses a red light's stop line (the module's
+    definition); the event's value is the SDV's speed then (m/s)."""
+    from core.rules import crossings, stop_lines
+    from core.scene import LightState
+
+    lines = stop_lines(run.scene)
+    yaw = run.sdv[:, 2]
+    heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    front = run.sdv[:, :2] + run.scene.sdv.size[0, 0] / 2 * heading
+    k, j = crossings(lines, front)
+    at = k + 1  # the run's frame index where the front is on or past the line
+    red = run.scene.lights.state[lines.rows[j], run.frames[at]] == LightState.RED
+    along = (heading[at] * lines.directions[j]).sum(-1) > np.cos(RED_LIGHT_HEADING_RAD)
+    mask = np.zeros(len(run.frames), bool)
+    mask[at[red & along]] = True
+    none = np.full(len(mask), -1)
+    return MetricResult(
+        _episode("red_light_violations", mask, run.frames, none, run.sdv[:, 3], "error")
+    )
+
+
 def progress(run: Run) -> MetricResult:
     s_sim, s_log = _progress_vs_log(run)
     done = s_log[-1] - s_log[0]
@@ -290,6 +317,7 @@ EVENT_METRICS: dict[str, Callable[[Run], MetricResult]] = {
     "discomfort_brakes": discomfort_brakes,
     "passiveness": passiveness,
     "aggressiveness": aggressiveness,
+    "red_light_violations": red_light_violations,
 }
 VALUE_METRICS: dict[str, Callable[[Run], MetricResult]] = {
     "progress": progress,

@@ -5,7 +5,7 @@ report, the recordings' index, the studies and the debugger's Triage tab.
 The JSON keeps the layout of version 2 (a rate is {"count", "per_1k_miles", "ci95"}, a
 policy's totals sit beside its "families" and "scenes"); version 3 writes every field of
 every type (an event's context, a total's runs and chosen counts), so a reader never meets
-a missing key. A file is checked field by field at the edge (`core.schema.check_eval`)
+a missing key; version 4 adds the red lights run (`red_light_violations`). A file is checked field by field at the edge (`core.schema.check_eval`)
 before any type is built from it.
 """
 
@@ -23,8 +23,9 @@ from core.metrics import EVENT_METRICS
 from core.openloop import OpenLoopSection
 
 FORMAT = "spn-viz-eval"
-VERSION = 3
-"""1: totals only; 2: every scene's result and events; 3: typed, every field written."""
+VERSION = 4
+"""1: totals only; 2: every scene's result and events; 3: typed, every field written;
+4: red-light violations."""
 LOG = "log"
 """The log-replay policy's name."""
 STATUSES = ("newly failing", "fixed", "still failing", "unchanged")
@@ -81,10 +82,11 @@ class Event:
     def badness(self) -> float:
         """How bad the event is, larger worse, comparable within a metric: contacts by how
         many frames they last, close calls by the smallest time to collision or headway,
-        brakes by the deceleration, passiveness / aggressiveness by the speed gap."""
+        brakes by the deceleration, passiveness / aggressiveness by the speed gap, a red
+        light run by the SDV's speed across the line."""
         if self.metric == "estimated_contacts":
             return float(self.end - self.start + 1)
-        if self.metric == "aggressiveness":
+        if self.metric in ("aggressiveness", "red_light_violations"):
             return self.value
         return -self.value  # close calls (s), brakes (m/s^2, < 0), passiveness (m/s, < 0)
 
@@ -118,6 +120,7 @@ class Totals:
     discomfort_brakes: Rate
     passiveness: Rate
     aggressiveness: Rate
+    red_light_violations: Rate
     sdv_min_ade_3s: float | None = None
     agent_min_ade_3s: float | None = None
     progress: float | None = None
@@ -155,7 +158,7 @@ def _totals(runs: Sequence[metrics.RunMetrics]) -> dict:
     return out
 
 
-assert tuple(EVENT_METRICS) == tuple(f.name for f in fields(Totals)[2:7]), "a rate per metric"
+assert tuple(EVENT_METRICS) == tuple(f.name for f in fields(Totals)[2:8]), "a rate per metric"
 
 
 @dataclass(frozen=True)

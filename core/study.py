@@ -246,7 +246,11 @@ def run_study(
     out = Path(out)
     variants = STUDIES[name]
     recipe_json = json.loads(json.dumps(asdict(recipe)))
-    log_key = {"log": True, "eval_scenes": recipe_json["eval_scenes"]}
+    from core.metrics import EVENT_METRICS
+
+    # a result written before a metric was added is recomputed (its checkpoint is kept)
+    metric_names = list(EVENT_METRICS)
+    log_key = {"log": True, "eval_scenes": recipe_json["eval_scenes"], "metrics": metric_names}
     log_res = _read_result(out / "log.json", log_key, ("log",))
     if log_res is None:
         log_t = _closed_loop(None, ["log"], recipe, jobs, executor, address)
@@ -280,12 +284,14 @@ def run_study(
                 "checkpoint_epochs": cfg.epochs,
                 "train": json.loads(json.dumps(asdict(cfg))),
                 "recipe": recipe_json,
+                "metrics": metric_names,
             }
-            opened = _read_result(run / "open_loop.json", key, open_loop=True)
+            open_key = {k: v for k, v in key.items() if k != "metrics"}  # no event metric
+            opened = _read_result(run / "open_loop.json", open_key, open_loop=True)
             if opened is None:
                 if open_samples is None:
                     open_samples = build_samples(range(*recipe.open_loop_scenes), cfg, None)
-                opened = {"key": key, **_open_loop(ck, open_samples)}
+                opened = {"key": open_key, **_open_loop(ck, open_samples)}
                 _write_json(run / "open_loop.json", opened)
             closed = _read_result(run / "closed_loop.json", key, tuple(recipe.policies))
             if closed is None:

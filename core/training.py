@@ -227,6 +227,7 @@ def drive_is_safe(
     crossed. False where the scene ends before the drive does. `target` may be shorter than
     45 steps."""
     from core.collision import boxes_overlap
+    from core.rules import crossings, stop_lines
     from core.scene import LightState
 
     horizon = len(target)
@@ -242,24 +243,11 @@ def drive_is_safe(
     obs = scene.map.obstacles
     if len(obs) and boxes_overlap(sdv_boxes[:, None], obs[None]).any():
         return False
-    # no stop line crossed on a light that is not green at the step it is crossed (a light's
-    # stop line is at the end of the lane it controls, `TrafficLights`)
-    m = scene.map
+    # no stop line crossed on a light that is not green at the step it is crossed
+    lines = stop_lines(scene)
     steps = np.concatenate([sdv_now[None, :2], target[:, :2]])
-    for row, lane in enumerate(scene.lights.lane_ids):
-        for e in np.flatnonzero(m.lane_id == lane):
-            pts = m.points[m.starts[e] : m.starts[e + 1]]
-            if len(pts) < 2:
-                continue
-            u = pts[-1] - pts[-2]
-            u = u / max(np.linalg.norm(u), 1e-9)
-            d = steps - pts[-1]
-            lon = d @ u
-            lat = np.abs(d[:, 0] * u[1] - d[:, 1] * u[0])
-            crossed = np.flatnonzero((lon[:-1] < 0) & (lon[1:] >= 0) & (lat[1:] < 2.5))
-            if any(scene.lights.state[row, fut[k]] != LightState.GREEN for k in crossed):
-                return False
-    return True
+    k, j = crossings(lines, steps)
+    return not (scene.lights.state[lines.rows[j], fut[k]] != LightState.GREEN).any()
 
 
 def rejoining_target(scene: Scene, frame: int, sdv_now: np.ndarray, steps: int) -> np.ndarray:

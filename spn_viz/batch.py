@@ -18,8 +18,9 @@ from pathlib import Path
 from core.evaluation import _PLANNER, _init, _planner
 
 INDEX_FORMAT = "spn-viz-recordings"
-INDEX_VERSION = 2
-"""1: events of their own keys; 2: events as the eval JSON writes them (`core.results.Event`)."""
+INDEX_VERSION = 3
+"""1: events of their own keys; 2: events as the eval JSON writes them (`core.results.Event`);
+3: with red-light violations (a version 2 index's recordings are made again)."""
 
 
 @dataclass(frozen=True)

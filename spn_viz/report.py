@@ -600,7 +600,7 @@ def render(report: Report, title: str = "spn-viz evaluation") -> str:
     parts.append(
         "<h2>Worst scenes per metric</h2><p class='muted'>Most severe first (contacts: longest; "
         "close calls: smallest time to collision or headway; brakes: hardest; passive / "
-        "aggressive: largest speed gap to the log). Run the command to open the debugger there; "
+        "aggressive: largest speed gap to the log; red lights: fastest across the line). Run the command to open the debugger there; "
         "the picture shows the SDV where the run had it (white) and the agent involved "
         "(yellow).</p>"
     )

@@ -10,12 +10,14 @@ from core.results import Report, Totals
 
 SHORT = {  # the key under the table names them in full
     "estimated_contacts": "contacts",
-    "close_calls": "close calls",
+    "close_calls": "close call",
     "discomfort_brakes": "brakes",
     "passiveness": "passive",
     "aggressiveness": "aggressive",
+    "red_light_violations": "red lights",
 }
-CELL = 12  # characters a metric's column takes
+CELL = 11  # characters a metric's column takes
+LABEL = 18  # characters of a row's name beside its figures (a longer one: a line above them)
 
 
 def _k(x: float) -> str:
@@ -29,12 +31,12 @@ def format_table(
     report: Report, rows: dict[str, Totals] | None = None, label: str = "policy", key: bool = True
 ) -> str:
     """Table 1 layout within 100 columns: a row per policy (or per entry of `rows`) with
-    the miles driven, each event metric per 1,000 miles and its raw count, and the mean
+    its name (over `LABEL` characters, on a line of its own above the row), the miles driven, each event metric per 1,000 miles and its raw count, and the mean
     progress against the log's; under each row the 95 % intervals; a key below."""
     cols = list(EVENT_METRICS)
     rows = report.policies if rows is None else rows
-    width = max([10] + [min(len(k), 23) for k in rows])
-    head = f"{label:<{width}} {'miles':>6} " + "".join(f"{SHORT[c]:>{CELL}}" for c in cols)
+    width = max([10] + [min(len(k), LABEL) for k in rows])
+    head = f"{label:<{width}} {'miles':>5} " + "".join(f"{SHORT[c]:>{CELL}}" for c in cols)
     head += f"{'progress':>9}"
     lines = [head, "-" * len(head)]
     for name, e in rows.items():
@@ -42,20 +44,23 @@ def format_table(
         for c in cols:
             r = e.rate(c)
             rate = r.per_1k_miles
-            shown_rate = f"{rate:.0f}" if rate < 100_000 else _k(rate)
+            shown_rate = f"{rate:.0f}" if rate < 10_000 else _k(rate)
             cells.append(f"{shown_rate} ({r.count})".rjust(CELL))
             cis.append(f"{_k(r.ci95[0])}–{_k(r.ci95[1])}".rjust(CELL))
         prog = "" if e.progress is None else f"{e.progress:.2f}"
-        shown = name if len(name) <= width else name[: width - 1] + "…"
-        lines.append(f"{shown:<{width}} {e.miles:6.1f} " + "".join(cells) + f"{prog:>9}")
-        lines.append(" " * (width + 8) + "".join(cis))
+        shown = name
+        if len(name) > width:  # on a line of its own, the figures under it
+            lines.append(name if len(name) <= 100 else name[:99] + "…")
+            shown = ""
+        lines.append(f"{shown:<{width}} {e.miles:5.1f} " + "".join(cells) + f"{prog:>9}")
+        lines.append(" " * (width + 7) + "".join(cis))
     lines += (
         []
         if not key
         else [
-            "estimated contacts, close calls, discomfort brakes, passiveness, aggressiveness: events",
-            "per 1,000 miles (the count in brackets), under each its 95 % interval; progress: the",
-            "distance driven as a share of the log's",
+            "estimated contacts, close calls, discomfort brakes, passiveness, aggressiveness, red",
+            "lights run: events per 1,000 miles (the count in brackets), under each its",
+            "95 % interval; progress: the distance driven as a share of the log's",
         ]
     )
     return "\n".join(lines)

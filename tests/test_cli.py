@@ -145,10 +145,11 @@ def test_eval_json_layout(tmp_path, capsys):
     printed = capsys.readouterr().out
     assert "estimated contacts" in printed and "fixed:3" in printed
     assert "family" in printed and "signalised_intersection" in printed
-    fam = next(ln for ln in printed.splitlines() if ln.startswith("signalised_intersection"))
-    assert re.search(r"\d+ \(\d+\)", fam)  # a rate with its count
+    out_lines = printed.splitlines()
+    at = next(i for i, ln in enumerate(out_lines) if ln == "signalised_intersection")
+    assert re.search(r"\d+ \(\d+\)", out_lines[at + 1])  # its rates with counts, under it
     rep = json.loads(out.read_text())
-    assert rep["format"] == "spn-viz-eval" and rep["version"] == 3
+    assert rep["format"] == "spn-viz-eval" and rep["version"] == 4
     assert rep["miles"] > 0 and set(rep["policies"]) == {"mincost", "fixed:3", "log"}
     for entry in rep["policies"].values():
         assert entry["miles"] > 0
@@ -158,6 +159,7 @@ def test_eval_json_layout(tmp_path, capsys):
             "discomfort_brakes",
             "passiveness",
             "aggressiveness",
+            "red_light_violations",
         ):
             r = entry[k]
             assert (
@@ -282,7 +284,7 @@ def test_record_many_scenes_with_an_index_and_partial_results(tmp_path, capsys):
     assert main([*args, "--jobs", "2", "--policy", "mincost"]) == 4
     assert "1 of 3 scenes failed" in capsys.readouterr().err
     index = json.loads((out / "index.json").read_text())
-    assert index["format"] == "spn-viz-recordings" and index["version"] == 2
+    assert index["format"] == "spn-viz-recordings" and index["version"] == 3
     recs = index["recordings"]
     assert [r["scene"] for r in recs] == ["synth:300003", str(bad), "synth:300004"]
     assert recs[1]["error"].startswith(str(bad)) and recs[1]["file"] is None

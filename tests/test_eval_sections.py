@@ -203,7 +203,8 @@ def test_eval_against_a_baseline_writes_the_diff_and_the_report_shows_it(tmp_pat
 
 
 def test_the_printed_table_fits_100_columns_with_its_key():
-    """`eval`'s table: within 100 columns (names over 23 characters cut), each rate with its
+    """`eval`'s table: within 100 columns (a name over 18 characters on a line of its own,
+    whole, above its figures), each rate with its
     count and its interval under it, the progress, and a key naming the units."""
     from spn_viz.tables import format_table
 
@@ -216,8 +217,11 @@ def test_the_printed_table_fits_100_columns_with_its_key():
     lines = text.splitlines()
     assert all(len(ln) <= 100 for ln in lines), max(lines, key=len)
     assert "per 1,000 miles" in text and "95 % interval" in text and "progress" in lines[0]
-    assert len(lines) == 2 + 2 * 3 + 3  # head, rule, a row and its intervals each, the key
-    assert "(3)" in lines[4] and "1.00" in lines[4]  # mincost's count and progress
+    # head, rule, a row and its intervals each, the long name's line, the key
+    assert len(lines) == 2 + 2 * 3 + 1 + 3
+    assert lines[2] == "mincostcc:0.05:0.1 (24 chars)"[:24] and "(40)" in lines[3]
+    assert lines[3].startswith(" ") and "0.93" in lines[3]  # its figures under it
+    assert "(3)" in lines[5] and "1.00" in lines[5]  # mincost's count and progress
 
 
 def test_the_reports_header_names_its_checkpoints_once():

@@ -803,6 +803,7 @@ def test_the_gate_fails_a_policy_that_drove_no_miles(base_eval):
         "discomfort_brakes",
         "passiveness",
         "aggressiveness",
+        "red_light_violations",
     ):
         e[m] = {"count": 0, "per_1k_miles": float("nan"), "ci95": [float("nan")] * 2}
     rows, fails = compare(

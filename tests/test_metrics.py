@@ -284,3 +284,84 @@ def test_track_velocity_against_differences_by_hand():
     v = track_velocity(xy, ok, 0.5, fb)[:, 0]
     want = [2.0, 3.0, 5.0, 6.0, 0.0, 0.0, 9.0, 0.0, 4.0, 4.0]
     assert v.tolist() == pytest.approx(want)
+
+
+def _through_a_light(state):
+    """A signalised intersection's log run whose SDV crosses a stop line, with every light
+    set to `state` at every frame, and the shapely oracle of that crossing: the first frame
+    whose front-bumper step intersects a bar across a stop line (the lane's end, 2.5 m each
+    side) whose lane runs within 45 degrees of the SDV's heading."""
+    import dataclasses
+
+    import numpy as np
+    from shapely.geometry import LineString
+
+    for seed in range(300_000, 300_100):
+        sc = scene(seed, "signalised_intersection")
+        run = log_run(sc)
+        h = run.sdv[:, 2]
+        front = run.sdv[:, :2] + sc.sdv.size[0, 0] / 2 * np.stack([np.cos(h), np.sin(h)], -1)
+        bars = []
+        for lane in sc.lights.lane_ids:
+            for e in np.flatnonzero(sc.map.lane_id == lane):
+                p = sc.map.polyline(int(e))
+                u = (p[-1] - p[-2]) / np.linalg.norm(p[-1] - p[-2])
+                n = np.array([-u[1], u[0]]) * 2.5
+                bars.append((LineString([p[-1] - n, p[-1] + n]), u))
+        first = None
+        for i in range(1, len(front)):
+            step = LineString([front[i - 1], front[i]])
+            along = [u for bar, u in bars if step.intersects(bar)]
+            if any(u @ [np.cos(h[i]), np.sin(h[i])] > np.cos(np.pi / 4) for u in along):
+                first = int(run.frames[i])
+                break
+        if first is not None:
+            lights = dataclasses.replace(sc.lights, state=np.full_like(sc.lights.state, state))
+            return log_run(sc.replace(lights=lights)), first
+    raise AssertionError("no signalised intersection whose log crosses a stop line")
+
+
+def test_a_red_light_run_is_the_frame_the_front_crosses_the_line_on_red():
+    from core.metrics import red_light_violations
+    from core.scene import LightState
+
+    run, first = _through_a_light(LightState.RED)
+    (e,) = red_light_violations(run).events
+    assert (e.kind, e.start, e.end, e.agent, e.severity) == (
+        "red_light_violations", first, first, -1, "error",
+    )  # fmt: skip
+    i = int((run.frames == first).nonzero()[0][0])
+    assert e.value == run.sdv[i, 3] > 1.0  # the speed across the line
+    assert [x for x in evaluate_run(run).events if x.kind == "red_light_violations"] == [e]
+    for state in (LightState.GREEN, LightState.YELLOW, LightState.UNKNOWN):
+        assert not red_light_violations(_through_a_light(state)[0]).events, state
+
+
+def test_no_red_light_run_short_of_the_line_across_it_sideways_or_on_log_replay():
+    import dataclasses
+
+    import numpy as np
+
+    from core.metrics import red_light_violations
+    from core.scene import LightState
+
+    run, first = _through_a_light(LightState.RED)
+    i = int((run.frames == first).nonzero()[0][0])
+    # the SDV stopping short of the line: held from the frame before its front crosses
+    sdv = run.sdv.copy()
+    sdv[i:, :3] = sdv[i - 1, :3]
+    sdv[i:, 3:] = 0.0
+    assert not red_light_violations(dataclasses.replace(run, sdv=sdv)).events
+    # the same path driven with the SDV turned 60 degrees off the lane's heading
+    sdv = run.sdv.copy()
+    sdv[:, 2] += np.pi / 3
+    sdv[:, :2] = run.sdv[:, :2] - run.scene.sdv.size[0, 0] / 2 * (
+        np.stack([np.cos(sdv[:, 2]), np.sin(sdv[:, 2])], -1)
+        - np.stack([np.cos(run.sdv[:, 2]), np.sin(run.sdv[:, 2])], -1)
+    )  # the front on the log's front path
+    assert not red_light_violations(dataclasses.replace(run, sdv=sdv)).events
+    # log replay stops for red (and for yellow where it can): none on 20 intersections
+    for seed in range(300_000, 300_020):
+        sc = scene(seed, "signalised_intersection")
+        assert sc.lights.state.size and (sc.lights.state == LightState.RED).any()
+        assert not red_light_violations(log_run(sc)).events, seed

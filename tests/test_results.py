@@ -84,8 +84,8 @@ def test_against_a_baseline_is_kept_typed(report, tmp_path):
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda d: d.update(version=2), r"version 2 \(an older spn-viz's\); this spn-viz reads version 3: rerun"),
-        (lambda d: d.update(version=99), r"version 99; this spn-viz reads version 3"),
+        (lambda d: d.update(version=2), r"version 2 \(an older spn-viz's\); this spn-viz reads version 4: rerun"),
+        (lambda d: d.update(version=99), r"version 99; this spn-viz reads version 4"),
         (lambda d: d.update(format="other"), "not an spn-viz eval JSON"),
         (lambda d: d["policies"]["mincost"].update(colour="red"), 'can not match "colour"'),
         (lambda d: d["policies"]["mincost"]["scenes"][0].update(seed=3), 'can not match "seed"'),
