@@ -50,6 +50,7 @@ from core.features import (
     FeatureConfig,
     Features,
     featurize,
+    route_light_rows,
     to_frame,
 )
 from core.planning import ATTENTION, NETWORK_INPUT
@@ -429,7 +430,12 @@ def attribute(planner, inp: FrameInput) -> Attribution:
             continue
         seen.add(key)
         out = _group(e, kinds, sources)
-        variants.append(_take(wide, all_a[:na], all_e[~out][:ne]))
+        rows = all_e[~out][:ne]
+        variant = _take(wide, all_a[:na], rows)
+        lit_lane = np.isin(scene.map.lane_id[list(e.polylines)], scene.lights.lane_ids).any()
+        if cfg.route_lights and e.polylines and lit_lane:
+            variant = _route_lights_without(variant, scene, f, e, pieces, wide.map_index[rows])
+        variants.append(variant)
         elements.append(e)
         scenes.append(edit_scene(scene, f, e.edit()) if e.kind == "obstacle" else scene)
     rows_light = pieces.light_row[wide.map_index[:ne]]
@@ -438,7 +444,11 @@ def attribute(planner, inp: FrameInput) -> Attribution:
         lit = rows_light == light
         mp[lit, :, _LIGHT_COL : _LIGHT_COL + len(LightState)] = 0.0
         mp[lit, :, _LIGHT_COL + LightState.UNKNOWN] = 1.0
-        variants.append(dataclasses.replace(base, map=mp))
+        variant = dataclasses.replace(base, map=mp)
+        if cfg.route_lights:  # the route may pass another light's line instead
+            e = Element("light", light, "")
+            variant = _route_lights_without(variant, scene, f, e, pieces, wide.map_index[:ne])
+        variants.append(variant)
         lane = int(scene.lights.lane_ids[light])
         state = LightState(int(scene.lights.state[light, f])).name.lower()
         elements.append(Element("light", light, f"light of lane {lane} ({state})"))
@@ -522,6 +532,28 @@ def _attribution(elements: list[Element], decided: list[FramePrediction]) -> Att
         policy=b.policy,
         moved_m=stack([np.linalg.norm(p.plans_xy - b.plans_xy, axis=-1).mean(-1) for p in rest]),
     )
+
+
+def _route_lights_without(
+    feats: Features, scene: Scene, frame: int, e: Element, pieces, selected: np.ndarray
+) -> Features:
+    """`feats` (whose map rows are `selected` of `pieces`) with the route's light states as
+    the scene without element `e` gives them (`FeatureConfig.route_lights`: the route's
+    pieces carry the light of the stop line they pass, and taking out a lit lane or a light
+    takes out a stop line, so a route piece then carries another light's or none)."""
+    route = np.flatnonzero(pieces.kind == ROUTE)
+    if not len(route):
+        return feats
+    edited = edit_scene(scene, frame, e.edit())
+    rows = route_light_rows(edited, list(pieces.xy[route]))
+    state = np.where(rows >= 0, edited.lights.state[np.maximum(rows, 0), frame], 0)
+    at = {int(p): k for k, p in enumerate(route)}
+    mp = feats.map.copy()
+    for r, piece in enumerate(selected):
+        if int(piece) in at:
+            mp[r, :, _LIGHT_COL : _LIGHT_COL + len(LightState)] = 0.0
+            mp[r, :, _LIGHT_COL + int(state[at[int(piece)]])] = 1.0
+    return dataclasses.replace(feats, map=mp)
 
 
 def _take(wide: Features, agent_rows: np.ndarray, map_rows: np.ndarray) -> Features:
