@@ -152,9 +152,12 @@ def test_predictions_violet_by_probability_and_filtered(runs):
     pr = look.predictions_look(p, "all", view.floor)
     rgb = BACKGROUND + (np.array(look.ROLE_RGB["prediction"]) - BACKGROUND) * pr.alpha[:, None]
     per = pr.xy.shape[1] - 1
-    assert (
-        np.abs(d.predictions.colors.reshape(-1, per, 2, 3)[:, 0, 0] - rgb).max() <= 2
-    )  # 1/64 steps
+    # the blend's opacity in 1/64 steps (off by 1/128 at most) and its colours cut to
+    # integers (by less than 1): at most span / 128 + 1 from the exact blend, where span is
+    # the largest channel gap between the colour and the background (231: 1.8 + 1)
+    span = np.abs(np.array(look.ROLE_RGB["prediction"]) - BACKGROUND).max()
+    got = d.predictions.colors.reshape(-1, per, 2, 3)[:, 0, 0]
+    assert np.abs(got - rgb).max() < span / 128 + 1
     off = frame_drawables(
         state_at(run, i), p, dataclasses.replace(view, predictions=False), origin_of(run)
     )

@@ -20,12 +20,25 @@ def frames():
     return s, preds
 
 
+@pytest.fixture(scope="module")
+def colliding():
+    """Frames with predicted collisions: the first parked-truck scene whose plans meet the
+    truck or another agent (most do: the plans' check against the parked truck)."""
+    planner = Planner.from_pretrained("mincostcc")
+    for seed in range(8):
+        s = scene(seed, "parked_truck")
+        preds = planner.plan_frames(s, list(range(10, s.num_frames - 1, 9)))
+        if any(len(look.collisions(s, p)) for p in preds):
+            return s, preds
+    raise AssertionError("no predicted collision in 8 parked-truck scenes")
+
+
 def _poly(box):
     return shapely.Polygon(look.box_corners(box))
 
 
-def test_collision_pairs_are_the_checked_boxes_and_overlap(frames):
-    s, preds = frames
+def test_collision_pairs_are_the_checked_boxes_and_overlap(colliding):
+    s, preds = colliding
     seen = 0
     for p in preds:
         for c in look.collisions(s, p):

@@ -538,11 +538,20 @@ def test_a_plan_ending_at_an_agent_keeps_both_labels_readable(app, browser):
     """Where the chosen plan ends at a labelled agent (it runs into it), the plan's label
     and the agent's are two labels on the canvas, the agent's above: the plan's text below
     its end, the agent's above its box (both hung below their points, they were drawn one
-    over the other: ui-inspector.png, "32 collides" over "chosen: plan 7")."""
+    over the other: ui-inspector.png, "32 collides" over "chosen: plan 7"). The stop
+    intersection driven by fixed expert 8 (opened by its link, as a user would share it):
+    the expert keeps its plan into the traffic where a selector would not."""
     from spn_viz.debugger.drawables import LABEL_Z, frame_drawables
     from spn_viz.debugger.state import State
 
-    page, s = open_page(app, browser)
+    before = set(app.sessions)
+    page = browser.new_page(viewport=VIEW)
+    page.goto(f"http://127.0.0.1:{app.server.get_port()}/?scene=synth%3A1&policy=fixed%3A8")
+    wait_for(lambda: set(app.sessions) - before, what="a session for the new tab")
+    (cid,) = set(app.sessions) - before
+    s = app.sessions[cid]
+    wait_for(lambda: s.state.run is not None and s.state.run.policy == "fixed:8", 120, "its run")
+    page.wait_for_selector("text=Frame", timeout=30000)
     run = s.state.run
     near = []  # (run index, plan label's point, agent label's) within 2 m of each other
     for i, p in enumerate(run.predictions):  # as the page's view draws each frame
@@ -551,7 +560,7 @@ def test_a_plan_ending_at_an_agent_keeps_both_labels_readable(app, browser):
         for lab in d.labels[1:]:
             if np.linalg.norm(lab.world_xy - d.labels[0].world_xy) < 2.0:
                 near.append((i, d.labels[0].world_xy, lab.world_xy))
-    assert near, "the curved road has a chosen plan that ends at a labelled agent"
+    assert near, "fixed expert 8 has a chosen plan that ends at a labelled agent"
     i, plan_xy, agent_xy = near[len(near) // 2]
     s.set_frame(int(run.frames[i]))
     wait_for(lambda: s.state.frame == int(run.frames[i]) and s.rendered[0] == s.state.frame)

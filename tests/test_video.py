@@ -24,6 +24,15 @@ def run():
     return replace(r, events=evaluate_run(r).events)
 
 
+@pytest.fixture(scope="module")
+def labelled_run():
+    """The stop intersection, whose plans meet its cross traffic: agents labelled."""
+    from core.planner import Planner
+
+    planner = Planner.from_pretrained("mincostcc", backend="torch")
+    return simulate(scene(1), planner, "closed_loop", start=10, end=90)
+
+
 def _camera_at(run, options, upto):
     """The video's camera as it stands at frame index `upto` (it eases frame by frame)."""
     from spn_viz.debugger.drawables import frame_drawables
@@ -62,10 +71,27 @@ def test_frames_show_the_sdv_the_chosen_plan_and_a_caption(run):
     assert not np.array_equal(frames[0], frames[-1])
 
 
-def test_labels_sit_on_the_side_the_frame_model_gives_them(run):
+def _runs(mask: np.ndarray, length: int) -> np.ndarray:
+    """The pixels of `mask` (H, W) in runs of `length` or more along each row."""
+    out = np.zeros_like(mask)
+    for r, row in enumerate(mask):
+        edges = np.diff(np.r_[0, row.astype(int), 0])
+        for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+            if b - a >= length:
+                out[r, a:b] = True
+    return out
+
+
+def _glyphs(mask: np.ndarray) -> np.ndarray:
+    """`mask` without its horizontal (>= 6 px) and vertical (>= 10 px) line runs."""
+    return mask & ~_runs(mask, 6) & ~_runs(mask.T, 10).T
+
+
+def test_labels_sit_on_the_side_the_frame_model_gives_them(labelled_run):
     """The chosen plan's text below its end, an agent's above its box, as in the debugger
     (the video once hung every label below its point, so a plan ending at an agent printed
     the two over each other)."""
+    run = labelled_run
     from spn_viz.debugger.drawables import frame_drawables
     from spn_viz.debugger.state import State, ViewOptions
     from spn_viz.video import CAPTION_RGB
@@ -88,9 +114,11 @@ def test_labels_sit_on_the_side_the_frame_model_gives_them(run):
             x, y = np.round(cam.to_px(lab.world_xy)).astype(int)
             if not (20 <= y < 340 and 0 <= x < 380):
                 continue
-            # clear of the lane lines through the point: from 12 px to its right
-            below = text[y + 1 : y + 18, x + 12 : x + 70].sum()
-            above = text[y - 17 : y, x + 12 : x + 70].sum()
+            # clear of the lane lines through the point: from 12 px to its right; and the
+            # map's lines crossing the window (a stop line, a crosswalk's edge) taken out:
+            # runs of 6 px or more across, or of 10 or more down, are lines, not glyphs
+            win = _glyphs(text[y - 17 : y + 18, x + 12 : x + 70])
+            above, below = win[:17].sum(), win[18:].sum()
             want_below = lab.anchor == "top-left"
             assert (below > 3 * above + 5) if want_below else (above > 3 * below + 5), (
                 i, lab.text, lab.anchor, int(below), int(above))  # fmt: skip
