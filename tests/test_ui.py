@@ -40,11 +40,12 @@ def app():
     a.server.stop()
 
 
-def open_page(app, browser):
-    """A new tab on the debugger and its session, once its first run is drawn."""
+def open_page(app, browser, query: str = ""):
+    """A new tab on the debugger (opened by a link's `query`, if given) and its session,
+    once its first run is drawn."""
     before = set(app.sessions)
     page = browser.new_page(viewport=VIEW)
-    page.goto(f"http://127.0.0.1:{app.server.get_port()}")
+    page.goto(f"http://127.0.0.1:{app.server.get_port()}" + (f"/?{query}" if query else ""))
     wait_for(lambda: set(app.sessions) - before, what="a session for the new tab")
     (cid,) = set(app.sessions) - before
     s = app.sessions[cid]
@@ -544,14 +545,8 @@ def test_a_plan_ending_at_an_agent_keeps_both_labels_readable(app, browser):
     from spn_viz.debugger.drawables import LABEL_Z, frame_drawables
     from spn_viz.debugger.state import State
 
-    before = set(app.sessions)
-    page = browser.new_page(viewport=VIEW)
-    page.goto(f"http://127.0.0.1:{app.server.get_port()}/?scene=synth%3A1&policy=fixed%3A8")
-    wait_for(lambda: set(app.sessions) - before, what="a session for the new tab")
-    (cid,) = set(app.sessions) - before
-    s = app.sessions[cid]
-    wait_for(lambda: s.state.run is not None and s.state.run.policy == "fixed:8", 120, "its run")
-    page.wait_for_selector("text=Frame", timeout=30000)
+    page, s = open_page(app, browser, "scene=synth%3A1&policy=fixed%3A8")
+    wait_for(lambda: s.state.run.policy == "fixed:8", 120, "the link's run")
     run = s.state.run
     near = []  # (run index, plan label's point, agent label's) within 2 m of each other
     for i, p in enumerate(run.predictions):  # as the page's view draws each frame
