@@ -4,7 +4,8 @@ docs/ui-inspector.png (a plan's first collision in the
 collision inspector, with the ST graph), docs/ui-why.png (why this plan: the cost split),
 docs/ui-attribution.png (the Why tab: what the network saw and what the choice depends on,
 agents coloured by their removal influence) and docs/ui-resim.png (a stopped vehicle added
-ahead, re-simulated from there: the magenta ghost beside the run).
+ahead, re-simulated from there: the magenta ghost beside the run); and docs/video.png, frame
+40 of `spn-viz video --scene synth:4` (the shipped planner, MinCostCC) as the video draws it.
 
 python benchmarks/screenshot.py
 """
@@ -91,10 +92,33 @@ def main() -> None:
         why_shots(page, s)
         b.close()
     app.server.stop()
+    video_frame()
     print(f"wrote {', '.join(str(DOCS / n) for n in NAMES)}")
 
 
-NAMES = ("demo.png", "ui-inspector.png", "ui-why.png", "ui-attribution.png", "ui-resim.png")
+NAMES = (
+    "demo.png", "ui-inspector.png", "ui-why.png", "ui-attribution.png", "ui-resim.png",
+    "video.png",
+)  # fmt: skip
+VIDEO_FRAME = 40
+
+
+def video_frame() -> None:
+    """docs/video.png: frame VIDEO_FRAME of `spn-viz video --scene synth:4` (960x720)."""
+    from itertools import islice
+
+    from PIL import Image
+
+    from core.fileio import atomic_path
+    from core.planner import Planner
+    from core.sim import simulate
+    from core.sources import load_scene
+    from spn_viz.video import render_frames
+
+    run = simulate(load_scene("synth:4"), Planner.from_pretrained("mincostcc"))
+    (img,) = islice(render_frames(run), VIDEO_FRAME, VIDEO_FRAME + 1)
+    with atomic_path(DOCS / "video.png") as tmp:
+        Image.fromarray(img).save(tmp, format="PNG")
 
 
 def why_shots(page, s) -> None:
