@@ -4,7 +4,10 @@ Closed loop: for each parked-truck scene, MinCostCC (log-replay agents), the SDV
 lateral clearance to the parked vehicle while beside it (centre offset less both half
 widths, in the vehicle's frame: a yawed SDV's corner can touch at a small positive figure),
 the log's own clearance there, the SDV's speed, and whether the run has an estimated
-contact with that vehicle.
+contact with that vehicle. Then how the plans' berth changes as the SDV nears: the chosen
+plan's clearance beside the vehicle, and the widest of the plans', at the frames 3, 2, 1 and
+0 s before the SDV is beside it, and how often every plan is predicted to collide there
+(all passes, and those with a contact).
 
 Open loop: at the log's own states 8-30 m behind each parked vehicle (every 0.5 s), the
 clearance the most probable plan and the best of the plans would leave beside it, against
@@ -32,14 +35,20 @@ from core.sources import load_scene
 from spn_viz.cli import _scene_uris
 
 
+def parked_vehicles(scene):
+    """(agent index, pose (3,) x, y, yaw, length, width) of each vehicle parked all along
+    (standing, over 6.5 m long)."""
+    ag = scene.agents
+    for a in np.flatnonzero((ag.speed.max(1) < 0.05) & (ag.size[:, 0] > 6.5) & ag.valid[:, 0]):
+        yield a, np.array([*ag.xy[a, 0], ag.yaw[a, 0]]), *ag.size[a]
+
+
 def passes(scene, run) -> list[tuple[int, float, float, float]]:
     """Per parked vehicle the SDV drove beside: (agent id, SDV clearance m, the log's, SDV
     mean speed there m/s)."""
     ag, sdv_len, sdv_w = scene.agents, scene.sdv.size[0, 0], scene.sdv.size[0, 1]
     out = []
-    for a in np.flatnonzero((ag.speed.max(1) < 0.05) & (ag.size[:, 0] > 6.5) & ag.valid[:, 0]):
-        pose = np.array([*ag.xy[a, 0], ag.yaw[a, 0]])
-        length, width = ag.size[a]
+    for a, pose, length, width in parked_vehicles(scene):
         sim = to_frame(run.sdv[:, :2], pose)
         log = to_frame(scene.sdv.xy[0, run.frames], pose)
         beside, log_beside = (np.abs(p[:, 0]) < length / 2 + sdv_len / 2 for p in (sim, log))
@@ -55,15 +64,49 @@ def passes(scene, run) -> list[tuple[int, float, float, float]]:
     return out
 
 
+BEFORE_S = (3.0, 2.0, 1.0, 0.0)
+
+
+def _beside_clearance(plans_xy: np.ndarray, pose, length, width, sdv_len, sdv_w) -> np.ndarray:
+    """(N,) each plan's least clearance beside the vehicle at `pose` (NaN: never beside)."""
+    p = to_frame(plans_xy, pose)  # (N, T, 2)
+    beside = np.abs(p[..., 0]) < length / 2 + sdv_len / 2
+    clear = np.where(beside, np.abs(p[..., 1]) - (width / 2 + sdv_w / 2), np.inf).min(1)
+    return np.where(beside.any(1), clear, np.nan)
+
+
+def replans(scene, run) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per parked vehicle the SDV drove beside: (agent id, the chosen plan's clearance (S,),
+    the widest plan's (S,), whether every plan collides (S,)) at the frames BEFORE_S seconds
+    before the SDV is first beside it (NaN where the run had not started)."""
+    ag, sdv_len, sdv_w = scene.agents, scene.sdv.size[0, 0], scene.sdv.size[0, 1]
+    out = []
+    for a, pose, length, width in parked_vehicles(scene):
+        beside = np.abs(to_frame(run.sdv[:, :2], pose)[:, 0]) < length / 2 + sdv_len / 2
+        if not beside.any():
+            continue
+        first = int(np.argmax(beside))
+        chosen, widest, every = (np.full(len(BEFORE_S), np.nan) for _ in range(3))
+        for k, sec in enumerate(BEFORE_S):
+            i = first - int(round(sec / scene.dt))
+            if i < 0:
+                continue
+            p = run.predictions[i]
+            c = _beside_clearance(p.plans_xy, pose, length, width, sdv_len, sdv_w)
+            chosen[k] = c[p.selected]
+            widest[k] = np.nanmax(c) if np.isfinite(c).any() else np.nan
+            every[k] = float((p.first_collision_step < p.plans_xy.shape[1]).all())
+        out.append((int(ag.ids[a]), chosen, widest, every))
+    return out
+
+
 def open_loop(scene, planner) -> list[tuple[float, float, float, float, float]]:
     """Per log state 8-30 m behind a parked vehicle on the SDV's way: (distance m, the most
     probable plan's clearance beside it, the best plan's, the log's, the log's move away
     from it from now to beside it), m."""
-    ag, sdv_len, sdv_w = scene.agents, scene.sdv.size[0, 0], scene.sdv.size[0, 1]
+    sdv_len, sdv_w = scene.sdv.size[0, 0], scene.sdv.size[0, 1]
     out = []
-    for a in np.flatnonzero((ag.speed.max(1) < 0.05) & (ag.size[:, 0] > 6.5) & ag.valid[:, 0]):
-        pose = np.array([*ag.xy[a, 0], ag.yaw[a, 0]])
-        length, width = ag.size[a]
+    for _, pose, length, width in parked_vehicles(scene):
         log = to_frame(scene.sdv.xy[0], pose)
         if np.abs(log[:, 1]).min() > 6:
             continue
@@ -96,7 +139,7 @@ def main() -> None:
     ap.add_argument("--policy", default="mincostcc", help="the closed loop's (default mincostcc)")
     args = ap.parse_args()
     planner = load_planner(args.checkpoint, "mincost").with_policy(args.policy)
-    rows, contacts, scenes, ol = [], 0, 0, []
+    rows, contacts, scenes, ol, rp = [], 0, 0, [], []
     for uri in _scene_uris(args.scenes):
         scene = load_scene(uri)
         if family_of(scene) != "parked_truck":
@@ -105,6 +148,7 @@ def main() -> None:
         ol += open_loop(scene, planner)
         run = simulate(scene, planner, "closed_loop")
         hit = {e.agent for e in evaluate_run(run).events if e.kind == "estimated_contacts"}
+        rp += [(aid in hit, *r) for aid, *r in replans(scene, run)]
         for aid, clear, log_clear, speed in passes(scene, run):
             rows.append((clear, log_clear, aid in hit))
             contacts += aid in hit
@@ -119,6 +163,18 @@ def main() -> None:
         f" parked vehicle; median clearance SDV {np.median(c[:, 0]):+.2f} m, log"
         f" {np.median(c[:, 1]):+.2f} m; passes under 0.1 m: {int((c[:, 0] < 0.1).sum())}"
     )
+    if rp:
+        print(f"the plans as the SDV nears, seconds before it is beside: {BEFORE_S}")
+        for name, sel in (("every pass", [True] * len(rp)), ("with a contact", [r[0] for r in rp])):
+            m = [r for r, s in zip(rp, sel) if s]
+            if not m:
+                continue
+            chosen, widest, every = (np.array([r[k] for r in m]) for k in (1, 2, 3))
+            print(
+                f"  {name} ({len(m)}): chosen plan {_fmt(np.nanmedian(chosen, 0))} m, widest plan"
+                f" {_fmt(np.nanmedian(widest, 0))} m (medians); every plan collides in"
+                f" {' '.join(str(int(np.nansum(c))) for c in every.T)}"
+            )
     o = np.array(ol, float).reshape(-1, 5)
     print(f"open loop, {len(o)} log states 8-30 m behind a parked vehicle (clearance beside it):")
     for lo, hi in ((8, 15), (15, 22), (22, 30)):
@@ -133,6 +189,10 @@ def main() -> None:
         plan_move = o[:, 4] - (o[:, 3] - o[:, 1])
         k, b = np.linalg.lstsq(np.stack([o[:, 4], np.ones(len(o))], 1), plan_move, rcond=None)[0]
         print(f"  the most probable plan's move away = {k:.2f} x the log's {b:+.2f} m")
+
+
+def _fmt(x: np.ndarray) -> str:
+    return " ".join(f"{v:+.2f}" for v in x)
 
 
 if __name__ == "__main__":
