@@ -43,17 +43,25 @@ def parked_vehicles(scene):
         yield a, np.array([*ag.xy[a, 0], ag.yaw[a, 0]]), *ag.size[a]
 
 
-def passes(scene, run) -> list[tuple[int, float, float, float]]:
-    """Per parked vehicle the SDV drove beside: (agent id, SDV clearance m, the log's, SDV
-    mean speed there m/s)."""
-    ag, sdv_len, sdv_w = scene.agents, scene.sdv.size[0, 0], scene.sdv.size[0, 1]
-    out = []
+def _passed(scene, run):
+    """(agent index, pose, length, width, the SDV's run and the log in the vehicle's frame
+    (F, 2) each, and where each is beside it (F,)) of each parked vehicle on the SDV's way
+    (the log comes within 6 m of it sideways) that both the run and the log drive beside."""
+    sdv_len = scene.sdv.size[0, 0]
     for a, pose, length, width in parked_vehicles(scene):
         sim = to_frame(run.sdv[:, :2], pose)
         log = to_frame(scene.sdv.xy[0, run.frames], pose)
         beside, log_beside = (np.abs(p[:, 0]) < length / 2 + sdv_len / 2 for p in (sim, log))
-        if not beside.any() or not log_beside.any() or np.abs(log[:, 1]).min() > 6:
-            continue  # not on the SDV's way, or never reached
+        if beside.any() and log_beside.any() and np.abs(log[:, 1]).min() <= 6:
+            yield a, pose, length, width, sim, beside, log, log_beside
+
+
+def passes(scene, run) -> list[tuple[int, float, float, float]]:
+    """Per parked vehicle passed (`_passed`): (agent id, SDV clearance m, the log's, SDV
+    mean speed there m/s)."""
+    ag, sdv_w = scene.agents, scene.sdv.size[0, 1]
+    out = []
+    for a, _, _, width, sim, beside, log, log_beside in _passed(scene, run):
         gap = width / 2 + sdv_w / 2
         out.append((
             int(ag.ids[a]),
@@ -68,23 +76,22 @@ BEFORE_S = (3.0, 2.0, 1.0, 0.0)
 
 
 def _beside_clearance(plans_xy: np.ndarray, pose, length, width, sdv_len, sdv_w) -> np.ndarray:
-    """(N,) each plan's least clearance beside the vehicle at `pose` (NaN: never beside)."""
+    """(N,) each plan's least clearance beside the vehicle at `pose` over the part of the
+    vehicle its 4.5 s reach (NaN: it never gets beside it)."""
     p = to_frame(plans_xy, pose)  # (N, T, 2)
     beside = np.abs(p[..., 0]) < length / 2 + sdv_len / 2
     clear = np.where(beside, np.abs(p[..., 1]) - (width / 2 + sdv_w / 2), np.inf).min(1)
     return np.where(beside.any(1), clear, np.nan)
 
 
-def replans(scene, run) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
-    """Per parked vehicle the SDV drove beside: (agent id, the chosen plan's clearance (S,),
-    the widest plan's (S,), whether every plan collides (S,)) at the frames BEFORE_S seconds
-    before the SDV is first beside it (NaN where the run had not started)."""
+def replans(scene, run) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray, float]]:
+    """Per parked vehicle passed (`_passed`): (agent id, the chosen plan's clearance (S,), the
+    widest plan's (S,), whether every plan is predicted to collide with anything (S,), at
+    the frames BEFORE_S seconds before the SDV is first beside it (NaN where the run had
+    not started or the plan does not reach it), and the clearance the SDV drives)."""
     ag, sdv_len, sdv_w = scene.agents, scene.sdv.size[0, 0], scene.sdv.size[0, 1]
     out = []
-    for a, pose, length, width in parked_vehicles(scene):
-        beside = np.abs(to_frame(run.sdv[:, :2], pose)[:, 0]) < length / 2 + sdv_len / 2
-        if not beside.any():
-            continue
+    for a, pose, length, width, sim, beside, _, _ in _passed(scene, run):
         first = int(np.argmax(beside))
         chosen, widest, every = (np.full(len(BEFORE_S), np.nan) for _ in range(3))
         for k, sec in enumerate(BEFORE_S):
@@ -96,7 +103,8 @@ def replans(scene, run) -> list[tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
             chosen[k] = c[p.selected]
             widest[k] = np.nanmax(c) if np.isfinite(c).any() else np.nan
             every[k] = float((p.first_collision_step < p.plans_xy.shape[1]).all())
-        out.append((int(ag.ids[a]), chosen, widest, every))
+        driven = float(np.abs(sim[beside, 1]).min() - (width / 2 + sdv_w / 2))
+        out.append((int(ag.ids[a]), chosen, widest, every, driven))
     return out
 
 
@@ -164,16 +172,20 @@ def main() -> None:
         f" {np.median(c[:, 1]):+.2f} m; passes under 0.1 m: {int((c[:, 0] < 0.1).sum())}"
     )
     if rp:
-        print(f"the plans as the SDV nears, seconds before it is beside: {BEFORE_S}")
+        print(
+            f"the plans as the SDV nears, at {', '.join(f'{t:g}' for t in BEFORE_S)} s before"
+            " it is first beside the vehicle (medians, of how many passes had the figure):"
+        )
         for name, sel in (("every pass", [True] * len(rp)), ("with a contact", [r[0] for r in rp])):
             m = [r for r, s in zip(rp, sel) if s]
             if not m:
                 continue
             chosen, widest, every = (np.array([r[k] for r in m]) for k in (1, 2, 3))
             print(
-                f"  {name} ({len(m)}): chosen plan {_fmt(np.nanmedian(chosen, 0))} m, widest plan"
-                f" {_fmt(np.nanmedian(widest, 0))} m (medians); every plan collides in"
-                f" {' '.join(str(int(np.nansum(c))) for c in every.T)}"
+                f"  {name} ({len(m)}): chosen plan {_fmt(chosen)} m; widest plan {_fmt(widest)}"
+                f" m; every plan predicted to collide (with anything) in"
+                f" {' '.join(f'{int(np.nansum(c))}/{np.isfinite(c).sum()}' for c in every.T)};"
+                f" driven {np.median([r[4] for r in m]):+.2f} m"
             )
     o = np.array(ol, float).reshape(-1, 5)
     print(f"open loop, {len(o)} log states 8-30 m behind a parked vehicle (clearance beside it):")
@@ -192,7 +204,11 @@ def main() -> None:
 
 
 def _fmt(x: np.ndarray) -> str:
-    return " ".join(f"{v:+.2f}" for v in x)
+    """(P, S) -> each column's median and how many of the P it rests on."""
+    return " ".join(
+        f"{np.nanmedian(c):+.2f} ({np.isfinite(c).sum()})" if np.isfinite(c).any() else "- (0)"
+        for c in x.T
+    )
 
 
 if __name__ == "__main__":

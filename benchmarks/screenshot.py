@@ -4,8 +4,8 @@ docs/ui-inspector.png (a plan's first collision in the
 collision inspector, with the ST graph), docs/ui-why.png (why this plan: the cost split),
 docs/ui-attribution.png (the Why tab: what the network saw and what the choice depends on,
 agents coloured by their removal influence) and docs/ui-resim.png (a stopped vehicle added
-ahead, re-simulated from there: the magenta ghost beside the run); and docs/video.png, frame
-40 of `spn-viz video --scene synth:4` (the shipped planner, MinCostCC) as the video draws it.
+ahead, re-simulated from there: the magenta ghost beside the run); and docs/video.png, the
+video's frame 40 of `spn-viz video --scene synth:4` (the shipped planner, MinCostCC) as the video draws it.
 
 python benchmarks/screenshot.py
 """
@@ -104,18 +104,22 @@ VIDEO_FRAME = 40
 
 
 def video_frame() -> None:
-    """docs/video.png: frame VIDEO_FRAME of `spn-viz video --scene synth:4` (960x720)."""
+    """docs/video.png: the video's frame VIDEO_FRAME of `spn-viz video --scene synth:4`
+    (960x720; the run starts 1 s in, so it is scene frame 50)."""
+    from dataclasses import replace
     from itertools import islice
 
     from PIL import Image
 
     from core.fileio import atomic_path
+    from core.metrics import evaluate_run
     from core.planner import Planner
     from core.sim import simulate
     from core.sources import load_scene
     from spn_viz.video import render_frames
 
     run = simulate(load_scene("synth:4"), Planner.from_pretrained("mincostcc"))
+    run = replace(run, events=evaluate_run(run).events)  # as `spn-viz video` draws them
     (img,) = islice(render_frames(run), VIDEO_FRAME, VIDEO_FRAME + 1)
     with atomic_path(DOCS / "video.png") as tmp:
         Image.fromarray(img).save(tmp, format="PNG")
