@@ -77,7 +77,7 @@ BEFORE_S = (3.0, 2.0, 1.0, 0.0)
 
 def _beside_clearance(plans_xy: np.ndarray, pose, length, width, sdv_len, sdv_w) -> np.ndarray:
     """(N,) each plan's least clearance beside the vehicle at `pose` over the part of the
-    vehicle its 4.5 s reach (NaN: it never gets beside it)."""
+    vehicle that its 4.5 s reaches (NaN: it never gets beside it)."""
     p = to_frame(plans_xy, pose)  # (N, T, 2)
     beside = np.abs(p[..., 0]) < length / 2 + sdv_len / 2
     clear = np.where(beside, np.abs(p[..., 1]) - (width / 2 + sdv_w / 2), np.inf).min(1)
