@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from core.geometry import arc_length, resample, wrap_angle
+from core.rules import stop_lines
 from core.scene import AgentKind, LightState, PolylineKind, Scene
 
 XY_SCALE = 1.0 / 20.0
@@ -88,14 +89,9 @@ def route_light_rows(scene: Scene, pieces: list[np.ndarray]) -> np.ndarray:
     passes: within ROUTE_LIGHT_M, heading along that lane within ROUTE_LIGHT_RAD (so the
     far side's stop lines, which an intersection's route passes too, are not taken); the
     nearest where several; -1 none."""
-    m = scene.map
-    lines = []  # (row, stop point, lane heading there)
-    for row, lane in enumerate(scene.lights.lane_ids):
-        for e in np.flatnonzero(m.lane_id == lane):
-            pts = m.polyline(e)
-            if len(pts) >= 2:
-                d = pts[-1] - pts[-2]
-                lines.append((row, pts[-1], float(np.arctan2(d[1], d[0]))))
+    sl = stop_lines(scene)
+    headings = np.arctan2(sl.directions[:, 1], sl.directions[:, 0])
+    lines = list(zip(sl.rows.tolist(), sl.points, headings.tolist()))  # (row, point, heading)
     out = np.full(len(pieces), -1, np.int64)
     for i, piece in enumerate(pieces):
         a, b = piece[:-1], piece[1:]

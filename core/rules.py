@@ -22,7 +22,7 @@ STOP_LINE_LATERAL_M = 2.5
 @dataclass(frozen=True)
 class StopLines:
     """The stop lines of a scene's lights, S of them (a lane in several pieces has a line
-    at the end of each, as the features and the debugger take them).
+    at the end of each, as the features take them; the debugger draws the first one).
 
     rows:       (S,) int64, the light's row in `scene.lights.state`.
     points:     (S, 2) float64, metres, world: the end of the controlled lane's centreline.
