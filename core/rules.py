@@ -76,3 +76,28 @@ def crossings(
     j, k = np.nonzero(hit)
     order = np.argsort(k, kind="stable")
     return k[order].astype(np.int64), j[order].astype(np.int64)
+
+
+ALONG_RAD = np.pi / 4
+"""How far a heading may turn from a lane's direction and still travel along it."""
+
+
+def line_ahead(
+    lines: StopLines, xy: np.ndarray, yaw: float, front: float, lateral: float = STOP_LINE_LATERAL_M
+) -> tuple[int, float]:
+    """The nearest stop line ahead of the SDV at a pose (`xy` (2,) world centre, `yaw`
+    radians, `front` m from its centre to its front): the line's index in `lines` and the
+    distance from the front to it (m, >= 0), among the lines the SDV heads along (within
+    ALONG_RAD of the lane's direction) with its front behind the line and within `lateral`
+    m of the line's centre; (-1, inf) where there is none."""
+    if not len(lines):
+        return -1, float("inf")
+    heading = np.array([np.cos(yaw), np.sin(yaw)])
+    d = np.asarray(xy, np.float64) + front * heading - lines.points  # (S, 2)
+    lon = (d * lines.directions).sum(-1)
+    lat = np.abs(d[:, 0] * lines.directions[:, 1] - d[:, 1] * lines.directions[:, 0])
+    ok = (lon < 0) & (lat < lateral) & (lines.directions @ heading > np.cos(ALONG_RAD))
+    if not ok.any():
+        return -1, float("inf")
+    j = int(np.flatnonzero(ok)[np.argmax(lon[ok])])
+    return j, float(-lon[j])

@@ -402,6 +402,45 @@ def light_geometry(scene: Scene, width: float = 3.2) -> tuple[np.ndarray, np.nda
     return np.array(bars).reshape(-1, 2, 2), np.array(rows, np.int64)
 
 
+HOLD_REACH_M = 8.0
+"""A plan that comes to rest with the SDV's front this close behind a stop line holds at it."""
+HOLD_SPEED = 0.5  # m/s: a plan's last step this slow is at rest
+
+
+HOLD_LIGHT = {
+    LightState.RED: "the red light",
+    LightState.YELLOW: "the yellow light",
+    LightState.GREEN: "the green light",
+    LightState.UNKNOWN: "a light of unknown state",
+}
+
+
+def hold_text(scene: Scene, pred: FramePrediction, k: int) -> str:
+    """Where plan `k` comes to rest before a stop line, the SDV's front within HOLD_REACH_M
+    of it (`core.rules`), with nobody standing between: ", holds 2.3 m before the red
+    light", in the light's state at the frame predicted from (on green it is a wait the
+    light does not ask for); "" otherwise (a plan still moving at its end, no line ahead, an
+    agent between the SDV's front and the line)."""
+    from core.rules import line_ahead, stop_lines
+
+    if k < 0 or pred.plans_speed[k, -1] >= HOLD_SPEED:
+        return ""
+    lines = stop_lines(scene)
+    j, gap = line_ahead(
+        lines, pred.plans_xy[k, -1], float(pred.plans_yaw[k, -1]), scene.sdv.size[0, 0] / 2
+    )
+    if j < 0 or gap > HOLD_REACH_M:
+        return ""
+    ag, f = scene.agents, min(pred.frame, scene.num_frames - 1)
+    d = ag.xy[:, f] - lines.points[j]
+    u = lines.directions[j]
+    lon, lat = d @ u, np.abs(d[:, 0] * u[1] - d[:, 1] * u[0])
+    if (ag.valid[:, f] & (lon < 0) & (lon > -gap) & (lat < 2.0)).any():
+        return ""  # it holds behind someone waiting there, not at the line
+    state = LightState(int(scene.lights.state[lines.rows[j], f]))
+    return f", holds {gap:.1f} m before {HOLD_LIGHT[state]}"
+
+
 _LIGHT_TABLE = np.array([LIGHT_RGB[s] for s in sorted(LightState)], np.uint8)
 
 

@@ -189,7 +189,7 @@ def _caption(draw, run: Run, i: int, pred, font) -> None:
         if step < 0 or step >= horizon
         else f"first predicted collision at {(step + 1) * scene.dt:.1f} s"
     )
-    line2 = f"chosen: plan {k}, p {pred.plan_probs[k]:.2f}, {hit}"
+    line2 = f"chosen: plan {k}, p {pred.plan_probs[k]:.2f}, {hit}{look.hold_text(scene, pred, k)}"
     events = [e for e in run.events if e.start <= f <= e.end] if run.events else []
     if events:
         line2 += "  ·  " + ", ".join(sorted({e.kind.replace("_", " ") for e in events}))

@@ -230,3 +230,79 @@ def test_a_collision_is_named_by_what_when_and_where_on_the_sdv():
     agent = np.array([0.0, 4.5, np.pi / 2, 4.0, 2.0])  # just ahead: the SDV's front meets it
     c = Collision(plan=2, step=41, agent_id=aid, sdv_box=sdv, agent_box=agent + [0, -0.1, 0, 0, 0])
     assert collision_text(sc, c, 0.1) == f"agent {aid} ({kind}) at 4.2 s, front"
+
+
+@pytest.fixture(scope="module")
+def at_a_light():
+    """A signalised intersection, the pretrained network's prediction at frame 20, and the
+    stop line of the light its log drives through first (its index in `stop_lines`)."""
+    from core.rules import crossings, stop_lines
+
+    s = scene(3_000_000, "signalised_intersection")
+    lines = stop_lines(s)
+    k, j = crossings(lines, s.sdv.xy[0])
+    assert len(k), "the log crosses no stop line"
+    (pred,) = Planner.from_pretrained("mincostcc").plan_frames(s, [20])
+    return s, pred, lines, int(j[0])
+
+
+def _resting(s, pred, lines, j, gap, speed=0.0, k=0):
+    """`pred` with plan k ending at rest, along line j's lane, its front `gap` m behind it."""
+    u = lines.directions[j]
+    end = lines.points[j] - (gap + s.sdv.size[0, 0] / 2) * u
+    xy, yaw, v = pred.plans_xy.copy(), pred.plans_yaw.copy(), pred.plans_speed.copy()
+    xy[k] = end - np.linspace(10, 0, xy.shape[1])[:, None] * u
+    yaw[k] = np.arctan2(u[1], u[0])
+    v[k, -1] = speed
+    return pred.replace(plans_xy=xy, plans_yaw=yaw, plans_speed=v)
+
+
+def _lit(s, lines, j, state):
+    """`s` with line j's light in `state` at every frame and no agents there."""
+    import dataclasses
+
+    st = s.lights.state.copy()
+    st[lines.rows[j]] = state
+    ag = dataclasses.replace(s.agents, valid=np.zeros_like(s.agents.valid))
+    return s.replace(lights=dataclasses.replace(s.lights, state=st), agents=ag)
+
+
+def test_a_plan_at_rest_before_a_stop_line_holds_there_in_its_lights_state(at_a_light):
+    s, pred, lines, j = at_a_light
+    for state, name in (
+        (LightState.RED, "the red light"),
+        (LightState.YELLOW, "the yellow light"),
+        (LightState.GREEN, "the green light"),  # a wait the light does not ask for: said
+        (LightState.UNKNOWN, "a light of unknown state"),
+    ):
+        lit = _lit(s, lines, j, state)
+        text = look.hold_text(lit, _resting(lit, pred, lines, j, 2.3), 0)
+        assert text == f", holds 2.3 m before {name}"
+        assert look.hold_text(lit, _resting(lit, pred, lines, j, 2.3), 1) == ""  # another plan
+    red = _lit(s, lines, j, LightState.RED)
+    assert look.hold_text(red, _resting(red, pred, lines, j, 0.2), 0).startswith(", holds 0.2")
+
+
+def test_no_hold_moving_too_far_past_the_line_facing_away_or_behind_a_waiting_car(at_a_light):
+    import dataclasses
+
+    s, pred, lines, j = at_a_light
+    red = _lit(s, lines, j, LightState.RED)
+    assert look.hold_text(red, _resting(red, pred, lines, j, 2, speed=3.0), 0) == ""  # moving
+    assert look.hold_text(red, _resting(red, pred, lines, j, look.HOLD_REACH_M + 1), 0) == ""
+    assert look.hold_text(red, _resting(red, pred, lines, j, -1.0), 0) == ""  # over the line
+    back = _resting(red, pred, lines, j, 2)
+    yaw = back.plans_yaw.copy()
+    yaw[0] += np.pi  # the same place, facing away from the line: not its lane's way
+    assert look.hold_text(red, back.replace(plans_yaw=yaw), 0) == ""
+    # a car standing between the SDV's front and the line: the plan waits behind it
+    ag = red.agents
+    xy, valid = ag.xy.copy(), ag.valid.copy()
+    xy[0, :] = lines.points[j] - 2.0 * lines.directions[j]
+    valid[0, :] = True
+    queued = red.replace(agents=dataclasses.replace(ag, xy=xy, valid=valid))
+    assert look.hold_text(queued, _resting(queued, pred, lines, j, 6.0), 0) == ""
+    # one past the line, in the junction, does not stand between
+    xy[0, :] = lines.points[j] + 3.0 * lines.directions[j]
+    past = red.replace(agents=dataclasses.replace(ag, xy=xy, valid=valid))
+    assert look.hold_text(past, _resting(past, pred, lines, j, 6.0), 0).startswith(", holds 6.0")

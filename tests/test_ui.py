@@ -382,6 +382,39 @@ def test_the_scene_labels_the_chosen_plan_at_its_end(app, browser):
 
 
 @needs_browser
+def test_the_chosen_plans_label_says_where_it_holds_before_a_light(app, browser):
+    """At the signalised intersection the chosen plan comes to rest before the SDV's stop
+    line on red: its label on the canvas, and the Plans tab, say how far before it and in
+    which light (opened by a link at frame 140); the label follows the frame to the end
+    (the slider's End key): v17 still waits there on green and says so."""
+    from spn_viz import look
+
+    page, s = open_page(app, browser, "scene=synth%3A0&frame=140")
+    wait_for(lambda: s.state.frame == 140 and s.rendered[0] == 140, 90, "frame 140")
+    run = s.state.run
+
+    def chosen_label():
+        texts = [lab.text for lab in s.renderer.labels if lab.visible]
+        return next((t for t in texts if t.startswith("chosen: plan")), "")
+
+    def expected():
+        p = run.predictions[s.state.index()]
+        return look.hold_text(run.scene, p, p.selected)
+
+    red = expected()
+    assert red.startswith(", holds ") and red.endswith(" before the red light"), red
+    wait_for(lambda: chosen_label().endswith(red), what="the red light in the label")
+    page.get_by_text(red[2:]).wait_for(timeout=10000)  # the Plans tab, in words
+    page.get_by_role("slider").first.focus()
+    page.keyboard.press("End")
+    wait_for(lambda: s.state.frame == int(run.frames[-1]), what="the last frame")
+    end = expected()
+    want = (lambda t: t.endswith(end)) if end else (lambda t: t and "holds" not in t)
+    wait_for(lambda: want(chosen_label()), what=f"the label at the end ({end or 'no hold'})")
+    page.close()
+
+
+@needs_browser
 def test_inspector_step_follows_the_collision_until_the_user_moves_it(app, browser):
     """Choose a plan in the Inspect tab: its step sits at the plan's first collision and
     stays on it as the frame steps on (+1); move the step and it holds across frames; choose

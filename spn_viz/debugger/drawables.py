@@ -193,17 +193,18 @@ def prediction_segments(
 
 
 def _labels(
-    pred: FramePrediction, dt: float, important: dict, boxes: np.ndarray, ids: np.ndarray
+    scene: Scene, pred: FramePrediction, important: dict, boxes: np.ndarray, ids: np.ndarray
 ) -> tuple[Label, ...]:
     """The chosen plan at its end (which plan, its probability, its first predicted
-    collision), then each agent in `important` ({id: why}) at its own box."""
+    collision, the light it holds at), then each agent in `important` ({id: why}) at its
+    own box."""
     out = []
     k = pred.selected
     if k >= 0:
         t = pred.plans_xy.shape[1]
         step = int(pred.first_collision_step[k])
-        hit = f", collides at {(step + 1) * dt:.1f} s" if step < t else ", clear"
-        text = f"chosen: plan {k}, p {pred.plan_probs[k]:.2f}{hit}"
+        hit = f", collides at {(step + 1) * scene.dt:.1f} s" if step < t else ", clear"
+        text = f"chosen: plan {k}, p {pred.plan_probs[k]:.2f}{hit}{look.hold_text(scene, pred, k)}"
         out.append(Label(text, pred.plans_xy[k, -1].copy(), -1, "top-left"))
     for aid, why in important.items():
         j = np.flatnonzero(ids == aid)
@@ -472,7 +473,7 @@ def frame_drawables(
         outlined=tuple(outlined),
         collisions=hits,
         every_collision=pl.collisions,
-        labels=_labels(pred, scene.dt, important, agent_boxes, ids)
+        labels=_labels(scene, pred, important, agent_boxes, ids)
         + tuple(Label(f"{aid} added (ghost)", box[:2].copy(), aid) for box, _, aid in ghost_added),
         follow=look.follow_view(sdv, pl.xy),
     )

@@ -152,7 +152,7 @@ def why_text(scene: Scene, pred: FramePrediction, hits: dict) -> str:
         hit = "no predicted collision"
     text = (
         f"**chosen: plan {k}** (`{policy}`): p={pred.plan_probs[k]:.3f}, rank {rank} of "
-        f"{pred.num_plans} by probability; {hit}"
+        f"{pred.num_plans} by probability; {hit}{look.hold_text(scene, pred, k)}"
     )
     if pred.costs is not None and pred.num_plans > 1:
         order = np.argsort(pred.costs, kind="stable")
