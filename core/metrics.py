@@ -46,7 +46,6 @@ HEADWAY_S = 1.0
 HEADWAY_MIN_SPEED = 2.0  # m/s
 DISCOMFORT_DECEL = 4.0  # m/s^2
 SPEED_GAP = 5.0  # m/s, passive / aggressive
-RED_LIGHT_HEADING_RAD = np.pi / 4
 METERS_PER_MILE = 1609.344
 
 
@@ -257,7 +256,7 @@ def aggressiveness(run: Run) -> MetricResult:
 def red_light_violations(run: Run) -> MetricResult:
     """The first frame the SDV's front crosses a red light's stop line (the module's
     definition); the event's value is the SDV's speed then (m/s)."""
-    from core.rules import crossings, stop_lines
+    from core.rules import ALONG_RAD, crossings, stop_lines
     from core.scene import LightState
 
     lines = stop_lines(run.scene)
@@ -267,7 +266,7 @@ def red_light_violations(run: Run) -> MetricResult:
     k, j = crossings(lines, front)
     at = k + 1  # the run's frame index where the front is on or past the line
     red = run.scene.lights.state[lines.rows[j], run.frames[at]] == LightState.RED
-    along = (heading[at] * lines.directions[j]).sum(-1) > np.cos(RED_LIGHT_HEADING_RAD)
+    along = (heading[at] * lines.directions[j]).sum(-1) > np.cos(ALONG_RAD)
     mask = np.zeros(len(run.frames), bool)
     mask[at[red & along]] = True
     none = np.full(len(mask), -1)
