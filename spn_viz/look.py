@@ -441,6 +441,24 @@ def hold_text(scene: Scene, pred: FramePrediction, k: int) -> str:
     return f", holds {gap:.1f} m before {HOLD_LIGHT[state]}"
 
 
+def red_crossing_s(scene: Scene, pred: FramePrediction, k: int) -> float | None:
+    """When plan `k` would run a red light: the time (s from the frame predicted from) its
+    front first crosses a stop line whose light is red at that frame, heading along the
+    lane (`core.metrics.red_light_violations`' definition, on the plan); None if never."""
+    from core.rules import ALONG_RAD, crossings, stop_lines
+
+    lines = stop_lines(scene)
+    yaw = pred.plans_yaw[k]
+    heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    front = pred.plans_xy[k] + scene.sdv.size[0, 0] / 2 * heading
+    steps, j = crossings(lines, front)
+    f = min(pred.frame, scene.num_frames - 1)
+    red = scene.lights.state[lines.rows[j], f] == LightState.RED
+    along = (heading[steps + 1] * lines.directions[j]).sum(-1) > np.cos(ALONG_RAD)
+    hit = np.flatnonzero(red & along)
+    return None if not hit.size else float((steps[hit[0]] + 2) * scene.dt)
+
+
 _LIGHT_TABLE = np.array([LIGHT_RGB[s] for s in sorted(LightState)], np.uint8)
 
 

@@ -306,3 +306,21 @@ def test_no_hold_moving_too_far_past_the_line_facing_away_or_behind_a_waiting_ca
     xy[0, :] = lines.points[j] + 3.0 * lines.directions[j]
     past = red.replace(agents=dataclasses.replace(ag, xy=xy, valid=valid))
     assert look.hold_text(past, _resting(past, pred, lines, j, 6.0), 0).startswith(", holds 6.0")
+
+
+def test_a_plan_through_a_red_line_runs_it_when_its_front_crosses(at_a_light):
+    s, pred, lines, j = at_a_light
+    u, half = lines.directions[j], s.sdv.size[0, 0] / 2
+    xy, yaw = pred.plans_xy.copy(), pred.plans_yaw.copy()
+    lon = np.linspace(-12.05, 10.0, xy.shape[1])  # the front's place along the lane, steps 1..45
+    xy[0] = lines.points[j] + (lon - half)[:, None] * u
+    yaw[0] = np.arctan2(u[1], u[0])
+    through = pred.replace(plans_xy=xy, plans_yaw=yaw)
+    first = int(np.argmax(lon >= 0))  # the first step (0-based) on or past the line
+    for state in LightState:
+        t = look.red_crossing_s(_lit(s, lines, j, state), through, 0)
+        assert t == (pytest.approx((first + 1) * s.dt) if state == LightState.RED else None)
+    yaw[0] += np.pi / 3  # the same front path, 60 degrees off the lane's heading
+    xy[0] = lines.points[j] + lon[:, None] * u - half * np.c_[np.cos(yaw[0]), np.sin(yaw[0])]
+    askew = pred.replace(plans_xy=xy, plans_yaw=yaw)
+    assert look.red_crossing_s(_lit(s, lines, j, LightState.RED), askew, 0) is None

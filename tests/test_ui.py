@@ -385,7 +385,8 @@ def test_the_scene_labels_the_chosen_plan_at_its_end(app, browser):
 def test_the_chosen_plans_label_says_where_it_holds_before_a_light(app, browser):
     """At the signalised intersection the chosen plan comes to rest before the SDV's stop
     line on red: its label on the canvas, and the Plans tab, say how far before it and in
-    which light (opened by a link at frame 140); the label follows the frame to the end
+    which light, and the Plans table which plans would run the red (opened by a link at
+    frame 140); the label follows the frame to the end
     (the slider's End key): v17 still waits there on green and says so."""
     from spn_viz import look
 
@@ -405,6 +406,13 @@ def test_the_chosen_plans_label_says_where_it_holds_before_a_light(app, browser)
     assert red.startswith(", holds ") and red.endswith(" before the red light"), red
     wait_for(lambda: chosen_label().endswith(red), what="the red light in the label")
     page.get_by_text(red[2:]).wait_for(timeout=10000)  # the Plans tab, in words
+    # the Plans table's light column: the plans that would run the red, and when
+    p = run.predictions[s.state.index()]
+    runs = [look.red_crossing_s(run.scene, p, k) for k in range(p.num_plans)]
+    cells = sorted(f"runs red at {t:.1f} s" for t in runs if t is not None)
+    shown = page.get_by_text("runs red at ")
+    wait_for(lambda: shown.count() == len(cells), what="one light cell per plan running red")
+    assert sorted(shown.all_inner_texts()) == cells
     page.get_by_role("slider").first.focus()
     page.keyboard.press("End")
     wait_for(lambda: s.state.frame == int(run.frames[-1]), what="the last frame")

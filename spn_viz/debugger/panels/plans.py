@@ -175,8 +175,10 @@ def why_text(scene: Scene, pred: FramePrediction, hits: dict) -> str:
 
 
 def plans_table(scene: Scene, pred: FramePrediction, hits: dict) -> str:
-    """The plans table (HTML): per expert, most probable first, its swatch, p, cost and
-    first collision (named from `hits`, {plan: look.Collision}), the chosen one marked."""
+    """The plans table (HTML): per expert, most probable first, its swatch, p, cost, first
+    collision (named from `hits`, {plan: look.Collision}) and the light it meets (the time
+    it would run a red one, or where it comes to rest before a stop line), the chosen one
+    marked."""
     n, t = pred.plans_xy.shape[:2]
     rgb = look.expert_rgb(n)
     steps = pred.first_collision_step
@@ -188,18 +190,24 @@ def plans_table(scene: Scene, pred: FramePrediction, hits: dict) -> str:
             if k in hits
             else (f"step {int(steps[k]) + 1}" if hit else "—")
         )
+        red = look.red_crossing_s(scene, pred, k)
+        hold = look.hold_text(scene, pred, k)
+        light = (
+            f"<span style='color:#ff5050'>runs red at {red:.1f} s</span>"
+            if red is not None
+            else (hold.removeprefix(", ").split(" before ")[0] if hold else "—")
+        )
         sel = k == pred.selected
         style = "font-weight:700;background:#333" if sel else ""
         rows.append(
             f"<tr style='{style}'><td><span style='color:{look.hex_rgb(rgb[k])};"
             f"font-size:16px'>■</span> {k}</td><td>{pred.plan_probs[k]:.3f}</td>"
             f"<td>{pred.costs[k]:+.3f}</td><td style='color:{'#ff5050' if hit else '#aaa'}'>"
-            f"{tb}</td><td>{'◀ chosen' if sel else ''}</td></tr>"
+            f"{tb}</td><td style='color:#aaa'>{light}</td><td>{'◀ chosen' if sel else ''}</td></tr>"
         )
     return (
         "<table style='width:100%;font-size:12px;border-collapse:collapse'>"
         "<tr style='color:#aaa'><th align=left>expert</th><th align=left>p</th>"
-        "<th align=left>cost</th><th align=left>first collision</th><th></th></tr>"
-        + "".join(rows)
-        + "</table>"
+        "<th align=left>cost</th><th align=left>first collision</th><th align=left>light</th>"
+        "<th></th></tr>" + "".join(rows) + "</table>"
     )
