@@ -402,6 +402,15 @@ def light_geometry(scene: Scene, width: float = 3.2) -> tuple[np.ndarray, np.nda
     return np.array(bars).reshape(-1, 2, 2), np.array(rows, np.int64)
 
 
+@functools.lru_cache(maxsize=4)
+def _stop_lines(scene: Scene):
+    """`core.rules.stop_lines` of a scene (frozen, hashed by identity), made once for the
+    frames and plans that ask."""
+    from core.rules import stop_lines
+
+    return stop_lines(scene)
+
+
 HOLD_REACH_M = 8.0
 """A plan that comes to rest with the SDV's front this close behind a stop line holds at it."""
 HOLD_SPEED = 0.5  # m/s: a plan's last step this slow is at rest
@@ -421,11 +430,11 @@ def hold_text(scene: Scene, pred: FramePrediction, k: int) -> str:
     light", in the light's state at the frame predicted from (on green it is a wait the
     light does not ask for); "" otherwise (a plan still moving at its end, no line ahead, an
     agent between the SDV's front and the line)."""
-    from core.rules import line_ahead, stop_lines
+    from core.rules import line_ahead
 
     if k < 0 or pred.plans_speed[k, -1] >= HOLD_SPEED:
         return ""
-    lines = stop_lines(scene)
+    lines = _stop_lines(scene)
     j, gap = line_ahead(
         lines, pred.plans_xy[k, -1], float(pred.plans_yaw[k, -1]), scene.sdv.size[0, 0] / 2
     )
@@ -445,9 +454,9 @@ def red_crossing_s(scene: Scene, pred: FramePrediction, k: int) -> float | None:
     """When plan `k` would run a red light: the time (s from the frame predicted from) its
     front first crosses a stop line whose light is red at that frame, heading along the
     lane (`core.metrics.red_light_violations`' definition, on the plan); None if never."""
-    from core.rules import ALONG_RAD, crossings, stop_lines
+    from core.rules import ALONG_RAD, crossings
 
-    lines = stop_lines(scene)
+    lines = _stop_lines(scene)
     yaw = pred.plans_yaw[k]
     heading = np.stack([np.cos(yaw), np.sin(yaw)], -1)
     front = pred.plans_xy[k] + scene.sdv.size[0, 0] / 2 * heading
