@@ -424,30 +424,35 @@ HOLD_LIGHT = {
 }
 
 
-def hold_text(scene: Scene, pred: FramePrediction, k: int) -> str:
+def hold(scene: Scene, pred: FramePrediction, k: int) -> tuple[float, LightState] | None:
     """Where plan `k` comes to rest before a stop line, the SDV's front within HOLD_REACH_M
-    of it (`core.rules`), with nobody standing between: ", holds 2.3 m before the red
-    light", in the light's state at the frame predicted from (on green it is a wait the
-    light does not ask for); "" otherwise (a plan still moving at its end, no line ahead, an
-    agent between the SDV's front and the line)."""
+    of it (`core.rules`), with nobody standing between: (metres from the front to the
+    line, its light's state at the frame predicted from); None otherwise (a plan still
+    moving at its end, no line ahead, an agent between the SDV's front and the line)."""
     from core.rules import line_ahead
 
     if k < 0 or pred.plans_speed[k, -1] >= HOLD_SPEED:
-        return ""
+        return None
     lines = _stop_lines(scene)
     j, gap = line_ahead(
         lines, pred.plans_xy[k, -1], float(pred.plans_yaw[k, -1]), scene.sdv.size[0, 0] / 2
     )
     if j < 0 or gap > HOLD_REACH_M:
-        return ""
+        return None
     ag, f = scene.agents, min(pred.frame, scene.num_frames - 1)
     d = ag.xy[:, f] - lines.points[j]
     u = lines.directions[j]
     lon, lat = d @ u, np.abs(d[:, 0] * u[1] - d[:, 1] * u[0])
     if (ag.valid[:, f] & (lon < 0) & (lon > -gap) & (lat < 2.0)).any():
-        return ""  # it holds behind someone waiting there, not at the line
-    state = LightState(int(scene.lights.state[lines.rows[j], f]))
-    return f", holds {gap:.1f} m before {HOLD_LIGHT[state]}"
+        return None  # it holds behind someone waiting there, not at the line
+    return gap, LightState(int(scene.lights.state[lines.rows[j], f]))
+
+
+def hold_text(scene: Scene, pred: FramePrediction, k: int) -> str:
+    """`hold` in words, to follow a plan's label: ", holds 2.3 m before the red light" (on
+    green, a wait the light does not ask for); "" where it does not hold."""
+    h = hold(scene, pred, k)
+    return "" if h is None else f", holds {h[0]:.1f} m before {HOLD_LIGHT[h[1]]}"
 
 
 def red_crossing_s(scene: Scene, pred: FramePrediction, k: int) -> float | None:

@@ -178,6 +178,10 @@ def test_the_frames_that_matter_are_found_and_stepped_to(runs):
             assert (f in m["overrides"]) == (p.selected != int(np.argmax(p.plan_probs)))
             assert (f in m["collides"]) == bool((p.first_collision_step < t).any())
             assert (f in m["changes"]) == (i > 0 and p.selected != run.predictions[i - 1].selected)
+            red = look.red_crossing_s(run.scene, p, p.selected) is not None
+            assert (f in m["runs_red"]) == red
+            green = look.hold_text(run.scene, p, p.selected).endswith("the green light")
+            assert (f in m["holds_green"]) == green
     frames = np.array([3, 8, 20])
     assert step_to(frames, 8, True) == 20 and step_to(frames, 8, False) == 3
     assert step_to(frames, 20, True) is None and step_to(frames, 0, True) == 3

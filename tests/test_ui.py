@@ -922,6 +922,31 @@ def test_find_steps_to_the_frames_that_matter(app, browser):
 
 
 @needs_browser
+def test_find_steps_to_where_the_chosen_plan_holds_on_green(app, browser):
+    """Playback's Find at the signalised intersection: the frames where the chosen plan
+    holds before a green light (v17 waits on after the light turns), counted, and next
+    steps to the first, whose label says so."""
+    from spn_viz.debugger.moments import KINDS, moments
+
+    page, s = open_page(app, browser, "scene=synth%3A0&frame=10")
+    wait_for(lambda: s.state.frame == 10 and s.rendered[0] == 10, 90, "frame 10")
+    want = moments(s.state.run)["holds_green"]
+    page.get_by_role("combobox", name="Find").click()
+    page.get_by_role("option", name=KINDS["holds_green"], exact=True).click()
+    page.get_by_text(f"{len(want)} frames where {KINDS['holds_green']}").wait_for(timeout=10000)
+    assert len(want), "the shipped model waits on green at synth:0 (v17 from frame 151)"
+    page.get_by_role("button", name="next ▶").click()
+    wait_for(lambda: s.state.frame == int(want[0]), what="the first frame holding on green")
+    wait_for(
+        lambda: any(
+            lab.visible and lab.text.endswith("before the green light") for lab in s.renderer.labels
+        ),
+        what="its label",
+    )
+    page.close()
+
+
+@needs_browser
 def test_a_link_opens_the_view_it_names_and_a_reload_keeps_it(app, browser):
     """The page's URL follows the view (scene, mode, policy, frame, agent, inspected plan);
     opening the debugger with such a URL, or reloading it, restores the view; a link naming

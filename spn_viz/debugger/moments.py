@@ -1,17 +1,22 @@
 """The frames of a run worth a look, so that nobody steps through 200 frames to find them:
 where MinCostCC overrides the most probable plan, where any plan is predicted to collide,
-and where the chosen plan changes from the frame before."""
+where the chosen plan changes from the frame before, where it would run a red light, and
+where it holds before a green one."""
 
 from __future__ import annotations
 
 import numpy as np
 
+from core.scene import LightState
 from core.sim import Run
+from spn_viz import look
 
 KINDS = {
     "overrides": "MinCostCC overrides the most probable plan",
     "collides": "a plan is predicted to collide",
     "changes": "the chosen plan changes",
+    "runs_red": "the chosen plan would run a red light",
+    "holds_green": "the chosen plan holds before a green light",
 }
 
 
@@ -33,10 +38,22 @@ def moments(run: Run) -> dict[str, np.ndarray]:
     )
     decided = sel >= 0
     change = np.r_[False, (sel[1:] != sel[:-1]) & decided[1:] & decided[:-1]]
+    scene = run.scene
+    red = np.array(
+        [k >= 0 and look.red_crossing_s(scene, p, k) is not None for p, k in zip(preds, sel)]
+    )
+    green = np.array(
+        [
+            (h := look.hold(scene, p, k)) is not None and h[1] == LightState.GREEN
+            for p, k in zip(preds, sel)
+        ]
+    )
     return {
         "overrides": frames[decided & (sel != top)],
         "collides": frames[hit],
         "changes": frames[change],
+        "runs_red": frames[red],
+        "holds_green": frames[green],
     }
 
 
