@@ -414,6 +414,7 @@ def _stop_lines(scene: Scene):
 HOLD_REACH_M = 8.0
 """A plan that comes to rest with the SDV's front this close behind a stop line holds at it."""
 HOLD_SPEED = 0.5  # m/s: a plan's last step this slow is at rest
+HOLD_LANE_M = 2.0  # m: an agent this close to the line's lane centre stands in the way
 
 
 HOLD_LIGHT = {
@@ -443,7 +444,7 @@ def hold(scene: Scene, pred: FramePrediction, k: int) -> tuple[float, LightState
     d = ag.xy[:, f] - lines.points[j]
     u = lines.directions[j]
     lon, lat = d @ u, np.abs(d[:, 0] * u[1] - d[:, 1] * u[0])
-    if (ag.valid[:, f] & (lon < 0) & (lon > -gap) & (lat < 2.0)).any():
+    if (ag.valid[:, f] & (lon < 0) & (lon > -gap) & (lat < HOLD_LANE_M)).any():
         return None  # it holds behind someone waiting there, not at the line
     return gap, LightState(int(scene.lights.state[lines.rows[j], f]))
 

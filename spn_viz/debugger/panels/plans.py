@@ -190,12 +190,11 @@ def plans_table(scene: Scene, pred: FramePrediction, hits: dict) -> str:
             if k in hits
             else (f"step {int(steps[k]) + 1}" if hit else "—")
         )
-        red = look.red_crossing_s(scene, pred, k)
-        hold = look.hold_text(scene, pred, k)
+        red, hold = look.red_crossing_s(scene, pred, k), look.hold(scene, pred, k)
         light = (
             f"<span style='color:#ff5050'>runs red at {red:.1f} s</span>"
             if red is not None
-            else (hold.removeprefix(", ").split(" before ")[0] if hold else "—")
+            else (f"holds {hold[0]:.1f} m" if hold is not None else "—")
         )
         sel = k == pred.selected
         style = "font-weight:700;background:#333" if sel else ""
