@@ -411,6 +411,11 @@ def _stop_lines(scene: Scene):
     return stop_lines(scene)
 
 
+def has_stop_lines(scene: Scene) -> bool:
+    """Whether `scene`'s map has a light's stop line (a plan can hold at or run one)."""
+    return len(_stop_lines(scene)) > 0
+
+
 HOLD_REACH_M = 8.0
 """A plan that comes to rest with the SDV's front this close behind a stop line holds at it."""
 HOLD_SPEED = 0.5  # m/s: a plan's last step this slow is at rest

@@ -324,3 +324,26 @@ def test_a_plan_through_a_red_line_runs_it_when_its_front_crosses(at_a_light):
     xy[0] = lines.points[j] + lon[:, None] * u - half * np.c_[np.cos(yaw[0]), np.sin(yaw[0])]
     askew = pred.replace(plans_xy=xy, plans_yaw=yaw)
     assert look.red_crossing_s(_lit(s, lines, j, LightState.RED), askew, 0) is None
+
+
+def test_the_plans_table_has_a_light_column_where_the_scene_has_stop_lines(at_a_light, frames):
+    from spn_viz.debugger.panels.plans import plans_table
+
+    s, pred, lines, j = at_a_light
+    red = _lit(s, lines, j, LightState.RED)
+    lon = np.linspace(-12.05, 10.0, pred.plans_xy.shape[1])
+    xy, yaw = pred.plans_xy.copy(), pred.plans_yaw.copy()
+    xy[0] = lines.points[j] + (lon - s.sdv.size[0, 0] / 2)[:, None] * lines.directions[j]
+    yaw[0] = np.arctan2(lines.directions[j, 1], lines.directions[j, 0])
+    through = pred.replace(plans_xy=xy, plans_yaw=yaw)
+    html = plans_table(red, through, {})
+    assert "<th align=left>light</th>" in html
+    t = look.red_crossing_s(red, through, 0)
+    assert (
+        html.count("runs red at")
+        == sum(look.red_crossing_s(red, through, k) is not None for k in range(through.num_plans))
+        and f"runs red at {t:.1f} s" in html
+    )
+    curved, preds = frames  # synth:7, no lights
+    assert not look.has_stop_lines(curved)
+    assert "light</th>" not in plans_table(curved, preds[0], {})

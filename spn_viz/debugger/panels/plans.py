@@ -177,11 +177,12 @@ def why_text(scene: Scene, pred: FramePrediction, hits: dict) -> str:
 def plans_table(scene: Scene, pred: FramePrediction, hits: dict) -> str:
     """The plans table (HTML): per expert, most probable first, its swatch, p, cost, first
     collision (named from `hits`, {plan: look.Collision}) and the light it meets (the time
-    it would run a red one, or where it comes to rest before a stop line), the chosen one
-    marked."""
+    it would run a red one, or where it comes to rest before a stop line; in a scene with
+    stop lines), the chosen one marked."""
     n, t = pred.plans_xy.shape[:2]
     rgb = look.expert_rgb(n)
     steps = pred.first_collision_step
+    lit = look.has_stop_lines(scene)  # a scene without lights has no light column
     rows = []
     for k in np.argsort(-pred.plan_probs):
         hit = steps[k] < t
@@ -202,11 +203,15 @@ def plans_table(scene: Scene, pred: FramePrediction, hits: dict) -> str:
             f"<tr style='{style}'><td><span style='color:{look.hex_rgb(rgb[k])};"
             f"font-size:16px'>■</span> {k}</td><td>{pred.plan_probs[k]:.3f}</td>"
             f"<td>{pred.costs[k]:+.3f}</td><td style='color:{'#ff5050' if hit else '#aaa'}'>"
-            f"{tb}</td><td style='color:#aaa'>{light}</td><td>{'◀ chosen' if sel else ''}</td></tr>"
+            f"{tb}</td>{f'<td style=color:#aaa>{light}</td>' if lit else ''}"
+            f"<td>{'◀ chosen' if sel else ''}</td></tr>"
         )
     return (
         "<table style='width:100%;font-size:12px;border-collapse:collapse'>"
         "<tr style='color:#aaa'><th align=left>expert</th><th align=left>p</th>"
-        "<th align=left>cost</th><th align=left>first collision</th><th align=left>light</th>"
-        "<th></th></tr>" + "".join(rows) + "</table>"
+        "<th align=left>cost</th><th align=left>first collision</th>"
+        + ("<th align=left>light</th>" if lit else "")
+        + "<th></th></tr>"
+        + "".join(rows)
+        + "</table>"
     )
