@@ -20,7 +20,7 @@ import numpy as np
 
 from core.metrics import evaluate_run
 from core.plugins import load_planner
-from core.prediction import Decision
+from core.policy import decided
 from core.sim import simulate
 from core.sources import load_scene
 from spn_viz import look
@@ -42,17 +42,8 @@ def walled(planner):
             t = look.red_crossing_s(scene, d, k)
             if t is not None and int(round(t / scene.dt)) - 1 < step[k]:
                 step[k], agent[k] = int(round(t / scene.dt)) - 1, -1
-        alpha = planner.policy.alpha
-        costs = -d.plan_probs - alpha * step
-        return d.replace(
-            decision=Decision(
-                costs=costs,
-                selected=int(np.argmin(costs)),
-                first_collision_step=step,
-                colliding_agent=agent,
-                policy=f"{planner.policy}+red-wall",
-            )
-        )
+        costs = -d.plan_probs - planner.policy.alpha * step
+        return decided(d, costs, step, agent, f"{planner.policy}+red-wall")
 
     planner.decide = decide
     return planner

@@ -267,12 +267,21 @@ def apply_policy(policy: Policy | str, scene: Scene, pred: FramePrediction) -> F
     else:
         costs = np.ones_like(p)
         costs[policy.k] = 0.0
+    return decided(pred, costs, step, agent, str(policy))
+
+
+def decided(
+    pred: FramePrediction, costs: np.ndarray, step: np.ndarray, agent: np.ndarray, policy: str
+) -> FramePrediction:
+    """`pred` with the `Decision` of (N,) `costs` (the cheapest plan chosen, ties to the
+    lowest index), each plan's first collision step and collision id, and the policy's
+    name."""
     return pred.replace(
         decision=Decision(
             costs=costs,
             selected=int(np.argmin(costs)),
             first_collision_step=step,
             colliding_agent=agent,
-            policy=str(policy),
+            policy=policy,
         )
     )
