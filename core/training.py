@@ -85,6 +85,9 @@ class TrainConfig:
     # with `dagger_safe`: a near state's label keeps this much clearance (m) to every logged
     # agent and obstacle where the log's own drive does, rejoining sooner to keep it
     dagger_clearance: float = 0.0
+    # a light's line crossed by the SDV's front, and labels that stop short of a light that
+    # is not green where no other label is safe (`dagger_label`)
+    dagger_hold: bool = False
     # domain randomisation toward real logs (`core.augment`): every synthetic scene drawn
     # afresh each epoch, warped, cluttered and tracker-noised by these levels (None: off)
     realism: RealismConfig | None = None
@@ -177,13 +180,22 @@ RETIME_DECEL = 3.0  # m/s^2, the most it slows down by (below the 4 m/s^2 discom
 
 
 def retimed_target(
-    scene: Scene, frame: int, sdv_now: np.ndarray, margin: float = 0.0
+    scene: Scene,
+    frame: int,
+    sdv_now: np.ndarray,
+    margin: float = 0.0,
+    front: float | None = None,
+    hold: bool = False,
 ) -> np.ndarray | None:
     """The label for an SDV state far behind the log on its path: (45, 3) world x, y, yaw,
     joining the path from the SDV's pose over 2 s. None where the state is not behind the
     log on its path, the path runs out, or the drive would hit something (come within
-    `margin` metres of it) or cross a stop line on a light that is not green."""
+    `margin` metres of it) or cross a stop line on a light that is not green (the SDV's
+    centre crossing it; with `front`, its front, `front` m ahead of the centre). With
+    `hold` (and `front`), a drive that would cross such a line stops its front HOLD_GAP_M
+    short of it until the light is green, braking up to HOLD_DECEL (`--dagger-hold`)."""
     from core.geometry import arc_length
+    from core.scene import LightState
 
     xy, yaw, v_log = scene.sdv.xy[0], scene.sdv.yaw[0], scene.sdv.speed[0]
     ok = scene.sdv.valid[0].copy()
@@ -196,39 +208,79 @@ def retimed_target(
     path = xy[j:][scene.sdv.valid[0, j:]]
     s_path = arc_length(path)
     speeds_to_reach = v_log[j:][scene.sdv.valid[0, j:]]
-    horizon, dt = 45, scene.dt
-    v, s = float(sdv_now[3]), 0.0
-    s_k = np.empty(horizon)
-    for k in range(horizon):
-        want = speeds_to_reach[min(k + 1, len(speeds_to_reach) - 1)]
-        v = max(0.0, v + float(np.clip(want - v, -RETIME_DECEL * dt, RETIME_ACCEL * dt)))
-        s += v * dt
-        s_k[k] = s
-    if s_k[-1] > s_path[-1]:
-        return None  # the log's path ends before the drive does
-    px = np.interp(s_k, s_path, path[:, 0])
-    py = np.interp(s_k, s_path, path[:, 1])
-    heading = np.interp(s_k, s_path, np.unwrap(yaw[j:][scene.sdv.valid[0, j:]]))
+    heading_path = np.unwrap(yaw[j:][scene.sdv.valid[0, j:]])
     # from where the SDV is onto the path over 2 s, as `rejoining_sample` does
     start = np.array([*(sdv_now[:2] - xy[j]), wrap_angle(sdv_now[2] - yaw[j])])
-    target = np.stack([px, py, heading], -1) + fade_out(horizon, 20) * start
-    if not drive_is_safe(scene, frame, sdv_now, target, margin):
+
+    def drive(stop_s: float = np.inf, until: int = 0) -> tuple[np.ndarray | None, np.ndarray]:
+        s_k = _speed_profile(float(sdv_now[3]), speeds_to_reach, scene.dt, stop_s, until)
+        if s_k is None or s_k[-1] > s_path[-1]:
+            return None, s_k  # it cannot stop in time, or the log's path ends before it does
+        on_path = [np.interp(s_k, s_path, c) for c in (path[:, 0], path[:, 1], heading_path)]
+        return np.stack(on_path, -1) + fade_out(len(s_k), 20) * start, s_k
+
+    target, s_k = drive()
+    if target is not None and hold and front is not None:
+        red = first_light_crossing(scene, frame, sdv_now, target, front)
+        if red is not None:  # stop HOLD_GAP_M short of the line until its light is green
+            k, t, row = red
+            s_line = (s_k[k - 1] if k else 0.0) * (1 - t) + s_k[k] * t
+            fut = frame + 1 + np.arange(len(target))
+            green = np.flatnonzero(scene.lights.state[row, fut] == LightState.GREEN)
+            green = green[green >= k]
+            target, _ = drive(s_line - HOLD_GAP_M, int(green[0]) if len(green) else len(target))
+    if target is None or not drive_is_safe(scene, frame, sdv_now, target, margin, front or 0.0):
         return None
     return target
 
 
+HOLD_DECEL = 6.0  # m/s^2, the hardest a label braking for a light brakes (`--dagger-hold`)
+HOLD_GAP_M = 0.5  # how far short of a light's stop line a holding label stops the SDV's front
+
+
+def _speed_profile(
+    v0: float, speeds_to_reach: np.ndarray, dt: float, stop_s: float = np.inf, until: int = 0
+) -> np.ndarray | None:
+    """(45,) metres driven at each step from speed `v0` (m/s), toward `speeds_to_reach[k +
+    1]` at step k, the acceleration bounded by RETIME_ACCEL and RETIME_DECEL; before step
+    `until`, also held to stop by `stop_s` metres (braking up to HOLD_DECEL where it must).
+    None where it cannot stop by then."""
+    v, s = v0, 0.0
+    s_k = np.empty(45)
+    for k in range(45):
+        want = speeds_to_reach[min(k + 1, len(speeds_to_reach) - 1)]
+        lo = -RETIME_DECEL * dt
+        if k < until:
+            # the speed that can still stop (at RETIME_DECEL) in the room left after this step
+            room = max(0.0, stop_s - s)
+            a = RETIME_DECEL
+            cap = a * (-dt + np.sqrt(dt * dt + 2 * room / a))
+            want = min(want, cap)
+            lo = -HOLD_DECEL * dt
+        v = max(0.0, v + float(np.clip(want - v, lo, RETIME_ACCEL * dt)))
+        s += v * dt
+        if k < until and s > max(stop_s, 0.0) + 1e-6:
+            return None
+        s_k[k] = s
+    return s_k
+
+
 def drive_is_safe(
-    scene: Scene, frame: int, sdv_now: np.ndarray, target: np.ndarray, margin: float = 0.0
+    scene: Scene,
+    frame: int,
+    sdv_now: np.ndarray,
+    target: np.ndarray,
+    margin: float = 0.0,
+    front: float = 0.0,
 ) -> bool:
     """Whether the SDV driving `target` ((45, 3) world x, y, yaw at frames frame+1.., from
     `sdv_now`) is safe in the world as logged from `frame` on: no logged agent's box and
     no static obstacle hit (nor come within `margin` metres of: the SDV's box grown by it on
     every side), no stop line crossed on a light that is not green at the step it is
-    crossed. False where the scene ends before the drive does. `target` may be shorter than
-    45 steps."""
+    crossed (by the point `front` m ahead of the SDV's centre: 0, the centre; half its
+    length, its front, as `core.metrics.red_light_violations` takes it). False where the
+    scene ends before the drive does. `target` may be shorter than 45 steps."""
     from core.collision import boxes_overlap
-    from core.rules import crossings, stop_lines
-    from core.scene import LightState
 
     horizon = len(target)
     fut = frame + 1 + np.arange(horizon)
@@ -243,11 +295,32 @@ def drive_is_safe(
     obs = scene.map.obstacles
     if len(obs) and boxes_overlap(sdv_boxes[:, None], obs[None]).any():
         return False
-    # no stop line crossed on a light that is not green at the step it is crossed
+    return first_light_crossing(scene, frame, sdv_now, target, front) is None
+
+
+def first_light_crossing(
+    scene: Scene, frame: int, sdv_now: np.ndarray, target: np.ndarray, front: float = 0.0
+) -> tuple[int, float, int] | None:
+    """Where the SDV driving `target` (as `drive_is_safe` takes it) first crosses a stop
+    line on a light that is not green at the step it is crossed, by the point `front` m
+    ahead of its centre: (k, t, row), the crossing lying between `target[k - 1]` (`sdv_now`
+    for k = 0) and `target[k]` at fraction t of the way, and the light's row in
+    `scene.lights.state`; None where it crosses none."""
+    from core.rules import crossings, stop_lines
+    from core.scene import LightState
+
     lines = stop_lines(scene)
-    steps = np.concatenate([sdv_now[None, :2], target[:, :2]])
-    k, j = crossings(lines, steps)
-    return not (scene.lights.state[lines.rows[j], fut[k]] != LightState.GREEN).any()
+    steps = np.concatenate([sdv_now[None, :3], target[:, :3]])
+    pts = steps[:, :2] + front * np.stack([np.cos(steps[:, 2]), np.sin(steps[:, 2])], -1)
+    k, j = crossings(lines, pts)
+    fut = frame + 1 + k
+    bad = scene.lights.state[lines.rows[j], fut] != LightState.GREEN
+    if not bad.any():
+        return None
+    i = int(np.flatnonzero(bad)[0])
+    lon = (pts[k[i] : k[i] + 2] - lines.points[j[i]]) @ lines.directions[j[i]]
+    t = float(-lon[0] / max(lon[1] - lon[0], 1e-9))
+    return int(k[i]), t, int(lines.rows[j[i]])
 
 
 def rejoining_target(scene: Scene, frame: int, sdv_now: np.ndarray, steps: int) -> np.ndarray:
@@ -265,11 +338,11 @@ def rejoining_target(scene: Scene, frame: int, sdv_now: np.ndarray, steps: int) 
 STOP_DECEL = 4.0  # m/s^2, how hard a stopping label brakes (the discomfort threshold)
 
 
-def stopping_target(scene: Scene, sdv_now: np.ndarray) -> np.ndarray:
-    """(45, 3) world x, y, yaw: the SDV braking at STOP_DECEL on its heading to a standstill
-    (where any drive on would hit something)."""
+def stopping_target(scene: Scene, sdv_now: np.ndarray, decel: float = STOP_DECEL) -> np.ndarray:
+    """(45, 3) world x, y, yaw: the SDV braking at `decel` (m/s^2) on its heading to a
+    standstill (where any drive on would hit something)."""
     dt = scene.dt
-    v = np.maximum(0.0, sdv_now[3] - STOP_DECEL * dt * np.arange(1, 46))
+    v = np.maximum(0.0, sdv_now[3] - decel * dt * np.arange(1, 46))
     s = np.cumsum(v * dt)
     c, sn = np.cos(sdv_now[2]), np.sin(sdv_now[2])
     xy = sdv_now[:2] + s[:, None] * np.array([c, sn])
@@ -514,7 +587,7 @@ def dagger_samples(
     return out
 
 
-DAGGER_LABELS = ("rejoin", "retimed", "stop", "dropped")
+DAGGER_LABELS = ("rejoin", "retimed", "stop", "hold", "dropped")
 REJOIN_SOONEST = 10  # steps (1 s): the quickest a label rejoins the log to keep clear
 
 
@@ -523,7 +596,7 @@ class DaggerLabel:
     """How a DAgger state is labelled (`dagger_label`)."""
 
     kind: str  # one of DAGGER_LABELS
-    target: np.ndarray | None = None  # (45, 3) world x, y, yaw: for "retimed" and "stop"
+    target: np.ndarray | None = None  # (45, 3) world x, y, yaw: for "retimed", "stop", "hold"
     steps: int = 0  # for "rejoin": the steps the label rejoins the log's future over
 
 
@@ -542,31 +615,70 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     that clearance to everything logged, the label must keep it: the rejoin is taken sooner,
     0.5 s at a time and no sooner than REJOIN_SOONEST steps, where that keeps it, and the
     other labels are held to it.
-    Further off, with `cfg.dagger_retime`, `retimed_target` or none."""
+    Further off, with `cfg.dagger_retime`, `retimed_target` or none.
+    With `cfg.dagger_hold`, a light's stop line is crossed where the SDV's front crosses it
+    (as the metric of red lights run takes it), and where no label above is safe, one that
+    stops the SDV's front short of a light that is not green is ("hold"): the log's path at
+    the SDV's pace until the line and there until the light is green (`retimed_target`),
+    else braking on its heading to stop short of the line ahead, up to HOLD_DECEL."""
     off = float(np.linalg.norm(sdv[:2] - scene.sdv.xy[0, frame]))
     steps = rejoin_steps(off)
+    front = float(scene.sdv.size[0, 0]) / 2 if cfg.dagger_hold else None
     if off > DAGGER_MAX_OFFSET_M:
-        target = retimed_target(scene, frame, sdv) if cfg.dagger_retime else None
-        return DaggerLabel("dropped") if target is None else DaggerLabel("retimed", target)
+        if not cfg.dagger_retime:
+            return DaggerLabel("dropped")
+        target = retimed_target(scene, frame, sdv, front=front)
+        if target is not None:
+            return DaggerLabel("retimed", target)
+        return _hold_label(scene, frame, sdv, 0.0, front)
     if not cfg.dagger_safe:
         return DaggerLabel("rejoin", steps=steps)
+    at = front or 0.0
     margin = 0.0
     if cfg.dagger_clearance > 0:
         log = sdv_state_at(scene, frame)
         if drive_is_safe(scene, frame, log, rejoining_target(scene, frame, log, steps),
-                         cfg.dagger_clearance):  # fmt: skip
+                         cfg.dagger_clearance, at):  # fmt: skip
             margin = cfg.dagger_clearance
     tries = [steps] if margin == 0 else range(steps, REJOIN_SOONEST - 1, -5)
     for k in tries:
-        if drive_is_safe(scene, frame, sdv, rejoining_target(scene, frame, sdv, k), margin):
+        if drive_is_safe(scene, frame, sdv, rejoining_target(scene, frame, sdv, k), margin, at):
             return DaggerLabel("rejoin", steps=k)
-    target = retimed_target(scene, frame, sdv, margin)
+    target = retimed_target(scene, frame, sdv, margin, front)
     if target is not None:
         return DaggerLabel("retimed", target)
     stop = stopping_target(scene, sdv)
     horizon = max(0, min(45, scene.num_frames - 1 - frame))
-    if drive_is_safe(scene, frame, sdv, stop[:horizon], margin):
+    if drive_is_safe(scene, frame, sdv, stop[:horizon], margin, at):
         return DaggerLabel("stop", stop)
+    return _hold_label(scene, frame, sdv, margin, front)
+
+
+def _hold_label(
+    scene: Scene, frame: int, sdv: np.ndarray, margin: float, front: float | None
+) -> DaggerLabel:
+    """`dagger_label`'s last resort with `cfg.dagger_hold` (`front`: half the SDV's length;
+    None: off): a safe drive that stops short of a light that is not green, else none."""
+    if front is None:
+        return DaggerLabel("dropped")
+    target = retimed_target(scene, frame, sdv, margin, front, hold=True)
+    if target is not None:
+        return DaggerLabel("hold", target)
+    from core.rules import line_ahead, stop_lines
+    from core.scene import LightState
+
+    lines = stop_lines(scene)
+    j, gap = line_ahead(lines, sdv[:2], float(sdv[2]), front)
+    if j < 0 or scene.lights.state[lines.rows[j], frame] == LightState.GREEN:
+        return DaggerLabel("dropped")
+    room = gap - HOLD_GAP_M
+    decel = float(sdv[3]) ** 2 / (2 * room) if room > 0 else np.inf
+    if decel > HOLD_DECEL:
+        return DaggerLabel("dropped")
+    stop = stopping_target(scene, sdv, max(decel, STOP_DECEL))
+    horizon = max(0, min(45, scene.num_frames - 1 - frame))
+    if drive_is_safe(scene, frame, sdv, stop[:horizon], margin, front):
+        return DaggerLabel("hold", stop)
     return DaggerLabel("dropped")
 
 

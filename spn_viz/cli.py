@@ -355,6 +355,15 @@ def train_cmd(
             "sooner, down to 1 s, to keep it); 0: off",
         ),
     ] = 0.0,
+    dagger_hold: Annotated[
+        bool,
+        typer.Option(
+            "--dagger-hold",
+            help="with --dagger-safe: a light's stop line counts as crossed where the SDV's "
+            "front crosses it, and a state no other label is safe for is labelled by a drive "
+            "that stops short of a light that is not green (braking up to 6 m/s^2), if any",
+        ),
+    ] = False,
     route_lights: Annotated[
         bool,
         typer.Option(
@@ -443,6 +452,8 @@ def train_cmd(
         raise SpnVizError(f"--dagger-clearance {dagger_clearance}: must be in 0..2 m")
     if dagger_clearance > 0 and not dagger_safe:
         raise SpnVizError("--dagger-clearance holds --dagger-safe's labels: it needs --dagger-safe")
+    if dagger_hold and not dagger_safe:
+        raise SpnVizError("--dagger-hold labels as --dagger-safe does: it needs --dagger-safe")
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
     seeds_r, val_r = parse_synth_range(scenes), parse_synth_range(val_scenes)
     named = tuple(_family_range(spec) for spec in family_scenes or [])
@@ -495,6 +506,7 @@ def train_cmd(
         dagger_retime=dagger_retime,
         dagger_safe=dagger_safe,
         dagger_clearance=dagger_clearance,
+        dagger_hold=dagger_hold,
         realism=RealismConfig() if realism else None,
         features=replace(TrainConfig().features, route_lights=route_lights),
         real_scenes=tuple(real_scenes),

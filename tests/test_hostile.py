@@ -606,6 +606,10 @@ CASES.update(
             lambda t: ["train", "--out", str(t / "r"), "--dagger-clearance", "0.3"],
             "--dagger-clearance holds --dagger-safe's labels: it needs --dagger-safe",
         ),
+        "train --dagger-hold without --dagger-safe": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-hold"],
+            "--dagger-hold labels as --dagger-safe does: it needs --dagger-safe",
+        ),
         "train --dagger-clearance nan": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-clearance", "nan"],
             "--dagger-clearance nan: must be in 0..2 m",

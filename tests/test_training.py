@@ -390,6 +390,131 @@ def test_safe_dagger_labels_never_drive_into_what_the_log_shows():
     assert dagger_label(sat, frame, near, safe).kind == "dropped"
 
 
+def _lit(sc, state, from_frame: int = 0):
+    """`sc` with every light in `state` from `from_frame` on."""
+    import dataclasses
+
+    st = sc.lights.state.copy()
+    st[:, from_frame:] = state
+    return sc.replace(lights=dataclasses.replace(sc.lights, state=st))
+
+
+def _fronts(sdv_now, target, front):
+    steps = np.concatenate([sdv_now[None, :3], target[:, :3]])
+    return steps[:, :2] + front * np.stack([np.cos(steps[:, 2]), np.sin(steps[:, 2])], -1)
+
+
+def test_hold_label_stops_the_front_short_of_a_red_light_until_it_turns_green():
+    """`--dagger-hold`: a state far behind the log standing before a light that is red
+    (the log went on green long ago) had no label; now the log's path at its own pace up to
+    HOLD_GAP_M short of the line by the SDV's front, held there while the light is red and
+    driven on once it is green."""
+    from core.features import sdv_state_at
+    from core.rules import crossings, line_ahead, stop_lines
+    from core.scene import LightState
+    from core.training import (
+        DAGGER_MAX_OFFSET_M,
+        HOLD_DECEL,
+        HOLD_GAP_M,
+        RETIME_ACCEL,
+        dagger_label,
+        first_light_crossing,
+        retimed_target,
+    )
+
+    s0 = scene(0, "signalised_intersection")
+    front = s0.sdv.size[0, 0] / 2
+    log = np.array([sdv_state_at(s0, f) for f in range(s0.num_frames)])
+    k, _ = crossings(stop_lines(s0), _fronts(log[0], log[1:], front))
+    at = int(k[0]) + 1  # the log's front over a line (on green)
+    now = log[at - 20].copy()  # standing where the log was 2 s before that ...
+    now[3] = 0.0
+    frame = at + 20  # ... 2 s after it
+    assert np.linalg.norm(now[:2] - s0.sdv.xy[0, frame]) > DAGGER_MAX_OFFSET_M
+    red = _lit(s0, LightState.RED)
+    assert retimed_target(red, frame, now, front=front) is None
+    tgt = retimed_target(red, frame, now, front=front, hold=True)
+    assert tgt is not None and tgt.shape == (45, 3)
+    assert first_light_crossing(red, frame, now, tgt, front) is None
+    lines = stop_lines(red)
+    j, gap = line_ahead(lines, tgt[-1, :2], float(tgt[-1, 2]), front)
+    assert j >= 0 and HOLD_GAP_M - 0.05 <= gap <= HOLD_GAP_M + 0.05  # at the line, short of it
+    v = np.linalg.norm(np.diff(np.concatenate([now[None, :2], tgt[:, :2]]), axis=0), axis=1)
+    a = np.diff(np.concatenate([[now[3]], v / s0.dt])) / s0.dt
+    assert a.min() >= -HOLD_DECEL * 1.2 and a.max() <= RETIME_ACCEL * 1.2 and v[-1] < 1e-6
+    # green 0.6 s after the unheld drive would have crossed: held short until then, on after
+    k0 = crossings(lines, _fronts(now, retimed_target(s0, frame, now), front))[0][0]
+    g = int(k0) + 6
+    assert g <= 40
+    later = _lit(red, LightState.GREEN, frame + 1 + g)
+    go = retimed_target(later, frame, now, front=front, hold=True)
+    assert go is not None
+    k, _ = crossings(lines, _fronts(now, go, front))
+    assert len(k) and k[0] >= g
+    np.testing.assert_allclose(go[:g], tgt[:g], atol=1e-6)
+    # the label: none before, "hold" with the flag; on green the ordinary one
+    cfg = TrainConfig(dagger_retime=True, dagger_safe=True)
+    hold = TrainConfig(dagger_retime=True, dagger_safe=True, dagger_hold=True)
+    assert dagger_label(red, frame, now, cfg).kind == "dropped"
+    lb = dagger_label(red, frame, now, hold)
+    assert lb.kind == "hold"
+    np.testing.assert_allclose(lb.target, tgt)
+    assert dagger_label(_lit(s0, LightState.GREEN), frame, now, hold).kind == "retimed"
+
+
+def test_hold_label_brakes_up_to_its_limit_for_a_red_light_ahead_and_no_further():
+    """A state ahead of the log driving at a light that is red, too fast for the stopping
+    label (4 m/s^2) to stop short: braked to a stop HOLD_GAP_M short of the line where that
+    takes at most HOLD_DECEL, else no label; and the front, not the centre, is what must
+    stay short."""
+    from core.features import sdv_state_at
+    from core.rules import crossings, stop_lines
+    from core.scene import LightState
+    from core.training import (
+        HOLD_DECEL,
+        HOLD_GAP_M,
+        STOP_DECEL,
+        dagger_label,
+        drive_is_safe,
+    )
+
+    s0 = scene(0, "signalised_intersection")
+    front = s0.sdv.size[0, 0] / 2
+    lines = stop_lines(s0)
+    log = np.array([sdv_state_at(s0, f) for f in range(s0.num_frames)])
+    k, j = crossings(lines, _fronts(log[0], log[1:], front))
+    assert len(k)  # the log's front crosses a line (on green)
+    at = int(k[0]) + 1  # the log's frame with its front on or past the line
+    line = lines.points[j[0]]
+    # the log's frame whose front is 10 m short of that line
+    short = np.array([(line - p[:2]) @ lines.directions[j[0]] - front for p in log[:at]])
+    f1 = int(np.argmin(np.abs(short - 10.0)))
+    room = short[f1] - HOLD_GAP_M
+    red = _lit(s0, LightState.RED)
+    hold = TrainConfig(dagger_retime=True, dagger_safe=True, dagger_hold=True)
+    plain = TrainConfig(dagger_retime=True, dagger_safe=True)
+    for need, kind in ((5.0, "hold"), (HOLD_DECEL * 1.25, "dropped")):
+        st = log[f1].copy()
+        st[3] = np.sqrt(2 * need * room)
+        assert st[3] ** 2 / (2 * room) > STOP_DECEL
+        frame = f1 - 30  # the state is 3 s ahead of the log
+        assert dagger_label(red, frame, st, plain).kind == "dropped"
+        lb = dagger_label(red, frame, st, hold)
+        assert lb.kind == kind
+        if kind == "hold":
+            ahead = (_fronts(st, lb.target, front) - line) @ lines.directions[j[0]]
+            assert ahead.max() <= -HOLD_GAP_M + 0.05  # the front short of the line throughout
+            xy = np.concatenate([st[None, :2], lb.target[:, :2]])
+            v = np.linalg.norm(np.diff(xy, axis=0), axis=1) / s0.dt
+            assert v[-1] == 0 and np.diff(np.concatenate([[st[3]], v])).min() / s0.dt >= -5.01
+            # pushed 1 m on, the front crosses while the centre does not: unsafe by the front
+            on = lb.target.copy()
+            on[:, :2] += 1.0 * np.stack([np.cos(on[:, 2]), np.sin(on[:, 2])], -1)
+            n = min(45, s0.num_frames - 1 - frame)
+            assert drive_is_safe(red, frame, st, on[:n], front=0.0)
+            assert not drive_is_safe(red, frame, st, on[:n], front=front)
+
+
 def test_clearance_labels_keep_the_logs_clearance_to_a_parked_car():
     """With `dagger_clearance`, a state 0.5 m off the log toward a car parked beside the
     log's path (the log passes it at 0.6 m) is labelled by a rejoin that keeps 0.3 m to it,
