@@ -54,7 +54,7 @@ from core.features import (
     to_frame,
 )
 from core.planning import ATTENTION, NETWORK_INPUT
-from core.policy import FixedExpert, apply_policy, plan_boxes
+from core.policy import WALL_ID0, FixedExpert, apply_policy, plan_boxes
 from core.prediction import FramePrediction
 from core.scene import AgentKind, LightState, PolylineKind, Scene
 from core.sim import FrameInput
@@ -511,7 +511,7 @@ def _attribution(elements: list[Element], decided: list[FramePrediction]) -> Att
     for k, e in enumerate(elements):  # ids of the obstacles after a removed one, as before
         if e.kind == "obstacle":
             c = colliders[k]
-            later = c <= -2 - e.ref
+            later = (c <= -2 - e.ref) & (c > WALL_ID0)
             c[later] -= 1
 
     def stack(rows: list, dtype=np.float64) -> np.ndarray:  # (K, N), also for K = 0

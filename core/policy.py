@@ -12,6 +12,15 @@
                   5 cm as contact and the tracker strays a few cm from the plan, so a plan
                   that clears an agent by 1 cm is no safe plan; `mincostcc:A:M`;
                   `mincostcc-agents:A:0` is the paper's exact, agents-only check).
+- MinCostCC(a, lights=True): also a wall at each stop line whose light is red at the frame
+                  predicted from, ahead of the SDV along its way (`red_walls`: a box across
+                  the lane from the line on, held over the horizon), so that running the
+                  red counts as a collision at the step the plan reaches the line, where
+                  some plan stops short of every wall (where all ten run it, the walls
+                  are left out: no choice keeps the SDV short of the line)
+                  (`mincostcc-lights[:ALPHA[:MARGIN]]`; this project's extension: the
+                  paper's selector weighs collisions only, and a plan that runs a red light
+                  cost it nothing).
 - FixedExpert(k): always plan k (c_i = 0 for k, 1 otherwise).
 Ties go to the lowest index (np.argmin). A policy is a frozen value (`MinCost`,
 `MinCostCC(alpha)`, `FixedExpert(k)`) parsed once from its name (`parse_policy`); applying
@@ -20,7 +29,8 @@ it gives the prediction its `Decision`.
 Agents are predicted for 30 steps and plans for 45: over plan steps 31-45 each agent's most
 probable trajectory is extended at the constant velocity of its last predicted step.
 A collision's "agent" is the agent's id, or `obstacle_id(o)` (-2, -3, ...) for the map's
-static obstacle o, or -1 for none.
+static obstacle o, or `stop_line_id(j)` (WALL_ID0, WALL_ID0 - 1, ...) for the red light's
+wall at stop line j of `core.rules.stop_lines`, or -1 for none.
 """
 
 from __future__ import annotations
@@ -41,6 +51,12 @@ DEFAULT_ALPHA = 0.05  # cost per step of earlier collision
 # mean of at most 5 cm from the plan over 0.5 s (measured on v2, 18 cm at worst)
 DEFAULT_MARGIN = 0.1
 MAX_MARGIN = 2.0  # m
+# a red light's wall (`red_walls`): from the stop line on across its lane, this deep so that
+# no plan steps over it between two steps (a step at 40 m/s is 4 m), this wide so that the
+# SDV's box (2 m wide) touches it wherever its front would cross the line by the red-light
+# metric's reach (`core.rules.STOP_LINE_LATERAL_M`, 2.5 m from the lane's centre)
+RED_WALL_DEPTH_M = 4.0
+RED_WALL_HALF_WIDTH_M = 1.5
 
 
 def extend_constant_velocity(
@@ -100,48 +116,139 @@ def obstacle_id(o: int | np.ndarray):
     return -2 - o
 
 
+WALL_ID0 = -1_000_000_000
+"""The collision id of the red light's wall at stop line 0; line j's is WALL_ID0 - j (below
+every static obstacle's)."""
+
+
+def stop_line_id(j: int | np.ndarray):
+    """The collision id of the red light's wall at stop line j (`core.rules.stop_lines`)."""
+    return WALL_ID0 - j
+
+
 def obstacle_index(collision_id: int) -> int | None:
-    """The static obstacle a collision id names, None for an agent or none."""
-    return -2 - int(collision_id) if collision_id <= -2 else None
+    """The static obstacle a collision id names, None for an agent, a red light or none."""
+    return -2 - int(collision_id) if WALL_ID0 < collision_id <= -2 else None
+
+
+def stop_line_index(collision_id: int) -> int | None:
+    """The stop line whose red light's wall a collision id names, None for anything else."""
+    return WALL_ID0 - int(collision_id) if collision_id <= WALL_ID0 else None
 
 
 def collision_name(collision_id: int) -> str:
-    """`agent 12`, `static obstacle 3` or `nothing`, for a collision id."""
+    """`agent 12`, `static obstacle 3`, `the red light at stop line 1` or `nothing`, for a
+    collision id."""
     o = obstacle_index(collision_id)
     if o is not None:
         return f"static obstacle {o}"
+    j = stop_line_index(collision_id)
+    if j is not None:
+        return f"the red light at stop line {j}"
     return "nothing" if collision_id == -1 else f"agent {collision_id}"
 
 
+def red_walls(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np.ndarray]:
+    """(W, 5) a wall box (x, y, yaw, length, width) at each stop line whose light is red at
+    the frame `pred` is predicted from and that lies ahead of the SDV along its way (the
+    line's lane within `core.rules.ALONG_RAD` of the SDV's heading, its front behind the
+    line, where the plans start), and (W,) each wall's line index in
+    `core.rules.stop_lines`. A wall runs RED_WALL_DEPTH_M on from the line, 2 x
+    RED_WALL_HALF_WIDTH_M across it."""
+    from core.rules import ALONG_RAD, stop_lines
+    from core.scene import LightState
+
+    lines = stop_lines(scene)
+    if not len(lines):
+        return np.zeros((0, 5)), np.zeros(0, np.int64)
+    f = min(pred.frame, scene.num_frames - 1)
+    yaw = float(pred.plans_yaw[0, 0])
+    heading = np.array([np.cos(yaw), np.sin(yaw)])
+    front = pred.plans_xy[0, 0] + scene.sdv.size[0, 0] / 2 * heading
+    lon = ((front - lines.points) * lines.directions).sum(-1)
+    keep = np.flatnonzero(
+        (scene.lights.state[lines.rows, f] == LightState.RED)
+        & (lon < 0)
+        & (lines.directions @ heading > np.cos(ALONG_RAD))
+    )
+    d = lines.directions[keep]
+    centre = lines.points[keep] + RED_WALL_DEPTH_M / 2 * d
+    boxes = np.concatenate(
+        [
+            centre,
+            np.arctan2(d[:, 1], d[:, 0])[:, None],
+            np.broadcast_to([RED_WALL_DEPTH_M, 2 * RED_WALL_HALF_WIDTH_M], (len(keep), 2)),
+        ],
+        -1,
+    )
+    return boxes.reshape(-1, 5), keep.astype(np.int64)
+
+
+def check_kind(pred: FramePrediction) -> tuple[bool, bool]:
+    """(static obstacles, red lights): what the collision check of `pred`'s decision tested
+    the plans against beside the agents (a decision that is no MinCostCC's: the shipped
+    check's, obstacles and no lights)."""
+    if pred.decision is None:
+        return True, False
+    policy = parse_policy(pred.decision.policy)
+    if isinstance(policy, MinCostCC):
+        return policy.obstacles, policy.lights
+    return True, False
+
+
 def checked_boxes(
-    scene: Scene, pred: FramePrediction, obstacles: bool = True
+    scene: Scene, pred: FramePrediction, obstacles: bool = True, lights: bool | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """(K, T, 5) every box the collision check tests the plans against, and (K,) their ids:
-    the agents' (`checked_agent_boxes`) and, with `obstacles`, the static obstacles' held
-    over the horizon (ids `obstacle_id(o)`)."""
+    the agents' (`checked_agent_boxes`); with `obstacles`, the static obstacles' held over
+    the horizon (ids `obstacle_id(o)`); with `lights`, the red lights' walls held over it
+    (`red_walls`, ids `stop_line_id(j)`; None: where `pred`'s decision checked them)."""
     t = pred.plans_xy.shape[1]
     boxes, ids = checked_agent_boxes(scene, pred), pred.agent_ids.astype(np.int64)
+    held = []
     obs = scene.map.obstacles
     if obstacles and len(obs):
-        held = np.broadcast_to(obs[:, None, :], (len(obs), t, 5))
-        boxes = np.concatenate([boxes, held], 0)
-        ids = np.concatenate([ids, obstacle_id(np.arange(len(obs)))])
+        held.append((obs, obstacle_id(np.arange(len(obs)))))
+    if check_kind(pred)[1] if lights is None else lights:
+        walls, lines = red_walls(scene, pred)
+        held.append((walls, stop_line_id(lines)))
+    for b, i in held:
+        if len(b):
+            boxes = np.concatenate([boxes, np.broadcast_to(b[:, None, :], (len(b), t, 5))], 0)
+            ids = np.concatenate([ids, i.astype(np.int64)])
     return boxes, ids
 
 
 def collision_steps(
-    scene: Scene, pred: FramePrediction, obstacles: bool = True, margin: float = DEFAULT_MARGIN
+    scene: Scene,
+    pred: FramePrediction,
+    obstacles: bool = True,
+    margin: float = DEFAULT_MARGIN,
+    lights: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(first collision step (N,), its collision id (N,), -1 for none) of each plan, its box
     grown by `margin`, against the agents' most probable futures and, with `obstacles`, the
-    static obstacles."""
+    static obstacles; with `lights`, the red lights' walls too (`red_walls`), where some
+    plan stops short of them all (where every plan runs the red, no choice keeps the SDV
+    short of it, and the walls would hide the collisions that still tell the plans apart)."""
     n, t = pred.plans_xy.shape[:2]
-    boxes, ids = checked_boxes(scene, pred, obstacles)
-    if len(boxes) == 0:
-        return np.full(n, t, np.int64), np.full(n, -1, np.int64)
     sdv = plan_boxes(scene, pred, margin)
-    step, k = first_collision(sdv, boxes, np.ones(boxes.shape[:2], bool))
-    return step, np.where(k >= 0, ids[np.clip(k, 0, None)], -1)
+
+    def check(boxes: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if len(boxes) == 0:
+            return np.full(n, t, np.int64), np.full(n, -1, np.int64)
+        step, k = first_collision(sdv, boxes, np.ones(boxes.shape[:2], bool))
+        return step, np.where(k >= 0, ids[np.clip(k, 0, None)], -1)
+
+    step, agent = check(*checked_boxes(scene, pred, obstacles, lights=False))
+    if lights:
+        walls, lines = red_walls(scene, pred)
+        held = np.broadcast_to(walls[:, None, :], (len(walls), t, 5))
+        wall_step, wall = check(held, stop_line_id(lines).astype(np.int64))
+        if (wall_step >= t).any():
+            sooner = wall_step < step
+            step, agent = np.where(sooner, wall_step, step), np.where(sooner, wall, agent)
+    return step, agent
 
 
 class PolicyError(SpnVizError):
@@ -159,15 +266,21 @@ class MinCost:
 @dataclass(frozen=True)
 class MinCostCC:
     """c_i = -p_i - alpha * t_i, t_i the step of plan i's first predicted collision (with
-    agents and, with `obstacles`, the map's static obstacles) of the SDV's box grown by
-    `margin` m on every side."""
+    agents; with `obstacles`, the map's static obstacles; with `lights` too, the red
+    lights' walls) of the SDV's box grown by `margin` m on every side."""
 
     alpha: float = DEFAULT_ALPHA
     obstacles: bool = True
     margin: float = DEFAULT_MARGIN
+    lights: bool = False
+
+    def __post_init__(self) -> None:
+        if self.lights and not self.obstacles:
+            raise ValueError("MinCostCC: the red lights' walls come with the static obstacles")
 
     def __str__(self) -> str:
-        kind = "mincostcc" if self.obstacles else "mincostcc-agents"
+        kind = "mincostcc-lights" if self.lights else "mincostcc"
+        kind = kind if self.obstacles else "mincostcc-agents"
         return f"{kind}:{self.alpha:g}:{self.margin:g}"
 
 
@@ -191,7 +304,8 @@ _INDEX = re.compile(r"[0-9]{1,6}")
 def parse_policy(name: str | Policy, num_plans: int | None = None) -> Policy:
     """`mincost`, `mincostcc[:ALPHA[:MARGIN]]` (a finite ALPHA >= 0, a MARGIN in metres in
     [0, 2]; agents and static obstacles), `mincostcc-agents[:ALPHA[:MARGIN]]` (agents only,
-    the paper's), `fixed:K` -> the policy value;
+    the paper's), `mincostcc-lights[:ALPHA[:MARGIN]]` (agents, static obstacles and red
+    lights' walls), `fixed:K` -> the policy value;
     with `num_plans`, K must also name one of the model's experts."""
     if isinstance(name, (MinCost, MinCostCC, FixedExpert)):
         policy = name
@@ -208,27 +322,27 @@ def _parse(name: str) -> Policy:
     kind, _, arg = name.partition(":")
     if kind == "mincost" and not arg:
         return MinCost()
-    if kind in ("mincostcc", "mincostcc-agents"):
-        obstacles = kind == "mincostcc"
+    if kind in ("mincostcc", "mincostcc-agents", "mincostcc-lights"):
+        obstacles, lights = kind != "mincostcc-agents", kind == "mincostcc-lights"
         if not arg:
-            return MinCostCC(obstacles=obstacles)
+            return MinCostCC(obstacles=obstacles, lights=lights)
         arg, _, marg = arg.partition(":")
         alpha = float(arg) if _ALPHA.fullmatch(arg) else float("nan")
         if not (np.isfinite(alpha) and alpha >= 0):
             raise PolicyError(f"policy {name!r}: ALPHA must be a finite number >= 0, got {arg!r}")
         if not marg:
-            return MinCostCC(alpha, obstacles)
+            return MinCostCC(alpha, obstacles, lights=lights)
         margin = float(marg) if _ALPHA.fullmatch(marg) else float("nan")
         if not (np.isfinite(margin) and 0 <= margin <= MAX_MARGIN):
             raise PolicyError(
                 f"policy {name!r}: MARGIN must be a number of metres in [0, {MAX_MARGIN:g}], got {marg!r}"
             )
-        return MinCostCC(alpha, obstacles, margin)
+        return MinCostCC(alpha, obstacles, margin, lights)
     if kind == "fixed" and _INDEX.fullmatch(arg):
         return FixedExpert(int(arg))
     raise PolicyError(
         f"unknown policy {name!r} (known: mincost, mincostcc[:ALPHA[:MARGIN]], "
-        "mincostcc-agents[:ALPHA[:MARGIN]], fixed:K)"
+        "mincostcc-agents[:ALPHA[:MARGIN]], mincostcc-lights[:ALPHA[:MARGIN]], fixed:K)"
     )
 
 
@@ -238,14 +352,16 @@ def _parse(name: str) -> Policy:
 _LAST_CHECK: tuple = ()
 
 
-def _collision_steps_once(scene: Scene, pred: FramePrediction, obstacles: bool, margin: float):
+def _collision_steps_once(
+    scene: Scene, pred: FramePrediction, obstacles: bool, margin: float, lights: bool
+):
     """`collision_steps`, reusing the last result for the same scene, prediction and check
     (read-only arrays, shared by the decisions that read them)."""
     global _LAST_CHECK
-    hit, key = _LAST_CHECK, (obstacles, margin)
+    hit, key = _LAST_CHECK, (obstacles, margin, lights)
     if hit and hit[0] is scene and hit[1] is pred and hit[2] == key:
         return hit[3]
-    out = collision_steps(scene, pred, obstacles, margin)
+    out = collision_steps(scene, pred, obstacles, margin, lights)
     for a in out:
         a.setflags(write=False)
     _LAST_CHECK = (scene, pred, key, out)
@@ -257,7 +373,11 @@ def apply_policy(policy: Policy | str, scene: Scene, pred: FramePrediction) -> F
     policy = parse_policy(policy, pred.num_plans)
     cc = isinstance(policy, MinCostCC)
     step, agent = _collision_steps_once(
-        scene, pred, policy.obstacles if cc else True, policy.margin if cc else DEFAULT_MARGIN
+        scene,
+        pred,
+        policy.obstacles if cc else True,
+        policy.margin if cc else DEFAULT_MARGIN,
+        policy.lights if cc else False,
     )
     p = pred.plan_probs
     if isinstance(policy, MinCost):

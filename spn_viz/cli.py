@@ -65,7 +65,7 @@ PolicyOpt = Annotated[
     str,
     typer.Option(
         "--policy",
-        help="mincostcc[:ALPHA[:MARGIN]] | mincostcc-agents[:ALPHA[:MARGIN]] (the paper's agents-only check) | mincost | fixed:K",
+        help="mincostcc[:ALPHA[:MARGIN]] | mincostcc-agents[:ALPHA[:MARGIN]] (the paper's agents-only check) | mincostcc-lights[:ALPHA[:MARGIN]] (a red light's stop line a wall too) | mincost | fixed:K",
     ),
 ]
 
@@ -828,7 +828,7 @@ def eval_cmd(
         str,
         typer.Option(
             "--policies",
-            help="comma-separated: mincost, mincostcc[:ALPHA[:MARGIN]], mincostcc-agents[:ALPHA[:MARGIN]], fixed:K, log",
+            help="comma-separated: mincost, mincostcc[:ALPHA[:MARGIN]], mincostcc-agents[:ALPHA[:MARGIN]], mincostcc-lights[:ALPHA[:MARGIN]], fixed:K, log",
         ),
     ] = "mincost,mincostcc,log",
     mode: ModeOpt = "closed_loop",

@@ -22,6 +22,7 @@ from google.protobuf.timestamp_pb2 import Timestamp
 from mcap_protobuf.writer import Writer
 
 from core.fileio import atomic_path
+from core.policy import collision_name
 from core.scene import AgentKind, PolylineKind
 from core.sim import Run
 from spn_viz import look
@@ -162,7 +163,7 @@ def frame_update(run: Run, i: int, ns: int) -> SceneUpdate:
                 font_size=12.0,
                 scale_invariant=True,
                 color=_color(ROLE_RGB["collision"]),
-                text=f"plan {c.plan} t̄={c.step + 1} agent {c.agent_id}",
+                text=f"plan {c.plan} t̄={c.step + 1} {collision_name(c.agent_id)}",
             )
         )
     ents.append(

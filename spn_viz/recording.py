@@ -36,6 +36,7 @@ import rerun.blueprint as rrb
 
 from core.fileio import atomic_path
 from core.metrics import Event
+from core.policy import collision_name
 from core.scene import AgentKind, LightState, PolylineKind
 from core.sim import Run
 from spn_viz import look
@@ -277,7 +278,7 @@ def log_collisions(rec, run: Run, fr: Frames, origin: np.ndarray) -> None:
         for c in hits:
             pos.append(c.contact)  # where the boxes meet
             labels.append(
-                f"plan {c.plan}: t̄={c.step + 1} ({(c.step + 1) * sc.dt:.1f} s) agent {c.agent_id}"
+                f"plan {c.plan}: t̄={c.step + 1} ({(c.step + 1) * sc.dt:.1f} s) {collision_name(c.agent_id)}"
             )
             box_c.append(c.agent_box[:2])
             box_h.append(c.agent_box[3:5] / 2)

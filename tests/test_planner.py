@@ -239,3 +239,83 @@ def test_model_info_reads_as_a_summary_and_names_the_shipped_version(capsys):
     assert main(["model", "info", "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["version"] == PRETRAINED_VERSION and len(info["sha256"]) == 64
+
+
+def _lit(sc, state):
+    """`sc` with every light in `state` throughout."""
+    st = np.full_like(sc.lights.state, state)
+    return sc.replace(lights=dataclasses.replace(sc.lights, state=st))
+
+
+def test_mincostcc_lights_walls_a_red_light_where_some_plan_stops_short():
+    """`mincostcc-lights`: a plan running a red light collides with the light's wall at the
+    step its box (grown by the margin) first touches the stop line (shapely the oracle),
+    so a less probable plan that stops short is chosen; no wall on green or yellow, none
+    behind the SDV or across its way, and none where every plan runs the red."""
+    from shapely.geometry import Polygon
+
+    from core.collision import box_corners
+    from core.features import sdv_state_at
+    from core.policy import (
+        DEFAULT_MARGIN,
+        collision_name,
+        plan_boxes,
+        red_walls,
+        stop_line_id,
+        stop_line_index,
+    )
+    from core.rules import crossings, stop_lines
+    from core.scene import LightState
+
+    s0 = scene(0, "signalised_intersection")
+    lines = stop_lines(s0)
+    front = s0.sdv.size[0, 0] / 2
+    log = np.array([sdv_state_at(s0, f) for f in range(s0.num_frames)])
+    heads = np.stack([np.cos(log[:, 2]), np.sin(log[:, 2])], -1)
+    k, j = crossings(lines, log[:, :2] + front * heads)
+    line, u = lines.points[j[0]], lines.directions[j[0]]
+    # where the log's front is 15 m short of that line: plans straight along the lane from there
+    short = (line - log[:, :2] - front * heads) @ u
+    f0 = int(np.argmin(np.abs(np.where(np.arange(len(log)) <= k[0], short, np.inf) - 15.0)))
+    start = line - (short[f0] + front) * u  # the SDV's centre, on the lane's line
+    t = np.arange(1, 46) * s0.dt
+    run_on = np.minimum(8.0 * t, 40.0)  # over the line at 8 m/s
+    stop = np.minimum(8.0 * t, short[f0] - 3.0)  # 3 m short of it
+    yaw = float(np.arctan2(u[1], u[0]))
+    pred = standing_plans(start + np.stack([run_on, stop])[..., None] * u, yaw, [0.6, 0.4])
+    pred = pred.replace(frame=f0)
+    red = _lit(s0, LightState.RED)
+    assert apply_policy("mincostcc", red, pred).selected == 0  # collisions only: it runs it
+    d = apply_policy("mincostcc-lights", red, pred)
+    assert d.selected == 1 and d.first_collision_step[1] == 45
+    walls, at = red_walls(red, pred)
+    assert j[0] in at.tolist()
+    wid = int(d.colliding_agent[0])
+    assert stop_line_index(wid) in at.tolist() and wid == stop_line_id(stop_line_index(wid))
+    assert collision_name(wid) == f"the red light at stop line {stop_line_index(wid)}"
+    # the step: the first the grown box touches a wall (shapely), the front then past the line
+    boxes = plan_boxes(red, d)[0]
+    polys = [Polygon(box_corners(w)) for w in walls]
+    touch = [any(Polygon(box_corners(b)).intersects(w) for w in polys) for b in boxes]
+    assert d.first_collision_step[0] == touch.index(True)
+    s = int(d.first_collision_step[0])
+    assert run_on[s] - short[f0] >= -DEFAULT_MARGIN - 1e-6 > run_on[s - 1] - short[f0]
+    # green or yellow: no wall, MinCostCC's choice
+    for state in (LightState.GREEN, LightState.YELLOW):
+        lit = _lit(s0, state)
+        assert len(red_walls(lit, pred)[0]) == 0
+        assert apply_policy("mincostcc-lights", lit, pred).selected == 0
+    # heading the other way (the line behind the SDV, its lane against it): no wall
+    back = pred.replace(plans_yaw=pred.plans_yaw + np.pi)
+    assert len(red_walls(red, back)[0]) == 0
+    # both plans run the red: the walls left out, MinCostCC's steps and choice
+    both = pred.replace(plans_xy=start + np.stack([run_on, run_on * 0.9])[..., None] * u)
+    plain = apply_policy("mincostcc", red, both)
+    lit = apply_policy("mincostcc-lights", red, both)
+    assert lit.first_collision_step.tolist() == plain.first_collision_step.tolist() == [45, 45]
+    assert lit.selected == plain.selected == 0
+    # the name
+    assert parse_policy("mincostcc-lights") == MinCostCC(0.05, True, DEFAULT_MARGIN, True)
+    assert str(parse_policy("mincostcc-lights:0.1:0.2")) == "mincostcc-lights:0.1:0.2"
+    with pytest.raises(ValueError, match="static obstacles"):
+        MinCostCC(obstacles=False, lights=True)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.policy import checked_boxes, plan_boxes
+from core.policy import checked_boxes, collision_name, plan_boxes
 from core.prediction import FramePrediction
 from core.scene import AgentKind, Scene
 from spn_viz import look
@@ -209,7 +209,8 @@ def _labels(
     for aid, why in important.items():
         j = np.flatnonzero(ids == aid)
         if j.size:
-            out.append(Label(f"{aid} {why}", boxes[int(j[0]), :2].copy(), int(aid)))
+            who = str(aid) if aid >= 0 else collision_name(int(aid))
+            out.append(Label(f"{who} {why}", boxes[int(j[0]), :2].copy(), int(aid)))
     return tuple(out)
 
 

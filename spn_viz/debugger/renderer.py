@@ -6,6 +6,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from core.policy import collision_name
 from core.prediction import FramePrediction
 from core.scene import Scene
 from core.sim import Run
@@ -299,7 +300,7 @@ class Renderer:
         pts = np.array([sdv[:2], c.sdv_box[:2], c.agent_box[:2]])
         span = float(np.ptp(pts, axis=0).max())
         self.s.stop_following(
-            f"framing plan {c.plan}'s collision with agent {c.agent_id}: following the SDV "
+            f"framing plan {c.plan}'s collision with {collision_name(c.agent_id)}: following the SDV "
             "is off (tick Follow the SDV to resume)"
         )
         self._camera(pts.mean(0), float(sdv[2]), max(2.2 * span, 25.0))

@@ -28,6 +28,14 @@ from spn_viz.debugger.state import State
 if TYPE_CHECKING:
     from spn_viz.debugger.session import Session
 
+CC_KINDS = {
+    "MinCostCC": "mincostcc",
+    "MinCostCC (agents only)": "mincostcc-agents",
+    "MinCostCC + red lights": "mincostcc-lights",
+}
+"""The policy dropdown's MinCostCC choices and their policy names (`core.policy`)."""
+POLICY_CHOICES = (*CC_KINDS, "MinCost", "fixed expert")
+
 
 class TopPanel(Panel):
     """Always visible: the scene, the run (mode, policy), and playback."""
@@ -42,7 +50,7 @@ class TopPanel(Panel):
             self.mode_dd = g.add_dropdown("Mode", tuple(MODE_LABELS), initial_value="closed loop")
             self.policy_dd = g.add_dropdown(
                 "Policy",
-                ("MinCostCC", "MinCostCC (agents only)", "MinCost", "fixed expert"),
+                POLICY_CHOICES,
                 initial_value="MinCostCC",
             )
             self.alpha_num = g.add_number("MinCostCC α", 0.05, min=0.0, max=10.0, step=0.01)
@@ -158,7 +166,7 @@ class TopPanel(Panel):
             self.expert_num.value = p.k
         else:
             assert isinstance(p, MinCostCC)
-            self.policy_dd.value = "MinCostCC" if p.obstacles else "MinCostCC (agents only)"
+            self.policy_dd.value = next(k for k, v in CC_KINDS.items() if v == str(p).split(":")[0])
             self.alpha_num.value = p.alpha
             self.margin_num.value = p.margin
         self._policy_fields()
@@ -169,16 +177,17 @@ class TopPanel(Panel):
             return "mincost"
         if p == "fixed expert":
             return f"fixed:{int(self.expert_num.value)}"
-        name = "mincostcc-agents" if p == "MinCostCC (agents only)" else "mincostcc"
-        return self.mincostcc(name)
+        return self.mincostcc(CC_KINDS[p])
 
     def mincostcc(self, name: str = "mincostcc") -> str:
-        """The MinCostCC policy name with the controls' α and check margin."""
+        """The MinCostCC policy name (`name`: one of CC_KINDS' values) with the controls' α
+        and check margin."""
         return str(
             MinCostCC(
                 float(self.alpha_num.value),
-                name == "mincostcc",
+                name != "mincostcc-agents",
                 float(np.clip(self.margin_num.value, 0.0, MAX_MARGIN)),
+                name == "mincostcc-lights",
             )
         )
 
