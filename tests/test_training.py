@@ -404,12 +404,21 @@ def _fronts(sdv_now, target, front):
     return steps[:, :2] + front * np.stack([np.cos(steps[:, 2]), np.sin(steps[:, 2])], -1)
 
 
+def _signalised_log():
+    """The signalised intersection of seed 0, half the SDV's length, and (F, 5) the log's
+    SDV state at every frame."""
+    from core.features import sdv_state_at
+
+    s0 = scene(0, "signalised_intersection")
+    log = np.array([sdv_state_at(s0, f) for f in range(s0.num_frames)])
+    return s0, s0.sdv.size[0, 0] / 2, log
+
+
 def test_hold_label_stops_the_front_short_of_a_red_light_until_it_turns_green():
     """`--dagger-hold`: a state far behind the log standing before a light that is red
     (the log went on green long ago) had no label; now the log's path at its own pace up to
     HOLD_GAP_M short of the line by the SDV's front, held there while the light is red and
     driven on once it is green."""
-    from core.features import sdv_state_at
     from core.rules import crossings, line_ahead, stop_lines
     from core.scene import LightState
     from core.training import (
@@ -422,9 +431,7 @@ def test_hold_label_stops_the_front_short_of_a_red_light_until_it_turns_green():
         retimed_target,
     )
 
-    s0 = scene(0, "signalised_intersection")
-    front = s0.sdv.size[0, 0] / 2
-    log = np.array([sdv_state_at(s0, f) for f in range(s0.num_frames)])
+    s0, front, log = _signalised_log()
     k, _ = crossings(stop_lines(s0), _fronts(log[0], log[1:], front))
     at = int(k[0]) + 1  # the log's front over a line (on green)
     now = log[at - 20].copy()  # standing where the log was 2 s before that ...
@@ -467,7 +474,6 @@ def test_hold_label_brakes_up_to_its_limit_for_a_red_light_ahead_and_no_further(
     label (4 m/s^2) to stop short: braked to a stop HOLD_GAP_M short of the line where that
     takes at most HOLD_DECEL, else no label; and the front, not the centre, is what must
     stay short."""
-    from core.features import sdv_state_at
     from core.rules import crossings, stop_lines
     from core.scene import LightState
     from core.training import (
@@ -478,10 +484,8 @@ def test_hold_label_brakes_up_to_its_limit_for_a_red_light_ahead_and_no_further(
         drive_is_safe,
     )
 
-    s0 = scene(0, "signalised_intersection")
-    front = s0.sdv.size[0, 0] / 2
+    s0, front, log = _signalised_log()
     lines = stop_lines(s0)
-    log = np.array([sdv_state_at(s0, f) for f in range(s0.num_frames)])
     k, j = crossings(lines, _fronts(log[0], log[1:], front))
     assert len(k)  # the log's front crosses a line (on green)
     at = int(k[0]) + 1  # the log's frame with its front on or past the line
