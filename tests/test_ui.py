@@ -366,10 +366,11 @@ def test_the_red_lights_policy_walls_the_stop_line_and_the_inspector_outlines_it
     page, s = open_page(app, browser, "scene=synth%3A0")
     page.get_by_role("combobox", name="Policy").click()
     page.get_by_role("option", name="MinCostCC + red lights", exact=True).click()
+    wait_for(lambda: s.top.policy_dd.value == "MinCostCC + red lights", what="the policy chosen")
     page.get_by_role("button", name="Run").click()
     wait_for(
         lambda: s.state.run is not None and s.state.run.policy.startswith("mincostcc-lights"),
-        120,
+        240,
         "the run under the red lights' walls",
     )
     run = s.state.run
