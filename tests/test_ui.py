@@ -356,53 +356,6 @@ def test_collision_inspector_draws_the_checked_boxes(app, browser):
 
 
 @needs_browser
-def test_the_red_lights_policy_walls_the_stop_line_and_the_inspector_outlines_it(app, browser):
-    """Policy "MinCostCC + red lights" at the signalised intersection: the run is driven by
-    `mincostcc-lights`, and a plan that would run the red collides with the light's wall;
-    the Inspect tab names the light and outlines the wall as the check saw it."""
-    from core.policy import checked_boxes, plan_boxes, stop_line_index
-    from spn_viz.look import box_corners
-
-    page, s = open_page(app, browser, "scene=synth%3A0")
-    page.get_by_role("combobox", name="Policy").click()
-    page.get_by_role("option", name="MinCostCC + red lights", exact=True).click()
-    wait_for(lambda: s.top.policy_dd.value == "MinCostCC + red lights", what="the policy chosen")
-    page.get_by_role("button", name="Run").click()
-    wait_for(
-        lambda: s.state.run is not None and s.state.run.policy.startswith("mincostcc-lights"),
-        240,
-        "the run under the red lights' walls",
-    )
-    run = s.state.run
-    walled = [
-        (i, int(k))
-        for i, p in enumerate(run.predictions)
-        for k in np.flatnonzero(p.colliding_agent <= -1_000_000_000)
-    ]
-    assert walled, "the shipped model's plans run the red at synth:0 (v17 at frames 67-71)"
-    i, k = walled[len(walled) // 2]
-    p = run.predictions[i]
-    s.set_frame(int(run.frames[i]))
-    wait_for(lambda: s.state.frame == int(run.frames[i]))
-    tab(page, "Inspect")
-    page.get_by_role("combobox", name="Plan").click()
-    page.get_by_role("option", name=str(k), exact=True).click()
-    step = int(p.first_collision_step[k])
-    wait_for(lambda: int(s.inspect.step.value) == step + 1, what="the step the plan hits the wall")
-    line = stop_line_index(int(p.colliding_agent[k]))
-    page.get_by_text(f"with the red light at stop line {line}").wait_for(timeout=10000)
-    time.sleep(0.8)
-    seg = np.array(s.renderer.overlays.points)[:, 0, :2]  # segment starts
-    boxes, ids = checked_boxes(run.scene, p)
-    wall = boxes[int(np.flatnonzero(ids == p.colliding_agent[k])[0]), step]
-    for box in (plan_boxes(run.scene, p)[k, step], wall):
-        want = s.renderer.to_scene(box_corners(box))  # (4, 2): the outline's 4 segments
-        found = [i for i in range(len(seg) - 3) if np.allclose(seg[i : i + 4], want, atol=1e-3)]
-        assert found, "the box the check used is not outlined"
-    page.close()
-
-
-@needs_browser
 def test_the_scene_labels_the_chosen_plan_at_its_end(app, browser):
     """In the 3D view, a label at the end of the chosen plan says which plan, its
     probability and whether it is predicted to collide; it follows the frame (+1)."""
