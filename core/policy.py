@@ -74,12 +74,16 @@ def extend_constant_velocity(
     )
 
 
+def decision_check(pred: FramePrediction) -> MinCostCC:
+    """The collision check of `pred`'s decision: its MinCostCC's (obstacles, lights and
+    margin), or for a decision that is no MinCostCC's (or none) the shipped check's."""
+    policy = None if pred.decision is None else parse_policy(pred.decision.policy)
+    return policy if isinstance(policy, MinCostCC) else MinCostCC()
+
+
 def check_margin(pred: FramePrediction) -> float:
     """The margin (m) the collision check of `pred`'s decision grew the SDV's box by."""
-    if pred.decision is None:
-        return DEFAULT_MARGIN
-    policy = parse_policy(pred.decision.policy)
-    return policy.margin if isinstance(policy, MinCostCC) else DEFAULT_MARGIN
+    return decision_check(pred).margin
 
 
 def plan_boxes(scene: Scene, pred: FramePrediction, margin: float | None = None) -> np.ndarray:
@@ -184,33 +188,22 @@ def red_walls(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np.ndarr
     return boxes.reshape(-1, 5), keep.astype(np.int64)
 
 
-def check_kind(pred: FramePrediction) -> tuple[bool, bool]:
-    """(static obstacles, red lights): what the collision check of `pred`'s decision tested
-    the plans against beside the agents (a decision that is no MinCostCC's: the shipped
-    check's, obstacles and no lights)."""
-    if pred.decision is None:
-        return True, False
-    policy = parse_policy(pred.decision.policy)
-    if isinstance(policy, MinCostCC):
-        return policy.obstacles, policy.lights
-    return True, False
-
-
 def checked_boxes(
     scene: Scene, pred: FramePrediction, obstacles: bool = True, lights: bool | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """(K, T, 5) every box the collision check tests the plans against, and (K,) their ids:
     the agents' (`checked_agent_boxes`); with `obstacles`, the static obstacles' held over
     the horizon (ids `obstacle_id(o)`); with `lights`, the red lights' walls held over it
-    (`red_walls`, ids `stop_line_id(j)`; None: where `pred`'s decision checked them)."""
+    where the check counts them (`counted_walls`, ids `stop_line_id(j)`; None: where
+    `pred`'s decision checked them)."""
     t = pred.plans_xy.shape[1]
     boxes, ids = checked_agent_boxes(scene, pred), pred.agent_ids.astype(np.int64)
     held = []
     obs = scene.map.obstacles
     if obstacles and len(obs):
         held.append((obs, obstacle_id(np.arange(len(obs)))))
-    if check_kind(pred)[1] if lights is None else lights:
-        walls, lines = red_walls(scene, pred)
+    if decision_check(pred).lights if lights is None else lights:
+        walls, lines, _ = counted_walls(scene, pred, plan_boxes(scene, pred))
         held.append((walls, stop_line_id(lines)))
     for b, i in held:
         if len(b):
@@ -231,24 +224,43 @@ def collision_steps(
     static obstacles; with `lights`, the red lights' walls too (`red_walls`), where some
     plan stops short of them all (where every plan runs the red, no choice keeps the SDV
     short of it, and the walls would hide the collisions that still tell the plans apart)."""
-    n, t = pred.plans_xy.shape[:2]
     sdv = plan_boxes(scene, pred, margin)
-
-    def check(boxes: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        if len(boxes) == 0:
-            return np.full(n, t, np.int64), np.full(n, -1, np.int64)
-        step, k = first_collision(sdv, boxes, np.ones(boxes.shape[:2], bool))
-        return step, np.where(k >= 0, ids[np.clip(k, 0, None)], -1)
-
-    step, agent = check(*checked_boxes(scene, pred, obstacles, lights=False))
+    step, agent = _first_hits(sdv, *checked_boxes(scene, pred, obstacles, lights=False))
     if lights:
-        walls, lines = red_walls(scene, pred)
-        held = np.broadcast_to(walls[:, None, :], (len(walls), t, 5))
-        wall_step, wall = check(held, stop_line_id(lines).astype(np.int64))
-        if (wall_step >= t).any():
+        walls, lines, (wall_step, wall) = counted_walls(scene, pred, sdv)
+        if len(walls):
             sooner = wall_step < step
             step, agent = np.where(sooner, wall_step, step), np.where(sooner, wall, agent)
     return step, agent
+
+
+def _first_hits(
+    sdv: np.ndarray, boxes: np.ndarray, ids: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) each plan's first step whose box in `sdv` (N, T, 5) overlaps one of `boxes`
+    (K, T, 5), T for none, and (N,) that box's id in `ids` (K,), -1 for none."""
+    n, t = sdv.shape[:2]
+    if len(boxes) == 0:
+        return np.full(n, t, np.int64), np.full(n, -1, np.int64)
+    step, k = first_collision(sdv, boxes, np.ones(boxes.shape[:2], bool))
+    return step, np.where(k >= 0, ids[np.clip(k, 0, None)], -1)
+
+
+def counted_walls(
+    scene: Scene, pred: FramePrediction, sdv: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+    """The red lights' walls (`red_walls`: (W, 5) boxes, (W,) line indices) that a check of
+    the plans' boxes `sdv` (N, T, 5) counts, and each plan's first step against them and
+    the wall's collision id (`_first_hits`): all of them where some plan stops short of
+    every wall, none where every plan runs the red (no choice then keeps the SDV short of
+    it, and the walls would hide the collisions that still tell the plans apart)."""
+    n, t = sdv.shape[:2]
+    walls, lines = red_walls(scene, pred)
+    ids = stop_line_id(lines).astype(np.int64)
+    hits = _first_hits(sdv, np.broadcast_to(walls[:, None, :], (len(walls), t, 5)), ids)
+    if len(walls) and not (hits[0] >= t).any():
+        walls, lines = walls[:0], lines[:0]
+    return walls, lines, hits
 
 
 class PolicyError(SpnVizError):

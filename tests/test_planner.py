@@ -258,6 +258,7 @@ def test_mincostcc_lights_walls_a_red_light_where_some_plan_stops_short():
     from core.features import sdv_state_at
     from core.policy import (
         DEFAULT_MARGIN,
+        checked_boxes,
         collision_name,
         plan_boxes,
         red_walls,
@@ -314,6 +315,10 @@ def test_mincostcc_lights_walls_a_red_light_where_some_plan_stops_short():
     lit = apply_policy("mincostcc-lights", red, both)
     assert lit.first_collision_step.tolist() == plain.first_collision_step.tolist() == [45, 45]
     assert lit.selected == plain.selected == 0
+    # the boxes the inspector outlines are the check's: the walls where it counted them
+    wall_ids = set(stop_line_id(at).tolist())
+    assert wall_ids <= set(checked_boxes(red, d)[1].tolist())
+    assert not wall_ids & set(checked_boxes(red, lit)[1].tolist())
     # the name
     assert parse_policy("mincostcc-lights") == MinCostCC(0.05, True, DEFAULT_MARGIN, True)
     assert str(parse_policy("mincostcc-lights:0.1:0.2")) == "mincostcc-lights:0.1:0.2"

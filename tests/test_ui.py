@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+import weakref
 
 import numpy as np
 import pytest
@@ -24,13 +25,60 @@ SCENES = {"curved": "synth:7", "stop": "synth:1", "signal": "synth:0"}
 VIEW = {"width": 1600, "height": 1000}
 
 
+OPENED: list = []  # (app, weak ref to its session) of every tab opened, for a failed wait
+NOTICES: list[str] = []  # every notification a session showed, in order
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _notices():
+    """Record what each session shows as a notification (an error in a spawned thread
+    reaches the user only there), for a failed wait's report."""
+    from spn_viz.debugger.session import Session
+
+    shown = Session.notify
+
+    def notify(self, text, color="red"):
+        NOTICES.append(f"[{self.client.client_id}] {text}")
+        shown(self, text, color)
+
+    Session.notify = notify
+    yield
+    Session.notify = shown
+
+
+def _report() -> str:
+    """What the server held when a wait failed: the tabs opened, whether their sessions are
+    still connected, what they show; the last notifications; the threads of spn-viz busy."""
+    import sys
+    import traceback
+
+    lines = []
+    for a, ref in OPENED[-3:]:
+        s = ref()
+        if s is None:
+            continue
+        st = s.state
+        lines.append(
+            f"session {s.client.client_id}: alive {s.alive}, connected "
+            f"{s.client.client_id in a.sessions}, generation {st.generation}, frame {st.frame}, "
+            f"run {None if st.run is None else (st.run.scene.id, st.run.policy)}, "
+            f"sessions now {sorted(a.sessions)}"
+        )
+    lines += ["notifications: " + " | ".join(NOTICES[-8:])]
+    for tid, frame in sys._current_frames().items():
+        stack = traceback.extract_stack(frame)
+        if any("spn_viz" in f.filename or "/core/" in f.filename for f in stack):
+            lines.append(f"thread {tid}:\n" + "".join(traceback.format_list(stack[-8:])))
+    return "\n".join(lines)
+
+
 def wait_for(cond, timeout=30.0, what="condition"):
     t0 = time.time()
     while time.time() - t0 < timeout:
         if cond():
             return True
         time.sleep(0.05)
-    raise AssertionError(f"{what} not met in {timeout} s")
+    raise AssertionError(f"{what} not met in {timeout} s\n{_report()}")
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +97,7 @@ def open_page(app, browser, query: str = ""):
     wait_for(lambda: set(app.sessions) - before, what="a session for the new tab")
     (cid,) = set(app.sessions) - before
     s = app.sessions[cid]
+    OPENED.append((app, weakref.ref(s)))
     wait_for(lambda: s.state.run is not None and s.last_update_ms > 0, 90, "the first run")
     page.wait_for_selector("text=Frame", timeout=30000)
     time.sleep(1.0)
@@ -352,6 +401,53 @@ def test_collision_inspector_draws_the_checked_boxes(app, browser):
         found = [i for i in range(len(seg) - 3) if np.allclose(seg[i : i + 4], want, atol=1e-3)]
         assert found, "the box the check used is not outlined"
     assert "first collision at step" in s.inspect.md.content
+    page.close()
+
+
+@needs_browser
+def test_the_red_lights_policy_walls_the_stop_line_and_the_inspector_outlines_it(app, browser):
+    """Policy "MinCostCC + red lights" at the signalised intersection: the run is driven by
+    `mincostcc-lights`, and a plan that would run the red collides with the light's wall;
+    the Inspect tab names the light and outlines the wall as the check saw it."""
+    from core.policy import checked_boxes, plan_boxes, stop_line_index
+    from spn_viz.look import box_corners
+
+    page, s = open_page(app, browser, "scene=synth%3A0")
+    page.get_by_role("combobox", name="Policy").click()
+    page.get_by_role("option", name="MinCostCC + red lights", exact=True).click()
+    wait_for(lambda: s.top.policy_dd.value == "MinCostCC + red lights", what="the policy chosen")
+    page.get_by_role("button", name="Run").click()
+    wait_for(
+        lambda: s.state.run is not None and s.state.run.policy.startswith("mincostcc-lights"),
+        240,
+        "the run under the red lights' walls",
+    )
+    run = s.state.run
+    walled = [
+        (i, int(k))
+        for i, p in enumerate(run.predictions)
+        for k in np.flatnonzero(p.colliding_agent <= -1_000_000_000)
+    ]
+    assert walled, "the shipped model's plans run the red at synth:0 (v17 at frames 67-71)"
+    i, k = walled[len(walled) // 2]
+    p = run.predictions[i]
+    s.set_frame(int(run.frames[i]))
+    wait_for(lambda: s.state.frame == int(run.frames[i]))
+    tab(page, "Inspect")
+    page.get_by_role("combobox", name="Plan").click()
+    page.get_by_role("option", name=str(k), exact=True).click()
+    step = int(p.first_collision_step[k])
+    wait_for(lambda: int(s.inspect.step.value) == step + 1, what="the step the plan hits the wall")
+    line = stop_line_index(int(p.colliding_agent[k]))
+    page.get_by_text(f"with the red light at stop line {line}").wait_for(timeout=10000)
+    time.sleep(0.8)
+    seg = np.array(s.renderer.overlays.points)[:, 0, :2]  # segment starts
+    boxes, ids = checked_boxes(run.scene, p)
+    wall = boxes[int(np.flatnonzero(ids == p.colliding_agent[k])[0]), step]
+    for box in (plan_boxes(run.scene, p)[k, step], wall):
+        want = s.renderer.to_scene(box_corners(box))  # (4, 2): the outline's 4 segments
+        found = [i for i in range(len(seg) - 3) if np.allclose(seg[i : i + 4], want, atol=1e-3)]
+        assert found, "the box the check used is not outlined"
     page.close()
 
 
@@ -1033,12 +1129,35 @@ def test_a_link_the_page_types_is_opened_when_the_server_shows_a_link_meanwhile(
 
 
 @needs_browser
+def test_a_link_naming_part_of_a_view_is_opened_once(app, browser):
+    """A link naming only a scene and a frame (what a person writes by hand) opens that view
+    once: the page stops typing its query in once the server has read it. It never equals
+    the whole link the server shows, and each retype (4, 2.5 s apart) opened the view again:
+    a scrub or a policy chosen just after was undone (a CI failure at the End key)."""
+    from core.policy import parse_policy
+
+    # the run at hand, so the view opens while the page would still be retyping
+    app.shared.run(SCENES["signal"], "closed_loop", str(parse_policy("mincostcc")))
+    page, s = open_page(app, browser, "scene=synth%3A0&frame=140")
+    wait_for(lambda: s.state.frame == 140 and s.rendered[0] == 140, 90, "frame 140")
+    gen, end = s.state.generation, int(s.state.run.frames[-1])
+    page.get_by_role("slider").first.focus()
+    page.keyboard.press("End")
+    wait_for(lambda: s.state.frame == end, what="the last frame")
+    t0 = time.time()
+    while time.time() - t0 < 11.0:  # beyond the page's retyping (4 tries, 2.5 s apart)
+        assert s.state.frame == end and s.state.generation == gen, "the link was opened again"
+        time.sleep(0.05)
+    assert page.get_by_role("slider").first.get_attribute("aria-valuenow") == str(end)
+    page.close()
+
+
+@needs_browser
 def test_a_closed_tab_lets_go_of_its_session(app, browser):
     """Open a tab, use it (scrub, a what-if drag target), close it: the server drops its
     session, its threads end, and nothing keeps it alive (a weak reference to it dies)."""
     import gc
     import threading
-    import weakref
 
     page, s = open_page(app, browser)
     cid = s.client.client_id
@@ -1275,6 +1394,7 @@ def test_the_inspectors_boxes_show_only_under_its_tab_and_a_link_keeps_the_tab(a
     wait_for(lambda: set(app.sessions) - before, what="a session after the reload")
     (cid,) = set(app.sessions) - before
     s = app.sessions[cid]
+    OPENED.append((app, weakref.ref(s)))
     try:
         wait_for(lambda: s.state.run is not None and s.state.frame == int(run.frames[i]), 90,
                  "the frame after the reload")  # fmt: skip

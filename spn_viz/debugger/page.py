@@ -28,7 +28,12 @@ if (!window.__spnKeys) { window.__spnKeys = true;
 # the tab the user opens (`tab=NAME`: the server redraws what the tab shows) and the frame
 # of a click on a plot over frames (layout meta `spn-seek`; `frame=N`: the server seeks
 # there). A notice names no view, so one sent as the view changes cannot bring the old view
-# back. The server answers each with the whole link, and the URL follows the field.
+# back. The server answers each with the whole link, and the URL follows the field. The
+# query is retyped (every 2.5 s, 4 tries: what is typed before the browser's input reaches
+# the server is lost) until the server says it has read it (`LINK_READ_ID`'s `data-q`, set
+# by `link_read_html`) or shows its view: a link naming part of a view (`scene=...&frame=N`)
+# never equals the whole link shown, and each retype would open it again, undoing what the
+# user did since.
 LINK_JS = """<img src="data:," style="display:none" onerror="
 if (!window.__spnLink) { window.__spnLink = true;
   const want = location.search.slice(1);
@@ -56,7 +61,9 @@ if (!window.__spnLink) { window.__spnLink = true;
     }
     const el = field();
     if (!el || !el.value) return;
-    if (view(el.value) === view(want)) restored = true;  // once: then the view is the user's
+    const read = document.getElementById('spn-link-read');
+    if (view(el.value) === view(want) || (read && read.dataset.q === want))
+      restored = true;  // once: then the view is the user's
     if (want && !restored && tries < 4) {
       if (Date.now() - typedAt > 2500) { tries += 1; typedAt = Date.now(); type(el, want); }
       return; }
@@ -74,3 +81,14 @@ if (!window.__spnLink) { window.__spnLink = true;
       shown = el.value; history.replaceState(null, '', '?' + el.value); }
   }, 300);
 }">"""
+
+LINK_READ_ID = "spn-link-read"
+
+
+def link_read_html(query: str) -> str:
+    """The hidden element telling the page which query typed in the Link field the server
+    has read (`LINK_JS` stops retyping its URL's query once it is this one)."""
+    import html
+
+    q = html.escape(query, quote=True)
+    return f'<span id="{LINK_READ_ID}" data-q="{q}" style="display:none"></span>'

@@ -17,7 +17,7 @@ from core.prediction import FramePrediction
 from core.sim import FrameInput, Run, run_input
 from spn_viz.debugger.common import MODE_LABELS, REST_S, SPEEDS, _plain
 from spn_viz.debugger.geometry import ground_point
-from spn_viz.debugger.page import KEYS_JS, LINK_JS
+from spn_viz.debugger.page import KEYS_JS, LINK_JS, link_read_html
 from spn_viz.debugger.panels.agents import AgentsPanel
 from spn_viz.debugger.panels.events import EventsPanel, ExportPanel
 from spn_viz.debugger.panels.inspect import InspectPanel
@@ -62,6 +62,7 @@ class Session:
         gui.configure_theme(control_width="large", dark_mode=True)
         gui.add_html(KEYS_JS)
         gui.add_html(LINK_JS)
+        self._link_read_html = gui.add_html(link_read_html(""))
         self.top = TopPanel(self)
         # (scene label, frame, agent) that the next load of that scene opens at (None: the
         # first scene, the command line's frame); the load takes it with its generation
@@ -238,10 +239,12 @@ class Session:
         """The page (or the user) typed in the Link field: open what it holds now."""
         with self.lock:
             query = self.top.link.value
-            if query == self._link_sent:
-                return  # the view shown: nothing to open
-            self._link_read = query
-        self.open_link(query)
+            shown = query == self._link_sent  # the view shown: nothing to open
+            if not shown:
+                self._link_read = query
+        self._link_read_html.content = link_read_html(query)  # the page stops retyping it
+        if not shown:
+            self.open_link(query)
 
     def open_link(self, query: str) -> None:
         """Open what the Link field was given.
