@@ -428,7 +428,7 @@ def test_the_red_lights_policy_walls_the_stop_line_and_the_inspector_outlines_it
         for i, p in enumerate(run.predictions)
         for k in np.flatnonzero(p.colliding_agent <= -1_000_000_000)
     ]
-    assert walled, "the shipped model's plans run the red at synth:0 (v17 at frames 67-71)"
+    assert walled, "some of the shipped model's plans run the red at synth:0 (v19 frames 12-150)"
     i, k = walled[len(walled) // 2]
     p = run.predictions[i]
     s.set_frame(int(run.frames[i]))
@@ -483,7 +483,8 @@ def test_the_chosen_plans_label_says_where_it_holds_before_a_light(app, browser)
     line on red: its label on the canvas, and the Plans tab, say how far before it and in
     which light, and the Plans table which plans would run the red (opened by a link at
     frame 140); the label follows the frame to the end
-    (the slider's End key): v17 still waits there on green and says so."""
+    (the slider's End key): v19 has gone by then and holds before no light (v17 still waited
+    there on green and said so)."""
     from spn_viz import look
 
     page, s = open_page(app, browser, "scene=synth%3A0&frame=140")
@@ -677,13 +678,13 @@ def test_a_plan_ending_at_an_agent_keeps_both_labels_readable(app, browser):
     and the agent's are two labels on the canvas, the agent's above: the plan's text below
     its end, the agent's above its box (both hung below their points, they were drawn one
     over the other: ui-inspector.png, "32 collides" over "chosen: plan 7"). The stop
-    intersection driven by fixed expert 8 (opened by its link, as a user would share it):
+    intersection driven by fixed expert 9 (opened by its link, as a user would share it):
     the expert keeps its plan into the traffic where a selector would not."""
     from spn_viz.debugger.drawables import LABEL_Z, frame_drawables
     from spn_viz.debugger.state import State
 
-    page, s = open_page(app, browser, "scene=synth%3A1&policy=fixed%3A8")
-    wait_for(lambda: s.state.run.policy == "fixed:8", 120, "the link's run")
+    page, s = open_page(app, browser, "scene=synth%3A1&policy=fixed%3A9")
+    wait_for(lambda: s.state.run.policy == "fixed:9", 120, "the link's run")
     run = s.state.run
     near = []  # (run index, plan label's point, agent label's) within 2 m of each other
     for i, p in enumerate(run.predictions):  # as the page's view draws each frame
@@ -692,7 +693,7 @@ def test_a_plan_ending_at_an_agent_keeps_both_labels_readable(app, browser):
         for lab in d.labels[1:]:
             if np.linalg.norm(lab.world_xy - d.labels[0].world_xy) < 2.0:
                 near.append((i, d.labels[0].world_xy, lab.world_xy))
-    assert near, "fixed expert 8 has a chosen plan that ends at a labelled agent"
+    assert near, "fixed expert 9 has a chosen plan that ends at a labelled agent"
     i, plan_xy, agent_xy = near[len(near) // 2]
     s.set_frame(int(run.frames[i]))
     wait_for(lambda: s.state.frame == int(run.frames[i]) and s.rendered[0] == s.state.frame)
@@ -709,8 +710,12 @@ def test_a_plan_ending_at_an_agent_keeps_both_labels_readable(app, browser):
     light = (win.min(-1) >= 180) & (win.max(-1) - win.min(-1) <= 25)
     edges = np.diff(np.r_[0, (light.mean(1) >= 0.12).astype(int), 0])
     runs = np.c_[np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)]  # [start, end)
-    labels = runs[runs[:, 1] - runs[:, 0] >= 8]
-    assert len(labels) == 2, ("two labels, apart", np.round(light.mean(1), 2).tolist())
+    tall = runs[:, 1] - runs[:, 0]
+    # two labels: two runs, or one run two labels high where the plan ends on the agent's
+    # point and the boxes touch (one drawn over the other is one label high)
+    labels = runs[tall >= 8]
+    two = len(labels) == 2 or (len(labels) == 1 and tall.max() >= 20)
+    assert two, ("two labels", tall.tolist(), np.round(light.mean(1), 2).tolist())
     assert qy < py + 3, "the agent's label is the upper one: its point is not below the plan's"
     page.close()
 
@@ -1020,7 +1025,7 @@ def test_find_steps_to_the_frames_that_matter(app, browser):
 @needs_browser
 def test_find_steps_to_where_the_chosen_plan_holds_on_green(app, browser):
     """Playback's Find at the signalised intersection: the frames where the chosen plan
-    holds before a green light (v17 waits on after the light turns), counted, and next
+    holds before a green light (v19 waits 8 frames after the light turns), counted, and next
     steps to the first, whose label says so."""
     from spn_viz.debugger.moments import KINDS, moments
 
@@ -1030,7 +1035,7 @@ def test_find_steps_to_where_the_chosen_plan_holds_on_green(app, browser):
     page.get_by_role("combobox", name="Find").click()
     page.get_by_role("option", name=KINDS["holds_green"], exact=True).click()
     page.get_by_text(f"{len(want)} frames where {KINDS['holds_green']}").wait_for(timeout=10000)
-    assert len(want), "the shipped model waits on green at synth:0 (v17 from frame 151)"
+    assert len(want), "the shipped model waits on green at synth:0 (v19 at frames 151-158)"
     page.get_by_role("button", name="next ▶").click()
     wait_for(lambda: s.state.frame == int(want[0]), what="the first frame holding on green")
     wait_for(

@@ -42,6 +42,24 @@ def _at(s, index):
     wait_for(lambda: s.state.frame == int(run.frames[0]) + index, what="the frame")
 
 
+def _agent_in_view(run, start=40):
+    """(run index, agent row): the first frame from `start` with an agent the network sees
+    where the follow view shows it (5 m behind the SDV to 30 m ahead, 15 m to either side),
+    and the nearest such agent to the SDV."""
+    for i in range(start, len(run.predictions)):
+        ok = np.flatnonzero(run.agents_valid[:, i])
+        seen = ok[np.isin(run.scene.agents.ids[ok], run.predictions[i].agent_ids)]
+        yaw = run.sdv[i, 2]
+        rel = run.agents_xy[seen, i] - run.sdv[i, :2]
+        lon = rel @ np.array([np.cos(yaw), np.sin(yaw)])
+        lat = rel @ np.array([-np.sin(yaw), np.cos(yaw)])
+        near = seen[(lon > -5.0) & (lon < 30.0) & (np.abs(lat) < 15.0)]
+        if len(near):
+            d = np.linalg.norm(run.agents_xy[near, i] - run.sdv[i, :2], axis=1)
+            return i, int(near[np.argmin(d)])
+    raise AssertionError(f"no agent in view from index {start} of {run.scene.id}")
+
+
 def _explained(page, s):
     tab(page, "Why")
     wait_for(lambda: s.why._for and s.why._for[0] is s.state.prediction(), 60, "the attribution")
@@ -218,11 +236,12 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
 @needs_browser
 def test_a_margin_search_from_its_button(app, browser):
     page, s = open_page(app, browser)
-    _at(s, 60)
+    i, a = _agent_in_view(s.state.run, 60)
+    _at(s, i)
     _explained(page, s)
     pred = s.state.prediction()
-    aid = next(e.ref for e in s.why.att.elements if e.kind == "agent")
-    a = int(np.flatnonzero(s.state.run.scene.agents.ids == aid)[0])
+    aid = int(s.state.run.scene.agents.ids[a])
+    assert aid in [e.ref for e in s.why.att.elements if e.kind == "agent"]
     _click_world(s, page, s.state.run.agents_xy[a, s.state.index()])  # select it in the scene
     wait_for(lambda: s.state.selected_agent == aid, 20, "the agent clicked selected")
     page.get_by_role("button", name="Margin of the selected agent").click()
@@ -244,14 +263,12 @@ def test_a_margin_search_from_its_button(app, browser):
 @needs_browser
 def test_each_edit_through_its_control_and_reset(app, browser):
     page, s = open_page(app, browser)
-    _at(s, 60)
+    i, a = _agent_in_view(s.state.run, 60)
+    _at(s, i)
     _explained(page, s)
     run, i = s.state.run, s.state.index()
     f = s.state.frame
     # remove the agent selected by a click
-    ok = np.flatnonzero(run.agents_valid[:, i])
-    near = ok[np.argsort(np.linalg.norm(run.agents_xy[ok, i] - run.sdv[i, :2], axis=1))]
-    a = int(near[0])
     aid = int(run.scene.agents.ids[a])
     _click_world(s, page, run.agents_xy[a, i])
     wait_for(lambda: s.state.selected_agent == aid, 20, "the agent selected")
