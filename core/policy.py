@@ -254,7 +254,7 @@ def counted_walls(
     the wall's collision id (`_first_hits`): all of them where some plan stops short of
     every wall, none where every plan runs the red (no choice then keeps the SDV short of
     it, and the walls would hide the collisions that still tell the plans apart)."""
-    n, t = sdv.shape[:2]
+    t = sdv.shape[1]
     walls, lines = red_walls(scene, pred)
     ids = stop_line_id(lines).astype(np.int64)
     hits = _first_hits(sdv, np.broadcast_to(walls[:, None, :], (len(walls), t, 5)), ids)
