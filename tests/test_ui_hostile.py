@@ -114,3 +114,21 @@ def test_markdown_text_is_inert(payload):
     t = md_text(payload)
     assert "<" not in t and ">" not in t and "](" not in t.replace("\\](", "")
     assert md_code(payload).count("`") == 2
+
+
+@pytest.mark.parametrize("payload", PAYLOADS)
+def test_the_link_read_notice_keeps_a_typed_query_as_text(payload):
+    """The hidden element that tells the page which Link query the server read holds a
+    query typed by anyone (a link shared with markup in it) as an attribute's text: one
+    element, no tag or quote of the payload's own, and the page reads back the query."""
+    import html
+    import re
+
+    from spn_viz.debugger.page import LINK_READ_ID, link_read_html
+
+    h = link_read_html(payload)
+    assert h.count("<") == 2 and h.count(">") == 2  # the span's own open and close tags
+    (q,) = re.fullmatch(
+        f'<span id="{LINK_READ_ID}" data-q="([^"<>]*)" style="display:none"></span>', h
+    ).groups()
+    assert html.unescape(q) == payload
