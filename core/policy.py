@@ -189,20 +189,24 @@ def red_walls(scene: Scene, pred: FramePrediction) -> tuple[np.ndarray, np.ndarr
 
 
 def checked_boxes(
-    scene: Scene, pred: FramePrediction, obstacles: bool = True, lights: bool | None = None
+    scene: Scene,
+    pred: FramePrediction,
+    obstacles: bool | None = None,
+    lights: bool | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """(K, T, 5) every box the collision check tests the plans against, and (K,) their ids:
     the agents' (`checked_agent_boxes`); with `obstacles`, the static obstacles' held over
     the horizon (ids `obstacle_id(o)`); with `lights`, the red lights' walls held over it
-    where the check counts them (`counted_walls`, ids `stop_line_id(j)`; None: where
-    `pred`'s decision checked them)."""
+    where the check counts them (`counted_walls`, ids `stop_line_id(j)`). None, for either:
+    as `pred`'s decision checked them (`decision_check`)."""
     t = pred.plans_xy.shape[1]
     boxes, ids = checked_agent_boxes(scene, pred), pred.agent_ids.astype(np.int64)
     held = []
+    check = decision_check(pred)
     obs = scene.map.obstacles
-    if obstacles and len(obs):
+    if (check.obstacles if obstacles is None else obstacles) and len(obs):
         held.append((obs, obstacle_id(np.arange(len(obs)))))
-    if decision_check(pred).lights if lights is None else lights:
+    if check.lights if lights is None else lights:
         walls, lines, _ = counted_walls(scene, pred, plan_boxes(scene, pred))
         held.append((walls, stop_line_id(lines)))
     for b, i in held:

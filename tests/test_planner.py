@@ -160,7 +160,7 @@ def standing_plans(xy: np.ndarray, yaw: float, probs) -> FramePrediction:
 
 
 def test_mincostcc_checks_static_obstacles_and_the_paper_variant_does_not():
-    from core.policy import collision_name, obstacle_id, obstacle_index
+    from core.policy import checked_boxes, collision_name, obstacle_id, obstacle_index
 
     s = next(sc for sc in (scene(k, "parked_truck") for k in range(40)) if len(sc.map.obstacles))
     cone = s.map.obstacles[0]
@@ -174,6 +174,9 @@ def test_mincostcc_checks_static_obstacles_and_the_paper_variant_does_not():
     assert collision_name(int(d.colliding_agent[0])) == "static obstacle 0"
     paper = apply_policy("mincostcc-agents:0.05", s, pred)
     assert paper.first_collision_step.tolist() == [t, t] and paper.selected == 0
+    # the boxes the inspector outlines are each decision's check's
+    assert obstacle_id(0) in checked_boxes(s, d)[1].tolist()
+    assert obstacle_id(0) not in checked_boxes(s, paper)[1].tolist()
     assert parse_policy("mincostcc-agents") == MinCostCC(0.05, obstacles=False)
     assert parse_policy(str(MinCostCC(0.1, obstacles=False))) == MinCostCC(0.1, obstacles=False)
 
