@@ -88,6 +88,9 @@ class TrainConfig:
     # a light's line crossed by the SDV's front, and labels that stop short of a light that
     # is not green where no other label is safe (`dagger_label`)
     dagger_hold: bool = False
+    # a far-behind state standing where the log stood takes the log's speeds from where it
+    # left that place, not from where it arrived (`retimed_target`'s `leave`)
+    dagger_leave: bool = False
     # domain randomisation toward real logs (`core.augment`): every synthetic scene drawn
     # afresh each epoch, warped, cluttered and tracker-noised by these levels (None: off)
     realism: RealismConfig | None = None
@@ -177,6 +180,7 @@ RETIME_PATH_M = 2.0
 RETIME_HEADING_RAD = 0.5
 RETIME_ACCEL = 2.0  # m/s^2, the most the label speeds up by
 RETIME_DECEL = 3.0  # m/s^2, the most it slows down by (below the 4 m/s^2 discomfort brake)
+RETIME_LEAVE_M = 0.5  # with `leave`: the log's later points this much further off still count
 
 
 def retimed_target(
@@ -186,6 +190,7 @@ def retimed_target(
     margin: float = 0.0,
     front: float | None = None,
     hold: bool = False,
+    leave: bool = False,
 ) -> np.ndarray | None:
     """The label for an SDV state far behind the log on its path: (45, 3) world x, y, yaw,
     joining the path from the SDV's pose over 2 s. None where the state is not behind the
@@ -193,7 +198,11 @@ def retimed_target(
     `margin` metres of it) or cross a stop line on a light that is not green (the SDV's
     centre crossing it; with `front`, its front, `front` m ahead of the centre). With
     `hold` (and `front`), a drive that would cross such a line stops its front HOLD_GAP_M
-    short of it until the light is green, braking up to HOLD_DECEL (`--dagger-hold`)."""
+    short of it until the light is green, braking up to HOLD_DECEL (`--dagger-hold`).
+    The path is taken from the log's point nearest the SDV; with `leave`, from the last of
+    the points that follow it within RETIME_LEAVE_M further (`--dagger-leave`): where the
+    log stood (at a stop sign, in a queue), the speeds to reach are those it left with, not
+    a replay of its wait, which the SDV standing there now has already waited."""
     from core.geometry import arc_length
     from core.scene import LightState
 
@@ -203,8 +212,11 @@ def retimed_target(
     near = np.linalg.norm(xy - sdv_now[:2], axis=1)
     near[~ok | (np.abs(wrap_angle(yaw - sdv_now[2])) > RETIME_HEADING_RAD)] = np.inf
     j = int(near.argmin())
-    if not near[j] <= RETIME_PATH_M:
-        return None
+    if not near[j] <= RETIME_PATH_M or frame + 45 >= scene.num_frames:
+        return None  # (a drive the scene ends before is not safe: `drive_is_safe`)
+    reach = near[j] + RETIME_LEAVE_M
+    while leave and j + 1 < len(near) and near[j + 1] <= reach:
+        j += 1
     path = xy[j:][scene.sdv.valid[0, j:]]
     s_path = arc_length(path)
     speeds_to_reach = v_log[j:][scene.sdv.valid[0, j:]]
@@ -620,17 +632,20 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     (as the metric of red lights run takes it), and where no label above is safe, one that
     stops the SDV's front short of a light that is not green is ("hold"): the log's path at
     the SDV's pace until the line and there until the light is green (`retimed_target`),
-    else braking on its heading to stop short of the line ahead, up to HOLD_DECEL."""
+    else braking on its heading to stop short of the line ahead, up to HOLD_DECEL.
+    With `cfg.dagger_leave`, `retimed_target` takes the log's speeds from where it left the
+    place the SDV is at (its `leave`)."""
     off = float(np.linalg.norm(sdv[:2] - scene.sdv.xy[0, frame]))
     steps = rejoin_steps(off)
     front = float(scene.sdv.size[0, 0]) / 2 if cfg.dagger_hold else None
+    leave = cfg.dagger_leave
     if off > DAGGER_MAX_OFFSET_M:
         if not cfg.dagger_retime:
             return DaggerLabel("dropped")
-        target = retimed_target(scene, frame, sdv, front=front)
+        target = retimed_target(scene, frame, sdv, front=front, leave=leave)
         if target is not None:
             return DaggerLabel("retimed", target)
-        return _hold_label(scene, frame, sdv, 0.0, front)
+        return _hold_label(scene, frame, sdv, 0.0, front, leave)
     if not cfg.dagger_safe:
         return DaggerLabel("rejoin", steps=steps)
     at = front or 0.0
@@ -644,24 +659,24 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     for k in tries:
         if drive_is_safe(scene, frame, sdv, rejoining_target(scene, frame, sdv, k), margin, at):
             return DaggerLabel("rejoin", steps=k)
-    target = retimed_target(scene, frame, sdv, margin, front)
+    target = retimed_target(scene, frame, sdv, margin, front, leave=leave)
     if target is not None:
         return DaggerLabel("retimed", target)
     stop = stopping_target(scene, sdv)
     horizon = max(0, min(45, scene.num_frames - 1 - frame))
     if drive_is_safe(scene, frame, sdv, stop[:horizon], margin, at):
         return DaggerLabel("stop", stop)
-    return _hold_label(scene, frame, sdv, margin, front)
+    return _hold_label(scene, frame, sdv, margin, front, leave)
 
 
 def _hold_label(
-    scene: Scene, frame: int, sdv: np.ndarray, margin: float, front: float | None
+    scene: Scene, frame: int, sdv: np.ndarray, margin: float, front: float | None, leave: bool
 ) -> DaggerLabel:
     """`dagger_label`'s last resort with `cfg.dagger_hold` (`front`: half the SDV's length;
     None: off): a safe drive that stops short of a light that is not green, else none."""
     if front is None:
         return DaggerLabel("dropped")
-    target = retimed_target(scene, frame, sdv, margin, front, hold=True)
+    target = retimed_target(scene, frame, sdv, margin, front, hold=True, leave=leave)
     if target is not None:
         return DaggerLabel("hold", target)
     from core.rules import line_ahead, stop_lines

@@ -364,6 +364,15 @@ def train_cmd(
             "that stops short of a light that is not green (braking up to 6 m/s^2), if any",
         ),
     ] = False,
+    dagger_leave: Annotated[
+        bool,
+        typer.Option(
+            "--dagger-leave",
+            help="with --dagger-retime: a state standing where the log stood (a stop sign, a "
+            "queue) drives on at the speeds the log left that place with, not a replay of "
+            "the wait the SDV standing there has already waited",
+        ),
+    ] = False,
     route_lights: Annotated[
         bool,
         typer.Option(
@@ -445,6 +454,10 @@ def train_cmd(
     from core.training import DEFAULT_DAGGER_POLICY
 
     dagger_policy = DEFAULT_DAGGER_POLICY if dagger_policy is None else dagger_policy
+    if dagger_leave and not dagger_retime:
+        raise SpnVizError(
+            "--dagger-leave changes --dagger-retime's labels: it needs --dagger-retime"
+        )
     for flag, on in (("--dagger-retime", dagger_retime), ("--dagger-safe", dagger_safe)):
         if on and dagger is None:
             raise SpnVizError(f"{flag} labels DAgger states: it needs --dagger CHECKPOINT")
@@ -507,6 +520,7 @@ def train_cmd(
         dagger_safe=dagger_safe,
         dagger_clearance=dagger_clearance,
         dagger_hold=dagger_hold,
+        dagger_leave=dagger_leave,
         realism=RealismConfig() if realism else None,
         features=replace(TrainConfig().features, route_lights=route_lights),
         real_scenes=tuple(real_scenes),

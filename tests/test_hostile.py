@@ -610,6 +610,10 @@ CASES.update(
             lambda t: ["train", "--out", str(t / "r"), "--dagger-hold"],
             "--dagger-hold labels as --dagger-safe does: it needs --dagger-safe",
         ),
+        "train --dagger-leave without --dagger-retime": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-leave"],
+            "--dagger-leave changes --dagger-retime's labels: it needs --dagger-retime",
+        ),
         "train --dagger-clearance nan": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-clearance", "nan"],
             "--dagger-clearance nan: must be in 0..2 m",

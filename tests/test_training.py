@@ -269,6 +269,58 @@ def test_retimed_label_is_refused_where_the_drive_is_not_safe_now():
     assert retimed_target(lit(LightState.YELLOW), frame, now) is None
 
 
+def test_a_retimed_label_where_the_log_stood_leaves_as_the_log_left():
+    """The log stands 5.5 s at the all-way stop (frames 87-141); the SDV standing there at
+    frame 150, after it: without `leave` the label replays the log's wait from its start and
+    stands all 4.5 s (the label that taught standing at stop signs); with it, the label
+    drives on at the speeds the log left with, and the same where the log never stood."""
+    from core.features import sdv_state_at
+    from core.training import RETIME_ACCEL, retimed_target
+
+    sc = scene(1, "stop_intersection")
+    v = sc.sdv.speed[0]
+    assert (v[87:141] < 0.05).all() and v[150] > 1.0  # the log stood, then left
+    now = sdv_state_at(sc, 100)
+    now[3:] = 0.0
+    wait = retimed_target(sc, 150, now)
+    go = retimed_target(sc, 150, now, leave=True)
+    assert wait is not None and go is not None
+    assert np.linalg.norm(wait[-1, :2] - now[:2]) < 0.1
+    moved = np.linalg.norm(go[:, :2] - now[:2], axis=1)
+    # from standstill up to the log's speeds as it left (1.4 m/s a second after), within
+    # the label's acceleration: it has moved by 2 s and goes on
+    assert moved[19] > 2.0 and moved[-1] > 10.0
+    assert moved[-1] < 0.5 * RETIME_ACCEL * 4.5**2 + 1e-6
+    # where the log did not stand, leaving changes the label by less than the log's step
+    s4 = scene(4)
+    behind = _behind(s4, 120, 60, 0.0)
+    a, b = retimed_target(s4, 120, behind), retimed_target(s4, 120, behind, leave=True)
+    assert np.abs(a - b)[:, :2].max() < s4.sdv.speed[0, 60:70].max() * s4.dt
+
+
+def test_no_retimed_label_where_the_scene_ends_before_its_drive():
+    """A state whose 45 steps run past the scene's last frame gets no label (`drive_is_safe`
+    refuses such a drive); holding at a red light there once indexed the lights past it."""
+    import dataclasses
+
+    from core.features import sdv_state_at
+    from core.scene import LightState
+    from core.training import retimed_target
+
+    s0 = scene(0, "signalised_intersection")
+    red = s0.replace(lights=dataclasses.replace(s0.lights, state=np.full_like(
+        s0.lights.state, LightState.RED)))  # fmt: skip
+    front, n = float(s0.sdv.size[0, 0]) / 2, s0.num_frames
+    for k, back in ((45, 60), (30, 60), (30, 90)):  # behind the line, the log's pace over it
+        behind = sdv_state_at(s0, n - k - back)
+        behind[3] = 2.0
+        for leave in (False, True):
+            assert retimed_target(red, n - k, behind, front=front, hold=True, leave=leave) is None
+    behind = sdv_state_at(s0, n - 46 - 60)
+    behind[3] = 2.0
+    assert retimed_target(red, n - 46, behind, front=front, hold=True) is not None  # it fits
+
+
 def test_dagger_retime_labels_far_states_that_were_dropped(tmp_path):
     from dataclasses import replace
 
