@@ -214,9 +214,10 @@ def retimed_target(
     j = int(near.argmin())
     if not near[j] <= RETIME_PATH_M or frame + 45 >= scene.num_frames:
         return None  # (a drive the scene ends before is not safe: `drive_is_safe`)
-    reach = near[j] + RETIME_LEAVE_M
-    while leave and j + 1 < len(near) and near[j + 1] <= reach:
-        j += 1
+    if leave:
+        reach = near[j] + RETIME_LEAVE_M
+        while j + 1 < len(near) and near[j + 1] <= reach:
+            j += 1
     path = xy[j:][scene.sdv.valid[0, j:]]
     s_path = arc_length(path)
     speeds_to_reach = v_log[j:][scene.sdv.valid[0, j:]]
