@@ -79,6 +79,9 @@ class TrainConfig:
     # DAgger-style recovery: SDV states a planner reached in closed loop on training scenes
     # (`rollout_states`), labelled with the log's future, added to every epoch's samples
     dagger: str | None = None  # an .npz written by `rollout_states`
+    # earlier rounds' states files, aggregated with `dagger` (DAgger's dataset aggregation:
+    # every policy's states, labelled afresh by this config's labels)
+    dagger_also: tuple[str, ...] = ()
     dagger_retime: bool = False  # label far-behind states by `retimed_target`
     # label near states only by drives that are safe in the world as logged (`dagger_label`)
     dagger_safe: bool = False
@@ -952,7 +955,9 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
     bar.close()
     dagger = []
     if cfg.dagger is not None:
-        dagger = dagger_samples(read_states(cfg.dagger), synth_scenes(scenes), cfg)
+        by_key = synth_scenes(scenes)
+        for path in (cfg.dagger, *cfg.dagger_also):
+            dagger += dagger_samples(read_states(path), by_key, cfg)
     val = build_samples(range(*cfg.val_seeds), cfg, None)
     n_samples = sum(len(s.frames) * s.repeat for s in scenes) + len(dagger)
     log(

@@ -313,6 +313,16 @@ def train_cmd(
             "add the states it reaches, labelled by the log, to every epoch",
         ),
     ] = None,
+    dagger_also: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--dagger-also",
+            metavar="STATES",
+            help="with --dagger: an earlier round's dagger_states.npz (a training run's "
+            "folder holds one), added to this round's states and labelled as they are "
+            "(DAgger's aggregation; repeatable)",
+        ),
+    ] = None,
     dagger_scenes: Annotated[
         str,
         typer.Option(
@@ -468,6 +478,14 @@ def train_cmd(
     if dagger_hold and not dagger_safe:
         raise SpnVizError("--dagger-hold labels as --dagger-safe does: it needs --dagger-safe")
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
+    dagger_also = list(dagger_also or [])
+    if dagger_also:
+        from core.training import read_states
+
+        if dagger is None:
+            raise SpnVizError("--dagger-also adds to a DAgger round: it needs --dagger CHECKPOINT")
+        for path in dagger_also:  # a bad file fails here, before anything is written
+            read_states(path)
     seeds_r, val_r = parse_synth_range(scenes), parse_synth_range(val_scenes)
     named = tuple(_family_range(spec) for spec in family_scenes or [])
     dagger_pairs = [] if dagger is None else _dagger_scenes(dagger_scenes, seeds_r, named)
@@ -516,6 +534,7 @@ def train_cmd(
         seed=seed,
         perturb=perturb,
         dagger=None if states is None else str(states),
+        dagger_also=tuple(str(p) for p in dagger_also),
         dagger_retime=dagger_retime,
         dagger_safe=dagger_safe,
         dagger_clearance=dagger_clearance,

@@ -427,6 +427,11 @@ def _a_dir(tmp: Path) -> Path:
     return tmp / "adir"
 
 
+def _not_states(tmp: Path) -> Path:
+    (tmp / "s.npz").write_bytes(b"PK\x03\x04 not a zip")
+    return tmp / "s.npz"
+
+
 def _a_file(tmp: Path) -> Path:
     (tmp / "afile").write_text("keep me")
     return tmp / "afile"
@@ -613,6 +618,22 @@ CASES.update(
         "train --dagger-leave without --dagger-retime": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-leave"],
             "--dagger-leave changes --dagger-retime's labels: it needs --dagger-retime",
+        ),
+        "train --dagger-also without --dagger": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-also", str(t / "s.npz")],
+            "--dagger-also adds to a DAgger round: it needs --dagger CHECKPOINT",
+        ),
+        "train --dagger-also of a file that is not a states file": (
+            lambda t: [
+                "train",
+                "--out",
+                str(t / "r"),
+                "--dagger",
+                "pretrained",
+                "--dagger-also",
+                str(_not_states(t)),
+            ],
+            "s.npz: not a readable DAgger states file",
         ),
         "train --dagger-clearance nan": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-clearance", "nan"],

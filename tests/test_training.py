@@ -195,6 +195,27 @@ def test_dagger_round_trip(tmp_path):
     assert dagger_samples(tr, synth_scenes(sc), cfg) == []
 
 
+def test_a_round_aggregates_the_states_of_earlier_rounds(tmp_path):
+    """--dagger-also: every file's states are labelled by this run's labels and trained on
+    together (DAgger's aggregation); the run's record names each file."""
+    from dataclasses import replace
+
+    from core.checkpoint import PRETRAINED
+    from core.training import dagger_samples
+
+    rollout_states(PRETRAINED, range(0, 1), tmp_path / "a.npz")
+    rollout_states(PRETRAINED, range(1, 2), tmp_path / "b.npz")
+    cfg = TrainConfig(**TINY)
+    keys = synth_scenes(load_scenes(range(*cfg.seeds), cfg))
+    na, nb = (len(dagger_samples(read_states(tmp_path / f), keys, cfg)) for f in ("a.npz", "b.npz"))
+    assert na > 0 and nb > 0
+    also = replace(cfg, dagger=str(tmp_path / "a.npz"), dagger_also=(str(tmp_path / "b.npz"),))
+    train(also, tmp_path / "run", log=lambda *_: None)
+    _, meta = load_model(tmp_path / "run" / "last.safetensors")
+    assert meta["dagger_samples"] == na + nb
+    assert meta["train"]["dagger_also"] == [str(tmp_path / "b.npz")]
+
+
 def _behind(sc, frame: int, back: int, speed: float) -> np.ndarray:
     """The SDV where the log was `back` frames before `frame`, at `speed`."""
     from core.features import sdv_state_at
