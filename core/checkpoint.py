@@ -242,6 +242,42 @@ def load_model(
     return model, meta
 
 
+def blend_models(
+    a: str | os.PathLike, b: str | os.PathLike, weight: float
+) -> tuple[SafePathNet, dict]:
+    """(1 - weight) * A + weight * B, tensor by tensor: weight-space interpolation of two
+    fine-tunes of one model (WiSE-FT, Wortsman et al. 2022), e.g. a DAgger round and the
+    model it started from. Both must have the same config and input features; the result
+    keeps A's metadata, with `blend` naming both and B's training.
+    """
+    import math
+
+    if not (math.isfinite(weight) and 0.0 <= weight <= 1.0):
+        raise CheckpointError(f"blend weight {weight}: must be a finite number in [0, 1]")
+    ma, meta_a = load_model(a)
+    mb, meta_b = load_model(b, config=ma.cfg)
+    if meta_a.get("features") != meta_b.get("features"):
+        fa, fb = meta_a.get("features") or {}, meta_b.get("features") or {}
+        diff = ", ".join(k for k in sorted(set(fa) | set(fb)) if fa.get(k) != fb.get(k))
+        raise CheckpointError(f"{b}: its input features differ from {a}'s ({diff})")
+    sb = mb.state_dict()
+    mixed = {
+        k: (1 - weight) * v + weight * sb[k] if v.is_floating_point() else v
+        for k, v in ma.state_dict().items()
+    }
+    ma.load_state_dict(mixed)
+    meta = {k: v for k, v in meta_a.items() if k not in ("config", "optimizer")}
+    meta["blend"] = {
+        "a": str(a),
+        "b": str(b),
+        "weight": weight,
+        "b_trained_on": meta_b.get("trained_on"),
+        "b_train": meta_b.get("train"),
+        "b_history": meta_b.get("history"),
+    }
+    return ma, meta
+
+
 def provenance(path: str | os.PathLike | None) -> dict[str, str]:
     """What names a checkpoint in a recording or report: its path (`pretrained` for the
     shipped one), the SHA-256 of the file, its model config and what it was trained on."""

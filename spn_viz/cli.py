@@ -796,6 +796,31 @@ def model_export(
     print(f"wrote {dest} ({dest.stat().st_size / 2**20:.1f} MB)")
 
 
+@model_app.command("blend", short_help="Two checkpoints' weights interpolated.")
+def model_blend(
+    a: Annotated[str, typer.Argument(help="a checkpoint (`pretrained`: the shipped one)")],
+    b: Annotated[str, typer.Argument(help="a checkpoint of the same config and features")],
+    out: Annotated[Path, typer.Option("--out", help="where to write the blend")],
+    weight: Annotated[
+        float, typer.Option("--weight", help="B's share: (1 - W) * A + W * B, in [0, 1]")
+    ] = 0.5,
+) -> None:
+    """(1 - W) * A + W * B, tensor by tensor: two fine-tunes of one model interpolated in
+    weight space (WiSE-FT), e.g. a DAgger round and the checkpoint it started from. Written
+    atomically with its .json beside it; the metadata names both."""
+    from core.checkpoint import PRETRAINED, blend_models, save_checkpoint
+    from core.fileio import check_writable
+    from core.plugins import PRETRAINED_NAMES
+
+    if out.suffix != ".safetensors":
+        raise SpnVizError(f"--out {out}: must end in .safetensors")
+    paths = [str(PRETRAINED) if c in PRETRAINED_NAMES else c for c in (a, b)]
+    dest = check_writable(out)
+    model, meta = blend_models(*paths, weight)
+    save_checkpoint(dest, model, meta)
+    print(f"wrote {dest} ({dest.stat().st_size / 2**20:.1f} MB)")
+
+
 def _scene_uris(spec: str) -> list[str]:
     """`synth:A..B` -> one URI per seed (`synth:A..B?family=F`: of family F, as training's
     `--family-scenes F:A..B`); anything else (comma separated) as given."""

@@ -420,6 +420,51 @@ def test_model_export_drops_the_optimizer_state(tmp_path, capsys):
     assert len(err) == 2 and all(e.startswith("error:") for e in err)
 
 
+def test_model_blend_interpolates_two_fine_tunes_and_refuses_a_mismatch(tmp_path, capsys):
+    """`spn-viz model blend A B --weight W`: every float tensor (1 - W) * A + W * B (W = 0
+    is A, 1 is B), the metadata A's with both named; two configs, other input features, a
+    weight outside [0, 1] or a wrong suffix are refused in one line and nothing is written."""
+    from dataclasses import replace
+
+    import torch
+
+    from core.checkpoint import load_model, save_checkpoint
+    from core.model import SafePathNet, get_config
+
+    torch.manual_seed(0)
+    feats = {"max_agents": 32, "route_lights": True}
+    a = save_checkpoint(tmp_path / "a.safetensors", SafePathNet(get_config("small")),
+                        {"trained_on": "A", "features": feats})  # fmt: skip
+    b = save_checkpoint(tmp_path / "b.safetensors", SafePathNet(get_config("small")),
+                        {"trained_on": "B", "features": feats})  # fmt: skip
+    ma, mb = load_model(a)[0].state_dict(), load_model(b)[0].state_dict()
+    for w in (0.0, 0.3, 1.0):
+        out = tmp_path / f"w{w}.safetensors"
+        assert main(["model", "blend", str(a), str(b), "--weight", str(w), "--out", str(out)]) == 0
+        model, meta = load_model(out)
+        for k, v in model.state_dict().items():
+            want = ma[k] if w == 0 else mb[k] if w == 1 else ma[k] + w * (mb[k] - ma[k])
+            torch.testing.assert_close(v, want, rtol=0, atol=1e-6, msg=k)
+        assert meta["trained_on"] == "A" and meta["blend"]["b_trained_on"] == "B"
+        assert meta["blend"]["weight"] == w and meta["blend"]["b"] == str(b)
+    assert any(not torch.equal(ma[k], mb[k]) for k in ma)  # two models, not one twice
+    fewer = replace(get_config("small"), name="small-n5", num_plans=5)
+    other = save_checkpoint(tmp_path / "o.safetensors", SafePathNet(fewer), {"features": feats})
+    unlit = save_checkpoint(tmp_path / "f.safetensors", SafePathNet(get_config("small")),
+                            {"features": {**feats, "route_lights": False}})  # fmt: skip
+    capsys.readouterr()
+    before = sorted(tmp_path.iterdir())
+    bad = tmp_path / "bad.safetensors"
+    for args in ([str(a), str(other)], [str(a), str(unlit)], [str(a), str(b), "--weight", "1.5"],
+                 [str(a), str(b), "--weight", "nan"]):  # fmt: skip
+        assert main(["model", "blend", *args, "--out", str(bad)]) == 1
+    assert main(["model", "blend", str(a), str(b), "--out", str(tmp_path / "x.pt")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 5 and all(e.startswith("error:") for e in err), err
+    assert "does not match" in err[0] and "route_lights" in err[1] and "[0, 1]" in err[2]
+    assert sorted(tmp_path.iterdir()) == before
+
+
 def test_an_unknown_file_or_folder_says_which_forms_are_known(tmp_path, capsys):
     from spn_viz.cli import main
 
