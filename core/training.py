@@ -94,6 +94,9 @@ class TrainConfig:
     # a far-behind state standing where the log stood takes the log's speeds from where it
     # left that place, not from where it arrived (`retimed_target`'s `leave`)
     dagger_leave: bool = False
+    # where no other label is safe, one that brakes to a stop on the SDV's heading at
+    # STOP_DECEL, else at BRAKE_DECEL, near the log and far behind it alike (`dagger_label`)
+    dagger_brake: bool = False
     # domain randomisation toward real logs (`core.augment`): every synthetic scene drawn
     # afresh each epoch, warped, cluttered and tracker-noised by these levels (None: off)
     realism: RealismConfig | None = None
@@ -352,6 +355,7 @@ def rejoining_target(scene: Scene, frame: int, sdv_now: np.ndarray, steps: int) 
 
 
 STOP_DECEL = 4.0  # m/s^2, how hard a stopping label brakes (the discomfort threshold)
+BRAKE_DECEL = 6.0  # m/s^2, how hard a "brake" label brakes where STOP_DECEL is not safe
 
 
 def stopping_target(scene: Scene, sdv_now: np.ndarray, decel: float = STOP_DECEL) -> np.ndarray:
@@ -603,7 +607,7 @@ def dagger_samples(
     return out
 
 
-DAGGER_LABELS = ("rejoin", "retimed", "stop", "hold", "dropped")
+DAGGER_LABELS = ("rejoin", "retimed", "stop", "hold", "brake", "dropped")
 REJOIN_SOONEST = 10  # steps (1 s): the quickest a label rejoins the log to keep clear
 
 
@@ -612,7 +616,8 @@ class DaggerLabel:
     """How a DAgger state is labelled (`dagger_label`)."""
 
     kind: str  # one of DAGGER_LABELS
-    target: np.ndarray | None = None  # (45, 3) world x, y, yaw: for "retimed", "stop", "hold"
+    # (45, 3) world x, y, yaw: for "retimed", "stop", "hold", "brake"
+    target: np.ndarray | None = None
     steps: int = 0  # for "rejoin": the steps the label rejoins the log's future over
 
 
@@ -638,7 +643,11 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     the SDV's pace until the line and there until the light is green (`retimed_target`),
     else braking on its heading to stop short of the line ahead, up to HOLD_DECEL.
     With `cfg.dagger_leave`, `retimed_target` takes the log's speeds from where it left the
-    place the SDV is at (its `leave`)."""
+    place the SDV is at (its `leave`).
+    With `cfg.dagger_brake`, a state no label above is safe for, near the log or far behind
+    it, is labelled by braking to a stop on its heading at STOP_DECEL, else BRAKE_DECEL,
+    where that is safe ("brake"): the state of a contact foreseen, where the rounds' own
+    contacts show the plans not braking (`core.anatomy`)."""
     off = float(np.linalg.norm(sdv[:2] - scene.sdv.xy[0, frame]))
     steps = rejoin_steps(off)
     front = float(scene.sdv.size[0, 0]) / 2 if cfg.dagger_hold else None
@@ -649,7 +658,7 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
         target = retimed_target(scene, frame, sdv, front=front, leave=leave)
         if target is not None:
             return DaggerLabel("retimed", target)
-        return _hold_label(scene, frame, sdv, 0.0, front, leave)
+        return _brake_label(scene, frame, sdv, 0.0, front, cfg, hold_first=True)
     if not cfg.dagger_safe:
         return DaggerLabel("rejoin", steps=steps)
     at = front or 0.0
@@ -670,7 +679,32 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     horizon = max(0, min(45, scene.num_frames - 1 - frame))
     if drive_is_safe(scene, frame, sdv, stop[:horizon], margin, at):
         return DaggerLabel("stop", stop)
-    return _hold_label(scene, frame, sdv, margin, front, leave)
+    return _brake_label(scene, frame, sdv, margin, front, cfg, hold_first=False)
+
+
+def _brake_label(
+    scene: Scene,
+    frame: int,
+    sdv: np.ndarray,
+    margin: float,
+    front: float | None,
+    cfg: TrainConfig,
+    hold_first: bool,
+) -> DaggerLabel:
+    """`dagger_label`'s last resorts: the hold label (`_hold_label`), then with
+    `cfg.dagger_brake` a brake to a stop on the SDV's heading (at STOP_DECEL, which near the
+    log the "stop" label has tried already, unless `hold_first`, then at BRAKE_DECEL) that
+    hits nothing (no `margin`: it is the last resort) and stops short of a light that is
+    not green, else none."""
+    held = _hold_label(scene, frame, sdv, margin, front, cfg.dagger_leave)
+    if held.kind != "dropped" or not cfg.dagger_brake:
+        return held
+    horizon = max(0, min(45, scene.num_frames - 1 - frame))
+    for decel in (STOP_DECEL, BRAKE_DECEL) if hold_first else (BRAKE_DECEL,):
+        stop = stopping_target(scene, sdv, decel)
+        if drive_is_safe(scene, frame, sdv, stop[:horizon], 0.0, front or 0.0):
+            return DaggerLabel("brake", stop)
+    return held
 
 
 def _hold_label(

@@ -383,6 +383,15 @@ def train_cmd(
             "the wait the SDV standing there has already waited",
         ),
     ] = False,
+    dagger_brake: Annotated[
+        bool,
+        typer.Option(
+            "--dagger-brake",
+            help="with --dagger-safe: a state no other label is safe for, near the log or "
+            "far behind it, is labelled by braking to a stop on its heading (4 m/s^2, else "
+            "6), where that hits nothing",
+        ),
+    ] = False,
     route_lights: Annotated[
         bool,
         typer.Option(
@@ -477,6 +486,8 @@ def train_cmd(
         raise SpnVizError("--dagger-clearance holds --dagger-safe's labels: it needs --dagger-safe")
     if dagger_hold and not dagger_safe:
         raise SpnVizError("--dagger-hold labels as --dagger-safe does: it needs --dagger-safe")
+    if dagger_brake and not dagger_safe:
+        raise SpnVizError("--dagger-brake labels as --dagger-safe does: it needs --dagger-safe")
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
     dagger_also = list(dagger_also or [])
     if dagger_also:
@@ -540,6 +551,7 @@ def train_cmd(
         dagger_clearance=dagger_clearance,
         dagger_hold=dagger_hold,
         dagger_leave=dagger_leave,
+        dagger_brake=dagger_brake,
         realism=RealismConfig() if realism else None,
         features=replace(TrainConfig().features, route_lights=route_lights),
         real_scenes=tuple(real_scenes),

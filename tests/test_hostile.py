@@ -615,6 +615,10 @@ CASES.update(
             lambda t: ["train", "--out", str(t / "r"), "--dagger-hold"],
             "--dagger-hold labels as --dagger-safe does: it needs --dagger-safe",
         ),
+        "train --dagger-brake without --dagger-safe": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-brake"],
+            "--dagger-brake labels as --dagger-safe does: it needs --dagger-safe",
+        ),
         "train --dagger-leave without --dagger-retime": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-leave"],
             "--dagger-leave changes --dagger-retime's labels: it needs --dagger-retime",

@@ -463,6 +463,60 @@ def test_safe_dagger_labels_never_drive_into_what_the_log_shows():
     assert dagger_label(sat, frame, near, safe).kind == "dropped"
 
 
+def test_brake_labels_stop_a_state_no_other_label_is_safe_for():
+    """`--dagger-brake`: a state ahead of the log whose rejoin and 4 m/s^2 stop both hit a
+    car standing ahead is labelled by a 6 m/s^2 stop that keeps clear of it; a state far
+    behind the log whose drive along the log's path meets a car standing on it, by a
+    4 m/s^2 stop; both dropped without the flag, and nothing else changes with it."""
+    import dataclasses
+
+    from core.features import sdv_state_at
+    from core.training import (
+        BRAKE_DECEL,
+        DAGGER_MAX_OFFSET_M,
+        STOP_DECEL,
+        dagger_label,
+        drive_is_safe,
+        retimed_target,
+        stopping_target,
+    )
+
+    def with_agent_at(scene_, xy_, frames):
+        ag = scene_.agents
+        xy, valid = ag.xy.copy(), ag.valid.copy()
+        xy[0, frames], valid[0, frames] = xy_, True
+        return scene_.replace(agents=dataclasses.replace(ag, xy=xy, valid=valid))
+
+    sc, frame = scene(4), 120
+    n = min(45, sc.num_frames - 1 - frame)
+    plain = TrainConfig(dagger_safe=True, dagger_retime=True)
+    brake = dataclasses.replace(plain, dagger_brake=True)
+    # near: a car standing 2.5 m past where the 4 m/s^2 stop ends
+    early = sdv_state_at(sc, frame + 8)
+    s4, s6 = stopping_target(sc, early, STOP_DECEL), stopping_target(sc, early, BRAKE_DECEL)
+    ahead = np.array([np.cos(early[2]), np.sin(early[2])])
+    wall = with_agent_at(sc, s4[-1, :2] + 2.5 * ahead, slice(frame, None))
+    assert not drive_is_safe(wall, frame, early, s4[:n]) and drive_is_safe(wall, frame, early, s6[:n])
+    assert dagger_label(wall, frame, early, plain).kind == "dropped"
+    lb = dagger_label(wall, frame, early, brake)
+    assert lb.kind == "brake" and np.array_equal(lb.target, s6)
+    v = np.linalg.norm(np.diff(np.concatenate([early[None, :2], s6[:, :2]]), axis=0), axis=1)
+    assert v[-1] == 0 and np.diff(v).min() / sc.dt**2 >= -BRAKE_DECEL - 1e-6
+    # far behind the log: its path at the SDV's pace meets a car standing on it 38 m on
+    far = sdv_state_at(sc, frame - 30)
+    far[3] = 8.0
+    assert np.linalg.norm(far[:2] - sc.sdv.xy[0, frame]) > DAGGER_MAX_OFFSET_M
+    path = retimed_target(sc, frame, far)
+    blocked = with_agent_at(sc, path[44, :2], slice(frame, None))
+    assert dagger_label(blocked, frame, far, plain).kind == "dropped"
+    lb = dagger_label(blocked, frame, far, brake)
+    assert lb.kind == "brake" and np.array_equal(lb.target, stopping_target(sc, far, STOP_DECEL))
+    # where another label is safe, the flag changes nothing; where nothing is, no label
+    assert dagger_label(sc, frame, far, brake).kind == dagger_label(sc, frame, far, plain).kind
+    sat = with_agent_at(sc, early[:2], slice(frame, None))
+    assert dagger_label(sat, frame, early, brake).kind == "dropped"
+
+
 def _lit(sc, state, from_frame: int = 0):
     """`sc` with every light in `state` from `from_frame` on."""
     import dataclasses

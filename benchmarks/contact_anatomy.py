@@ -1,0 +1,94 @@
+"""How an evaluation's estimated contacts came about (#27), one line each and by cause.
+
+Reads an eval JSON (`spn-viz eval --json`), drives again each scene where a MinCostCC-like
+policy had a contact (the same planner, policy and mode: the evaluation is deterministic,
+so the same contact), and prints `core.anatomy.contact_anatomy` for it: from which frame
+the plan taken was foreseen to collide and from which frame every plan was, whether a
+clear plan was taken before, the slowest plan's speed within 2 s then, and whether a brake
+at 4 or 6 m/s^2 from the warning, along the path the SDV took, would have kept it clear.
+Then the count of each cause per policy:
+
+    unforeseen  nothing warned of it (the plan taken was predicted clear under 0.5 s before)
+    chose       foreseen, a collision-free plan was there after the warning, not taken
+    unbraked    every plan collided from the warning, and a 6 m/s^2 brake from it keeps clear
+    cornered    every plan collided from the warning, and no such brake keeps clear
+
+    python benchmarks/contact_anatomy.py EVAL.json [--policy KEY ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import Counter
+
+from core.anatomy import BRAKES_MS2, contact_anatomy
+from core.plugins import load_planner
+from core.sim import simulate
+from core.sources import load_scene
+
+
+def contact_scenes(report: dict, keys: list[str] | None) -> list[tuple[str, str, str]]:
+    """(policy key, checkpoint, scene URI) of each scene with an estimated contact."""
+    out = []
+    checkpoints = report.get("checkpoints") or {}
+    for key, pol in report["policies"].items():
+        name, _, policy = key.rpartition("/")
+        if (keys and key not in keys) or not policy.startswith("mincostcc"):
+            continue
+        ckpt = checkpoints.get(name, report.get("checkpoint")) if name else report.get("checkpoint")
+        for sc in pol["scenes"]:
+            if any(e["metric"] == "estimated_contacts" for e in sc["events"]):
+                out.append((key, ckpt, sc["uri"]))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("eval_json")
+    ap.add_argument(
+        "--policy",
+        action="append",
+        help="a policy key of the report (default: every mincostcc one)",
+    )
+    args = ap.parse_args()
+    with open(args.eval_json) as f:
+        report = json.load(f)
+    mode = report.get("mode", "closed_loop")
+    planners: dict = {}
+    causes: dict[str, Counter] = {}
+    brakes = "/".join(f"{d:g}" for d in BRAKES_MS2)
+    print(
+        f"{'policy':22} {'scene':16} {'frame':>5} {'kind':10} {'where':6} {'v m/s':>5} "
+        f"{'behind m':>8} {'foreseen s':>10} {'no way out':>10} {'clear taken':>11} "
+        f"{'slowest':>7} {'p':>5} {'avoided ' + brakes:>13}  cause"
+    )
+    for key, ckpt, uri in contact_scenes(report, args.policy):
+        policy = key.rpartition("/")[2]
+        if (ckpt, policy) not in planners:
+            planners[ckpt, policy] = load_planner(ckpt, policy)
+        run = simulate(load_scene(uri), planners[ckpt, policy], mode)
+        a = contact_anatomy(run)
+        if a is None:  # not the evaluation's run: say so rather than skip it
+            print(f"{key:22} {uri.split('?')[0]:16} no contact when driven again")
+            continue
+        causes.setdefault(key, Counter())[a.cause] += 1
+        nwo = "-" if a.no_way_out is None else f"{(a.frame - a.no_way_out) * run.scene.dt:.1f} s"
+        seen = "-" if a.foreseen is None else f"{a.lead_s:.1f}"
+        taken = "-" if a.clear_taken is None else "yes" if a.clear_taken else "no"
+        avoided = "/".join("yes" if x else "no" for x in a.avoided)
+        print(
+            f"{key:22} {uri.split('?')[0]:16} {a.frame:>5} {a.kind:10} {a.where:6} "
+            f"{a.speed:>5.1f} {a.behind_log:>8.1f} {seen:>10} {nwo:>10} {taken:>11} "
+            f"{a.slowest:>7.1f} {a.slowest_p:>5.2f} {avoided:>13}  {a.cause}"
+        )
+    print()
+    for key, c in causes.items():
+        print(
+            f"{key}: "
+            + ", ".join(f"{k} {c[k]}" for k in ("unforeseen", "chose", "unbraked", "cornered"))
+        )
+
+
+if __name__ == "__main__":
+    main()
