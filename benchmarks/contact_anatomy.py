@@ -13,7 +13,12 @@ Then the count of each cause per policy:
     unbraked    every plan collided from the warning, and a 6 m/s^2 brake from it keeps clear
     cornered    every plan collided from the warning, and no such brake keeps clear
 
-    python benchmarks/contact_anatomy.py EVAL.json [--policy KEY ...]
+With `--labels`, also what the DAgger labels of the checkpoint's own training
+(`core.training.dagger_label` under its recorded `--dagger-*` flags) give the state the
+SDV was in at the warning, and what they give it with `--dagger-brake` added: whether the
+rounds teach anything at the states where the contacts begin.
+
+    python benchmarks/contact_anatomy.py EVAL.json [--policy KEY ...] [--labels]
 """
 
 from __future__ import annotations
@@ -21,11 +26,16 @@ from __future__ import annotations
 import argparse
 import json
 from collections import Counter
+from dataclasses import replace
+
+import numpy as np
 
 from core.anatomy import BRAKES_MS2, contact_anatomy
+from core.checkpoint import PRETRAINED, read_metadata
 from core.plugins import load_planner
 from core.sim import simulate
 from core.sources import load_scene
+from core.training import TrainConfig, dagger_label
 
 
 def contact_scenes(report: dict, keys: list[str] | None) -> list[tuple[str, str, str]]:
@@ -43,6 +53,16 @@ def contact_scenes(report: dict, keys: list[str] | None) -> list[tuple[str, str,
     return out
 
 
+LABEL_FLAGS = ("dagger_safe", "dagger_retime", "dagger_clearance", "dagger_hold", "dagger_leave")
+
+
+def label_config(checkpoint: str | None) -> TrainConfig:
+    """The DAgger labels' flags of the training that made `checkpoint` (its metadata)."""
+    path = PRETRAINED if checkpoint in (None, "pretrained") else checkpoint
+    train = read_metadata(path).get("train", {})
+    return TrainConfig(**{k: train[k] for k in LABEL_FLAGS if k in train})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("eval_json")
@@ -51,12 +71,14 @@ def main() -> None:
         action="append",
         help="a policy key of the report (default: every mincostcc one)",
     )
+    ap.add_argument("--labels", action="store_true", help="also the DAgger labels at the warning")
     args = ap.parse_args()
     with open(args.eval_json) as f:
         report = json.load(f)
     mode = report.get("mode", "closed_loop")
     planners: dict = {}
     causes: dict[str, Counter] = {}
+    labels: dict[str, Counter] = {}
     brakes = "/".join(f"{d:g}" for d in BRAKES_MS2)
     print(
         f"{'policy':22} {'scene':16} {'frame':>5} {'kind':10} {'where':6} {'v m/s':>5} "
@@ -82,12 +104,24 @@ def main() -> None:
             f"{a.speed:>5.1f} {a.behind_log:>8.1f} {seen:>10} {nwo:>10} {taken:>11} "
             f"{a.slowest:>7.1f} {a.slowest_p:>5.2f} {avoided:>13}  {a.cause}"
         )
+        if args.labels and a.foreseen is not None:
+            cfg = label_config(ckpt)
+            i = int(np.flatnonzero(run.frames == a.foreseen)[0])
+            plain = dagger_label(run.scene, a.foreseen, run.sdv[i], cfg).kind
+            brake = dagger_label(run.scene, a.foreseen, run.sdv[i], replace(cfg, dagger_brake=True))
+            labels.setdefault(key, Counter())[plain, brake.kind] += 1
+            print(f"{'':22} the label at the warning: {plain}; with --dagger-brake: {brake.kind}")
     print()
     for key, c in causes.items():
         print(
             f"{key}: "
             + ", ".join(f"{k} {c[k]}" for k in ("unforeseen", "chose", "unbraked", "cornered"))
         )
+        if key in labels:
+            print(
+                "    the labels at the warnings, as trained -> with --dagger-brake: "
+                + ", ".join(f"{a} -> {b} {n}" for (a, b), n in sorted(labels[key].items()))
+            )
 
 
 if __name__ == "__main__":
