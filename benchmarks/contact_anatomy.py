@@ -53,7 +53,14 @@ def contact_scenes(report: dict, keys: list[str] | None) -> list[tuple[str, str,
     return out
 
 
-LABEL_FLAGS = ("dagger_safe", "dagger_retime", "dagger_clearance", "dagger_hold", "dagger_leave")
+LABEL_FLAGS = (
+    "dagger_safe",
+    "dagger_retime",
+    "dagger_clearance",
+    "dagger_hold",
+    "dagger_leave",
+    "dagger_brake",
+)
 
 
 def label_config(checkpoint: str | None) -> TrainConfig:
