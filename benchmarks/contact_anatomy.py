@@ -24,15 +24,19 @@ rounds teach anything at the states where the contacts begin.
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 from collections import Counter
 from dataclasses import replace
 
 import numpy as np
 
+from core import limits
 from core.anatomy import BRAKES_MS2, contact_anatomy
 from core.checkpoint import PRETRAINED, read_metadata
+from core.errors import SpnVizError
+from core.fileio import read_input_json
 from core.plugins import load_planner
+from core.results import Report
 from core.sim import simulate
 from core.sources import load_scene
 from core.training import TrainConfig, dagger_label
@@ -80,8 +84,8 @@ def main() -> None:
     )
     ap.add_argument("--labels", action="store_true", help="also the DAgger labels at the warning")
     args = ap.parse_args()
-    with open(args.eval_json) as f:
-        report = json.load(f)
+    report = read_input_json(args.eval_json, limits.MAX_JSON_BYTES, "an eval JSON")
+    Report.from_json(report, args.eval_json)  # checked at the edge: one line naming the field
     mode = report.get("mode", "closed_loop")
     planners: dict = {}
     causes: dict[str, Counter] = {}
@@ -132,4 +136,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except SpnVizError as e:  # a bad file or checkpoint: one line, no traceback
+        sys.exit(f"error: {e}")

@@ -692,10 +692,10 @@ def _brake_label(
     hold_first: bool,
 ) -> DaggerLabel:
     """`dagger_label`'s last resorts: the hold label (`_hold_label`), then with
-    `cfg.dagger_brake` a brake to a stop on the SDV's heading (at STOP_DECEL, which near the
-    log the "stop" label has tried already, unless `hold_first`, then at BRAKE_DECEL) that
-    hits nothing (no `margin`: it is the last resort) and stops short of a light that is
-    not green, else none."""
+    `cfg.dagger_brake` a brake to a stop on the SDV's heading that hits nothing (no `margin`:
+    it is the last resort) and stops short of a light that is not green, else none: at
+    BRAKE_DECEL, and first at STOP_DECEL where `hold_first` (far behind the log; near it
+    the "stop" label has tried STOP_DECEL already, held to the clearance margin)."""
     held = _hold_label(scene, frame, sdv, margin, front, cfg.dagger_leave)
     if held.kind != "dropped" or not cfg.dagger_brake:
         return held

@@ -2,6 +2,9 @@
 by hand, and the causes on staged runs whose decisions are set frame by frame."""
 
 import dataclasses
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -142,3 +145,25 @@ def test_no_anatomy_without_a_contact_or_without_decisions():
     assert contact_anatomy(run) is None  # log replay: no contact, no decisions
     staged = _staged(60.0, 0.0, 10**6, 10**6)
     assert contact_anatomy(dataclasses.replace(staged, predictions=())) is None
+
+
+@pytest.mark.parametrize(
+    ("content", "problem"),
+    [
+        ('{"policies": ', "not an eval JSON"),
+        ('{"format": "something-else"}', "not an spn-viz eval JSON"),
+    ],
+)
+def test_contact_anatomy_script_bad_report_is_one_line(tmp_path, content, problem):
+    """benchmarks/contact_anatomy.py, as a person runs it on a broken or foreign file: one
+    line naming the file and the problem, no traceback."""
+    bad = tmp_path / "eval.json"
+    bad.write_text(content)
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / "contact_anatomy.py"
+    res = subprocess.run(
+        [sys.executable, str(script), str(bad)], capture_output=True, text=True, timeout=120
+    )
+    assert res.returncode != 0
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.stderr
+    assert str(bad) in lines[0] and problem in lines[0]
