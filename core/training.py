@@ -97,6 +97,9 @@ class TrainConfig:
     # where no other label is safe, one that brakes to a stop on the SDV's heading at
     # STOP_DECEL, else at BRAKE_DECEL, near the log and far behind it alike (`dagger_label`)
     dagger_brake: bool = False
+    # with dagger_brake: a brake label only where what the drive on would come to first is a
+    # road user that moves in the log or a light, not one parked all along or an obstacle
+    dagger_brake_moving: bool = False
     # domain randomisation toward real logs (`core.augment`): every synthetic scene drawn
     # afresh each epoch, warped, cluttered and tracker-noised by these levels (None: off)
     realism: RealismConfig | None = None
@@ -197,6 +200,7 @@ def retimed_target(
     front: float | None = None,
     hold: bool = False,
     leave: bool = False,
+    check: bool = True,
 ) -> np.ndarray | None:
     """The label for an SDV state far behind the log on its path: (45, 3) world x, y, yaw,
     joining the path from the SDV's pose over 2 s. None where the state is not behind the
@@ -208,7 +212,8 @@ def retimed_target(
     The path is taken from the log's point nearest the SDV; with `leave`, from the last of
     the points that follow it within RETIME_LEAVE_M further (`--dagger-leave`): where the
     log stood (at a stop sign, in a queue), the speeds to reach are those it left with, not
-    a replay of its wait, which the SDV standing there now has already waited."""
+    a replay of its wait, which the SDV standing there now has already waited. Without
+    `check`, the drive whether it is safe or not."""
     from core.geometry import arc_length
     from core.scene import LightState
 
@@ -248,7 +253,9 @@ def retimed_target(
             green = np.flatnonzero(scene.lights.state[row, fut] == LightState.GREEN)
             green = green[green >= k]
             target, _ = drive(s_line - HOLD_GAP_M, int(green[0]) if len(green) else len(target))
-    if target is None or not drive_is_safe(scene, frame, sdv_now, target, margin, front or 0.0):
+    if target is None or not check:
+        return target
+    if not drive_is_safe(scene, frame, sdv_now, target, margin, front or 0.0):
         return None
     return target
 
@@ -315,6 +322,46 @@ def drive_is_safe(
     if len(obs) and boxes_overlap(sdv_boxes[:, None], obs[None]).any():
         return False
     return first_light_crossing(scene, frame, sdv_now, target, front) is None
+
+
+def first_hit(
+    scene: Scene, frame: int, target: np.ndarray, margin: float = 0.0
+) -> tuple[int, int] | None:
+    """Where the SDV driving `target` (as `drive_is_safe` takes it, to the scene's end)
+    first hits something logged (comes within `margin` metres of it): (k, row), `target[k]`
+    the first step that does and `row` the agent's in `scene.agents`, -1 for a static
+    obstacle of the map (an agent first where both are hit at once); None where nothing is."""
+    from core.collision import boxes_overlap
+
+    horizon = min(len(target), scene.num_frames - 1 - frame)
+    if horizon <= 0:
+        return None
+    fut = frame + 1 + np.arange(horizon)
+    sdv_boxes = np.concatenate(
+        [target[:horizon], np.broadcast_to(scene.sdv.size[0] + 2 * margin, (horizon, 2))], -1
+    )  # (K, 5)
+    hit = boxes_overlap(sdv_boxes[None], scene.agents.boxes()[:, fut]) & scene.agents.valid[:, fut]
+    first = [(int(np.argmax(h)), int(a)) for a, h in enumerate(hit) if h.any()]
+    obs = scene.map.obstacles
+    if len(obs):
+        on = boxes_overlap(sdv_boxes[:, None], obs[None]).any(1)
+        if on.any():
+            first.append((int(np.argmax(on)), -1))
+    return min(first, key=lambda kr: (kr[0], kr[1] < 0)) if first else None
+
+
+PARKED_M = 1.0
+"""A logged agent whose observed centres all lie within this of one another over the log
+is parked (`moves_in_log`)."""
+
+
+def moves_in_log(scene: Scene, row: int) -> bool:
+    """Whether agent `row` of `scene.agents` moves over the log: its observed box centres
+    span more than PARKED_M (a static obstacle of the map, row -1, does not)."""
+    if row < 0:
+        return False
+    xy = scene.agents.xy[row][scene.agents.valid[row]]
+    return len(xy) > 1 and float(np.ptp(xy, axis=0).max()) > PARKED_M
 
 
 def first_light_crossing(
@@ -647,7 +694,15 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     With `cfg.dagger_brake`, a state no label above is safe for, near the log or far behind
     it, is labelled by braking to a stop on its heading at STOP_DECEL, else BRAKE_DECEL,
     where that is safe ("brake"): the state of a contact foreseen, where the rounds' own
-    contacts show the plans not braking (`core.anatomy`)."""
+    contacts show the plans not braking (`core.anatomy`). With `cfg.dagger_brake_moving`
+    too, only where the drive on (the rejoin near the log; far off it, the log's path at the
+    SDV's pace, else, ahead of the log, on its heading at its speed), held to the labels'
+    margin, first comes to a road user that moves in the log (`first_hit`, `moves_in_log`)
+    or, coming to nothing, crosses a light that is not green: not where it comes to a
+    vehicle parked all along or a static obstacle (a state the round's own closeness to it
+    made, where a brake teaches waiting beside what the log passes), nor where it comes to
+    nothing (a state ahead of the log with nothing in its way, where a brake teaches
+    stopping on an open road)."""
     off = float(np.linalg.norm(sdv[:2] - scene.sdv.xy[0, frame]))
     steps = rejoin_steps(off)
     front = float(scene.sdv.size[0, 0]) / 2 if cfg.dagger_hold else None
@@ -658,7 +713,11 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
         target = retimed_target(scene, frame, sdv, front=front, leave=leave)
         if target is not None:
             return DaggerLabel("retimed", target)
-        return _brake_label(scene, frame, sdv, 0.0, front, cfg, hold_first=True)
+        on = None
+        if cfg.dagger_brake_moving:
+            on = retimed_target(scene, frame, sdv, front=front, leave=leave, check=False)
+            on = stopping_target(scene, sdv, 0.0) if on is None else on  # on, at its speed
+        return _brake_label(scene, frame, sdv, 0.0, front, cfg, on, hold_first=True)
     if not cfg.dagger_safe:
         return DaggerLabel("rejoin", steps=steps)
     at = front or 0.0
@@ -679,7 +738,8 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     horizon = max(0, min(45, scene.num_frames - 1 - frame))
     if drive_is_safe(scene, frame, sdv, stop[:horizon], margin, at):
         return DaggerLabel("stop", stop)
-    return _brake_label(scene, frame, sdv, margin, front, cfg, hold_first=False)
+    on = rejoining_target(scene, frame, sdv, steps) if cfg.dagger_brake_moving else None
+    return _brake_label(scene, frame, sdv, margin, front, cfg, on, hold_first=False)
 
 
 def _brake_label(
@@ -689,15 +749,20 @@ def _brake_label(
     margin: float,
     front: float | None,
     cfg: TrainConfig,
+    drive_on: np.ndarray | None,
     hold_first: bool,
 ) -> DaggerLabel:
     """`dagger_label`'s last resorts: the hold label (`_hold_label`), then with
     `cfg.dagger_brake` a brake to a stop on the SDV's heading that hits nothing (no `margin`:
     it is the last resort) and stops short of a light that is not green, else none: at
     BRAKE_DECEL, and first at STOP_DECEL where `hold_first` (far behind the log; near it
-    the "stop" label has tried STOP_DECEL already, held to the clearance margin)."""
+    the "stop" label has tried STOP_DECEL already, held to the clearance margin). With
+    `cfg.dagger_brake_moving`, only for a moving hazard on `drive_on` (`_moving_hazard`: the
+    drive on, (K, 3) as `drive_is_safe` takes it)."""
     held = _hold_label(scene, frame, sdv, margin, front, cfg.dagger_leave)
     if held.kind != "dropped" or not cfg.dagger_brake:
+        return held
+    if cfg.dagger_brake_moving and not _moving_hazard(scene, frame, sdv, drive_on, margin, front):
         return held
     horizon = max(0, min(45, scene.num_frames - 1 - frame))
     for decel in (STOP_DECEL, BRAKE_DECEL) if hold_first else (BRAKE_DECEL,):
@@ -705,6 +770,22 @@ def _brake_label(
         if drive_is_safe(scene, frame, sdv, stop[:horizon], 0.0, front or 0.0):
             return DaggerLabel("brake", stop)
     return held
+
+
+def _moving_hazard(
+    scene: Scene,
+    frame: int,
+    sdv: np.ndarray,
+    drive_on: np.ndarray,
+    margin: float,
+    front: float | None,
+) -> bool:
+    """Whether `drive_on` first comes within `margin` of a road user that moves in the log,
+    or, coming to nothing, crosses a light that is not green."""
+    hit = first_hit(scene, frame, drive_on, margin)
+    if hit is not None:
+        return moves_in_log(scene, hit[1])
+    return first_light_crossing(scene, frame, sdv, drive_on, front or 0.0) is not None
 
 
 def _hold_label(

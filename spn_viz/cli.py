@@ -392,6 +392,15 @@ def train_cmd(
             "6), where that hits nothing",
         ),
     ] = False,
+    dagger_brake_moving: Annotated[
+        bool,
+        typer.Option(
+            "--dagger-brake-moving",
+            help="with --dagger-brake: a brake label only where the drive on would first "
+            "come to a road user that moves in the log (or to a light), not to a vehicle "
+            "parked all along or a static obstacle",
+        ),
+    ] = False,
     route_lights: Annotated[
         bool,
         typer.Option(
@@ -488,6 +497,8 @@ def train_cmd(
         raise SpnVizError("--dagger-hold labels as --dagger-safe does: it needs --dagger-safe")
     if dagger_brake and not dagger_safe:
         raise SpnVizError("--dagger-brake labels as --dagger-safe does: it needs --dagger-safe")
+    if dagger_brake_moving and not dagger_brake:
+        raise SpnVizError("--dagger-brake-moving keeps some brake labels: it needs --dagger-brake")
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
     dagger_also = list(dagger_also or [])
     if dagger_also:
@@ -552,6 +563,7 @@ def train_cmd(
         dagger_hold=dagger_hold,
         dagger_leave=dagger_leave,
         dagger_brake=dagger_brake,
+        dagger_brake_moving=dagger_brake_moving,
         realism=RealismConfig() if realism else None,
         features=replace(TrainConfig().features, route_lights=route_lights),
         real_scenes=tuple(real_scenes),

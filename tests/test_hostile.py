@@ -619,6 +619,10 @@ CASES.update(
             lambda t: ["train", "--out", str(t / "r"), "--dagger-brake"],
             "--dagger-brake labels as --dagger-safe does: it needs --dagger-safe",
         ),
+        "train --dagger-brake-moving without --dagger-brake": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-brake-moving"],
+            "--dagger-brake-moving keeps some brake labels: it needs --dagger-brake",
+        ),
         "train --dagger-leave without --dagger-retime": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-leave"],
             "--dagger-leave changes --dagger-retime's labels: it needs --dagger-retime",

@@ -496,7 +496,9 @@ def test_brake_labels_stop_a_state_no_other_label_is_safe_for():
     s4, s6 = stopping_target(sc, early, STOP_DECEL), stopping_target(sc, early, BRAKE_DECEL)
     ahead = np.array([np.cos(early[2]), np.sin(early[2])])
     wall = with_agent_at(sc, s4[-1, :2] + 2.5 * ahead, slice(frame, None))
-    assert not drive_is_safe(wall, frame, early, s4[:n]) and drive_is_safe(wall, frame, early, s6[:n])
+    assert not drive_is_safe(wall, frame, early, s4[:n]) and drive_is_safe(
+        wall, frame, early, s6[:n]
+    )
     assert dagger_label(wall, frame, early, plain).kind == "dropped"
     lb = dagger_label(wall, frame, early, brake)
     assert lb.kind == "brake" and np.array_equal(lb.target, s6)
@@ -515,6 +517,113 @@ def test_brake_labels_stop_a_state_no_other_label_is_safe_for():
     assert dagger_label(sc, frame, far, brake).kind == dagger_label(sc, frame, far, plain).kind
     sat = with_agent_at(sc, early[:2], slice(frame, None))
     assert dagger_label(sat, frame, early, brake).kind == "dropped"
+
+
+def test_first_hit_agrees_with_shapely():
+    """`first_hit`: the first step at which the SDV's box (grown by the margin) overlaps a
+    logged agent's box, as shapely finds it step by step, and that agent's row; None on a
+    drive that `drive_is_safe` passes (no light in the way)."""
+    import dataclasses
+
+    import shapely
+
+    from core.collision import box_corners
+    from core.features import sdv_state_at
+    from core.training import drive_is_safe, first_hit, rejoining_target
+
+    sc, frame = scene(4), 120
+    now = sdv_state_at(sc, frame)
+    drive = rejoining_target(sc, frame, now, 20)
+    assert drive_is_safe(sc, frame, now, drive) and first_hit(sc, frame, drive) is None
+    ag = sc.agents
+    for row, k_in, margin in ((0, 30, 0.0), (ag.xy.shape[0] - 1, 12, 0.0), (0, 25, 1.0)):
+        xy, valid = ag.xy.copy(), ag.valid.copy()
+        xy[row, frame + 1 + k_in :] = drive[k_in, :2] + [0.0, 2.6]  # beside the way, 2.6 m
+        valid[row, frame + 1 + k_in :] = True
+        hit_sc = sc.replace(agents=dataclasses.replace(ag, xy=xy, valid=valid))
+        got = first_hit(hit_sc, frame, drive, margin)
+        fut = frame + 1 + np.arange(len(drive))
+        grown = np.concatenate(
+            [drive, np.broadcast_to(sc.sdv.size[0] + 2 * margin, (len(drive), 2))], -1
+        )
+        boxes = hit_sc.agents.boxes()[:, fut]
+        over = (
+            shapely.intersects(
+                shapely.polygons(box_corners(grown))[None], shapely.polygons(box_corners(boxes))
+            )
+            & hit_sc.agents.valid[:, fut]
+        )
+        steps = np.flatnonzero(over.any(0))
+        if len(steps) == 0:
+            assert got is None
+            continue
+        k = int(steps[0])
+        assert got is not None and got[0] == k and over[got[1], k]
+        assert not drive_is_safe(hit_sc, frame, now, drive, margin)
+
+
+def test_brake_labels_moving_only_for_what_moves():
+    """`--dagger-brake-moving`: the state whose rejoin and 4 m/s^2 stop hit a car standing
+    ahead is labelled by the 6 m/s^2 stop where that car drove there (it moves in the log),
+    not where it stood there all along (parked: a brake beside it would teach waiting where
+    the log goes on); a state 17 m ahead of the log (no path it passed to follow) is not
+    labelled by a stop on an open road, only where a car that drove in stands on its way;
+    without the rule all four are brake labels."""
+    import dataclasses
+
+    from core.features import sdv_state_at
+    from core.training import (
+        DAGGER_MAX_OFFSET_M,
+        PARKED_M,
+        STOP_DECEL,
+        dagger_label,
+        first_hit,
+        moves_in_log,
+        rejoining_target,
+        retimed_target,
+        stopping_target,
+    )
+
+    sc, frame = scene(4), 120
+
+    def car(spot, came_from_m: float):
+        """Agent 0 standing at `spot` from `frame` on, having driven there from
+        `came_from_m` to the side at 3 m/s (0: there all along)."""
+        ag = sc.agents
+        xy, valid = ag.xy.copy(), ag.valid.copy()
+        t = np.arange(sc.num_frames)
+        away = np.minimum(came_from_m, 3.0 * sc.dt * np.maximum(frame - t, 0))[:, None]
+        xy[0], valid[0] = spot + away * np.array([0.0, 1.0]), True
+        return sc.replace(agents=dataclasses.replace(ag, xy=xy, valid=valid))
+
+    plain = TrainConfig(dagger_safe=True, dagger_retime=True, dagger_brake=True)
+    moving = dataclasses.replace(plain, dagger_brake_moving=True)
+    # near the log: a car where the 4 m/s^2 stop reaches, not the 6
+    early = sdv_state_at(sc, frame + 8)
+    heading = np.array([np.cos(early[2]), np.sin(early[2])])
+    spot = stopping_target(sc, early, STOP_DECEL)[-1, :2] + 2.5 * heading
+    drove, parked = car(spot, 20.0), car(spot, 0.0)
+    assert moves_in_log(drove, 0) and not moves_in_log(parked, 0) and not moves_in_log(sc, -1)
+    assert PARKED_M < 20.0
+    for world in (drove, parked):  # the rejoin would come to the car first
+        hit = first_hit(world, frame, rejoining_target(world, frame, early, 20))
+        assert hit is not None and hit[1] == 0
+        assert dagger_label(world, frame, early, plain).kind == "brake"
+    assert dagger_label(drove, frame, early, moving).kind == "brake"
+    assert dagger_label(parked, frame, early, moving).kind == "dropped"
+    # where another label is safe, the rule changes nothing
+    assert dagger_label(sc, frame, early, moving).kind == dagger_label(sc, frame, early, plain).kind
+    # 17 m ahead of the log: nothing on its way, then a car that drove in 3.5 s ahead of it
+    ahead = sdv_state_at(sc, frame + 20)
+    assert np.linalg.norm(ahead[:2] - sc.sdv.xy[0, frame]) > DAGGER_MAX_OFFSET_M
+    assert retimed_target(sc, frame, ahead, check=False) is None
+    assert dagger_label(sc, frame, ahead, plain).kind == "brake"
+    assert dagger_label(sc, frame, ahead, moving).kind == "dropped"
+    cv = stopping_target(sc, ahead, 0.0)
+    in_way = car(cv[35, :2], 20.0)
+    assert first_hit(in_way, frame, cv)[1] == 0
+    lb = dagger_label(in_way, frame, ahead, moving)
+    assert lb.kind == "brake" and np.array_equal(lb.target, stopping_target(sc, ahead, STOP_DECEL))
 
 
 def _lit(sc, state, from_frame: int = 0):
