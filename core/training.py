@@ -98,7 +98,7 @@ class TrainConfig:
     # STOP_DECEL, else at BRAKE_DECEL, near the log and far behind it alike (`dagger_label`)
     dagger_brake: bool = False
     # with dagger_brake: a brake label only where what the drive on would come to first is a
-    # road user that moves in the log or a light, not one parked all along or an obstacle
+    # road user that moves in the log or a light, not a parked one, an obstacle or nothing
     dagger_brake_moving: bool = False
     # domain randomisation toward real logs (`core.augment`): every synthetic scene drawn
     # afresh each epoch, warped, cluttered and tracker-noised by these levels (None: off)
@@ -696,13 +696,13 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     where that is safe ("brake"): the state of a contact foreseen, where the rounds' own
     contacts show the plans not braking (`core.anatomy`). With `cfg.dagger_brake_moving`
     too, only where the drive on (the rejoin near the log; far off it, the log's path at the
-    SDV's pace, else, ahead of the log, on its heading at its speed), held to the labels'
-    margin, first comes to a road user that moves in the log (`first_hit`, `moves_in_log`)
-    or, coming to nothing, crosses a light that is not green: not where it comes to a
-    vehicle parked all along or a static obstacle (a state the round's own closeness to it
-    made, where a brake teaches waiting beside what the log passes), nor where it comes to
-    nothing (a state ahead of the log with nothing in its way, where a brake teaches
-    stopping on an open road)."""
+    SDV's pace, else, ahead of the log or off its path, on its heading at its speed), held
+    to the labels' margin, first comes to a road user that moves in the log (`first_hit`,
+    `moves_in_log`) or, coming to nothing, crosses a light that is not green: not where it
+    comes to a vehicle parked all along or a static obstacle (a state the round's own
+    closeness to it made, where a brake teaches waiting beside what the log passes), nor
+    where it comes to nothing (a state ahead of the log with nothing in its way, where a
+    brake teaches stopping on an open road)."""
     off = float(np.linalg.norm(sdv[:2] - scene.sdv.xy[0, frame]))
     steps = rejoin_steps(off)
     front = float(scene.sdv.size[0, 0]) / 2 if cfg.dagger_hold else None
