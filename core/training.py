@@ -306,20 +306,10 @@ def drive_is_safe(
     crossed (by the point `front` m ahead of the SDV's centre: 0, the centre; half its
     length, its front, as `core.metrics.red_light_violations` takes it). False where the
     scene ends before the drive does. `target` may be shorter than 45 steps."""
-    from core.collision import boxes_overlap
 
-    horizon = len(target)
-    fut = frame + 1 + np.arange(horizon)
-    if horizon == 0 or fut[-1] >= scene.num_frames:
+    if len(target) == 0 or frame + len(target) >= scene.num_frames:
         return False
-    sdv_boxes = np.concatenate(
-        [target, np.broadcast_to(scene.sdv.size[0] + 2 * margin, (horizon, 2))], -1
-    )  # (K, 5)
-    agents = scene.agents.boxes()[:, fut]  # (A, K, 5)
-    if (boxes_overlap(sdv_boxes[None], agents) & scene.agents.valid[:, fut]).any():
-        return False
-    obs = scene.map.obstacles
-    if len(obs) and boxes_overlap(sdv_boxes[:, None], obs[None]).any():
+    if first_hit(scene, frame, target, margin) is not None:
         return False
     return first_light_crossing(scene, frame, sdv_now, target, front) is None
 
@@ -341,7 +331,8 @@ def first_hit(
         [target[:horizon], np.broadcast_to(scene.sdv.size[0] + 2 * margin, (horizon, 2))], -1
     )  # (K, 5)
     hit = boxes_overlap(sdv_boxes[None], scene.agents.boxes()[:, fut]) & scene.agents.valid[:, fut]
-    first = [(int(np.argmax(h)), int(a)) for a, h in enumerate(hit) if h.any()]
+    rows = np.flatnonzero(hit.any(1))
+    first = list(zip(hit[rows].argmax(1).tolist(), rows.tolist(), strict=True))
     obs = scene.map.obstacles
     if len(obs):
         on = boxes_overlap(sdv_boxes[:, None], obs[None]).any(1)
@@ -710,13 +701,13 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     if off > DAGGER_MAX_OFFSET_M:
         if not cfg.dagger_retime:
             return DaggerLabel("dropped")
-        target = retimed_target(scene, frame, sdv, front=front, leave=leave)
-        if target is not None:
-            return DaggerLabel("retimed", target)
-        on = None
-        if cfg.dagger_brake_moving:
-            on = retimed_target(scene, frame, sdv, front=front, leave=leave, check=False)
-            on = stopping_target(scene, sdv, 0.0) if on is None else on  # on, at its speed
+        on = retimed_target(scene, frame, sdv, front=front, leave=leave, check=False)
+        if on is not None and drive_is_safe(scene, frame, sdv, on, 0.0, front or 0.0):
+            return DaggerLabel("retimed", on)
+        if not cfg.dagger_brake_moving:
+            on = None
+        elif on is None:
+            on = stopping_target(scene, sdv, 0.0)  # on, on its heading at its speed
         return _brake_label(scene, frame, sdv, 0.0, front, cfg, on, hold_first=True)
     if not cfg.dagger_safe:
         return DaggerLabel("rejoin", steps=steps)
