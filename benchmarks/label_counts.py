@@ -3,7 +3,8 @@
 Each state of a states file (`spn-viz train --dagger` writes `dagger_states.npz` in its run
 folder) is labelled by `core.training.dagger_label` under each `--config`, a name and the
 `TrainConfig` flags it sets (`dagger_` left off; `clearance=0.3` for a number); the table
-counts each label kind per family of the synthetic scenes the states are in, with the
+counts each label kind per family of the synthetic scenes the states are in (a real
+scene's states, `--dagger-real`, under "real", each scene read from its file), with the
 share of brake labels among the family's states.
 
     python benchmarks/label_counts.py --states runs/v23s3/dagger_states.npz \\
@@ -23,6 +24,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from core.errors import SpnVizError
+from core.sources import load_scene
 from core.synth import ALL_FAMILIES, generate
 from core.training import DAGGER_LABELS, TrainConfig, dagger_label, read_states
 
@@ -46,9 +48,10 @@ def parse_config(text: str) -> tuple[str, TrainConfig]:
 
 
 def _label_scene(job: tuple) -> list[tuple[str, int, str]]:
-    """(config name, family code, label kind) for each state of one scene and config."""
-    seed, fam, frames, sdvs, configs = job
-    scene = generate(seed, FAMILIES[fam])
+    """(config name, family code (-1 real), label kind) for each state of one scene and
+    config."""
+    seed, fam, uri, frames, sdvs, configs = job
+    scene = load_scene(uri) if uri else generate(seed, FAMILIES[fam])
     return [
         (name, fam, dagger_label(scene, int(f), s, cfg).kind)
         for name, cfg in configs
@@ -67,11 +70,13 @@ def main() -> None:
         states = read_states(args.states)
     except SpnVizError as e:
         sys.exit(f"error: {e}")
-    keys = np.stack([states["seed"], states["family"]], -1)
+    keys = [
+        (int(s), int(f), str(u)) for s, f, u in zip(*(states[k] for k in ("seed", "family", "uri")))
+    ]
     jobs = []
-    for seed, fam in np.unique(keys, axis=0):
-        at = np.flatnonzero((keys == (seed, fam)).all(-1))
-        jobs.append((int(seed), int(fam), states["frame"][at], states["sdv"][at], configs))
+    for key in sorted(set(keys)):
+        at = np.flatnonzero([k == key for k in keys])
+        jobs.append((*key, states["frame"][at], states["sdv"][at], configs))
     counts: Counter = Counter()
     with ProcessPoolExecutor(args.jobs) as pool:
         for rows in pool.map(_label_scene, jobs, chunksize=4):
@@ -86,7 +91,7 @@ def main() -> None:
             for (c, f, k), n in counts.items():
                 if c == name and fam in (None, f):
                     mine[k] += n
-            label = "all" if fam is None else FAMILIES[fam]
+            label = "all" if fam is None else "real" if fam < 0 else FAMILIES[fam]
             row = [mine[k] for k in DAGGER_LABELS]
             share = 100 * mine["brake"] / max(1, sum(row))
             print(f"{label:26}" + "".join(f"{n:>9}" for n in row) + f"{share:>10.1f}")

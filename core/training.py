@@ -439,6 +439,7 @@ class SceneSamples:
     frames: tuple[int, ...]
     repeat: int = 1  # samples per frame an epoch
     family: str | None = None  # a family given by name (`TrainConfig.family_scenes`)
+    uri: str | None = None  # a real scene's URI (`real_key`), None for a synthetic one
 
 
 def load_scenes(seeds: range, cfg: TrainConfig, progress=None) -> list[SceneSamples]:
@@ -461,10 +462,21 @@ def load_scenes(seeds: range, cfg: TrainConfig, progress=None) -> list[SceneSamp
         frames = tuple(sample_frames(scene, cfg.real_stride))
         if not frames:
             raise SpnVizError(f"{uri}: too short to train on (needs 1 s of history and 4.5 s)")
-        out.append(
-            SceneSamples(-1 - k, scene, map_pieces(scene, cfg.features), frames, cfg.real_repeat)
-        )
+        pieces = map_pieces(scene, cfg.features)
+        out.append(SceneSamples(-1 - k, scene, pieces, frames, cfg.real_repeat, uri=real_key(uri)))
     return out
+
+
+def real_key(uri: str) -> str:
+    """A real scene's URI as a DAgger state names it: its path made absolute and resolved
+    (`av2:./x` and `av2:/abs/x` are one scene), the query kept."""
+    from core.sources import SOURCES
+
+    scheme, sep, rest = uri.partition(":")
+    if not (sep and scheme in SOURCES):  # a bare path: its kind by its name
+        return os.path.realpath(uri)
+    path, q, query = rest.partition("?")
+    return f"{scheme}:{os.path.realpath(path)}{q}{query}"
 
 
 def family_code(seed: int, family: str | None) -> int:
@@ -476,10 +488,12 @@ def family_code(seed: int, family: str | None) -> int:
     return list(ALL_FAMILIES).index(family_of(seed) if family is None else family)
 
 
-def synth_scenes(scenes: list[SceneSamples]) -> dict[tuple[int, int], SceneSamples]:
-    """The synthetic scenes by (seed, `family_code`): what a DAgger state names (a real scene
-    never; `synth:5` and `synth:5?family=parking_lot` two keys)."""
-    return {(s.seed, family_code(s.seed, s.family)): s for s in scenes if s.seed >= 0}
+def state_scenes(scenes: list[SceneSamples]) -> dict[tuple[int, int] | str, SceneSamples]:
+    """The scenes by what a DAgger state names: a synthetic one by (seed, `family_code`)
+    (`synth:5` and `synth:5?family=parking_lot` two keys), a real one by its `real_key`."""
+    return {
+        s.uri if s.uri is not None else (s.seed, family_code(s.seed, s.family)): s for s in scenes
+    }
 
 
 def epoch_samples(
@@ -533,16 +547,22 @@ def _rollout_init(checkpoint: str, policy: str) -> None:
     _ROLLOUT["planner"] = Planner.from_checkpoint(checkpoint, policy, backend="torch")
 
 
-def _rollout_one(args: tuple[int, str | None, int]) -> tuple[tuple[int, int], list]:
-    """One scene's closed-loop states every `stride` frames: its (seed, family code) and
-    rows (frame, sdv (5,), speeds (Ks,), metres off the log)."""
+def _rollout_one(args: tuple[tuple[int, str | None] | str, int]) -> tuple[tuple, list]:
+    """One scene's closed-loop states every `stride` frames: its key ((seed, family code)
+    for a synthetic scene, (-1, -1, `real_key`) for a real one's URI) and rows (frame, sdv
+    (5,), speeds (Ks,), metres off the log)."""
     from core.sim import simulate
+    from core.sources import load_scene
     from core.synth import generate
 
-    seed, family, stride = args
+    which, stride = args
     planner = _ROLLOUT["planner"]
     ks = planner.sdv_history
-    scene = generate(seed, family)
+    if isinstance(which, str):
+        scene, key = load_scene(which), (-1, -1, real_key(which))
+    else:
+        seed, family = which
+        scene, key = generate(seed, family), (seed, family_code(seed, family), "")
     run = simulate(scene, planner, "closed_loop")
     rows = []
     for i, f in enumerate(run.frames):
@@ -559,7 +579,7 @@ def _rollout_one(args: tuple[int, str | None, int]) -> tuple[tuple[int, int], li
                 float(np.linalg.norm(run.sdv[i, :2] - scene.sdv.xy[0, f])),
             )
         )
-    return (seed, family_code(seed, family)), rows
+    return key, rows
 
 
 def rollout_states(
@@ -570,18 +590,22 @@ def rollout_states(
     stride: int = 5,
     processes: int = 1,
     progress=None,
+    real: Sequence[str] = (),
+    real_stride: int = 2,
 ) -> dict:
     """Roll `checkpoint` out closed loop (log-replay agents) on the synthetic scenes `seeds`
-    (a range of `synth:SEED`, or (seed, family name or None) pairs) and keep, every `stride`
-    frames where the log has 4.5 s of future, the SDV state it reached and its past speeds:
-    the states of a DAgger round. Written to `out_path` (.npz, atomically); returns summary
-    figures."""
+    (a range of `synth:SEED`, or (seed, family name or None) pairs) and the real scenes
+    `real` (URIs), and keep, every `stride` frames (`real_stride` on a real scene) where
+    the log has 4.5 s of future, the SDV state it reached and its past speeds: the states
+    of a DAgger round. Written to `out_path` (.npz, atomically; a real scene's states have
+    seed and family -1 and its `real_key` in the `uri` column, a synthetic one's ""); returns
+    summary figures."""
     import multiprocessing as mp
 
     from core.fileio import atomic_path
 
     pairs = [(s, None) for s in seeds] if isinstance(seeds, range) else list(seeds)
-    work = [(int(s), fam, stride) for s, fam in pairs]
+    work = [((int(s), fam), stride) for s, fam in pairs] + [(u, real_stride) for u in real]
     results = []
     if processes <= 1:
         _rollout_init(str(checkpoint), policy)
@@ -598,50 +622,56 @@ def rollout_states(
                     progress.update(1)
     results.sort(key=lambda r: r[0])
     rows = [(*key, *row) for key, rs in results for row in rs]
-    ks = len(rows[0][4]) if rows else 0
+    ks = len(rows[0][5]) if rows else 0
     arrays = {
         "seed": np.array([r[0] for r in rows], np.int64),
         "family": np.array([r[1] for r in rows], np.int64),
-        "frame": np.array([r[2] for r in rows], np.int64),
-        "sdv": np.array([r[3] for r in rows], np.float64).reshape(-1, 5),
-        "speeds": np.array([r[4] for r in rows], np.float64).reshape(-1, ks),
+        "uri": np.array([r[2] for r in rows], np.str_),
+        "frame": np.array([r[3] for r in rows], np.int64),
+        "sdv": np.array([r[4] for r in rows], np.float64).reshape(-1, 5),
+        "speeds": np.array([r[5] for r in rows], np.float64).reshape(-1, ks),
     }
     with atomic_path(out_path) as tmp, open(tmp, "wb") as fh:
         np.savez(fh, **arrays)
-    off = np.array([r[5] for r in rows])
+    off = np.array([r[6] for r in rows])
+    real_rows = arrays["uri"] != ""
     return {
         "states": len(off),
+        "real_states": int(real_rows.sum()),
         "median_offset_m": float(np.median(off)) if len(off) else 0.0,
+        "real_median_offset_m": float(np.median(off[real_rows])) if real_rows.any() else 0.0,
         "beyond_max_offset": int((off > DAGGER_MAX_OFFSET_M).sum()),
     }
 
 
 def dagger_samples(
-    states: dict, scenes: dict[tuple[int, int], SceneSamples], cfg: TrainConfig
+    states: dict, scenes: dict[tuple[int, int] | str, SceneSamples], cfg: TrainConfig
 ) -> list[tuple[Features, Targets]]:
     """Samples at the states a planner reached (`rollout_states`), labelled by the log's
     future: rejoining it over 2 s, or up to 4.5 s the further off the SDV is; with
     `cfg.dagger_retime`, states further off than DAGGER_MAX_OFFSET_M but behind the log on
     its path are labelled by `retimed_target` where that drive is safe (else dropped).
-    `scenes` by (seed, family code) (`synth_scenes`): a state of another scene is skipped."""
+    `scenes` by what a state names (`state_scenes`): a state of another scene is skipped. A
+    real scene's state counts as its frames do: `repeat` samples an epoch (the same one)."""
     out = []
-    for seed, fam, frame, sdv, speeds in zip(
+    for seed, fam, uri, frame, sdv, speeds in zip(
         states["seed"],
         states["family"],
+        states.get("uri", [""] * len(states["seed"])),
         states["frame"],
         states["sdv"],
         states["speeds"],
         strict=True,
     ):
-        sc = scenes.get((int(seed), int(fam)))
+        sc = scenes.get(str(uri) if uri else (int(seed), int(fam)))
         if sc is None:
             continue
         lb = dagger_label(sc.scene, int(frame), sdv, cfg)
         args = (sc.scene, int(frame), cfg.features, sc.pieces, sdv, speeds)
         if lb.kind == "rejoin":
-            out.append(rejoining_sample(*args, lb.steps))
+            out += [rejoining_sample(*args, lb.steps)] * sc.repeat
         elif lb.target is not None:
-            out.append(world_sample(*args, lb.target))
+            out += [world_sample(*args, lb.target)] * sc.repeat
     return out
 
 
@@ -810,8 +840,10 @@ def _hold_label(
 MAX_STATES_BYTES = 2 * 2**30
 """Size of a DAgger states file, and what its arrays may decode to (a round on 500 scenes
 writes about 1 MB)."""
-_STATES = {"seed": "i", "frame": "i", "sdv": "f", "speeds": "f", "family": "i"}
-_STATES_OPTIONAL = ("family",)  # files written before it hold `synth:SEED` states only
+_STATES = {"seed": "i", "frame": "i", "sdv": "f", "speeds": "f", "family": "i", "uri": "U"}
+# files written before them hold synthetic states only (before "family", `synth:SEED` ones)
+_STATES_OPTIONAL = ("family", "uri")
+MAX_URI_CHARS = 4096  # a real scene's `real_key` in a states file
 
 
 RUN_FILES = ("last.safetensors", "last.json", "dagger_states.npz")
@@ -876,9 +908,10 @@ def read_states(path: str | os.PathLike) -> dict:
                         )
                         shape, _, dtype = read(m)
                     if dtype.kind != kind or dtype.hasobject:
-                        raise SpnVizError(
-                            f"{path}: {k} is {dtype}, not {'integer' if kind == 'i' else 'float'}"
-                        )
+                        want = {"i": "integer", "f": "float", "U": "text"}[kind]
+                        raise SpnVizError(f"{path}: {k} is {dtype}, not {want}")
+                    if kind == "U" and dtype.itemsize > 4 * MAX_URI_CHARS:
+                        raise SpnVizError(f"{path}: {k} holds text over {MAX_URI_CHARS} chars")
                     if (
                         int(np.prod(shape, dtype=object)) * dtype.itemsize
                         > infos[f"{k}.npy"].file_size
@@ -908,9 +941,18 @@ def read_states(path: str | os.PathLike) -> dict:
 
     if "family" not in out:
         out["family"] = np.array([family_code(int(s), None) for s in out["seed"]], np.int64)
-    if out["family"].shape != (n,) or not np.isin(out["family"], range(len(ALL_FAMILIES))).all():
+    if "uri" not in out:
+        out["uri"] = np.full(n, "", np.str_)
+    real = out["uri"] != ""
+    if (
+        out["family"].shape != (n,)
+        or out["uri"].shape != (n,)
+        or not np.isin(out["family"][~real], range(len(ALL_FAMILIES))).all()
+        or not (out["family"][real] == -1).all()
+    ):
         raise SpnVizError(
-            f"{path}: its family column is not {n} codes of 0..{len(ALL_FAMILIES) - 1}"
+            f"{path}: its family column is not {n} codes of 0..{len(ALL_FAMILIES) - 1} "
+            "(-1 where a state names a real scene's uri)"
         )
     return out
 
@@ -1061,7 +1103,7 @@ def train(cfg: TrainConfig, out_dir: str | os.PathLike, resume: bool = True, log
     bar.close()
     dagger = []
     if cfg.dagger is not None:
-        by_key = synth_scenes(scenes)
+        by_key = state_scenes(scenes)
         for path in (cfg.dagger, *cfg.dagger_also):
             dagger += dagger_samples(read_states(path), by_key, cfg)
     val = build_samples(range(*cfg.val_seeds), cfg, None)

@@ -401,6 +401,14 @@ def train_cmd(
             "parked all along or a static obstacle",
         ),
     ] = False,
+    dagger_real: Annotated[
+        bool,
+        typer.Option(
+            "--dagger-real",
+            help="the DAgger rollouts drive every --real-scene too: its closed-loop states "
+            "(every 0.2 s, weighted as its frames) labelled by its log as the synthetic ones",
+        ),
+    ] = False,
     route_lights: Annotated[
         bool,
         typer.Option(
@@ -499,6 +507,10 @@ def train_cmd(
         raise SpnVizError("--dagger-brake labels as --dagger-safe does: it needs --dagger-safe")
     if dagger_brake_moving and not dagger_brake:
         raise SpnVizError("--dagger-brake-moving keeps some brake labels: it needs --dagger-brake")
+    if dagger_real and (dagger is None or not real_scenes):
+        raise SpnVizError(
+            "--dagger-real drives the real scenes: it needs --dagger and --real-scene"
+        )
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
     dagger_also = list(dagger_also or [])
     if dagger_also:
@@ -533,7 +545,8 @@ def train_cmd(
 
         ck = _checkpoint_arg(dagger) or str(PRETRAINED)
         policy = str(parse_policy(dagger_policy, _num_plans(ck)))
-        states = _dagger_states(ck, dagger_pairs, policy, out, fresh)
+        real = tuple(real_scenes) if dagger_real else ()
+        states = _dagger_states(ck, dagger_pairs, policy, out, fresh, real)
     perturb = (
         None
         if no_perturb
@@ -719,10 +732,16 @@ def study_cmd(
 
 
 def _dagger_states(
-    checkpoint: str, scenes: list[tuple[int, str | None]], policy: str, out: Path, fresh: bool
+    checkpoint: str,
+    scenes: list[tuple[int, str | None]],
+    policy: str,
+    out: Path,
+    fresh: bool,
+    real: tuple[str, ...] = (),
 ) -> Path:
     """`out`/dagger_states.npz: the closed-loop states of `checkpoint` driving `policy` on
-    `scenes`, (seed, family) pairs (kept across resumes unless --fresh)."""
+    `scenes`, (seed, family) pairs, and the real scenes `real` (kept across resumes unless
+    --fresh)."""
     import json
 
     from tqdm import tqdm
@@ -733,8 +752,10 @@ def _dagger_states(
     if path.exists() and not fresh:
         typer.echo(f"DAgger states: {path} (kept from an earlier run)")
         return path
-    with tqdm(total=len(scenes), desc="DAgger rollouts") as bar:
-        info = rollout_states(checkpoint, scenes, path, policy=policy, processes=2, progress=bar)
+    with tqdm(total=len(scenes) + len(real), desc="DAgger rollouts") as bar:
+        info = rollout_states(
+            checkpoint, scenes, path, policy=policy, processes=2, progress=bar, real=real
+        )
     typer.echo(f"DAgger states: {path}: {json.dumps(info)}")
     return path
 

@@ -623,6 +623,10 @@ CASES.update(
             lambda t: ["train", "--out", str(t / "r"), "--dagger-brake-moving"],
             "--dagger-brake-moving keeps some brake labels: it needs --dagger-brake",
         ),
+        "train --dagger-real without --real-scene": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger", "pretrained", "--dagger-real"],
+            "--dagger-real drives the real scenes: it needs --dagger and --real-scene",
+        ),
         "train --dagger-leave without --dagger-retime": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-leave"],
             "--dagger-leave changes --dagger-retime's labels: it needs --dagger-retime",

@@ -738,6 +738,18 @@ def test_a_dagger_file_without_its_arrays(tmp_path):
              sdv=np.zeros((3, 5)), speeds=np.zeros((3, 4)), family=np.array([0, 1, 99]))  # fmt: skip
     with pytest.raises(SpnVizError, match="family column is not 3 codes of 0..8"):
         read_states(tmp_path / "d.npz")
+    base = dict(seed=np.zeros(3, np.int64), frame=np.zeros(3, np.int64), sdv=np.zeros((3, 5)),
+                speeds=np.zeros((3, 4)))  # fmt: skip
+    np.savez(tmp_path / "d.npz", **base, family=np.array([0, -1, 0]), uri=np.array(["", "", ""]))
+    with pytest.raises(SpnVizError, match=r"family column .* \(-1 where a state names a real"):
+        read_states(tmp_path / "d.npz")  # -1 without a real scene's uri
+    np.savez(tmp_path / "d.npz", **base, family=np.array([0, 0, 0]), uri=np.array([1, 2, 3]))
+    with pytest.raises(SpnVizError, match="uri is int64, not text"):
+        read_states(tmp_path / "d.npz")
+    np.savez(tmp_path / "d.npz", **base, family=np.array([0, -1, 0]),
+             uri=np.array(["", "x" * 5000, ""]))  # fmt: skip
+    with pytest.raises(SpnVizError, match="uri holds text over 4096 chars"):
+        read_states(tmp_path / "d.npz")
 
 
 # --- 9. the debugger's server ----------------------------------------------------------------------

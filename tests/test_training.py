@@ -19,7 +19,7 @@ from core.training import (
     perturbed_sample,
     read_states,
     rollout_states,
-    synth_scenes,
+    state_scenes,
     train,
 )
 from tests.conftest import scene
@@ -178,7 +178,7 @@ def test_dagger_round_trip(tmp_path):
     assert st["sdv"].shape == (len(st["seed"]), 5) and st["speeds"].shape[1] == 30
     cfg = TrainConfig(**TINY)
     sc = load_scenes(range(3, 4), cfg)
-    samples = dagger_samples(st, synth_scenes(sc), cfg)
+    samples = dagger_samples(st, state_scenes(sc), cfg)
     assert 0 < len(samples) <= len(st["seed"])
     for f, t in samples:
         assert f.sdv_state[3] >= 0 and np.isfinite(t.sdv).all()
@@ -191,8 +191,44 @@ def test_dagger_round_trip(tmp_path):
     assert (tr["seed"] == 3).all() and (tr["family"] == family_code(3, "parked_truck")).all()
     assert not np.array_equal(tr["sdv"][:3], st["sdv"][:3])  # another scene's rollout
     with_truck = load_scenes(range(3, 4), replace(cfg, family_scenes=(("parked_truck", 3, 4),)))
-    assert len(dagger_samples(tr, synth_scenes(with_truck), cfg)) > 0
-    assert dagger_samples(tr, synth_scenes(sc), cfg) == []
+    assert len(dagger_samples(tr, state_scenes(with_truck), cfg)) > 0
+    assert dagger_samples(tr, state_scenes(sc), cfg) == []
+
+
+def test_dagger_real_rolls_out_a_real_scene_and_labels_it_by_its_own_log(tmp_path, monkeypatch):
+    """--dagger-real: a real scene's closed-loop states carry its URI (resolved, so another
+    spelling of the path names the same scene), label only that scene, and count as its
+    frames do (`real_repeat` samples each)."""
+    from dataclasses import replace
+
+    from core.checkpoint import PRETRAINED
+    from core.scene_log import write_scene
+    from core.synth import generate
+    from core.training import dagger_samples, real_key
+
+    write_scene(generate(3), tmp_path / "log.mcap")  # a scene log as a user's real one
+    info = rollout_states(PRETRAINED, [], tmp_path / "real.npz", real=[str(tmp_path / "log.mcap")])
+    st = read_states(tmp_path / "real.npz")
+    assert info["real_states"] == info["states"] == len(st["seed"]) > 0
+    assert (st["seed"] == -1).all() and (st["family"] == -1).all()
+    assert set(st["uri"]) == {real_key(str(tmp_path / "log.mcap"))}
+    assert np.diff(st["frame"]).min() == 2  # every 0.2 s, as a real scene's frames
+    monkeypatch.chdir(tmp_path)
+    cfg = replace(TrainConfig(**TINY), real_scenes=("./log.mcap",), real_repeat=3)
+    scenes = load_scenes(range(*cfg.seeds), cfg)
+    samples = dagger_samples(st, state_scenes(scenes), cfg)
+    assert len(samples) > 0 and len(samples) % 3 == 0 and len(samples) <= 3 * len(st["seed"])
+    assert all(samples[i] is samples[i + 1] is samples[i + 2] for i in range(0, len(samples), 3))
+    # the same states against the synthetic scene 3 (the same drive, another key): no label
+    synth3 = load_scenes(range(3, 4), TrainConfig(**TINY))
+    assert dagger_samples(st, state_scenes(synth3), cfg) == []
+    # a synthetic round's file and a real one's aggregate
+    rollout_states(PRETRAINED, range(0, 1), tmp_path / "a.npz")
+    na = len(dagger_samples(read_states(tmp_path / "a.npz"), state_scenes(scenes), cfg))
+    both = replace(cfg, dagger=str(tmp_path / "a.npz"), dagger_also=(str(tmp_path / "real.npz"),))
+    train(both, tmp_path / "run", log=lambda *_: None)
+    _, meta = load_model(tmp_path / "run" / "last.safetensors")
+    assert meta["dagger_samples"] == na + len(samples)
 
 
 def test_a_round_aggregates_the_states_of_earlier_rounds(tmp_path):
@@ -206,7 +242,7 @@ def test_a_round_aggregates_the_states_of_earlier_rounds(tmp_path):
     rollout_states(PRETRAINED, range(0, 1), tmp_path / "a.npz")
     rollout_states(PRETRAINED, range(1, 2), tmp_path / "b.npz")
     cfg = TrainConfig(**TINY)
-    keys = synth_scenes(load_scenes(range(*cfg.seeds), cfg))
+    keys = state_scenes(load_scenes(range(*cfg.seeds), cfg))
     na, nb = (len(dagger_samples(read_states(tmp_path / f), keys, cfg)) for f in ("a.npz", "b.npz"))
     assert na > 0 and nb > 0
     also = replace(cfg, dagger=str(tmp_path / "a.npz"), dagger_also=(str(tmp_path / "b.npz"),))
@@ -358,8 +394,8 @@ def test_dagger_retime_labels_far_states_that_were_dropped(tmp_path):
         "sdv": far[None],
         "speeds": np.zeros((1, 30)),
     }
-    assert dagger_samples(st, synth_scenes([sc]), cfg) == []
-    ((f, t),) = dagger_samples(st, synth_scenes([sc]), replace(cfg, dagger_retime=True))
+    assert dagger_samples(st, state_scenes([sc]), cfg) == []
+    ((f, t),) = dagger_samples(st, state_scenes([sc]), replace(cfg, dagger_retime=True))
     assert not t.on_log and t.sdv_mask.all() and np.isfinite(t.sdv).all()
     assert abs(t.sdv[0, 0]) < 0.1 and abs(t.sdv[0, 1]) < 0.1  # starts where the SDV is
     assert t.sdv[-1, 0] > 10  # and drives on ahead of it
@@ -845,7 +881,7 @@ def test_family_scenes_train_beside_the_seed_range_and_keep_their_own_dagger_sta
     # both loaded, each state is labelled by its own scene's log
     both = load_scenes(range(5, 6), cfg)
     assert [s.family for s in both] == [None, "parking_lot", "parking_lot"]
-    keys = synth_scenes(both)
+    keys = state_scenes(both)
     assert keys[(5, family_code(5, None))] is both[0]
     assert keys[(5, family_code(5, "parking_lot"))] is both[1]
     assert family_code(5, None) != family_code(5, "parking_lot")
