@@ -75,6 +75,19 @@ def label_config(checkpoint: str | None) -> TrainConfig:
     return TrainConfig(**{k: train[k] for k in LABEL_FLAGS if k in train})
 
 
+ALT_FLAGS = "--dagger-brake, every brake label (no --dagger-brake-moving)"
+
+
+def trained_flags(cfg: TrainConfig) -> str:
+    """The label flags `cfg` has on, as the command line spells them."""
+    on = [
+        f"--{k.replace('_', '-')}" + (f" {getattr(cfg, k):g}" if k == "dagger_clearance" else "")
+        for k in LABEL_FLAGS
+        if getattr(cfg, k)
+    ]
+    return " ".join(on) or "no label flags"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("eval_json")
@@ -120,9 +133,13 @@ def main() -> None:
             cfg = label_config(ckpt)
             i = int(np.flatnonzero(run.frames == a.foreseen)[0])
             plain = dagger_label(run.scene, a.foreseen, run.sdv[i], cfg).kind
-            brake = dagger_label(run.scene, a.foreseen, run.sdv[i], replace(cfg, dagger_brake=True))
+            every = replace(cfg, dagger_brake=True, dagger_brake_moving=False)
+            brake = dagger_label(run.scene, a.foreseen, run.sdv[i], every)
             labels.setdefault(key, Counter())[plain, brake.kind] += 1
-            print(f"{'':22} the label at the warning: {plain}; with --dagger-brake: {brake.kind}")
+            print(
+                f"{'':22} the label at the warning, as trained ({trained_flags(cfg)}): {plain}; "
+                f"with {ALT_FLAGS}: {brake.kind}"
+            )
     print()
     for key, c in causes.items():
         print(
@@ -131,7 +148,7 @@ def main() -> None:
         )
         if key in labels:
             print(
-                "    the labels at the warnings, as trained -> with --dagger-brake: "
+                f"    the labels at the warnings, as trained -> with {ALT_FLAGS}: "
                 + ", ".join(f"{a} -> {b} {n}" for (a, b), n in sorted(labels[key].items()))
             )
 

@@ -60,7 +60,10 @@ MAP_RGB = {
     PolylineKind.LANE_CENTER: (60, 60, 78),
     PolylineKind.LANE_BOUNDARY: (125, 125, 125),
     PolylineKind.ROAD_EDGE: (205, 205, 205),
-    PolylineKind.CROSSWALK: (225, 225, 120),
+    # a pale cyan-white, paint on the road: its pale yellow before (225, 225, 120) drew,
+    # thinned by the 1.5 px line, as an olive 15 from a yellow light's bar in CIEDE2000 and
+    # 11 from the selected agent's yellow; this is 31 or more from every light's
+    PolylineKind.CROSSWALK: (185, 230, 235),
     PolylineKind.STOP_LINE: (200, 200, 200),
     PolylineKind.INTERSECTION: (100, 80, 130),
 }

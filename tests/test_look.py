@@ -7,7 +7,7 @@ import shapely
 
 from core.planner import Planner
 from core.policy import apply_policy
-from core.scene import LightState
+from core.scene import LightState, PolylineKind
 from spn_viz import look
 from tests.conftest import scene
 
@@ -119,6 +119,13 @@ def test_the_expert_colours_are_told_apart_from_each_other_and_the_roles():
     from spn_viz.debugger.drawables import WHY_RGB
 
     assert min(de(WHY_RGB["highlight"], c) for c in rgb) >= 20.0
+    # the crosswalks: 30 or more from every light's colour (their pale yellow was 13.5 from
+    # the yellow light's), 12 or more from every plan, role, agent kind and map colour
+    walk = look.MAP_RGB[PolylineKind.CROSSWALK]
+    assert min(de(walk, c) for c in lights) >= 30.0
+    rest = [*rgb, *roles, look.ROLE_RGB["selected_plan"], *look.KIND_RGB.values()]
+    rest += [c for k, c in look.MAP_RGB.items() if k != PolylineKind.CROSSWALK]
+    assert min(de(walk, c) for c in rest) >= 12.0
 
 
 def test_alpha_window_matches_a_brute_force_sweep(frames):

@@ -821,10 +821,28 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
         inside = (np.abs(along_) < boxes[:, 3] / 2 + 0.3) & (np.abs(across) < boxes[:, 4] / 2 + 0.3)
         return pts[~inside.any(1)]
 
+    from core.scene import PolylineKind
+
+    yellow = shown_rgb(line_rgb(np.array(look.LIGHT_RGB[LightState.YELLOW], np.uint8)))
+    walk_rgb = shown_rgb(line_rgb(np.array(look.MAP_RGB[PolylineKind.CROSSWALK], np.uint8)))
+    sc = s.state.run.scene
+    walks = [sc.map.polyline(e) for e in np.flatnonzero(sc.map.kind == PolylineKind.CROSSWALK)]
+    assert walks, "the signalised intersection has crosswalks"
+    false_yellow, walk_px = [], []
     for _ in range(12):
         time.sleep(1.5)
         st = s.state
         img = screenshot(page)
+        if not (st.run.scene.lights.state[:, st.frame] == LightState.YELLOW).any():
+            # no light is yellow: nothing on the canvas reads as one (the crosswalks' pale
+            # yellow once did, 13.5 from it in CIEDE2000), and the crosswalks show their own
+            canvas = img[:, :PANEL_X].reshape(-1, 3)
+            false_yellow.append(int((np.linalg.norm(canvas - yellow, axis=1) <= 30).sum()))
+            for w in walks:  # the brightest pixel by each point along it: the line's own
+                for x, y in np.round(along(s, page, w)).astype(int):
+                    if 2 <= x < PANEL_X - 2 and 2 <= y < img.shape[0] - 2:
+                        win = img[y - 2 : y + 3, x - 2 : x + 3].reshape(-1, 3)
+                        walk_px.append(win[win.sum(1).argmax()])
         for bar, c in zip(bars, look.light_colours(st.run.scene, rows, st.frame)):
             pts = uncovered(st, bar[0] + (bar[1] - bar[0]) * np.linspace(0, 1, 25)[:, None])
             if len(pts) < 4:
@@ -843,6 +861,19 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
     assert look.LIGHT_RGB[LightState.RED] in seen and look.LIGHT_RGB[LightState.GREEN] in seen, seen
     for c, shares in seen.items():
         assert max(shares) >= 0.8, (c, shares)
+    assert false_yellow and max(false_yellow) == 0, ("yellow pixels, no light yellow", false_yellow)
+    # the crosswalks show their own colour, thinned by the 1.5 px line's antialiasing (a
+    # blend toward the background), 23 or more from the yellow light's in CIEDE2000
+    from coloraide import Color
+
+    def de(a, b):
+        lab = [Color("srgb", [int(c) / 255 for c in x]).convert("lab") for x in (a, b)]
+        return lab[0].delta_e(lab[1], method="2000")
+
+    seen_walk = np.median(np.array(walk_px), axis=0)
+    blends = [BACKGROUND + (walk_rgb - BACKGROUND) * c for c in np.linspace(0.5, 1.0, 11)]
+    assert len(walk_px) >= 40 and min(de(seen_walk, b) for b in blends) <= 6.0, seen_walk
+    assert de(seen_walk, yellow) >= 23.0, (seen_walk, de(seen_walk, yellow))
     page.close()
 
 
