@@ -538,3 +538,25 @@ def test_demo_takes_a_port_and_prints_its_url_once():
         proc.terminate()
         out, _ = proc.communicate(timeout=30)
     assert "viser" not in out and "Websocket" not in out and "http" not in out, out
+
+
+def test_train_dagger_real_rolls_out_the_real_scenes_beside_the_synthetic(tmp_path):
+    """`spn-viz train --dagger-real`: the round's states file holds the real scene's states
+    (named by its URI) beside the synthetic ones', and the run trains on both."""
+    from core.checkpoint import read_metadata
+    from core.scene_log import write_scene
+    from core.synth import generate
+    from core.training import read_states, real_key
+
+    log = tmp_path / "log.mcap"
+    write_scene(generate(3), log)
+    out = tmp_path / "run"
+    args = ["train", "--scenes", "synth:0..1", "--val-scenes", "synth:100000..100001",
+            "--epochs", "1", "--dagger", "pretrained", "--dagger-scenes", "synth:0..1",
+            "--real-scene", str(log), "--real-repeat", "2", "--dagger-real", "--out", str(out)]  # fmt: skip
+    assert main(args) == 0
+    st = read_states(out / "dagger_states.npz")
+    real = st["uri"] == real_key(str(log))
+    assert real.any() and (~real).any() and (st["seed"][~real] == 0).all()
+    # each synthetic state gives one sample at most: more than those, the real ones are in
+    assert read_metadata(out / "last.safetensors")["dagger_samples"] > (~real).sum()
