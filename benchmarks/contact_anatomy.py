@@ -76,6 +76,7 @@ def label_config(checkpoint: str | None) -> TrainConfig:
 
 
 ALT_FLAGS = "--dagger-brake, every brake label (no --dagger-brake-moving)"
+ALT = "every brake label"
 
 
 def trained_flags(cfg: TrainConfig) -> str:
@@ -104,6 +105,7 @@ def main() -> None:
     planners: dict = {}
     causes: dict[str, Counter] = {}
     labels: dict[str, Counter] = {}
+    flags: dict[str, str] = {}  # the label flags each policy key's checkpoint trained with
     brakes = "/".join(f"{d:g}" for d in BRAKES_MS2)
     print(
         f"{'policy':22} {'scene':16} {'frame':>5} {'kind':10} {'where':6} {'v m/s':>5} "
@@ -136,9 +138,9 @@ def main() -> None:
             every = replace(cfg, dagger_brake=True, dagger_brake_moving=False)
             brake = dagger_label(run.scene, a.foreseen, run.sdv[i], every)
             labels.setdefault(key, Counter())[plain, brake.kind] += 1
+            flags.setdefault(key, trained_flags(cfg))
             print(
-                f"{'':22} the label at the warning, as trained ({trained_flags(cfg)}): {plain}; "
-                f"with {ALT_FLAGS}: {brake.kind}"
+                f"{'':22} the label at the warning, as trained: {plain}; with {ALT}: {brake.kind}"
             )
     print()
     for key, c in causes.items():
@@ -147,6 +149,7 @@ def main() -> None:
             + ", ".join(f"{k} {c[k]}" for k in ("unforeseen", "chose", "unbraked", "cornered"))
         )
         if key in labels:
+            print(f"    as trained: {flags[key]}")
             print(
                 f"    the labels at the warnings, as trained -> with {ALT_FLAGS}: "
                 + ", ".join(f"{a} -> {b} {n}" for (a, b), n in sorted(labels[key].items()))

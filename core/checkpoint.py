@@ -19,7 +19,7 @@ from core.model import ModelConfig, SafePathNet, num_parameters
 
 WEIGHTS_DIR = Path(__file__).parent / "weights"
 PRETRAINED = WEIGHTS_DIR / "spn_small.safetensors"
-PRETRAINED_VERSION = "v19"
+PRETRAINED_VERSION = "v24"
 """The shipped checkpoint's name in the README and its model card (`weights/MODEL_CARD.md`)."""
 OPTIMIZER_PREFIX = "optimizer/"
 """Training checkpoints keep the optimizer's state in the same file under this prefix, so
