@@ -966,12 +966,21 @@ def test_frame_the_collision_frames_the_inspected_plan_and_says_follow_is_off(ap
     i = max(range(len(run.predictions)), key=lambda i: spread(run.predictions[i]))
     p = run.predictions[i]
     cs = look.collisions(run.scene, p)
-    assert spread(p) > 3.0, "the run has a frame whose plans collide apart"
     a, b = max(
         ((a, b) for a in cs for b in cs),
         key=lambda ab: np.linalg.norm(ab[0].sdv_box[:2] - ab[1].sdv_box[:2]),
     )
     target = a if a.plan != p.selected else b  # a plan other than the chosen one
+    sdv = run.sdv[i]
+
+    def centre_of(c):  # where Frame the collision puts the camera for collision c
+        return s.renderer.to_scene(np.mean([sdv[:2], c.sdv_box[:2], c.agent_box[:2]], 0))
+
+    centre = centre_of(target)
+    # the frame tells the plans apart: every other plan's collision would be framed twice
+    # the camera's tolerance (0.2 m) or more away, so framing the wrong one fails the wait
+    others = [np.linalg.norm(centre_of(c) - centre) for c in cs if c.plan != target.plan]
+    assert others and min(others) >= 0.4, ("the run has a frame whose plans collide apart", others)
     s.set_frame(int(run.frames[i]))
     wait_for(lambda: s.rendered[0] == int(run.frames[i]), what="the frame drawn")
     tab(page, "Inspect")
@@ -979,8 +988,6 @@ def test_frame_the_collision_frames_the_inspected_plan_and_says_follow_is_off(ap
     page.get_by_role("option", name=str(target.plan), exact=True).click()
     wait_for(lambda: s.inspect.chosen()[0] == target.plan)
     page.get_by_role("button", name="Frame the collision").click()
-    sdv = run.sdv[i]
-    centre = s.renderer.to_scene(np.mean([sdv[:2], target.sdv_box[:2], target.agent_box[:2]], 0))
     wait_for(lambda: np.linalg.norm(np.array(s.client.camera.look_at)[:2] - centre) < 0.2, 20,
              "the camera on the inspected plan's collision")  # fmt: skip
     assert not s.top.follow_cb.value

@@ -42,10 +42,10 @@ def _at(s, index):
     wait_for(lambda: s.state.frame == int(run.frames[0]) + index, what="the frame")
 
 
-def _agent_in_view(run, start=40):
+def _agent_in_view(run, start=40, ahead=30.0):
     """(run index, agent row): the first frame from `start` with an agent the network sees
-    where the follow view shows it (5 m behind the SDV to 30 m ahead, 15 m to either side),
-    and the nearest such agent to the SDV."""
+    where the follow view shows it (5 m behind the SDV to `ahead` m ahead, the view's top
+    edge at 30, 15 m to either side), and the nearest such agent to the SDV."""
     for i in range(start, len(run.predictions)):
         ok = np.flatnonzero(run.agents_valid[:, i])
         seen = ok[np.isin(run.scene.agents.ids[ok], run.predictions[i].agent_ids)]
@@ -53,7 +53,7 @@ def _agent_in_view(run, start=40):
         rel = run.agents_xy[seen, i] - run.sdv[i, :2]
         lon = rel @ np.array([np.cos(yaw), np.sin(yaw)])
         lat = rel @ np.array([-np.sin(yaw), np.cos(yaw)])
-        near = seen[(lon > -5.0) & (lon < 30.0) & (np.abs(lat) < 15.0)]
+        near = seen[(lon > -5.0) & (lon < ahead) & (np.abs(lat) < 15.0)]
         if len(near):
             d = np.linalg.norm(run.agents_xy[near, i] - run.sdv[i, :2], axis=1)
             return i, int(near[np.argmin(d)])
@@ -110,7 +110,9 @@ def test_the_why_tab_shows_the_input_and_what_the_choice_depends_on(app, browser
     page.get_by_role("combobox", name="Scene").click()  # the stop intersection: 18 agents
     page.get_by_role("option", name="stop", exact=True).click()
     wait_for(lambda: s.state.run is not None and s.state.label == "stop", 120, "its run")
-    _at(s, 40)  # frame 50: agents in the list, 4 beyond 60 m
+    # from frame 50 (agents in the list, 4 beyond 60 m), the first with an agent well inside
+    # the view, its box clear of the top edge
+    _at(s, _agent_in_view(s.state.run, 40, ahead=20.0)[0])
     _explained(page, s)
     p = _planner(s)
     inp = s.frame_input()
