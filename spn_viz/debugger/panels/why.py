@@ -213,7 +213,7 @@ class WhyPanel(Panel):
         self.attn_md.content = (
             "attention (last decoder layer, heads averaged) agrees with removal here: "
             + ("too few elements" if not np.isfinite(rho) else f"Spearman ρ = {rho:+.2f}")
-            + " (over 40 unseen frames its mean is +0.34 for v19, `benchmarks/bench_explain.py`: a weak"
+            + " (over 40 unseen frames its mean is +0.35 for v24, `benchmarks/bench_explain.py`: a weak"
             " guide; removal is the measure)"
         )
 
