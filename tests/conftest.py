@@ -28,6 +28,15 @@ def small_scene():
     return scene(3)
 
 
+def delta_e(a, b) -> float:
+    """CIEDE2000 between two sRGB colours given as 0-255 triples: how far apart a person
+    sees them (about 2 is just noticeable; the palette tests ask 12 to 30)."""
+    from coloraide import Color
+
+    lab = [Color("srgb", [int(c) / 255 for c in x]).convert("lab") for x in (a, b)]
+    return lab[0].delta_e(lab[1], method="2000")
+
+
 CHROMIUM = "/usr/bin/chromium"
 
 

@@ -9,6 +9,7 @@ from core.planner import Planner
 from core.policy import apply_policy
 from core.scene import LightState, PolylineKind
 from spn_viz import look
+from tests.conftest import delta_e as de
 from tests.conftest import scene
 
 
@@ -85,14 +86,6 @@ def test_the_expert_colours_are_told_apart_from_each_other_and_the_roles():
     highlighted map element 20 or more from every plan (its teal was 3.5 from plan 7's
     cyan: a highlighted lane looked like a plan)."""
     import itertools
-
-    from coloraide import Color
-
-    def lab(rgb):
-        return Color("srgb", [int(c) / 255 for c in rgb]).convert("lab")
-
-    def de(a, b):
-        return lab(a).delta_e(lab(b), method="2000")
 
     def lum(rgb):
         c = np.asarray(rgb, float) / 255

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import viser
 
-from core.scene import AgentKind
+from core.scene import AgentKind, PolylineKind
 from spn_viz.debugger import scenes_from, serve
-from tests.conftest import CHROMIUM
+from tests.conftest import CHROMIUM, delta_e
 
 needs_browser = pytest.mark.skipif(
     not os.path.exists(CHROMIUM), reason="Debian's chromium is not installed (.ci/run installs it)"
@@ -821,8 +821,6 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
         inside = (np.abs(along_) < boxes[:, 3] / 2 + 0.3) & (np.abs(across) < boxes[:, 4] / 2 + 0.3)
         return pts[~inside.any(1)]
 
-    from core.scene import PolylineKind
-
     yellow = shown_rgb(line_rgb(np.array(look.LIGHT_RGB[LightState.YELLOW], np.uint8)))
     walk_rgb = shown_rgb(line_rgb(np.array(look.MAP_RGB[PolylineKind.CROSSWALK], np.uint8)))
     sc = s.state.run.scene
@@ -864,16 +862,10 @@ def test_lines_show_their_colours_in_the_browser(app, browser):
     assert false_yellow and max(false_yellow) == 0, ("yellow pixels, no light yellow", false_yellow)
     # the crosswalks show their own colour, thinned by the 1.5 px line's antialiasing (a
     # blend toward the background), 23 or more from the yellow light's in CIEDE2000
-    from coloraide import Color
-
-    def de(a, b):
-        lab = [Color("srgb", [int(c) / 255 for c in x]).convert("lab") for x in (a, b)]
-        return lab[0].delta_e(lab[1], method="2000")
-
     seen_walk = np.median(np.array(walk_px), axis=0)
     blends = [BACKGROUND + (walk_rgb - BACKGROUND) * c for c in np.linspace(0.5, 1.0, 11)]
-    assert len(walk_px) >= 40 and min(de(seen_walk, b) for b in blends) <= 6.0, seen_walk
-    assert de(seen_walk, yellow) >= 23.0, (seen_walk, de(seen_walk, yellow))
+    assert len(walk_px) >= 40 and min(delta_e(seen_walk, b) for b in blends) <= 6.0, seen_walk
+    assert delta_e(seen_walk, yellow) >= 23.0, (seen_walk, delta_e(seen_walk, yellow))
     page.close()
 
 
