@@ -10,6 +10,9 @@ synthetic inputs"):
 - `clutter`:       a fifth of real tracks are other kinds (static cones and barriers,
                    unknown objects), and real scenes hold 3x the agents, most of them
                    standing off the road.
+- `bystanders`:    real logs hold pedestrians standing or milling a few metres beside the
+                   SDV's path (nuScenes 0061 seven within 8 m, 0916 ten), the synthetic
+                   scenes none: everyone on foot there walks a crossing.
 The SDV's own logged drive (the imitation target) is never noised: a transform changes
 what the planner observes of the world, and time-warps the whole scene together.
 """
@@ -36,6 +39,11 @@ class RealismConfig:
     dropout: the fraction of tracks that start late or end early.
     clutter_probability: of adding standing objects off the route: `clutter_max` at most,
         static / unknown kinds and standing pedestrians.
+    bystander_probability: of adding groups of pedestrians who stand and sway beside the
+        SDV's path and never cross it (`bystanders`): up to `bystander_groups` groups of one
+        to four, `bystander_offset` (m) from the route's centreline, at least
+        `bystander_gap` (m) from every logged road user's box at every frame. Off (0) in
+        the default config, so `--realism` draws what it drew before.
     """
 
     warp_probability: float = 0.5
@@ -47,6 +55,22 @@ class RealismConfig:
     dropout: float = 0.3
     clutter_probability: float = 0.6
     clutter_max: int = 60
+    bystander_probability: float = 0.0
+    bystander_groups: int = 6
+    bystander_offset: tuple[float, float] = (2.0, 8.0)
+    bystander_gap: float = 1.0
+
+    def __post_init__(self):
+        for name in ("warp", "noise", "clutter", "bystander"):
+            p = getattr(self, f"{name}_probability")
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"{name}_probability must be in [0, 1], not {p}")
+        lo, hi = self.bystander_offset
+        if not 0.0 < lo <= hi or self.bystander_gap < 0 or self.bystander_groups < 1:
+            raise ValueError(
+                f"bystanders: offset {self.bystander_offset} (0 < lo <= hi), gap "
+                f"{self.bystander_gap} (>= 0) and groups {self.bystander_groups} (>= 1)"
+            )
 
 
 def _interp(a: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -203,36 +227,126 @@ def clutter(scene: Scene, rng: np.random.Generator, cfg: RealismConfig) -> Scene
         return scene
     xy, heading, kinds, size = xy[keep], heading[keep], kinds[keep], size[keep]
     m, t = len(xy), scene.num_frames
-    ag = scene.agents
-    start = int(ag.ids.max()) + 1 if ag.num_objects else 1
-    new = Tracks(
-        ids=np.arange(start, start + m, dtype=np.int64),
-        kind=np.array([_CLUTTER[k][0] for k in kinds], ag.kind.dtype),
-        xy=np.broadcast_to(xy[:, None], (m, t, 2)).copy(),
-        yaw=np.broadcast_to(wrap_angle(heading)[:, None], (m, t)).copy(),
-        velocity=np.zeros((m, t, 2)),
-        size=np.round(size, 2),
-        valid=np.ones((m, t), bool),
+    return _with_agents(
+        scene,
+        np.array([_CLUTTER[k][0] for k in kinds]),
+        np.broadcast_to(xy[:, None], (m, t, 2)).copy(),
+        np.broadcast_to(wrap_angle(heading)[:, None], (m, t)).copy(),
+        np.zeros((m, t, 2)),
+        size,
     )
+
+
+def _with_agents(scene: Scene, kind, xy, yaw, velocity, size) -> Scene:
+    """`scene` with M agents added after its own, valid at every frame, new ids: kind (M,),
+    xy (M, T, 2) m, yaw (M, T) rad, velocity (M, T, 2) m/s, size (M, 2) m."""
+    ag = scene.agents
+    m, t = len(kind), scene.num_frames
+    start = int(ag.ids.max()) + 1 if ag.num_objects else 1
     return scene.replace(
         agents=Tracks(
-            ids=np.concatenate([ag.ids, new.ids]),
-            kind=np.concatenate([ag.kind, new.kind]),
-            xy=np.concatenate([ag.xy, new.xy]),
-            yaw=np.concatenate([ag.yaw, new.yaw]),
-            velocity=np.concatenate([ag.velocity, new.velocity]),
-            size=np.concatenate([ag.size, new.size]),
-            valid=np.concatenate([ag.valid, new.valid]),
+            ids=np.concatenate([ag.ids, np.arange(start, start + m, dtype=np.int64)]),
+            kind=np.concatenate([ag.kind, np.asarray(kind, ag.kind.dtype)]),
+            xy=np.concatenate([ag.xy, xy]),
+            yaw=np.concatenate([ag.yaw, yaw]),
+            velocity=np.concatenate([ag.velocity, velocity]),
+            size=np.concatenate([ag.size, np.round(size, 2)]),
+            valid=np.concatenate([ag.valid, np.ones((m, t), bool)]),
         )
     )
 
 
+def _box_distance(pts: np.ndarray, tracks: Tracks) -> np.ndarray:
+    """(P,) m: each point's least distance to any of `tracks`' oriented boxes over all
+    their valid frames (0 inside one)."""
+    if not tracks.valid.any():
+        return np.full(len(pts), np.inf)
+    b = tracks.boxes()[tracks.valid]  # (B, 5)
+    d = pts[:, None] - b[None, :, :2]  # (P, B, 2)
+    c, s = np.cos(b[:, 2]), np.sin(b[:, 2])
+    u = np.abs(d[..., 0] * c + d[..., 1] * s) - b[:, 3] / 2
+    v = np.abs(-d[..., 0] * s + d[..., 1] * c) - b[:, 4] / 2
+    return np.hypot(np.maximum(u, 0.0), np.maximum(v, 0.0)).min(1)
+
+
+# how far a bystander sways about where it stands (m, a standard deviation drawn up to
+# this, smoothed over about a second): the real samples' standing pedestrians move
+# 0.03-0.16 m about their mean (median 0.1), at a median 0.03-0.11 m/s
+SWAY_M = 0.15
+SWAY_FRAMES = 10.0  # the smoothing's standard deviation, frames
+
+
+def _sway(rng: np.random.Generator, shape: tuple) -> np.ndarray:
+    """Slow wander of unit standard deviation along axis 1, clipped at 3."""
+    from scipy.ndimage import gaussian_filter1d
+
+    n = gaussian_filter1d(rng.normal(0.0, 1.0, shape), SWAY_FRAMES, axis=1, mode="nearest")
+    n /= np.sqrt(1.0 / (2.0 * np.sqrt(np.pi) * SWAY_FRAMES))  # a Gaussian filter's gain
+    return np.clip(n, -3.0, 3.0)
+
+
+def bystanders(scene: Scene, rng: np.random.Generator, cfg: RealismConfig) -> Scene:
+    """Groups of pedestrians standing beside the SDV's path and swaying where they stand,
+    never crossing it: each group `cfg.bystander_offset` from the route's centreline, along
+    the stretch the SDV drives in the log (10 m before it to 40 m beyond), one to four
+    people within 1.5 m of each other. A person is kept only where the box distance from
+    it (its sway included) to every logged road user, the SDV's log too, at every frame,
+    and to the map's obstacles, is at least `cfg.bystander_gap`: the log drives past them
+    as it drove before, so its future stays the label."""
+    route = scene.route
+    if len(route) < 2:
+        return scene
+    seg = np.diff(route, axis=0)
+    seg_len = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg_len)])
+    on = scene.sdv.xy[0][scene.sdv.valid[0]]
+    near = np.linalg.norm(route[None] - on[[0, -1], None], axis=-1).argmin(1)
+    s_lo, s_hi = max(cum[near[0]] - 10.0, 0.0), min(cum[near[1]] + 40.0, cum[-1])
+    groups = int(rng.integers(1, cfg.bystander_groups + 1))
+    s = rng.uniform(s_lo, max(s_hi, s_lo), groups)
+    j = np.clip(np.searchsorted(cum, s) - 1, 0, len(seg) - 1)
+    u = seg[j] / np.maximum(seg_len[j], 1e-9)[:, None]
+    normal = np.stack([-u[:, 1], u[:, 0]], -1)
+    off = rng.uniform(*cfg.bystander_offset, groups) * rng.choice([-1.0, 1.0], groups)
+    anchor = route[j] + u * (s - cum[j])[:, None] + normal * off[:, None]
+    members = rng.integers(1, 5, groups)
+    xy0 = np.concatenate(
+        [a + rng.uniform(-1.5, 1.5, (k, 2)) * (k > 1) for a, k in zip(anchor, members)]
+    )
+    size = rng.uniform(0.5, 0.8, (len(xy0), 2))
+    size[:, 0] = np.maximum(size[:, 0], size[:, 1])
+    sway = rng.uniform(0.02, SWAY_M, len(xy0))
+    reach = 0.5 * np.hypot(*size.T) + 3.0 * sway  # the sway is clipped at 3 sigma
+    gap = np.minimum(_box_distance(xy0, scene.sdv), _box_distance(xy0, scene.agents)) - reach
+    obst = scene.map.obstacles
+    if len(obst):
+        to_obst = np.linalg.norm(xy0[:, None] - obst[None, :, :2], axis=-1)
+        gap = np.minimum(gap, (to_obst - 0.5 * np.hypot(obst[:, 3], obst[:, 4])).min(1) - reach)
+    keep = gap >= cfg.bystander_gap
+    for i in range(len(xy0)):  # and 0.2 m apart from each other, greedily in order
+        before = np.flatnonzero(keep[:i])
+        apart = np.linalg.norm(xy0[before] - xy0[i], axis=1) - reach[before] - reach[i]
+        keep[i] &= bool((apart >= 0.2).all())
+    if not keep.any():
+        return scene
+    xy0, size, sway = xy0[keep], size[keep], sway[keep]
+    m, t = len(xy0), scene.num_frames
+    wander = _sway(rng, (m, t, 2)) * sway[:, None, None]
+    xy = xy0[:, None] + wander
+    vel = np.gradient(wander, scene.dt, axis=1) if t > 1 else np.zeros_like(wander)
+    facing = rng.uniform(-np.pi, np.pi, m)[:, None] + 0.1 * _sway(rng, (m, t))
+    return _with_agents(scene, np.full(m, AgentKind.PEDESTRIAN), xy, wrap_angle(facing), vel, size)
+
+
 def realistic(scene: Scene, rng: np.random.Generator, cfg: RealismConfig) -> Scene:
-    """`scene` with each transform drawn by its probability: warp, clutter, then noise."""
+    """`scene` with each transform drawn by its probability: warp, clutter, bystanders,
+    then noise."""
     if rng.uniform() < cfg.warp_probability:
         scene = time_warp(scene, float(rng.uniform(*cfg.warp_range)))
     if rng.uniform() < cfg.clutter_probability:
         scene = clutter(scene, rng, cfg)
+    if cfg.bystander_probability and rng.uniform() < cfg.bystander_probability:
+        scene = bystanders(scene, rng, cfg)
     if rng.uniform() < cfg.noise_probability:
         scene = tracker_noise(scene, rng, cfg)
     return scene

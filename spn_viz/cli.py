@@ -426,6 +426,16 @@ def train_cmd(
             "epoch (core.augment)",
         ),
     ] = False,
+    bystanders: Annotated[
+        float,
+        typer.Option(
+            "--bystanders",
+            metavar="P",
+            help="the probability that a synthetic scene, drawn afresh each epoch, gets groups "
+            "of pedestrians standing 2-8 m beside the SDV's path who never cross it, as real "
+            "logs hold them (core.augment.bystanders; with or without --realism)",
+        ),
+    ] = 0.0,
     real_scenes: Annotated[
         list[str] | None,
         typer.Option(
@@ -512,6 +522,7 @@ def train_cmd(
             "--dagger-real drives the real scenes: it needs --dagger and --real-scene"
         )
     parse_policy(dagger_policy)  # a bad name fails here, before anything is written
+    realism_cfg = _realism(realism, bystanders)
     dagger_also = list(dagger_also or [])
     if dagger_also:
         from core.training import read_states
@@ -533,7 +544,6 @@ def train_cmd(
         raise SpnVizError(f"--config {config}: {e}") from None
     from dataclasses import replace
 
-    from core.augment import RealismConfig
     from core.loss import LossConfig
     from core.training import PerturbConfig
 
@@ -577,7 +587,7 @@ def train_cmd(
         dagger_leave=dagger_leave,
         dagger_brake=dagger_brake,
         dagger_brake_moving=dagger_brake_moving,
-        realism=RealismConfig() if realism else None,
+        realism=realism_cfg,
         features=replace(TrainConfig().features, route_lights=route_lights),
         real_scenes=tuple(real_scenes),
         real_repeat=real_repeat,
@@ -590,6 +600,21 @@ def train_cmd(
         ),
     )
     train(cfg, out, resume=not fresh)
+
+
+def _realism(realism: bool, bystanders: float):
+    """`--realism` and `--bystanders` as a `RealismConfig` (None: neither)."""
+    from dataclasses import replace
+
+    from core.augment import RealismConfig
+
+    if not 0.0 <= bystanders <= 1.0:
+        raise SpnVizError(f"--bystanders {bystanders}: a probability, in [0, 1]")
+    if not realism and not bystanders:
+        return None
+    off = {"warp_probability": 0.0, "noise_probability": 0.0, "clutter_probability": 0.0}
+    base = RealismConfig() if realism else RealismConfig(**off)
+    return replace(base, bystander_probability=bystanders)
 
 
 def _dagger_scenes(

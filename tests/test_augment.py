@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 from shapely.geometry import Polygon
 
-from core.augment import RealismConfig, clutter, realistic, time_warp, tracker_noise
+from core.augment import (
+    RealismConfig,
+    bystanders,
+    clutter,
+    realistic,
+    time_warp,
+    tracker_noise,
+)
 from core.evaluation import log_run
 from core.metrics import estimated_contacts
 from core.scene import AgentKind
@@ -84,3 +91,79 @@ def test_realistic_is_a_pure_function_of_its_generator():
     b = realistic(sc, np.random.default_rng(5), RealismConfig())
     assert np.array_equal(a.agents.xy, b.agents.xy) and np.array_equal(a.sdv.xy, b.sdv.xy)
     assert np.array_equal(sc.agents.xy, scene(1).agents.xy)  # the input is untouched
+
+
+BYSTANDERS = RealismConfig(
+    warp_probability=0.0, noise_probability=0.0, clutter_probability=0.0, bystander_probability=1.0
+)
+
+
+def _added(before, after):
+    n0 = before.agents.num_objects
+    assert np.array_equal(after.agents.xy[:n0], before.agents.xy)
+    assert np.array_equal(after.sdv.xy, before.sdv.xy)
+    return after.agents.select(np.arange(n0, after.agents.num_objects))
+
+
+@pytest.mark.parametrize("seed", [0, 4, 5])
+def test_bystanders_stand_beside_the_sdvs_path_and_in_no_road_users_way(seed):
+    sc = scene(seed)
+    cfg = BYSTANDERS
+    by = bystanders(sc, np.random.default_rng(seed), cfg).validate()
+    new = _added(sc, by)
+    assert new.num_objects > 0 and (new.kind == AgentKind.PEDESTRIAN).all() and new.valid.all()
+    assert len(set(by.agents.ids.tolist())) == by.agents.num_objects
+    # beside the SDV's route: within the offsets of its centreline (and their sway), at
+    # every frame
+    from shapely.geometry import LineString, Point
+
+    route = LineString(sc.route)
+    lo, hi = cfg.bystander_offset
+    for i in range(new.num_objects):
+        d = [route.distance(Point(*p)) for p in new.xy[i, ::10]]
+        assert lo - 0.5 < min(d) and max(d) < hi + 2.0, d
+    # shapely as the oracle: every added box, where it is at a frame, keeps the gap to every
+    # road user's box (the SDV's log included) at every frame
+    frames = range(0, sc.num_frames, 5)
+    added = [[_box(*new.boxes()[i, f]) for f in frames] for i in range(new.num_objects)]
+    for tr in (sc.sdv, sc.agents):
+        boxes = tr.boxes()
+        for j in range(tr.num_objects):
+            logged = [_box(*boxes[j, f]) for f in np.flatnonzero(tr.valid[j])[::2]]
+            for a in added:
+                gap = min(p.distance(q) for p in logged for q in a)
+                assert gap >= cfg.bystander_gap - 1e-6, (j, gap)
+    assert not estimated_contacts(log_run(by)).events
+
+
+def test_bystanders_sway_where_they_stand_as_the_real_samples_pedestrians_do():
+    """The real samples' standing pedestrians move 0.03-0.16 m about where they stand at
+    0.03-0.11 m/s (median per scene); the bystanders' velocities are their positions'
+    derivative, not noise of their own."""
+    sway, speed = [], []
+    for seed in range(8):
+        sc = scene(seed)
+        new = _added(sc, bystanders(sc, np.random.default_rng(seed), BYSTANDERS))
+        if not new.num_objects:
+            continue
+        assert new.velocity == pytest.approx(np.gradient(new.xy, sc.dt, axis=1), abs=1e-9)
+        sway.append(np.median(new.xy.std(axis=1).max(-1)))
+        speed.append(np.median(new.speed))
+    assert len(sway) >= 6
+    assert 0.03 <= np.median(sway) <= 0.16 and 0.02 <= np.median(speed) <= 0.12
+    assert max(speed) < 0.5  # standing, never walking
+
+
+def test_realistic_draws_bystanders_only_where_asked():
+    sc = scene(2)
+    plain = RealismConfig()
+    assert plain.bystander_probability == 0.0  # --realism draws what it drew before them
+    a = realistic(sc, np.random.default_rng(3), plain)
+    b = realistic(sc, np.random.default_rng(3), plain)
+    assert np.array_equal(a.agents.xy, b.agents.xy)
+    only = _added(sc, realistic(sc, np.random.default_rng(3), BYSTANDERS))
+    assert only.num_objects and (only.kind == AgentKind.PEDESTRIAN).all()
+    for bad in ({"bystander_probability": 1.5}, {"bystander_offset": (3.0, 2.0)},
+                {"clutter_probability": -0.1}):  # fmt: skip
+        with pytest.raises(ValueError):
+            RealismConfig(**bad)

@@ -560,3 +560,22 @@ def test_train_dagger_real_rolls_out_the_real_scenes_beside_the_synthetic(tmp_pa
     assert real.any() and (~real).any() and (st["seed"][~real] == 0).all()
     # each synthetic state gives one sample at most: more than those, the real ones are in
     assert read_metadata(out / "last.safetensors")["dagger_samples"] > (~real).sum()
+
+
+def test_train_bystanders_is_recorded_and_a_bad_probability_is_one_line(tmp_path, capsys):
+    """`spn-viz train --bystanders P`: the checkpoint keeps the augmentation (only the
+    bystanders: no warp, clutter or noise without --realism); a probability out of [0, 1]
+    is refused in one line before anything runs."""
+    from core.checkpoint import read_metadata
+
+    out = tmp_path / "run"
+    base = ["train", "--scenes", "synth:0..1", "--val-scenes", "synth:100000..100001",
+            "--epochs", "1", "--out", str(out)]  # fmt: skip
+    assert main([*base, "--bystanders", "1.5"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: --bystanders 1.5: a probability, in [0, 1]"]
+    assert not out.exists()
+    assert main([*base, "--bystanders", "0.5"]) == 0
+    realism = read_metadata(out / "last.safetensors")["train"]["realism"]
+    assert realism["bystander_probability"] == 0.5
+    assert realism["warp_probability"] == realism["clutter_probability"] == 0.0
