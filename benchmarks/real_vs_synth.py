@@ -2,7 +2,7 @@
 the samples in ../shared/data (read in place) beside synthetic scenes of every family, on
 the statistics the network's input depends on. Prints one table, a column a source; the
 column "realistic" is the synthetic scenes as `spn-viz train --realism` draws them
-(`core.augment`); the last two are the synthetic parking lot and nuScenes 0916, a parking lot.
+(`core.augment`), "bystanders" as `--bystanders 1` draws them; the last two are the synthetic parking lot and nuScenes 0916, a parking lot.
 
 - agents: observed per frame; the share of tracks with a gap (occlusion: an agent that
   vanishes and comes back) and tracks per agent-second (appearing and vanishing);
@@ -11,6 +11,7 @@ column "realistic" is the synthetic scenes as `spn-viz train --realism` draws th
 - the SDV: its mean and top speed, the RMS of its logged acceleration's change (m/s^2 a
   step: the history the network sees);
 - kinds: the share of vehicles, pedestrians, cyclists, others; vehicles' median length;
+  pedestrians standing (median speed under 0.5 m/s) within 8 m of the SDV's logged path;
 - map: polylines within 70 m of the SDV (mean over frames), their point spacing (m), lane
   width (twice a centreline's median distance to the nearest boundary or road edge), the
   route's curvature (95th percentile of |kappa| over 5 m, 1/m).
@@ -88,6 +89,14 @@ def stats(scene: Scene) -> dict[str, float]:
         if len(kinds)
         else 0.0
     )
+    path = scene.sdv.xy[0][scene.sdv.valid[0]]
+    standing_peds = 0
+    for i in np.flatnonzero(ag.kind == AgentKind.PEDESTRIAN):
+        v = ag.valid[i]
+        if v.sum() >= 10 and np.median(np.linalg.norm(ag.velocity[i][v], axis=-1)) < 0.5:
+            d = np.linalg.norm(ag.xy[i][v][:, None] - path[None], axis=-1).min()
+            standing_peds += int(d < 8.0)
+    out["standing pedestrians within 8 m"] = float(standing_peds)
     vl = ag.size[ag.kind == AgentKind.VEHICLE, 0]
     out["vehicle length (m)"] = float(np.median(vl)) if len(vl) else float("nan")
     mp = scene.map
@@ -143,6 +152,11 @@ def main() -> None:
     # as training's domain randomisation draws them (`spn-viz train --realism`)
     groups["realistic"] = [
         stats(realistic(s, np.random.default_rng(i), RealismConfig())) for i, s in enumerate(synth)
+    ]
+    off = {"warp_probability": 0.0, "noise_probability": 0.0, "clutter_probability": 0.0}
+    by = RealismConfig(**off, bystander_probability=1.0)  # `spn-viz train --bystanders 1`
+    groups["bystanders"] = [
+        stats(realistic(s, np.random.default_rng(i), by)) for i, s in enumerate(synth)
     ]
     # the parking lot (a family outside the seed cycle), beside nuScenes 0916's
     groups["parking lot"] = [
