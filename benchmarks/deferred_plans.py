@@ -2,7 +2,7 @@
 
 Closed loop under MinCostCC with log-replay agents, at each frame where the SDV is
 2 m/s or more slower than the log: does the chosen plan hold the SDV's speed (within
-0.5 m/s at 2 s) and only then speed up (3 m/s or more by 4.5 s)? Executed half a second at
+0.5 m/s at 2 s) and only then speed up (more than 3 m/s by 4.5 s)? Executed half a second at
 a time, such a plan holds again at the next frame: the habit the model card's "v27" found
 behind its losses at AV2 0a1e6f0a and nuScenes 0103. Prints, per checkpoint and sample,
 deferring frames / slow frames.

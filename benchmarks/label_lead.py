@@ -1,7 +1,8 @@
 """Where a round's DAgger states are against the log, and how far their rejoin labels drive (#27).
 
-For each state, its lead on the log: the log's distance along its own path to the point
-nearest the SDV, less its distance at the state's frame (> 1 m ahead, < -1 m behind,
+For each state, its lead on the log: the SDV's distance along the log's path
+(`core.metrics.along_log`, as passiveness measures "behind the log"), less the log's at the
+state's frame (> 1 m ahead, < -1 m behind,
 else level). For each rejoin label of a state moving at 1 m/s or more, the distance the
 label drives in its first 2 s over what the SDV's own speed covers in 2 s: under 1 the
 label slows the SDV, and from ahead of the log it gives the lead back (the model card's
@@ -20,7 +21,7 @@ import numpy as np
 from label_counts import FAMILIES, parse_config
 
 from core.errors import SpnVizError
-from core.geometry import arc_length
+from core.metrics import along_log
 from core.sources import load_scene
 from core.synth import generate
 from core.training import dagger_label, read_states, rejoining_target
@@ -32,12 +33,11 @@ def _scene_rows(job: tuple) -> list[tuple[bool, str, float]]:
     """(real, lead group, 2-s distance ratio or nan) for each state of one scene."""
     seed, fam, uri, frames, sdvs, cfg = job
     scene = load_scene(uri) if uri else generate(seed, FAMILIES[fam])
-    xy = scene.sdv.xy[0]
-    s = arc_length(xy)
+    s_sdv, s_log = along_log(scene.sdv, sdvs[:, :2])
     rows = []
-    for f, sdv in zip(frames, sdvs, strict=True):
+    for f, sdv, s in zip(frames, sdvs, s_sdv, strict=True):
         f = int(f)
-        lead = s[int(np.argmin(np.linalg.norm(xy - sdv[:2], axis=-1)))] - s[f]
+        lead = s - s_log[f]
         group = "ahead" if lead > 1.0 else "behind" if lead < -1.0 else "level"
         ratio = np.nan
         label = dagger_label(scene, f, sdv, cfg)

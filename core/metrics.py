@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.collision import boxes_overlap
-from core.scene import AgentKind
+from core.scene import AgentKind, Tracks
 from core.sim import Run
 
 CONTACT_AGENT_M = 0.05
@@ -210,29 +210,34 @@ def discomfort_brakes(run: Run) -> MetricResult:
     )
 
 
-def _progress_vs_log(run: Run) -> tuple[np.ndarray, np.ndarray]:
-    """SDV arc length along the logged path: simulated (F,) and logged (F,). The path goes
-    on straight for a kilometre past its logged end, so a simulated SDV ahead of the log's
-    end still measures its distance."""
-    log = run.scene.sdv.xy[0]
+def along_log(tracks: Tracks, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where points are along the SDV's logged path: (P,) arc length (m) of each of `xy`
+    (P, 2) projected onto the logged polyline (its nearest segment), and (T,) the log's own
+    arc length at each of its frames. The path goes on straight for a kilometre past its
+    logged end, so a point ahead of the log's end still measures its distance."""
+    log = tracks.xy[0]
     step = log[-1] - log[-2] if len(log) >= 2 else np.zeros(2)
     n = np.linalg.norm(step)
-    yaw = run.scene.sdv.yaw[0, -1]
+    yaw = tracks.yaw[0, -1]
     ahead = step / n if n > 1e-6 else np.array([np.cos(yaw), np.sin(yaw)])
     log = np.concatenate([log, log[-1:] + 1000.0 * ahead[None]])
     seg = np.linalg.norm(np.diff(log, axis=0), axis=-1)
     s_log_all = np.concatenate([[0.0], np.cumsum(seg)])
-    # project each simulated position onto the logged polyline (nearest segment)
-    p = run.sdv[:, :2]
+    p = np.asarray(xy, float)
     a, b = log[:-1], log[1:]
     ab = b - a
     denom = np.maximum((ab**2).sum(-1), 1e-12)
-    t = np.clip(((p[:, None] - a[None]) * ab[None]).sum(-1) / denom[None], 0, 1)  # (F, S)
+    t = np.clip(((p[:, None] - a[None]) * ab[None]).sum(-1) / denom[None], 0, 1)  # (P, S)
     proj = a[None] + t[..., None] * ab[None]
     d = np.linalg.norm(p[:, None] - proj, axis=-1)
     k = d.argmin(1)
-    s_sim = s_log_all[k] + t[np.arange(len(p)), k] * seg[k]
-    return s_sim, s_log_all[run.frames]
+    return s_log_all[k] + t[np.arange(len(p)), k] * seg[k], s_log_all[:-1]
+
+
+def _progress_vs_log(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """SDV arc length along the logged path (`along_log`): simulated (F,) and logged (F,)."""
+    s_sim, s_log = along_log(run.scene.sdv, run.sdv[:, :2])
+    return s_sim, s_log[run.frames]
 
 
 def _speed_vs_log(run: Run, kind: str, sign: int) -> MetricResult:
