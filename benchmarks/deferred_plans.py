@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from model_figures import SHARED
+from model_figures import SHARED, real_uris
 
 from core.errors import SpnVizError
 from core.planner import Planner
@@ -27,13 +27,6 @@ from core.sources import load_scene
 SLOWER = 2.0  # m/s under the log's speed
 HOLD = 0.5  # m/s: the plan's speed at 2 s within this of the SDV's now
 GAIN = 3.0  # m/s: the plan's speed at 4.5 s more than this over the SDV's now
-
-
-def real_uris() -> list[str]:
-    uris = [f"av2:{p}" for p in sorted((SHARED / "av2/forecasting").glob("*"))]
-    uris += [f"av2:{p}" for p in sorted((SHARED / "av2/sensor").glob("*"))]
-    uris += [f"l5kit:{p}" for p in sorted((SHARED / "l5kit").glob("*.zarr"))]
-    return uris + [f"scenarionet:{p}" for p in sorted((SHARED / "scenarionet").glob("*/*.pkl"))]
 
 
 def short(uri: str) -> str:

@@ -124,6 +124,14 @@ def parking_lots(checkpoint: str, jobs: int, seeds: tuple[int, int] = LOT_SEEDS)
     }
 
 
+def real_uris() -> list[str]:
+    """The real samples in ../shared/data, by source: AV2, L5Kit, ScenarioNet."""
+    uris = [f"av2:{p}" for p in sorted((SHARED / "av2/forecasting").glob("*"))]
+    uris += [f"av2:{p}" for p in sorted((SHARED / "av2/sensor").glob("*"))]
+    uris += [f"l5kit:{p}" for p in sorted((SHARED / "l5kit").glob("*.zarr"))]
+    return uris + [f"scenarionet:{p}" for p in sorted((SHARED / "scenarionet").glob("*/*.pkl"))]
+
+
 def real(checkpoint: str) -> dict:
     from core.evaluation import log_run
     from core.metrics import evaluate_run
@@ -131,10 +139,7 @@ def real(checkpoint: str) -> dict:
     from core.sim import simulate
     from core.sources import load_scene
 
-    uris = [f"av2:{p}" for p in sorted((SHARED / "av2/forecasting").glob("*"))]
-    uris += [f"av2:{p}" for p in sorted((SHARED / "av2/sensor").glob("*"))]
-    uris += [f"l5kit:{p}" for p in sorted((SHARED / "l5kit").glob("*.zarr"))]
-    uris += [f"scenarionet:{p}" for p in sorted((SHARED / "scenarionet").glob("*/*.pkl"))]
+    uris = real_uris()
     planner = Planner.from_checkpoint(checkpoint, "mincostcc")
     # the real scenes the checkpoint was trained on (`spn-viz train --real-scene`)
     meta = read_metadata(checkpoint)
