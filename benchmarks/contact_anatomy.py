@@ -63,6 +63,7 @@ LABEL_FLAGS = (
     "dagger_clearance",
     "dagger_hold",
     "dagger_leave",
+    "dagger_ahead",
     "dagger_brake",
     "dagger_brake_moving",
 )

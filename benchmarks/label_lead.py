@@ -1,14 +1,17 @@
-"""Where a round's DAgger states are against the log, and how far their rejoin labels drive (#27).
+"""Where a round's DAgger states are against the log, and how far their labels drive (#27).
 
 For each state, its lead on the log: the SDV's distance along the log's path
 (`core.metrics.along_log`, as passiveness measures "behind the log"), less the log's at the
-state's frame (> 1 m ahead, < -1 m behind,
-else level). For each rejoin label of a state moving at 1 m/s or more, the distance the
-label drives in its first 2 s over what the SDV's own speed covers in 2 s: under 1 the
-label slows the SDV, and from ahead of the log it gives the lead back (the model card's
-"v27"). Real and synthetic states apart; `--scenes N` samples N synthetic scenes.
+state's frame (AHEAD_M, 1 m, or more ahead; as far behind; else level). For each rejoin
+label, and each "ahead" label (`--dagger-ahead`: the log's path at the log's pace, the lead
+kept), of a state moving at 1 m/s or more: the distance the label drives in its first 2 s
+over what the SDV's own speed covers in 2 s. Under 1 the label slows the SDV, and from ahead
+of the log the rejoin gives the lead back (the model card's "v27"). Real and synthetic
+states apart; `--scenes N` samples N synthetic scenes.
 
     python benchmarks/label_lead.py --states runs/v24s3/dagger_states.npz --scenes 200
+    python benchmarks/label_lead.py --states S \
+        --config v28=retime,safe,hold,clearance=0.3,brake,brake_moving,ahead
 """
 
 from __future__ import annotations
@@ -24,13 +27,14 @@ from core.errors import SpnVizError
 from core.metrics import along_log
 from core.sources import load_scene
 from core.synth import generate
-from core.training import dagger_label, read_states, rejoining_target
+from core.training import AHEAD_M, dagger_label, read_states, rejoining_target
 
 GROUPS = ("ahead", "level", "behind")
 
 
-def _scene_rows(job: tuple) -> list[tuple[bool, str, float]]:
-    """(real, lead group, 2-s distance ratio or nan) for each state of one scene."""
+def _scene_rows(job: tuple) -> list[tuple[bool, str, str, float]]:
+    """(real, lead group, label kind, 2-s distance ratio or nan) for each state of one
+    scene."""
     seed, fam, uri, frames, sdvs, cfg = job
     scene = load_scene(uri) if uri else generate(seed, FAMILIES[fam])
     s_sdv, s_log = along_log(scene.sdv, sdvs[:, :2])
@@ -38,14 +42,17 @@ def _scene_rows(job: tuple) -> list[tuple[bool, str, float]]:
     for f, sdv, s in zip(frames, sdvs, s_sdv, strict=True):
         f = int(f)
         lead = s - s_log[f]
-        group = "ahead" if lead > 1.0 else "behind" if lead < -1.0 else "level"
+        group = "ahead" if lead >= AHEAD_M else "behind" if lead <= -AHEAD_M else "level"
         ratio = np.nan
         label = dagger_label(scene, f, sdv, cfg)
-        if label.kind == "rejoin" and sdv[3] >= 1.0:
+        target = None
+        if label.kind == "rejoin":
             target = rejoining_target(scene, f, sdv, label.steps)
-            if len(target) >= 20:
-                ratio = float(np.linalg.norm(target[19, :2] - sdv[:2])) / (2.0 * sdv[3])
-        rows.append((bool(uri), group, ratio))
+        elif label.kind == "ahead":
+            target = label.target
+        if target is not None and sdv[3] >= 1.0 and len(target) >= 20:
+            ratio = float(np.linalg.norm(target[19, :2] - sdv[:2])) / (2.0 * sdv[3])
+        rows.append((bool(uri), group, label.kind, ratio))
     return rows
 
 
@@ -79,17 +86,24 @@ def main() -> None:
         for part in pool.map(_scene_rows, jobs, chunksize=4):
             rows += part
     print(f"{args.states}: {len(real)} real, {len(synth)} synthetic scenes; labels {args.config}")
-    print(f"{'':22}{'states':>8}{'share':>8}{'rejoin':>8}{'2-s ratio':>11}{'under 0.7':>11}")
+    print(
+        f"{'':22}{'states':>8}{'share':>8}{'rejoin':>8}{'2-s ratio':>11}{'ahead':>8}"
+        f"{'2-s ratio':>11}{'under 0.7':>11}"
+    )
     for is_real, name in ((True, "real"), (False, "synthetic")):
         mine = [r for r in rows if r[0] == is_real]
         for group in GROUPS:
-            these = [r[2] for r in mine if r[1] == group]
-            ratios = np.array([x for x in these if not np.isnan(x)])
-            median = f"{np.median(ratios):.2f}" if len(ratios) else "-"
+            these = [r for r in mine if r[1] == group]
+            cells = []
+            under = 0
+            for kind in ("rejoin", "ahead"):
+                ratios = np.array([r[3] for r in these if r[2] == kind and not np.isnan(r[3])])
+                median = f"{np.median(ratios):.2f}" if len(ratios) else "-"
+                cells.append(f"{len(ratios):>8}{median:>11}")
+                under += int((ratios < 0.7).sum())
             share = 100 * len(these) / max(1, len(mine))
             print(
-                f"{name + ', ' + group:22}{len(these):>8}{share:>7.1f}%{len(ratios):>8}"
-                f"{median:>11}{int((ratios < 0.7).sum()):>11}"
+                f"{name + ', ' + group:22}{len(these):>8}{share:>7.1f}%{''.join(cells)}{under:>11}"
             )
 
 

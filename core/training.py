@@ -94,6 +94,10 @@ class TrainConfig:
     # a far-behind state standing where the log stood takes the log's speeds from where it
     # left that place, not from where it arrived (`retimed_target`'s `leave`)
     dagger_leave: bool = False
+    # a state ahead of the log on its path (AHEAD_M and more) drives on along the log's path
+    # at the log's pace from now, keeping its lead, where that is safe (`retimed_target`'s
+    # `ahead`), before the rejoin, which gives the lead back (`dagger_label`)
+    dagger_ahead: bool = False
     # where no other label is safe, one that brakes to a stop on the SDV's heading at
     # STOP_DECEL, else at BRAKE_DECEL, near the log and far behind it alike (`dagger_label`)
     dagger_brake: bool = False
@@ -190,6 +194,7 @@ RETIME_HEADING_RAD = 0.5
 RETIME_ACCEL = 2.0  # m/s^2, the most the label speeds up by
 RETIME_DECEL = 3.0  # m/s^2, the most it slows down by (below the 4 m/s^2 discomfort brake)
 RETIME_LEAVE_M = 0.5  # with `leave`: the log's later points this much further off still count
+AHEAD_M = 1.0  # a state this far ahead of the log along its path is ahead (`--dagger-ahead`)
 
 
 def retimed_target(
@@ -201,6 +206,7 @@ def retimed_target(
     hold: bool = False,
     leave: bool = False,
     check: bool = True,
+    ahead: bool = False,
 ) -> np.ndarray | None:
     """The label for an SDV state far behind the log on its path: (45, 3) world x, y, yaw,
     joining the path from the SDV's pose over 2 s. None where the state is not behind the
@@ -212,26 +218,33 @@ def retimed_target(
     The path is taken from the log's point nearest the SDV; with `leave`, from the last of
     the points that follow it within RETIME_LEAVE_M further (`--dagger-leave`): where the
     log stood (at a stop sign, in a queue), the speeds to reach are those it left with, not
-    a replay of its wait, which the SDV standing there now has already waited. Without
-    `check`, the drive whether it is safe or not."""
+    a replay of its wait, which the SDV standing there now has already waited. With `ahead`,
+    for a state ahead of the log on its path (`--dagger-ahead`): the path is taken from the
+    point the log will pass nearest the SDV, and the speeds to reach are the log's from now
+    on (the lead kept, not given back; `leave` does not apply). Without `check`, the drive
+    whether it is safe or not."""
     from core.geometry import arc_length
     from core.scene import LightState
 
     xy, yaw, v_log = scene.sdv.xy[0], scene.sdv.yaw[0], scene.sdv.speed[0]
     ok = scene.sdv.valid[0].copy()
-    ok[frame:] = False  # a point the log passed before now
+    if ahead:
+        ok[:frame] = False  # a point the log will pass
+    else:
+        ok[frame:] = False  # a point the log passed before now
     near = np.linalg.norm(xy - sdv_now[:2], axis=1)
     near[~ok | (np.abs(wrap_angle(yaw - sdv_now[2])) > RETIME_HEADING_RAD)] = np.inf
     j = int(near.argmin())
     if not near[j] <= RETIME_PATH_M or frame + 45 >= scene.num_frames:
         return None  # (a drive the scene ends before is not safe: `drive_is_safe`)
-    if leave:
+    if leave and not ahead:
         reach = near[j] + RETIME_LEAVE_M
         while j + 1 < len(near) and near[j + 1] <= reach:
             j += 1
     path = xy[j:][scene.sdv.valid[0, j:]]
     s_path = arc_length(path)
-    speeds_to_reach = v_log[j:][scene.sdv.valid[0, j:]]
+    at = frame if ahead else j  # the log's speeds from now on, or from where it was here
+    speeds_to_reach = v_log[at:][scene.sdv.valid[0, at:]]
     heading_path = np.unwrap(yaw[j:][scene.sdv.valid[0, j:]])
     # from where the SDV is onto the path over 2 s, as `rejoining_sample` does
     start = np.array([*(sdv_now[:2] - xy[j]), wrap_angle(sdv_now[2] - yaw[j])])
@@ -675,7 +688,7 @@ def dagger_samples(
     return out
 
 
-DAGGER_LABELS = ("rejoin", "retimed", "stop", "hold", "brake", "dropped")
+DAGGER_LABELS = ("rejoin", "ahead", "retimed", "stop", "hold", "brake", "dropped")
 REJOIN_SOONEST = 10  # steps (1 s): the quickest a label rejoins the log to keep clear
 
 
@@ -684,9 +697,18 @@ class DaggerLabel:
     """How a DAgger state is labelled (`dagger_label`)."""
 
     kind: str  # one of DAGGER_LABELS
-    # (45, 3) world x, y, yaw: for "retimed", "stop", "hold", "brake"
+    # (45, 3) world x, y, yaw: for "ahead", "retimed", "stop", "hold", "brake"
     target: np.ndarray | None = None
     steps: int = 0  # for "rejoin": the steps the label rejoins the log's future over
+
+
+def lead_on_log(scene: Scene, frame: int, sdv: np.ndarray) -> float:
+    """How far (m) the SDV state `sdv` is ahead of the log at `frame` along the log's path
+    (`core.metrics.along_log`, as passiveness measures it): negative behind it."""
+    from core.metrics import along_log
+
+    s_sdv, s_log = along_log(scene.sdv, sdv[None, :2])
+    return float(s_sdv[0] - s_log[frame])
 
 
 def rejoin_steps(off: float) -> int:
@@ -723,17 +745,24 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     comes to a vehicle parked all along or a static obstacle (a state the round's own
     closeness to it made, where a brake teaches waiting beside what the log passes), nor
     where it comes to nothing (a state ahead of the log with nothing in its way, where a
-    brake teaches stopping on an open road)."""
+    brake teaches stopping on an open road).
+    With `cfg.dagger_ahead`, a state AHEAD_M or more ahead of the log along its path
+    (`lead_on_log`) is first labelled by the log's path at the log's pace from now, the lead
+    kept (`retimed_target`'s `ahead`), where that is safe, held to the margin as the other
+    labels are ("ahead"); else as above. The rejoin from ahead of the log gives the lead
+    back: it drives a median 0.73 of the SDV's own pace in its first 2 s on the real samples
+    (`benchmarks/label_lead.py`), and a model trained on such states learns to hold back."""
     off = float(np.linalg.norm(sdv[:2] - scene.sdv.xy[0, frame]))
     steps = rejoin_steps(off)
     front = float(scene.sdv.size[0, 0]) / 2 if cfg.dagger_hold else None
     leave = cfg.dagger_leave
+    ahead = cfg.dagger_ahead and lead_on_log(scene, frame, sdv) >= AHEAD_M
     if off > DAGGER_MAX_OFFSET_M:
         if not cfg.dagger_retime:
             return DaggerLabel("dropped")
-        on = retimed_target(scene, frame, sdv, front=front, leave=leave, check=False)
+        on = retimed_target(scene, frame, sdv, front=front, leave=leave, check=False, ahead=ahead)
         if on is not None and drive_is_safe(scene, frame, sdv, on, 0.0, front or 0.0):
-            return DaggerLabel("retimed", on)
+            return DaggerLabel("ahead" if ahead else "retimed", on)
         if not cfg.dagger_brake_moving:
             on = None
         elif on is None:
@@ -748,6 +777,10 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
         if drive_is_safe(scene, frame, log, rejoining_target(scene, frame, log, steps),
                          cfg.dagger_clearance, at):  # fmt: skip
             margin = cfg.dagger_clearance
+    if ahead:
+        target = retimed_target(scene, frame, sdv, margin, front, ahead=True)
+        if target is not None:
+            return DaggerLabel("ahead", target)
     tries = [steps] if margin == 0 else range(steps, REJOIN_SOONEST - 1, -5)
     for k in tries:
         if drive_is_safe(scene, frame, sdv, rejoining_target(scene, frame, sdv, k), margin, at):

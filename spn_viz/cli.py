@@ -383,6 +383,15 @@ def train_cmd(
             "the wait the SDV standing there has already waited",
         ),
     ] = False,
+    dagger_ahead: Annotated[
+        bool,
+        typer.Option(
+            "--dagger-ahead",
+            help="with --dagger-retime and --dagger-safe: a state 1 m or more ahead of the log "
+            "along its path drives on along the log's path at the log's pace from now, "
+            "keeping its lead, where that is safe, before the rejoin (which gives it back)",
+        ),
+    ] = False,
     dagger_brake: Annotated[
         bool,
         typer.Option(
@@ -504,6 +513,11 @@ def train_cmd(
         raise SpnVizError(
             "--dagger-leave changes --dagger-retime's labels: it needs --dagger-retime"
         )
+    if dagger_ahead and not (dagger_retime and dagger_safe):
+        raise SpnVizError(
+            "--dagger-ahead labels near and far states with --dagger-retime's drive, held to "
+            "--dagger-safe's checks: it needs both"
+        )
     for flag, on in (("--dagger-retime", dagger_retime), ("--dagger-safe", dagger_safe)):
         if on and dagger is None:
             raise SpnVizError(f"{flag} labels DAgger states: it needs --dagger CHECKPOINT")
@@ -585,6 +599,7 @@ def train_cmd(
         dagger_clearance=dagger_clearance,
         dagger_hold=dagger_hold,
         dagger_leave=dagger_leave,
+        dagger_ahead=dagger_ahead,
         dagger_brake=dagger_brake,
         dagger_brake_moving=dagger_brake_moving,
         realism=realism_cfg,

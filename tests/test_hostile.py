@@ -631,6 +631,11 @@ CASES.update(
             lambda t: ["train", "--out", str(t / "r"), "--dagger-leave"],
             "--dagger-leave changes --dagger-retime's labels: it needs --dagger-retime",
         ),
+        "train --dagger-ahead without --dagger-safe": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-retime", "--dagger-ahead"],
+            "--dagger-ahead labels near and far states with --dagger-retime's drive, held to "
+            "--dagger-safe's checks: it needs both",
+        ),
         "train --dagger-also without --dagger": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-also", str(t / "s.npz")],
             "--dagger-also adds to a DAgger round: it needs --dagger CHECKPOINT",

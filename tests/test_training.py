@@ -12,6 +12,7 @@ from core.checkpoint import load_model, read_checkpoint
 from core.features import FeatureConfig, featurize
 from core.training import (
     TrainConfig,
+    dagger_label,
     dagger_samples,
     epoch_samples,
     family_code,
@@ -353,6 +354,101 @@ def test_a_retimed_label_where_the_log_stood_leaves_as_the_log_left():
     behind = _behind(s4, 120, 60, 0.0)
     a, b = retimed_target(s4, 120, behind), retimed_target(s4, 120, behind, leave=True)
     assert np.abs(a - b)[:, :2].max() < s4.sdv.speed[0, 60:70].max() * s4.dt
+
+
+V24_LABELS = dict(
+    dagger_retime=True,
+    dagger_safe=True,
+    dagger_hold=True,
+    dagger_clearance=0.3,
+    dagger_brake=True,
+    dagger_brake_moving=True,
+)
+
+
+def _ahead(sc, frame: int, fwd: int) -> np.ndarray:
+    """The SDV where the log will be `fwd` frames after `frame`, at the log's speed now."""
+    from core.features import sdv_state_at
+
+    st = sdv_state_at(sc, frame + fwd)
+    st[3] = sc.sdv.speed[0, frame]
+    return st
+
+
+def _leads(sc, frame: int, target: np.ndarray) -> np.ndarray:
+    """(K,) how far (m) each step of `target` is ahead of the log then, along its path."""
+    from core.metrics import along_log
+
+    s, s_log = along_log(sc.sdv, target[:, :2])
+    return s - s_log[frame + 1 : frame + 1 + len(target)]
+
+
+def test_an_ahead_label_keeps_the_lead_the_rejoin_gives_back():
+    """Scene 4's log drives on at 8.6 m/s; the SDV 3.4 m ahead of it at that speed: the
+    rejoin gives the 3.4 m back in 2 s (0.8 of the SDV's pace), the ahead label drives on
+    along the log's path at the log's pace and keeps it; level with the log or behind it
+    the flag changes nothing."""
+    from core.training import (
+        AHEAD_M,
+        drive_is_safe,
+        lead_on_log,
+        rejoining_target,
+    )
+
+    sc, frame = scene(4), 120
+    v24, v28 = TrainConfig(**V24_LABELS), TrainConfig(**V24_LABELS, dagger_ahead=True)
+    st = _ahead(sc, frame, 4)
+    lead = lead_on_log(sc, frame, st)
+    assert 3.0 < lead < 4.0
+    old, new = dagger_label(sc, frame, st, v24), dagger_label(sc, frame, st, v28)
+    assert old.kind == "rejoin" and new.kind == "ahead"
+    rejoin = rejoining_target(sc, frame, st, old.steps)
+    assert abs(_leads(sc, frame, rejoin)[19]) < 0.1  # given back by 2 s
+    kept = _leads(sc, frame, new.target)
+    assert np.abs(kept - lead).max() < 0.2
+    assert drive_is_safe(sc, frame, st, new.target, 0.3, float(sc.sdv.size[0, 0]) / 2)
+    # level (aside) and behind: the same label with the flag as without it
+    for other in (_aside(sc, frame, 0.8), _behind(sc, frame, 8, 6.0), _ahead(sc, frame, 1)):
+        assert lead_on_log(sc, frame, other) < AHEAD_M
+        a, b = dagger_label(sc, frame, other, v24), dagger_label(sc, frame, other, v28)
+        assert (a.kind, a.steps) == (b.kind, b.steps)
+        assert (a.target is None and b.target is None) or np.array_equal(a.target, b.target)
+
+
+def test_an_ahead_label_gives_the_lead_back_where_keeping_it_meets_someone():
+    """An agent crossing the path just where the kept lead would meet it, gone by the time
+    the log (and the rejoin) gets there: the ahead label is refused and the rejoin is the
+    label; every ahead label, over states ahead of the log in several scenes, is safe by the
+    labels' margin and only where the state is ahead."""
+    import dataclasses
+
+    from core.training import AHEAD_M, drive_is_safe, lead_on_log, retimed_target
+
+    sc, frame = scene(4), 120
+    v28 = TrainConfig(**V24_LABELS, dagger_ahead=True)
+    st = _ahead(sc, frame, 10)  # 8.6 m ahead
+    kept = retimed_target(sc, frame, st, ahead=True)
+    ag = sc.agents
+    xy, valid = ag.xy.copy(), ag.valid.copy()
+    xy[0], valid[0] = kept[20, :2], False
+    valid[0, frame + 19 : frame + 24] = True  # there 0.5 s, as the kept lead passes
+    crossing = sc.replace(agents=dataclasses.replace(ag, xy=xy, valid=valid))
+    assert not drive_is_safe(crossing, frame, st, kept)
+    lb = dagger_label(crossing, frame, st, v28)
+    assert lb.kind == "rejoin"
+    n_ahead = 0
+    for seed in (0, 3, 4, 7):
+        s_ = scene(seed)
+        front = float(s_.sdv.size[0, 0]) / 2
+        for f in range(40, s_.num_frames - 50, 20):
+            for fwd in (2, 5, 10):
+                st = _ahead(s_, f, fwd)
+                lb = dagger_label(s_, f, st, v28)
+                if lb.kind == "ahead":
+                    n_ahead += 1
+                    assert lead_on_log(s_, f, st) >= AHEAD_M
+                    assert drive_is_safe(s_, f, st, lb.target, 0.0, front)
+    assert n_ahead > 40  # (of 93 states: the others rejoin)
 
 
 def test_no_retimed_label_where_the_scene_ends_before_its_drive():
