@@ -64,6 +64,7 @@ LABEL_FLAGS = (
     "dagger_hold",
     "dagger_leave",
     "dagger_ahead",
+    "dagger_ahead_keep",
     "dagger_brake",
     "dagger_brake_moving",
 )

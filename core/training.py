@@ -98,6 +98,10 @@ class TrainConfig:
     # at the log's pace from now, keeping its lead, where that is safe (`retimed_target`'s
     # `ahead`), before the rejoin, which gives the lead back (`dagger_label`)
     dagger_ahead: bool = False
+    # with dagger_ahead: the ahead label's speeds do not dip below the SDV's own speed for a
+    # log that is slower now but drives as fast or faster later in the horizon (a log
+    # pulling away from where it stood, which the SDV has passed): `retimed_target`'s `keep`
+    dagger_ahead_keep: bool = False
     # where no other label is safe, one that brakes to a stop on the SDV's heading at
     # STOP_DECEL, else at BRAKE_DECEL, near the log and far behind it alike (`dagger_label`)
     dagger_brake: bool = False
@@ -207,6 +211,7 @@ def retimed_target(
     leave: bool = False,
     check: bool = True,
     ahead: bool = False,
+    keep: bool = False,
 ) -> np.ndarray | None:
     """The label for an SDV state far behind the log on its path: (45, 3) world x, y, yaw,
     joining the path from the SDV's pose over 2 s. None where the state is not behind the
@@ -221,8 +226,11 @@ def retimed_target(
     a replay of its wait, which the SDV standing there now has already waited. With `ahead`,
     for a state ahead of the log on its path (`--dagger-ahead`): the path is taken from the
     point the log will pass nearest the SDV, and the speeds to reach are the log's from now
-    on (the lead kept, not given back; `leave` does not apply). Without `check`, the drive
-    whether it is safe or not."""
+    on (the lead kept, not given back; `leave` does not apply); with `keep` too, each speed
+    to reach is at least the smaller of the SDV's speed now and the fastest the log drives
+    from then to the horizon's end (a log slower than the SDV now that is as fast later, as
+    one pulling away from a stand, is not a reason to slow; one that stays slower, or stops,
+    is). Without `check`, the drive whether it is safe or not."""
     from core.geometry import arc_length
     from core.scene import LightState
 
@@ -245,6 +253,11 @@ def retimed_target(
     s_path = arc_length(path)
     at = frame if ahead else j  # the log's speeds from now on, or from where it was here
     speeds_to_reach = v_log[at:][scene.sdv.valid[0, at:]]
+    if ahead and keep:
+        horizon = speeds_to_reach[:46]  # now, and the 45 steps `_speed_profile` reaches for
+        later = np.maximum.accumulate(horizon[::-1])[::-1]
+        speeds_to_reach = speeds_to_reach.copy()
+        speeds_to_reach[:46] = np.maximum(horizon, np.minimum(float(sdv_now[3]), later))
     heading_path = np.unwrap(yaw[j:][scene.sdv.valid[0, j:]])
     # from where the SDV is onto the path over 2 s, as `rejoining_sample` does
     start = np.array([*(sdv_now[:2] - xy[j]), wrap_angle(sdv_now[2] - yaw[j])])
@@ -751,16 +764,21 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
     kept (`retimed_target`'s `ahead`), where that is safe, held to the margin as the other
     labels are ("ahead"); else as above. The rejoin from ahead of the log gives the lead
     back: it drives a median 0.73 of the SDV's own pace in its first 2 s on the real samples
-    (`benchmarks/label_lead.py`), and a model trained on such states learns to hold back."""
+    (`benchmarks/label_lead.py`), and a model trained on such states learns to hold back.
+    With `cfg.dagger_ahead_keep` too, the ahead label does not slow for a log that is slower
+    now but as fast later in the horizon (`retimed_target`'s `keep`)."""
     off = float(np.linalg.norm(sdv[:2] - scene.sdv.xy[0, frame]))
     steps = rejoin_steps(off)
     front = float(scene.sdv.size[0, 0]) / 2 if cfg.dagger_hold else None
     leave = cfg.dagger_leave
     ahead = cfg.dagger_ahead and lead_on_log(scene, frame, sdv) >= AHEAD_M
+    keep = cfg.dagger_ahead_keep
     if off > DAGGER_MAX_OFFSET_M:
         if not cfg.dagger_retime:
             return DaggerLabel("dropped")
-        on = retimed_target(scene, frame, sdv, front=front, leave=leave, check=False, ahead=ahead)
+        on = retimed_target(
+            scene, frame, sdv, front=front, leave=leave, check=False, ahead=ahead, keep=keep
+        )
         if on is not None and drive_is_safe(scene, frame, sdv, on, 0.0, front or 0.0):
             return DaggerLabel("ahead" if ahead else "retimed", on)
         if not cfg.dagger_brake_moving:
@@ -778,7 +796,7 @@ def dagger_label(scene: Scene, frame: int, sdv: np.ndarray, cfg: TrainConfig) ->
                          cfg.dagger_clearance, at):  # fmt: skip
             margin = cfg.dagger_clearance
     if ahead:
-        target = retimed_target(scene, frame, sdv, margin, front, ahead=True)
+        target = retimed_target(scene, frame, sdv, margin, front, ahead=True, keep=keep)
         if target is not None:
             return DaggerLabel("ahead", target)
     tries = [steps] if margin == 0 else range(steps, REJOIN_SOONEST - 1, -5)

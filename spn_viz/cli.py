@@ -392,6 +392,15 @@ def train_cmd(
             "keeping its lead, where that is safe, before the rejoin (which gives it back)",
         ),
     ] = False,
+    dagger_ahead_keep: Annotated[
+        bool,
+        typer.Option(
+            "--dagger-ahead-keep",
+            help="with --dagger-ahead: its label does not slow below the SDV's speed for a log "
+            "that is slower now but as fast later in the horizon (one pulling away from a "
+            "stand the SDV has passed)",
+        ),
+    ] = False,
     dagger_brake: Annotated[
         bool,
         typer.Option(
@@ -518,6 +527,10 @@ def train_cmd(
             "--dagger-ahead labels near and far states with --dagger-retime's drive, held to "
             "--dagger-safe's checks: it needs both"
         )
+    if dagger_ahead_keep and not dagger_ahead:
+        raise SpnVizError(
+            "--dagger-ahead-keep changes --dagger-ahead's labels: it needs --dagger-ahead"
+        )
     for flag, on in (("--dagger-retime", dagger_retime), ("--dagger-safe", dagger_safe)):
         if on and dagger is None:
             raise SpnVizError(f"{flag} labels DAgger states: it needs --dagger CHECKPOINT")
@@ -600,6 +613,7 @@ def train_cmd(
         dagger_hold=dagger_hold,
         dagger_leave=dagger_leave,
         dagger_ahead=dagger_ahead,
+        dagger_ahead_keep=dagger_ahead_keep,
         dagger_brake=dagger_brake,
         dagger_brake_moving=dagger_brake_moving,
         realism=realism_cfg,

@@ -636,6 +636,10 @@ CASES.update(
             "--dagger-ahead labels near and far states with --dagger-retime's drive, held to "
             "--dagger-safe's checks: it needs both",
         ),
+        "train --dagger-ahead-keep without --dagger-ahead": (
+            lambda t: ["train", "--out", str(t / "r"), "--dagger-ahead-keep"],
+            "--dagger-ahead-keep changes --dagger-ahead's labels: it needs --dagger-ahead",
+        ),
         "train --dagger-also without --dagger": (
             lambda t: ["train", "--out", str(t / "r"), "--dagger-also", str(t / "s.npz")],
             "--dagger-also adds to a DAgger round: it needs --dagger CHECKPOINT",

@@ -451,6 +451,50 @@ def test_an_ahead_label_gives_the_lead_back_where_keeping_it_meets_someone():
     assert n_ahead > 40  # (of 93 states: the others rejoin)
 
 
+def _speeds(sc, st: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(K,) m/s the SDV drives `target` at from `st`."""
+    xy = np.concatenate([st[None, :2], target[:, :2]])
+    return np.linalg.norm(np.diff(xy, axis=0), axis=1) / sc.dt
+
+
+def test_an_ahead_label_that_keeps_its_speed_for_a_log_pulling_away():
+    """Scene 0 at frame 160: the log at 1.3 m/s, pulling away to 8 m/s in the horizon; the
+    SDV 10 frames ahead at 4.9 m/s. The ahead label at the log's pace slows it toward the
+    log's speed now and goes later; with `keep` it holds 4.9 m/s until the log is faster,
+    then drives on at the log's pace. Where the log stood for what crosses a stop
+    (stop_intersection 1 at frame 130), the kept speed is refused as unsafe; where the log
+    only gets slower (scene 4's SDV faster than the log), `keep` changes nothing."""
+    from core.training import drive_is_safe, retimed_target
+
+    sc, frame = scene(0), 160
+    st = _ahead(sc, frame, 10)
+    st[3] = 4.9
+    ahead = TrainConfig(**V24_LABELS, dagger_ahead=True)
+    keep = TrainConfig(**V24_LABELS, dagger_ahead=True, dagger_ahead_keep=True)
+    slow, held = dagger_label(sc, frame, st, ahead), dagger_label(sc, frame, st, keep)
+    assert slow.kind == held.kind == "ahead"
+    v_slow, v_held = _speeds(sc, st, slow.target), _speeds(sc, st, held.target)
+    assert v_slow.min() < 3.5  # toward the log's 1.3 m/s at 3 m/s^2
+    assert v_held.min() > 4.9 - 0.2 and v_held[-1] > 7.0
+    assert drive_is_safe(sc, frame, st, held.target, 0.3, float(sc.sdv.size[0, 0]) / 2)
+    # a stop the log waited at for cross traffic: holding 3 m/s through it is not safe
+    s1 = scene(1, "stop_intersection")
+    st1 = _ahead(s1, 130, 25)
+    st1[3] = 3.0
+    kept = retimed_target(s1, 130, st1, ahead=True, keep=True, check=False)
+    assert _speeds(s1, st1, kept).min() > 2.9
+    assert not drive_is_safe(s1, 130, st1, kept, 0.3, float(s1.sdv.size[0, 0]) / 2)
+    lb = dagger_label(s1, 130, st1, keep)
+    assert lb.target is None or not np.allclose(lb.target, kept)
+    # a log no faster later than the SDV is now: the same label with `keep` as without
+    s4 = scene(4)
+    fast = _ahead(s4, 120, 4)
+    fast[3] = 11.0
+    a = retimed_target(s4, 120, fast, ahead=True)
+    b = retimed_target(s4, 120, fast, ahead=True, keep=True)
+    assert a is not None and np.abs(a - b).max() < 0.01  # (the log's 8.57-8.58 m/s)
+
+
 def test_no_retimed_label_where_the_scene_ends_before_its_drive():
     """A state whose 45 steps run past the scene's last frame gets no label (`drive_is_safe`
     refuses such a drive); holding at a red light there once indexed the lights past it."""
