@@ -1,8 +1,8 @@
 """Where a round's DAgger states are against the log, and how far their labels drive (#27).
 
-For each state, its lead on the log: the SDV's distance along the log's path
-(`core.metrics.along_log`, as passiveness measures "behind the log"), less the log's at the
-state's frame (AHEAD_M, 1 m, or more ahead; as far behind; else level). For each rejoin
+For each state, its lead on the log: how far along the log's path it is ahead of the log at
+its frame (`core.training.lead_on_log`, as passiveness measures "behind the log"; AHEAD_M,
+1 m, or more ahead; as far behind; else level). For each rejoin
 label, and each "ahead" label (`--dagger-ahead`: the log's path at the log's pace, the lead
 kept), of a state moving at 1 m/s or more: the distance the label drives in its first 2 s
 over what the SDV's own speed covers in 2 s. Under 1 the label slows the SDV, and from ahead
@@ -24,10 +24,15 @@ import numpy as np
 from label_counts import FAMILIES, parse_config
 
 from core.errors import SpnVizError
-from core.metrics import along_log
 from core.sources import load_scene
 from core.synth import generate
-from core.training import AHEAD_M, dagger_label, read_states, rejoining_target
+from core.training import (
+    AHEAD_M,
+    dagger_label,
+    lead_on_log,
+    read_states,
+    rejoining_target,
+)
 
 GROUPS = ("ahead", "level", "behind")
 
@@ -37,11 +42,10 @@ def _scene_rows(job: tuple) -> list[tuple[bool, str, str, float]]:
     scene."""
     seed, fam, uri, frames, sdvs, cfg = job
     scene = load_scene(uri) if uri else generate(seed, FAMILIES[fam])
-    s_sdv, s_log = along_log(scene.sdv, sdvs[:, :2])
     rows = []
-    for f, sdv, s in zip(frames, sdvs, s_sdv, strict=True):
+    for f, sdv in zip(frames, sdvs, strict=True):
         f = int(f)
-        lead = s - s_log[f]
+        lead = lead_on_log(scene, f, sdv)
         group = "ahead" if lead >= AHEAD_M else "behind" if lead <= -AHEAD_M else "level"
         ratio = np.nan
         label = dagger_label(scene, f, sdv, cfg)
